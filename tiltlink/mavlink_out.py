@@ -20,12 +20,19 @@ and this module owns everything after that:
   sends count as ``link_down``, STATUSTEXTs wait in their bounded queue, and poll() reconnects
   after ``[mavlink] reconnect_min_s``, doubling to ``reconnect_max_s`` (a TCP connect waits at
   most ``_TCP_CONNECT_TIMEOUT_S``).
+* **MAVLink 2 signing** when ``[mavlink] signing_key`` or ``signing_key_file`` is set
+  (tiltlink/signing.py reads it): every message sent is signed (link id 0, timestamp never behind
+  the wall clock, +1 per message), and a message received counts only when signed with that key,
+  newer than its stream's last one (``_SigningMAVLink``); the others are counted in
+  ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import errno
+import hashlib
+import hmac
 import logging
 import socket
 import time
@@ -55,6 +62,7 @@ from tiltlink.config import MavlinkSettings
 from tiltlink.errors import OutputError
 from tiltlink.params import ParamTable
 from tiltlink.samples import TickBatch
+from tiltlink.signing import load_signing_key, signing_timestamp_now
 
 logger = logging.getLogger(__name__)
 
@@ -99,6 +107,7 @@ class MavlinkCounters:
     read_errors: int = 0  # reads that raised (device gone, connection reset)
     link_down: int = 0  # messages not written because the serial port or TCP peer was gone (reconnecting)
     reconnects: int = 0  # times a lost (or missing at start) serial port or TCP peer was connected again
+    signature_rejected: int = 0  # signing on: messages ignored (unsigned, wrong key or replayed)
 
 
 class _Link:
@@ -249,6 +258,49 @@ def time_boot_ms(t_mono_ns: np.ndarray, epoch_ns: int) -> np.ndarray:
     return np.clip(elapsed_ms, 0, _UINT32_MAX)
 
 
+class _SigningMAVLink(mavlink2.MAVLink):
+    """pymavlink's MAVLink 2 parser/packer with the incoming signature check done in the spec's order.
+
+    pymavlink 2.4 ``check_signature`` stores a packet's timestamp as its stream's newest *before*
+    checking the signature, so one forged packet with a far-future timestamp (any key) would make
+    every genuine packet of that stream look replayed. Here the signature (SHA-256 of key + packet,
+    first 6 bytes, compared in constant time) is checked first; then the timestamp must be newer
+    than the stream's last one (link id, system, component), or, for a stream not seen before, at
+    most one minute behind our own timestamp, which is never behind the wall clock. ``bad_key`` and
+    ``replayed`` count the rejections; unsigned packets are rejected by pymavlink itself.
+    """
+
+    NEW_STREAM_WINDOW = 6_000_000  # 60 s in signing units (10 us), as the MAVLink spec and pymavlink
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.bad_key = 0
+        self.replayed = 0
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        signing = self.signing
+        assert signing.secret_key is not None
+        expected = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            self.bad_key += 1
+            return False
+        link_id = msgbuf[-13]
+        timestamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream = (link_id, srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream)
+        if last is not None:
+            fresh = timestamp > last
+        else:
+            now = max(signing.timestamp, signing_timestamp_now())
+            fresh = timestamp + self.NEW_STREAM_WINDOW >= now
+        if not fresh:
+            self.replayed += 1
+            return False
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
+
+
 class MavlinkOutput:
     """Sends tiltlink's MAVLink over one pymavlink connection; ``counters`` says what happened.
 
@@ -266,6 +318,11 @@ class MavlinkOutput:
         self._last_error_log_s: float | None = None
         self._errors_since_log = 0
         self.counters = MavlinkCounters()
+        # MAVLink 2 signing: the key (None: off), read now so a bad key or key file is a ConfigError
+        # (exit 2) before anything is opened. Never logged.
+        self._signing_key = load_signing_key(settings.signing_key, settings.signing_key_file)
+        self._signature_log_s: float | None = None
+        self._signature_rejected_since_log = 0
         # Services (attach()): parameters and commands addressed to us, answered from poll().
         self._params: ParamTable | None = None
         self._commands: Commands | None = None
@@ -292,7 +349,15 @@ class MavlinkOutput:
             raise RuntimeError("MavlinkOutput is already open")
         system_id = self.system_id
         component_id = self._settings.component_id
-        mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        if self._signing_key is None:
+            mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        else:
+            mav = _SigningMAVLink(None, srcSystem=system_id, srcComponent=component_id)
+            mav.signing.secret_key = self._signing_key
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = 0
+            mav.signing.timestamp = signing_timestamp_now()  # and never behind the wall clock (_send)
+            mav.signing.allow_unsigned_callback = None  # unsigned messages are rejected
         mav.robust_parsing = True  # bad bytes become BAD_DATA messages, not exceptions
         try:
             link = self._connect(mav)
@@ -464,6 +529,9 @@ class MavlinkOutput:
             if msg is None:
                 break
             self.counters.received += 1
+            if self._signing_key is not None and msg.get_type() == "BAD_DATA" and msg.reason == "Invalid signature":
+                self._signature_rejected()
+                continue
             if msg.get_type() == "HEARTBEAT":
                 if msg.type == mavlink2.MAV_TYPE_GCS:
                     self._gcs_sources.add((msg.get_srcSystem(), msg.get_srcComponent()))
@@ -490,6 +558,8 @@ class MavlinkOutput:
             connect=self._settings.connect,
             system_id=self._settings.system_id,
             component_id=self._settings.component_id,
+            signing_key=self._settings.signing_key,
+            signing_key_file=self._settings.signing_key_file,
         )
 
     def set_tick_period_us(self, tick_period_us: int) -> None:
@@ -615,6 +685,8 @@ class MavlinkOutput:
         if link is None:
             self.counters.link_down += 1
             return False
+        if self._signing_key is not None:  # monotonic (pack adds 1 per message) and never behind wall time
+            mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp_now())
         buf = msg.pack(mav)  # what MAVLink.send() does, keeping the write's outcome
         mav.seq = (mav.seq + 1) % 256
         outcome = link.write(buf)
@@ -633,6 +705,28 @@ class MavlinkOutput:
             if link.lost:
                 self._link_lost(link.last_error)
         return False
+
+    def _signature_rejected(self) -> None:
+        """Counts a message ignored by signing; logs at most one warning per _ERROR_LOG_INTERVAL_S."""
+        self.counters.signature_rejected += 1
+        self._signature_rejected_since_log += 1
+        now = time.monotonic()
+        if self._signature_log_s is not None and now - self._signature_log_s < _ERROR_LOG_INTERVAL_S:
+            return
+        mav = self._mav
+        bad_key = getattr(mav, "bad_key", 0)
+        replayed = getattr(mav, "replayed", 0)
+        logger.warning(
+            "MAVLink %s: ignored %d message(s) not signed with our key (so far: %d unsigned, %d other key, "
+            "%d replayed)",
+            self._settings.connect,
+            self._signature_rejected_since_log,
+            self.counters.signature_rejected - bad_key - replayed,
+            bad_key,
+            replayed,
+        )
+        self._signature_log_s = now
+        self._signature_rejected_since_log = 0
 
     def _log_error(self, what: str, reason: str) -> None:
         """Logs at most one warning per _ERROR_LOG_INTERVAL_S, with the number of failures in between."""

@@ -140,6 +140,7 @@ class RerunLogger:
         self._dropped_worker = 0  # worker (and close() after the join): the sink failed
         self._logged = 0  # worker
         self._dropped_events = 0
+        self._queue_peak = 0  # main thread: most blocks/events waiting in the queue at once
         # Worker state.
         self._epoch_ns: int | None = None
         self._orientation_bucket = -1
@@ -158,6 +159,11 @@ class RerunLogger:
     @property
     def dropped_events(self) -> int:
         return self._dropped_events
+
+    @property
+    def queue_peak(self) -> int:
+        """The most items (blocks and events) seen waiting in the queue; never above ``queue_blocks``."""
+        return self._queue_peak
 
     def open(self) -> Path | None:
         """Starts the sink and the worker. Returns the .rrd path (file sink) or None.
@@ -207,6 +213,7 @@ class RerunLogger:
             self._queue.put_nowait((result, int(epoch_ns)))
         except queue.Full:
             self._dropped_main += len(result.block)
+        self._queue_peak = max(self._queue_peak, self._queue.qsize())
 
     def describe_sensor(self, sample_rate_hz: float, range_low: np.ndarray, range_high: np.ndarray) -> None:
         """Static ``sensor/info``: the nominal sample rate and the clipping limits (driver unit).

@@ -52,6 +52,10 @@ class RunSummary:
     sensor_lost: int = 0  # times the sensor was found missing or lost
     gaps: int = 0  # Gap events from the driver (lost-sample runs, FIFO overruns, device restarts)
     gap_lost_samples: int = 0
+    rerun_logged: int = 0  # samples whose batch reached the Rerun sink (after close: logged + dropped = read)
+    rerun_queue_peak: int = 0  # most items waiting in the Rerun queue at once (bounded by queue_blocks)
+    mavlink_sent: int = 0  # MAVLink messages written to the link
+    mavlink_not_sent: int = 0  # not written: no peer, link down, write failed or skipped
 
 
 def run(
@@ -189,6 +193,15 @@ def run(
         if driver is not None:
             sensor.release(driver)
         summary.rerun_dropped = rerun.dropped_samples
+    # Closed now: the Rerun counters include what was still queued, the MAVLink ones are final.
+    summary.rerun_dropped, summary.rerun_logged, summary.rerun_queue_peak = (
+        rerun.dropped_samples,
+        rerun.logged_samples,
+        rerun.queue_peak,
+    )
+    mc = mav.counters
+    summary.mavlink_sent = sum(mc.sent.values())
+    summary.mavlink_not_sent = mc.unsent + mc.write_errors + mc.skipped + mc.link_down
     summary.gaps, summary.gap_lost_samples = gap_log.gaps, gap_log.lost
     summary.counters = _merge_counters([*finished, *([pipeline.counters] if pipeline is not None else [])])
     summary.wall_s = (time.monotonic_ns() - start_ns) / 1e9
@@ -207,6 +220,22 @@ def run(
         if summary.sensor_lost or summary.gaps
         else "",  # noqa: E501
         f", recording {summary.rrd_path}" if summary.rrd_path else "",
+    )
+    log.info(
+        "accounting: read %d samples = Rerun logged %d + dropped %d (queue peak %d of %d); "
+        "%d ticks = accepted %d + rejected %d; published %d; MAVLink sent %d, not sent %d; gap-lost %d samples",
+        c.samples,
+        summary.rerun_logged,
+        summary.rerun_dropped,
+        summary.rerun_queue_peak,
+        config.rerun.queue_blocks,
+        c.ticks,
+        c.valid,
+        c.rejected_total,
+        summary.published_ticks,
+        summary.mavlink_sent,
+        summary.mavlink_not_sent,
+        summary.gap_lost_samples,
     )
     return summary
 

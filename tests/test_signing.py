@@ -306,6 +306,43 @@ def test_without_a_key_nothing_is_signed_and_signed_requests_are_still_answered(
             out.close()
 
 
+@pytest.mark.flaky(reruns=2)  # a real MAVSDK process on a shared machine
+def test_mavsdk_without_signing_still_sees_a_signing_tiltlink() -> None:
+    """MAVSDK 4.x has no signing: it reads signed messages without checking them (`tiltlink watch`).
+
+    Its own messages are unsigned, so a signing tiltlink ignores them (counted): the PARAM_REQUEST_READ
+    of TILT_RATE_HZ that `watch --once` waits for is never answered, so it prints at its timeout.
+    """
+    from gcs_peer import free_udp_port
+
+    port = free_udp_port()
+    out = MavlinkOutput(MavlinkSettings(connect=f"udpout:127.0.0.1:{port}", signing_key=KEY_HEX))
+    out.open()
+    watch = subprocess.Popen(
+        [_tiltlink(), "watch", "--connect", f"udpin:127.0.0.1:{port}", "--once", "--timeout", "4"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        start, i = time.monotonic(), 0
+        while watch.poll() is None and time.monotonic() - start < 20:
+            out.send_heartbeat(critical=False)
+            out.send_ticks(_ticks(5, t0_ns=10**12 + i * 100_000_000), epoch_ns=10**12)
+            out.poll()
+            i += 1
+            time.sleep(0.1)
+        text, _ = watch.communicate(timeout=10)
+    finally:
+        if watch.poll() is None:
+            watch.kill()
+            watch.communicate()
+        out.close()
+    assert watch.returncode == 0, text
+    assert "system 1 component 191 (tiltlink)" in text and "roll  +10.00 deg" in text, text
+    assert out.counters.signature_rejected >= 1  # MAVSDK's unsigned HEARTBEAT and parameter request
+
+
 # ----------------------------------------------------------------------------- addressing (issue 5, Security)
 
 

@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 _HARMONICS = ((1, 1.0), (2, 0.4), (3, 0.2))  # (multiple, relative amplitude) of each motor line
 _WANDER = 0.02  # relative frequency wander of the motor lines
+_SWEEP_SPREAD = 0.04  # swept lines: each motor's fixed relative offset from the common frequency, at most
 _MIN_ALIAS_HZ = 20.0
 _EXT_RAMP_S = 0.15  # raised-cosine onset/offset of an external-acceleration episode
 _EXT_HORIZONTAL = 0.25  # horizontal part of an episode, relative to its vertical part
@@ -420,12 +421,41 @@ class SimSensor(Driver):
                     response = 1.0 / (1.0 + 1j * (f * multiple) / s.bandwidth_hz)  # output RC filter
                     terms.append((multiple, amp * rel * np.abs(response), np.angle(response)))
                 self._line_terms.append(terms)
+        if s.vibration_sweep_s > 0:
+            return self._swept_vibration_tilt(t_s)
         for (f, _amp, period, phase0, direction), terms in zip(self._lines, self._line_terms):
             # Phase of a line whose frequency wanders as f(1 + w sin(2 pi t / P)): 2 pi times its integral.
             cycles = f * t_s - f * _WANDER * period / (2 * np.pi) * np.cos(2 * np.pi * t_s / period)
             phase = 2 * np.pi * cycles + phase0
             for multiple, gain, response_phase in terms:
                 wave = gain * np.sin(multiple * phase + response_phase)
+                out += wave[:, None] * direction
+        return out
+
+    def _swept_vibration_tilt(self, t_s: np.ndarray) -> np.ndarray:
+        """Moving motor lines (``vibration_sweep_s`` > 0): a throttle sweep that all motors follow.
+
+        The common fundamental moves between vibration_min_hz and vibration_max_hz as
+        f(t) = f_mid - f_half cos(2 pi t / P); motor i runs at (1 + d_i) f(t) with a fixed offset
+        d_i in +/- _SWEEP_SPREAD (attitude control), the sweep range shrunk so that every motor
+        stays inside [min, max]. Harmonics and the output RC filter as for fixed lines (the RC
+        response taken at the instantaneous frequency). At a sample rate below 2 x 3 x max, some
+        harmonics alias through DC during the sweep: bench scenarios with sweeps use 1 kHz.
+        """
+        s = self.settings
+        out = np.zeros((t_s.shape[0], 3))
+        offsets = np.random.default_rng([s.seed, 8]).uniform(-_SWEEP_SPREAD, _SWEEP_SPREAD, size=len(self._lines))
+        low, high = s.vibration_min_hz * (1 + _SWEEP_SPREAD), s.vibration_max_hz / (1 + _SWEEP_SPREAD)
+        mid, half, period = 0.5 * (low + high), 0.5 * max(high - low, 0.0), s.vibration_sweep_s
+        w = 2 * np.pi / period
+        f_common = mid - half * np.cos(w * t_s)
+        cycles_common = mid * t_s - half / w * np.sin(w * t_s)  # integral of f_common
+        for (_f, amp, _period, phase0, direction), d in zip(self._lines, offsets):
+            phase = 2 * np.pi * (1 + d) * cycles_common + phase0
+            f_line = (1 + d) * f_common
+            for multiple, rel in _HARMONICS:
+                response = 1.0 / (1.0 + 1j * (f_line * multiple) / s.bandwidth_hz)
+                wave = amp * rel * np.abs(response) * np.sin(multiple * phase + np.angle(response))
                 out += wave[:, None] * direction
         return out
 

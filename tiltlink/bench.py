@@ -135,6 +135,33 @@ def scenarios(plan: Plan) -> tuple[list[Scenario], list[str]]:
             calibration={"gain": _WIDE_PART["gain"]},
         )
     )
+    # Issue 8: moving lines with rotation. 1 kHz: at 400 Hz the 2nd and 3rd harmonics of a line
+    # sweeping 80-250 Hz alias through DC on the way, which no estimator can remove.
+    sweep = {
+        "rate_hz": 1000.0,
+        "ext_accel": False,
+        "vibration_sweep_s": 20.0,
+        "profile": "rotate",
+        "rotation_axis": "x",
+        "rotation_deg_s": (30.0, 30.0),
+    }
+    out.append(
+        Scenario(
+            "sweep_1g_rotate_30",
+            "3+2. motor lines sweeping 80-250 Hz (20 s period, + harmonics) at 1 g RMS, 30 °/s roll, 1 kHz",
+            {**sweep, "vibration_rms_g": 1.0},
+            240 * d,
+        )
+    )
+    out.append(
+        Scenario(
+            "sweep_3g_rotate_30",
+            "3+2. motor lines sweeping 80-250 Hz at 3 g RMS, ±8 g part, 30 °/s roll, 1 kHz",
+            {**sweep, "vibration_rms_g": 3.0, **_WIDE_PART},
+            240 * d,
+            calibration={"gain": _WIDE_PART["gain"]},
+        )
+    )
     push = {"ext_accel_g": (0.3, 0.3), "ext_accel_s": (0.5, 8.0), "ext_accel_every_s": 6.0}
     out.append(
         Scenario(
@@ -211,10 +238,43 @@ class Scored:
 
 
 @dataclass
+class ConfigScored:
+    """One [filter] configuration of tiltlink in one scenario (issue 8)."""
+
+    scored: Scored
+    lag_deg: float  # mean error along the direction of motion (behind: positive), ticks while turning > 1 °/s
+    delay_ms: float  # the filter chain's group delay at DC, median over the run
+    attenuation_db: float  # vibration (above 15 Hz) in over vibration out, NaN without vibration
+    cutoff_hz: float  # low-pass cutoff, median over the run
+
+
+@dataclass
 class ScenarioResult:
     scenario: Scenario
     ticks: int
     scored: dict[str, Scored]
+    configs: dict[str, ConfigScored] = field(default_factory=dict)
+
+
+# [filter] configurations compared on every scenario (issue 8). Every switch is given, so that a
+# configuration means the same whatever the defaults are.
+_SWITCHES_OFF = {"notch": False, "adaptive_cutoff": False, "lag_compensation": False}
+CONFIGURATIONS: dict[str, dict[str, Any]] = {
+    "fixed 5 Hz": {**_SWITCHES_OFF, "cutoff_hz": 5.0, "order": 2},
+    "fixed 5 Hz + lag comp.": {**_SWITCHES_OFF, "cutoff_hz": 5.0, "order": 2, "lag_compensation": True},
+    "notch + 20 Hz": {**_SWITCHES_OFF, "notch": True, "cutoff_hz": 20.0, "order": 2},
+    "adaptive": {**_SWITCHES_OFF, "notch": True, "adaptive_cutoff": True, "order": 2},
+    "adaptive + lag comp.": {
+        **_SWITCHES_OFF,
+        "notch": True,
+        "adaptive_cutoff": True,
+        "order": 2,
+        "lag_compensation": True,
+    },
+}
+FIXED = "fixed 5 Hz"
+ADAPTIVE = "adaptive + lag comp."  # the configuration the issue's targets are about
+VIBRATION_HIGHPASS_HZ = 15.0  # attenuation: vibration is what lies above this (rotation is far below)
 
 
 def _config_for(scenario: Scenario) -> Config:
@@ -239,7 +299,7 @@ def run_scenario(scenario: Scenario) -> ScenarioResult:
     sim.open()
     fs = sim.sample_rate_hz
     pipeline = Pipeline(config, fs)
-    t_parts, u_parts, tick_parts = [], [], []
+    t_parts, u_parts, tick_parts, blocks = [], [], [], []
     remaining = int(round(scenario.duration_s * fs))
     chunk = int(10 * fs)
     while remaining > 0:
@@ -249,6 +309,7 @@ def run_scenario(scenario: Scenario) -> ScenarioResult:
         t_parts.append(block.t_mono_ns)
         u_parts.append(block.accel_raw)
         tick_parts.append(result.ticks)
+        blocks.append(block)
     t_ns = np.concatenate(t_parts)
     u = np.concatenate(u_parts)
     tick_t = np.concatenate([k.t_mono_ns for k in tick_parts])
@@ -273,20 +334,94 @@ def run_scenario(scenario: Scenario) -> ScenarioResult:
     scored_mask = t_s >= 1.0  # every estimator's start-up
     if scenario.settle_after_jump_s > 0:
         scored_mask &= sim.time_in_segment_s(t_s) >= scenario.settle_after_jump_s
-    scored = {}
-    for name, (g_est, published) in estimates.items():
-        error = _angle_deg(g_est, truth)
-        use = scored_mask & published & np.isfinite(error)
-        e = error[use]
-        scored[name] = Scored(
-            rms_deg=float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
-            p95_deg=float(np.percentile(e, 95)) if e.size else float("nan"),
-            availability_pct=100.0 * use.sum() / max(1, scored_mask.sum()),
-            false_accept_pct=100.0 * float(np.mean(e > FALSE_ACCEPT_DEG)) if e.size else float("nan"),
-            t_s=t_s[use],
-            error_deg=e,
-        )
-    return ScenarioResult(scenario, int(scored_mask.sum()), scored)
+    scored = {name: _score(g_est, published, truth, scored_mask, t_s) for name, (g_est, published) in estimates.items()}
+    configs = {
+        name: _run_configuration(config, overrides, blocks, sim, truth, scored_mask, t_s)
+        for name, overrides in CONFIGURATIONS.items()
+    }
+    return ScenarioResult(scenario, int(scored_mask.sum()), scored, configs)
+
+
+def _score(g_est: np.ndarray, published: np.ndarray, truth: np.ndarray, mask: np.ndarray, t_s: np.ndarray) -> Scored:
+    error = _angle_deg(g_est, truth)
+    use = mask & published & np.isfinite(error)
+    e = error[use]
+    return Scored(
+        rms_deg=float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+        p95_deg=float(np.percentile(e, 95)) if e.size else float("nan"),
+        availability_pct=100.0 * use.sum() / max(1, mask.sum()),
+        false_accept_pct=100.0 * float(np.mean(e > FALSE_ACCEPT_DEG)) if e.size else float("nan"),
+        t_s=t_s[use],
+        error_deg=e,
+    )
+
+
+def _run_configuration(
+    config: Config,
+    overrides: dict[str, Any],
+    blocks: list[SampleBlock],
+    sim: Any,
+    truth: np.ndarray,
+    mask: np.ndarray,
+    t_s: np.ndarray,
+) -> ConfigScored:
+    """The pipeline with other [filter] settings over the same samples, scored like the main run."""
+    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, **overrides))
+    pipeline = Pipeline(config, sim.sample_rate_hz)
+    tick_m, tick_valid, delays, cutoffs, m_in, m_out = [], [], [], [], [], []
+    for block in blocks:
+        for i in range(0, len(block), int(sim.sample_rate_hz)):  # 1 s pieces: delay and cutoff sampled each second
+            piece = SampleBlock(
+                block.t_mono_ns[i : i + int(sim.sample_rate_hz)],
+                block.accel_raw[i : i + int(sim.sample_rate_hz)],
+                range_low=block.range_low,
+                range_high=block.range_high,
+            )
+            result = pipeline.process(piece)
+            tick_m.append(result.ticks.m_tilt)
+            tick_valid.append(result.ticks.valid)
+            m_in.append(result.accel_tilt_g)
+            m_out.append(result.filtered_tilt_g)
+            report = pipeline.vibration_report()
+            delays.append(report.delay_s)
+            cutoffs.append(report.cutoff_hz)
+    g_est = np.concatenate(tick_m)
+    scored = _score(g_est, np.concatenate(tick_valid), truth, mask, t_s)
+    return ConfigScored(
+        scored=scored,
+        lag_deg=_lag_deg(g_est, np.concatenate(tick_valid) & mask, truth, sim, t_s),
+        delay_ms=1e3 * float(np.median(delays)),
+        attenuation_db=_attenuation_db(np.concatenate(m_in), np.concatenate(m_out), sim),
+        cutoff_hz=float(np.median(cutoffs)),
+    )
+
+
+def _lag_deg(g_est: np.ndarray, use: np.ndarray, truth: np.ndarray, sim: Any, t_s: np.ndarray) -> float:
+    """Mean error along the direction the true gravity direction moves (deg; behind it: positive).
+
+    Only ticks where the truth turns faster than 1 °/s count; NaN when there are none.
+    """
+    h = 0.01
+    tangent = sim.truth_gravity_tilt(t_s + h) - sim.truth_gravity_tilt(np.maximum(t_s - h, 0.0))
+    speed = np.linalg.norm(tangent, axis=1)
+    moving = use & (speed / (2 * h) > np.radians(1.0)) & np.all(np.isfinite(g_est), axis=1)
+    if not moving.any():
+        return float("nan")
+    unit = g_est[moving] / np.linalg.norm(g_est[moving], axis=1, keepdims=True)
+    along = np.sum((unit - truth[moving]) * tangent[moving], axis=1) / speed[moving]
+    return float(-np.degrees(np.mean(along)))
+
+
+def _attenuation_db(m_in: np.ndarray, m_out: np.ndarray, sim: Any) -> float:
+    """Vibration the filter removed: RMS above VIBRATION_HIGHPASS_HZ in, over out, dB (NaN when calm)."""
+    if sim.settings.vibration_rms_g <= 0:
+        return float("nan")
+    sos = signal.butter(4, VIBRATION_HIGHPASS_HZ, btype="high", output="sos", fs=sim.sample_rate_hz)
+    ok = np.all(np.isfinite(m_in), axis=1) & np.all(np.isfinite(m_out), axis=1)
+    skip = int(sim.sample_rate_hz)  # start-up
+    vib_in = signal.sosfiltfilt(sos, m_in[ok], axis=0)[skip:]
+    vib_out = signal.sosfiltfilt(sos, m_out[ok], axis=0)[skip:]
+    return float(20 * np.log10(np.sqrt(np.mean(vib_in**2)) / max(np.sqrt(np.mean(vib_out**2)), 1e-300)))
 
 
 def _ahrs_gravity(m_tilt: np.ndarray) -> np.ndarray:
@@ -685,7 +820,7 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
 
     scenario_list, notes = scenarios(plan)
     accuracy = [run_scenario(s) for s in scenario_list]
-    say(_md_accuracy(accuracy, notes))
+    say(_md_accuracy(accuracy, notes) + _md_configurations(accuracy))
 
     throughput = measure_throughput(plan)
     say(_md_throughput(throughput))
@@ -760,6 +895,31 @@ def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
         out.append(("3 g vibration: RMS ≤ 1/10 of baseline (a)", f"{t:.2f}° vs {a:.2f}° ({a / t:.0f} ×)", t <= a / 10))
         # the same Butterworth as (b): equal within rounding counts as no worse
         out.append(("3 g vibration: RMS no worse than baseline (b)", f"{t:.3f}° vs {b:.3f}°", t <= b * (1 + 1e-3)))
+    for key in ("sweep_1g_rotate_30", "sweep_3g_rotate_30"):
+        if key in by_key and by_key[key].configs:
+            res = by_key[key]
+            a, f = res.configs[ADAPTIVE].scored.rms_deg, res.configs[FIXED].scored.rms_deg
+            b = res.scored["script (b)"].rms_deg
+            out.append(
+                (
+                    f"{key}: {ADAPTIVE} RMS < fixed 5 Hz and < baseline (b)",
+                    f"{a:.3f}° vs {f:.3f}° and {b:.3f}°",
+                    a < f and a < b,
+                )
+            )
+    if "rotate_5_x" in by_key and by_key["rotate_5_x"].configs:
+        c = by_key["rotate_5_x"].configs
+        lag_a, lag_f = c[ADAPTIVE].lag_deg, c[FIXED].lag_deg
+        out.append(
+            (
+                f"calm 5 °/s rotation: {ADAPTIVE} lag ≤ 1/2 of fixed 5 Hz",
+                f"{lag_a:.3f}° vs {lag_f:.3f}°",
+                abs(lag_a) <= 0.5 * abs(lag_f),
+            )
+        )
+    if any(res.configs for res in r.accuracy):
+        best, default = best_configuration(r.accuracy), default_configuration()
+        out.append(("defaults = best configuration overall", f"best {best}; defaults {default}", best == default))
     for key in ("push_horizontal", "push_any"):
         if key in by_key:
             fa = by_key[key].scored["tiltlink"].false_accept_pct
@@ -797,6 +957,78 @@ def _md_accuracy(results: list[ScenarioResult], notes: list[str]) -> str:
     text += "\n" + "\n".join(f"* `{r.scenario.key}`: {r.scenario.title}; {r.ticks} scored ticks" for r in results)
     text += "\n" + "".join(f"* {n}\n" for n in notes)
     return text + "\n"
+
+
+def overall(results: list[ScenarioResult]) -> dict[str, tuple[float, float]]:
+    """Per configuration: geometric mean and worst of its RMS over the fixed 5 Hz filter's, over all scenarios."""
+    out = {}
+    for name in CONFIGURATIONS:
+        ratios = [
+            r.configs[name].scored.rms_deg / r.configs[FIXED].scored.rms_deg
+            for r in results
+            if r.configs and np.isfinite(r.configs[name].scored.rms_deg) and r.configs[FIXED].scored.rms_deg > 0
+        ]
+        out[name] = (float(np.exp(np.mean(np.log(ratios)))), float(max(ratios))) if ratios else (np.nan, np.nan)
+    return out
+
+
+def best_configuration(results: list[ScenarioResult]) -> str:
+    """The configuration with the lowest geometric-mean RMS ratio over all scenarios."""
+    scores = overall(results)
+    return min(scores, key=lambda k: scores[k][0] if np.isfinite(scores[k][0]) else np.inf)
+
+
+def default_configuration() -> str | None:
+    """The name of the configuration the [filter] defaults are, if any."""
+    defaults = dataclasses.asdict(FilterSettings())
+    for name, overrides in CONFIGURATIONS.items():
+        if all(defaults[k] == v for k, v in overrides.items()):
+            return name
+    return None
+
+
+def _md_configurations(results: list[ScenarioResult]) -> str:
+    if not any(r.configs for r in results):
+        return ""
+    text = (
+        "### Filter configurations (issue 8)\n\n"
+        "The pipeline with each `[filter]` configuration on the same samples as above. Lag: mean error along "
+        "the direction of motion while turning (behind: positive). Delay: the filter chain's group delay at DC "
+        f"(median over the run). Attenuation: vibration above {VIBRATION_HIGHPASS_HZ:g} Hz before over after "
+        "the filter (its delay-vs-attenuation point in that scenario). Cutoff: the low-pass cutoff (median).\n\n"
+    )
+    rows = []
+    for res in results:
+        for name, c in res.configs.items():
+            sc = c.scored
+            rows.append(
+                [
+                    res.scenario.key,
+                    name,
+                    _f(sc.rms_deg),
+                    _f(sc.p95_deg),
+                    _f(sc.availability_pct, 1),
+                    _f(sc.false_accept_pct, 1),
+                    _f(c.lag_deg, 3),
+                    _f(c.delay_ms, 1),
+                    _f(c.attenuation_db, 1),
+                    _f(c.cutoff_hz, 1),
+                ]
+            )
+    header = ["scenario", "configuration", "RMS °", "p95 °", "available %", "false accepts %", "lag °"]
+    text += _table(header + ["delay ms", "attenuation dB", "cutoff Hz"], rows)
+    scores = overall(results)
+    best = best_configuration(results)
+    text += "\nOverall, RMS over the fixed 5 Hz filter's across all scenarios (lower is better):\n\n"
+    text += _table(
+        ["configuration", "geometric mean", "worst scenario", "defaults"],
+        [
+            [name, _f(g, 3), _f(w, 3), "yes" if name == default_configuration() else ""]
+            for name, (g, w) in scores.items()
+        ],
+    )
+    text += f"\nBest overall: **{best}**.\n\n"
+    return text
 
 
 def _md_throughput(t: Throughput) -> str:
@@ -978,6 +1210,7 @@ def render(r: BenchReport) -> str:
     )
     for res in r.accuracy:
         w(f"![{res.scenario.key}](accuracy_{res.scenario.key}.png)\n\n")
+    w(_md_configurations(r.accuracy))
     w(_md_throughput(r.throughput))
     w(_md_replay(r.replay))
     w(_md_streams(r.streams, r.plan))

@@ -68,6 +68,7 @@ class SimSettings:
     vibration_min_hz: float = 80.0  # motor fundamentals are drawn in [min, max]
     vibration_max_hz: float = 250.0  # upper end of the motor fundamentals, Hz
     motors: int = 4  # number of motor lines (each with 2nd and 3rd harmonics)
+    vibration_sweep_s: float = 0.0  # > 0: the motor lines sweep between vibration_min/max_hz with this period, s
     ext_accel: bool = True  # episodes of external (non-gravity) acceleration
     ext_accel_g: tuple[float, float] = (0.2, 0.5)  # range of an episode's peak, g
     ext_accel_every_s: float = 15.0  # mean time between episodes
@@ -91,7 +92,8 @@ class SimSettings:
     ext_accel_direction: str = "vertical"  # "vertical" (mainly, 0-25 % horizontal) | "horizontal" | "any"
 
     def validate(self, key: str) -> None:
-        _check(self.rate_hz > 0 and math.isfinite(self.rate_hz), f"{key}.rate_hz", self.rate_hz, "must be > 0")
+        _check(self.seed >= 0, f"{key}.seed", self.seed, "must be >= 0")
+        _check(0 < self.rate_hz <= 100_000, f"{key}.rate_hz", self.rate_hz, "must be in (0, 100000] Hz")
         _check(all(abs(b) > 0 for b in self.gain), f"{key}.gain", list(self.gain), "every gain must be non-zero")
         _check(self.range_g > 1, f"{key}.range_g", self.range_g, "must be > 1 g")
         _check(self.bandwidth_hz > 0, f"{key}.bandwidth_hz", self.bandwidth_hz, "must be > 0")
@@ -105,7 +107,13 @@ class SimSettings:
             self.vibration_min_hz,
             "must be > 0 and <= vibration_max_hz",
         )
-        _check(self.motors >= 1, f"{key}.motors", self.motors, "must be >= 1")
+        _check(1 <= self.motors <= 16, f"{key}.motors", self.motors, "must be in 1..16")
+        _check(
+            self.vibration_sweep_s >= 0 and math.isfinite(self.vibration_sweep_s),
+            f"{key}.vibration_sweep_s",
+            self.vibration_sweep_s,
+            "must be >= 0 s (0: fixed lines)",
+        )
         _check(
             0 <= self.ext_accel_g[0] <= self.ext_accel_g[1],
             f"{key}.ext_accel_g",
@@ -361,14 +369,58 @@ def mount_matrix(axes: str, key: str = "[mount] axes") -> tuple[tuple[int, int, 
 class FilterSettings:
     """SPEC §6 low-pass, applied at the sensor rate on the normalised tilt-frame reading."""
 
-    cutoff_hz: float = 5.0  # Butterworth cutoff (-3 dB)
+    cutoff_hz: float = 5.0  # Butterworth cutoff (-3 dB); with adaptive_cutoff, the start value
     order: int = 2  # Butterworth order, 1..8
+    # Tracked notches (issue 8): FFT peak tracking on the raw signal, a notch on each line found.
+    notch: bool = False  # notches on the tracked vibration lines, before the low-pass
+    notch_peaks: int = 4  # vibration lines tracked (the strongest in [track_min_hz, track_max_hz]), 1..8
+    notch_harmonics: int = 1  # notches per line: 1 the line, 2 also its 2nd harmonic (aliased), ..., 1..4
+    notch_bandwidth_ratio: float = 0.25  # notch width (-3 dB) over its centre frequency, (0, 1)
+    notch_attenuation_db: float = 40.0  # notch depth at its centre, dB (ArduPilot INS_HNTCH_ATT)
+    fft_length: int = 128  # FFT window, samples (power of 2, 32..1024); an analysis every half window
+    track_min_hz: float = 20.0  # lines are looked for from this frequency (ArduPilot FFT_MINHZ)
+    track_max_hz: float = 500.0  # ... up to this one or Nyquist (ArduPilot FFT_MAXHZ)
+    track_snr_db: float = 15.0  # a line stands this far above the band's median power
+    # Adaptive cutoff: VIBE level of the notched signal -> cutoff between a floor and a ceiling.
+    adaptive_cutoff: bool = False  # choose the cutoff from the vibration level (calm: ceiling)
+    cutoff_floor_hz: float = 5.0  # lowest cutoff (strong vibration)
+    cutoff_ceiling_hz: float = 20.0  # highest cutoff (calm)
+    calm_level_m_s2: float = 0.3  # vibration level (m/s^2) at and below which the cutoff is the ceiling
+    # Lag compensation: the attitude predicted forward by the filter delay with the Kalman rate.
+    lag_compensation: bool = False  # predict each tick forward by the filter's group delay
+    lag_limit_deg: float = 5.0  # at most this much prediction (noise is not amplified beyond it)
 
     def validate(self, key: str) -> None:
-        _check(
-            self.cutoff_hz > 0 and math.isfinite(self.cutoff_hz), f"{key}.cutoff_hz", self.cutoff_hz, "must be > 0 Hz"
-        )
+        _check(self.cutoff_hz >= 0.1, f"{key}.cutoff_hz", self.cutoff_hz, "must be >= 0.1 Hz")
         _check(1 <= self.order <= 8, f"{key}.order", self.order, "must be in 1..8")
+        _check(1 <= self.notch_peaks <= 8, f"{key}.notch_peaks", self.notch_peaks, "must be in 1..8")
+        _check(1 <= self.notch_harmonics <= 4, f"{key}.notch_harmonics", self.notch_harmonics, "must be in 1..4")
+        ratio = self.notch_bandwidth_ratio
+        _check(0 < ratio < 1, f"{key}.notch_bandwidth_ratio", ratio, "must be in (0, 1)")
+        att = self.notch_attenuation_db
+        _check(0 < att <= 200, f"{key}.notch_attenuation_db", att, "must be in (0, 200] dB")
+        n = self.fft_length
+        _check(32 <= n <= 1024 and n & (n - 1) == 0, f"{key}.fft_length", n, "must be a power of 2 in 32..1024")
+        _check(
+            0 < self.track_min_hz < self.track_max_hz and math.isfinite(self.track_max_hz),
+            f"{key}.track_min_hz",
+            self.track_min_hz,
+            "must be > 0 Hz and below track_max_hz",
+        )
+        _check(self.track_snr_db >= 0, f"{key}.track_snr_db", self.track_snr_db, "must be >= 0 dB")
+        _check(
+            0 < self.cutoff_floor_hz <= self.cutoff_ceiling_hz and math.isfinite(self.cutoff_ceiling_hz),
+            f"{key}.cutoff_floor_hz",
+            self.cutoff_floor_hz,
+            "must be > 0 Hz and <= cutoff_ceiling_hz",
+        )
+        _check(self.calm_level_m_s2 > 0, f"{key}.calm_level_m_s2", self.calm_level_m_s2, "must be > 0 m/s^2")
+        _check(0 < self.lag_limit_deg <= 45, f"{key}.lag_limit_deg", self.lag_limit_deg, "must be in (0, 45] deg")
+
+    @property
+    def adaptive(self) -> bool:
+        """True when any run-time adaptation is on (the tracked filter instead of the fixed low-pass)."""
+        return self.notch or self.adaptive_cutoff
 
 
 @dataclass(frozen=True)
@@ -376,7 +428,7 @@ class OutputSettings:
     rate_hz: float = 50.0  # output (tick) rate; must be <= the sensor rate
 
     def validate(self, key: str) -> None:
-        _check(self.rate_hz > 0 and math.isfinite(self.rate_hz), f"{key}.rate_hz", self.rate_hz, "must be > 0 Hz")
+        _check(self.rate_hz >= 0.1, f"{key}.rate_hz", self.rate_hz, "must be >= 0.1 Hz")
 
 
 @dataclass(frozen=True)
@@ -457,9 +509,26 @@ class RerunSettings:
     batch_s: float = 0.5  # samples are sent in columns covering about this long
     queue_blocks: int = 512  # bounded queue between the main loop and the logger thread
     orientation_hz: float = 10.0  # rate of the 3D orientation view
+    required: bool = True  # true: no start without the log (exit 1); false: run on without it (one warning)
+    rotate_mb: float = 100.0  # file: start a new tiltlink-*.rrd once the current one is this big, MB (0: never)
+    rotate_min: float = 60.0  # file: ... or this old, minutes (0: never)
+    max_total_mb: float = 2000.0  # file: oldest tiltlink-*.rrd of the folder deleted beyond this total, MB (0: off)
+    live_memory_mb: float = 64.0  # live: the server keeps at most this much for late viewers (oldest dropped), MB
 
     def validate(self, key: str) -> None:
         sinks = ("file", "live", "off")
+        for name in ("rotate_mb", "rotate_min", "max_total_mb"):
+            value = getattr(self, name)
+            _check(value >= 0 and math.isfinite(value), f"{key}.{name}", value, "must be >= 0 (0: off)")
+        _check(
+            self.max_total_mb == 0 or self.rotate_mb == 0 or self.max_total_mb >= 2 * self.rotate_mb,
+            f"{key}.max_total_mb",
+            self.max_total_mb,
+            f"must be 0 (keep all) or >= 2 x rotate_mb ({2 * self.rotate_mb:g} MB)",
+        )
+        _check(
+            0.1 <= self.live_memory_mb <= 1e6, f"{key}.live_memory_mb", self.live_memory_mb, "must be in [0.1, 1e6] MB"
+        )
         _check(self.sink in sinks, f"{key}.sink", self.sink, f"must be one of {', '.join(sinks)}")
         _check(1 <= self.port <= 65535, f"{key}.port", self.port, "must be in 1..65535")
         _check(0.05 <= self.batch_s <= 5, f"{key}.batch_s", self.batch_s, "must be in [0.05, 5] s")
@@ -491,6 +560,17 @@ class Config:
             self.filter.cutoff_hz,
             f"must be below the Nyquist frequency of the {sample_rate_hz:g} Hz sensor ({nyquist:g} Hz)",
         )
+        f = self.filter
+        for name, value, used in (
+            ("cutoff_ceiling_hz", f.cutoff_ceiling_hz, f.adaptive_cutoff),
+            ("track_min_hz", f.track_min_hz, f.notch),
+        ):
+            _check(
+                not used or value < nyquist,
+                f"[filter].{name}",
+                value,
+                f"must be below the Nyquist frequency of the {sample_rate_hz:g} Hz sensor ({nyquist:g} Hz)",
+            )
         _check(
             self.output.rate_hz <= sample_rate_hz,
             "[output].rate_hz",
@@ -553,6 +633,8 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
             if not isinstance(value, dict):
                 raise ConfigError(f"{full} must be a table ([{full.strip('[]')}])")
             kwargs[key] = _build(tp, value, full)
+        elif key == "signing_key" and not isinstance(value, str):  # a secret: its value is never echoed
+            raise ConfigError(f"{full}: must be a string of 64 hexadecimal digits, in quotes")
         else:
             kwargs[key] = _coerce(tp, value, full)
     return cls(**kwargs)

@@ -92,6 +92,17 @@ class LowPass:
         if self._zi is not None and self._last_y is not None:
             self._zi = self._zi_unit[:, :, None] * self._last_y[None, None, :]
 
+    @property
+    def last_output(self) -> np.ndarray | None:
+        """The last output row (channels,), None before any sample."""
+        return None if self._last_y is None else self._last_y.copy()
+
+    def start_settled(self, value: ArrayLike) -> None:
+        """Starts (or restarts) the filter settled on ``value``: as if it had seen that value forever."""
+        v = np.asarray(value, dtype=np.float64).reshape(self.channels)
+        self._zi = self._zi_unit[:, :, None] * v[None, None, :]
+        self._last_y = v.copy()
+
     def transform_state(self, matrix: ArrayLike) -> None:
         """Applies a linear map to the channels of the state (e.g. a new mount trim: R_new @ R_old.T).
 
@@ -106,3 +117,114 @@ class LowPass:
     def step(self, sample: ArrayLike) -> np.ndarray:
         """One sample (channels,): the same as a one-row block."""
         return self.process(np.asarray(sample, dtype=np.float64).reshape(1, self.channels))[0]
+
+
+def _sosfilt_rows(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """signal.sosfilt(sos, x, axis=0, zi=zi) for float64 (N, channels) x and (sections, 2, channels) zi."""
+    if _sosfilt is None:
+        return signal.sosfilt(sos, x, axis=0, zi=zi)
+    rows = np.array(x.T, dtype=np.float64, order="C")
+    z = np.ascontiguousarray(zi.transpose(2, 0, 1))
+    _sosfilt(np.ascontiguousarray(sos, dtype=np.float64), rows, z)
+    return rows.T, z.transpose(1, 2, 0)
+
+
+class VaryingSos:
+    """A cascade of second-order sections whose coefficients change at run time, streaming, per channel.
+
+    Between changes it is scipy's sosfilt (transposed direct form II, state carried across blocks).
+    At a change (``set_sos``) the new coefficients continue from the same past: each section's last
+    two inputs and outputs (the direct-form-I history, recovered from the DF2T state and the
+    cascade's last two inputs) are kept, and the new DF2T state is the one those samples give
+    under the new coefficients. So a change never makes the output jump: for a constant input
+    through unit-DC-gain sections the output stays exactly where it was, and for any input the next
+    output differs only by the change of coefficients times the recent signal (as in ArduPilot's
+    direct-form-I notch). The cascade starts settled on its first sample, like ``LowPass``.
+
+    Sections with a2 = 0 are first-order ones or plain gains (the identity (1, 0, 0, 1, 0, 0) of a
+    disabled notch); changes keep the number of sections.
+    """
+
+    def __init__(self, sos: ArrayLike, channels: int = 3) -> None:
+        self.channels = channels
+        self._sos = np.array(sos, dtype=np.float64).reshape(-1, 6)
+        self._zi: np.ndarray | None = None  # (sections, 2, channels)
+        self._x_hist: np.ndarray | None = None  # (2, channels): the cascade's inputs x[n-1], x[n]
+
+    @property
+    def sos(self) -> np.ndarray:
+        return self._sos
+
+    @property
+    def started(self) -> bool:
+        return self._zi is not None
+
+    def reset(self) -> None:
+        self._zi = None
+        self._x_hist = None
+
+    def process(self, block: ArrayLike) -> np.ndarray:
+        x = np.asarray(block, dtype=np.float64).reshape(-1, self.channels)
+        n = x.shape[0]
+        if n == 0:
+            return x.copy()
+        if self._zi is None:
+            self._zi = signal.sosfilt_zi(self._sos)[:, :, None] * x[0][None, None, :]
+            self._x_hist = np.vstack([x[0], x[0]])
+        y, self._zi = _sosfilt_rows(self._sos, x, self._zi)
+        self._x_hist = np.vstack([self._x_hist, x[-2:]])[-2:]
+        return y
+
+    def start_settled(self, value: ArrayLike) -> None:
+        """Starts settled on ``value`` (channels,): as if that input had been there forever."""
+        v = np.asarray(value, dtype=np.float64).reshape(self.channels)
+        self._zi = signal.sosfilt_zi(self._sos)[:, :, None] * v[None, None, :]
+        self._x_hist = np.vstack([v, v])
+
+    def set_sos(self, sos: ArrayLike) -> None:
+        """New coefficients from the next sample on, continuing the same input/output history."""
+        new = np.asarray(sos, dtype=np.float64).reshape(-1, 6)
+        if new.shape != self._sos.shape:
+            raise ValueError(f"VaryingSos: {new.shape[0]} sections given for {self._sos.shape[0]}")
+        if self._zi is not None:
+            self._zi = _carry_state(self._sos, new, self._zi, self._x_hist)
+        self._sos = new.copy()
+
+    def transform_state(self, matrix: ArrayLike) -> None:
+        """A linear map of the channels (the same filter on each channel: equal to filtering the mapped input)."""
+        a = np.asarray(matrix, dtype=np.float64)
+        if self._zi is not None:
+            self._zi = self._zi @ a.T
+            self._x_hist = self._x_hist @ a.T
+
+    def group_delay_dc_s(self, sample_rate_hz: float) -> float:
+        return group_delay_dc_sos_s(self._sos, sample_rate_hz)
+
+
+def _carry_state(old: np.ndarray, new: np.ndarray, zi: np.ndarray, x_hist: np.ndarray) -> np.ndarray:
+    """DF2T state under ``new`` for the direct-form-I history the ``old`` state and inputs imply.
+
+    Per section (a0 = 1), after sample n: z2 = b2 u[n] - a2 y[n], z1 = b1 u[n] + b2 u[n-1] - a1 y[n] - a2 y[n-1],
+    solved forward for y[n], y[n-1] from the section input u (the cascade input, then each section's
+    output): divisions by a2, which is near 1 for the low-pass and notch sections used here.
+    """
+    # Plain floats: a handful of sections and channels, where numpy's per-call cost would dominate.
+    old_c, new_c = old.tolist(), new.tolist()
+    z_all = zi.transpose(2, 0, 1).tolist()  # [channel][section][2]
+    out = []
+    for c, (u_prev, u_now) in enumerate(x_hist.T.tolist()):
+        z_c = z_all[c]
+        new_z = []
+        for (b0, b1, b2, _a0, a1, a2), (_nb0, nb1, nb2, _na0, na1, na2), (z1, z2) in zip(old_c, new_c, z_c):
+            if a2 != 0.0:
+                y_now = (b2 * u_now - z2) / a2
+                y_prev = (b1 * u_now + b2 * u_prev - a1 * y_now - z1) / a2
+            elif a1 != 0.0:  # first order: y[n] from z1; y[n-1] only meets a2, which is 0 here too
+                y_now = (b1 * u_now - z1) / a1
+                y_prev = y_now
+            else:  # a gain (the identity of a disabled notch): y = b0 u
+                y_now, y_prev = b0 * u_now, b0 * u_prev
+            new_z.append((nb1 * u_now + nb2 * u_prev - na1 * y_now - na2 * y_prev, nb2 * u_now - na2 * y_now))
+            u_prev, u_now = y_prev, y_now
+        out.append(new_z)
+    return np.array(out, dtype=np.float64).transpose(1, 2, 0)

@@ -7,6 +7,7 @@ blocks differently gives the same ticks (a test asserts it).
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -14,8 +15,9 @@ import numpy as np
 
 from tiltlink import tilt
 from tiltlink.calibration import CalibrationModel
-from tiltlink.config import Config, mount_matrix
+from tiltlink.config import Config, FilterSettings, mount_matrix
 from tiltlink.filters import LowPass, group_delay_dc_s
+from tiltlink.notch import TrackedFilter
 from tiltlink.rates import RateEstimator
 from tiltlink.samples import (
     REASON_CLIPPED,
@@ -25,6 +27,7 @@ from tiltlink.samples import (
     SampleBlock,
     TickBatch,
 )
+from tiltlink.vibration import VibeLevel, VibrationReport
 
 _NEVER = np.iinfo(np.int64).min // 2
 
@@ -58,12 +61,17 @@ class Pipeline:
         self._calibration = CalibrationModel.from_settings(cal)
         self._delta_u = cal.delta_u
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
-        self._lowpass = LowPass(config.filter, sample_rate_hz)
+        self._lowpass: LowPass | TrackedFilter = _make_filter(config, sample_rate_hz)
         self._rates = RateEstimator(config.rates)
         self.tick_period_ns = round(1e9 / config.output.rate_hz)
-        self.group_delay_s = group_delay_dc_s(config.filter, sample_rate_hz)
+        self.group_delay_s = _filter_delay_s(self._lowpass)
+        # Vibration report (issue 8): VIBE of the unfiltered samples and clip counts; with the tracked filter only
+        # (the fixed low-pass path keeps its cost), or on request (``enable_vibration_report``).
+        self._vibe: VibeLevel | None = VibeLevel(sample_rate_hz) if config.filter.adaptive else None
+        self.clip_count = np.zeros(3, dtype=np.int64)  # samples at/over the rails, per sensor axis
+        self.clip_total = 0  # samples with any axis at/over the rails
         # After a clipped sample the filter output is wrong for about its settling time.
-        self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * self.group_delay_s)
+        self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, sample_rate_hz))
         self.counters = PipelineCounters()
         self.epoch_ns: int | None = epoch_ns  # time of the first sample: tick grid origin, time_boot 0
         self._grid_origin_ns = epoch_ns or 0  # the tick grid: epoch_ns, or the last tick before an output-rate change
@@ -89,26 +97,44 @@ class Pipeline:
         # Fast paths (same results): a block with no non-finite and no clipped sample, the usual case,
         # is checked with whole-block min/max instead of per-row tests.
         all_finite = bool(np.isfinite(m_tilt.min()) and np.isfinite(m_tilt.max()))
+        tracked = isinstance(self._lowpass, TrackedFilter)
+        delay_rows: np.ndarray | None = None  # per-sample filter delay (the tracked filter's changes)
         if all_finite:  # what _hold_nonfinite does for an all-finite block
             self._hold = m_tilt[-1].copy()
             filtered = self._lowpass.process(m_tilt)
+            if tracked:
+                delay_rows = self._lowpass.delay_s_rows()
+            if self._vibe is not None:
+                self._vibe.process(m_tilt)
         else:
             finite = np.all(np.isfinite(m_tilt), axis=1)
             filled = self._hold_nonfinite(m_tilt, finite)
             started = ~np.isnan(filled[:, 0])
             filtered = np.full_like(filled, np.nan)
+            if tracked:
+                delay_rows = np.full(n, self._lowpass.delay_s)
             if started.any():
                 filtered[started] = self._lowpass.process(filled[started])
+                if tracked:
+                    delay_rows[started] = self._lowpass.delay_s_rows()
+                if self._vibe is not None:
+                    self._vibe.process(filled[started])
+        if tracked:
+            self.group_delay_s = self._lowpass.delay_s
 
         last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns")
-        last_clip = self._running_last(t, None if _inside_rails(block) else block.clipped(), "_last_clip_ns")
+        inside = _inside_rails(block)
+        if not inside:
+            self._count_clips(block)
+        last_clip = self._running_last(t, None if inside else block.clipped(), "_last_clip_ns")
 
         tick_index = (t - self._grid_origin_ns) // self.tick_period_ns
         previous = np.concatenate([[self._last_tick_index], tick_index[:-1]])
         at = np.flatnonzero(tick_index > np.maximum.accumulate(previous))
         if at.size:
             self._last_tick_index = int(tick_index[at[-1]])
-        ticks = self._ticks(t[at], filtered[at], last_nonfinite[at], last_clip[at])
+        delay_s = delay_rows[at] if delay_rows is not None else np.full(at.shape, self.group_delay_s)
+        ticks = self._ticks(t[at], filtered[at], last_nonfinite[at], last_clip[at], delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
 
     def reconfigure(self, config: Config) -> None:
@@ -132,18 +158,56 @@ class Pipeline:
                 self._hold = change @ self._hold
             self._rotation = rotation
         if config.filter != old.filter:
-            self._lowpass.retune(config.filter)
-            self.group_delay_s = group_delay_dc_s(config.filter, self.sample_rate_hz)
+            if not config.filter.adaptive and isinstance(self._lowpass, LowPass):
+                self._lowpass.retune(config.filter)
+            elif _filter_structure(config.filter) != _filter_structure(old.filter) or not config.filter.adaptive:
+                # A different kind of filter: the new one starts settled on the last output (as retune does).
+                last = self._lowpass.last_output
+                self._lowpass = _make_filter(config, self.sample_rate_hz)
+                if last is not None:
+                    self._lowpass.start_settled(last)
+                if config.filter.adaptive and self._vibe is None:
+                    self._vibe = VibeLevel(self.sample_rate_hz)
+            else:
+                self._lowpass.retune(config.filter)
+            self.group_delay_s = _filter_delay_s(self._lowpass)
         if config.output.rate_hz != old.output.rate_hz:
             self.tick_period_ns = round(1e9 / config.output.rate_hz)
             if self._last_tick_ns is not None:
                 self._grid_origin_ns = self._last_tick_ns
                 self._last_tick_index = 0
-        self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * self.group_delay_s)
+        self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, self.sample_rate_hz))
         self._delta_u = config.calibration.delta_u
         self.config = config
 
+    def enable_vibration_report(self) -> None:
+        """Computes the VIBE level from the next sample on also with the fixed low-pass (some CPU per sample)."""
+        if self._vibe is None:
+            self._vibe = VibeLevel(self.sample_rate_hz)
+
+    def vibration_report(self) -> VibrationReport:
+        """Vibration level, tracked lines and clip counts after the last sample (issue 8)."""
+        f = self._lowpass
+        tracked = isinstance(f, TrackedFilter)
+        peaks = self.config.filter.notch_peaks
+        return VibrationReport(
+            level_m_s2=self._vibe.level_m_s2.copy() if self._vibe is not None else np.full(3, np.nan),
+            freq_hz=f.lines_hz if tracked else np.full(peaks, np.nan),
+            amplitude_g=f.lines_amplitude_g if tracked else np.zeros(peaks),
+            clip_count=self.clip_count.copy(),
+            clip_total=int(self.clip_total),
+            cutoff_hz=float(f.cutoff_hz if tracked else f.settings.cutoff_hz),
+            delay_s=float(self.group_delay_s),
+        )
+
     # ------------------------------------------------------------------ helpers
+
+    def _count_clips(self, block: SampleBlock) -> None:
+        u = block.accel_raw
+        with np.errstate(invalid="ignore"):
+            at_rail = np.isfinite(u) & ((u <= block.range_low) | (u >= block.range_high))
+        self.clip_count += at_rail.sum(axis=0)
+        self.clip_total += int(np.any(at_rail, axis=1).sum())
 
     def _hold_nonfinite(self, m_tilt: np.ndarray, finite: np.ndarray) -> np.ndarray:
         """Non-finite samples never reach the filter: they repeat the last finite one (NaN before any)."""
@@ -169,7 +233,9 @@ class Pipeline:
         setattr(self, attr, int(last[-1]))
         return last
 
-    def _ticks(self, t: np.ndarray, m: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray) -> TickBatch:
+    def _ticks(
+        self, t: np.ndarray, m: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray, delay_s: np.ndarray
+    ) -> TickBatch:
         k = t.shape[0]
         if k == 0:
             return _empty_ticks()
@@ -187,11 +253,14 @@ class Pipeline:
         reason = reason.astype(object)
         valid = reason == REASON_VALID
 
+        dt_s = (t - previous_tick) / 1e9
+        rates = self._rates.update(dt_s, m, valid)
+        norm = tilt.norm(m)  # eq. 13 is on the filtered sample, before any prediction
+        if self.config.filter.lag_compensation:
+            m = predict_forward(m, rates, delay_s, self.config.filter.lag_limit_deg)
         pitch_deg, roll_deg = tilt.seed_angles_deg(m)
         mav_roll, mav_pitch = tilt.mav_roll_pitch_rad(m)
         quaternion = tilt.zero_yaw_quaternion(mav_roll, mav_pitch)
-        dt_s = (t - previous_tick) / 1e9
-        rates = self._rates.update(dt_s, m, valid)
         self._last_tick_ns = int(t[-1])
 
         if valid.any():
@@ -210,10 +279,51 @@ class Pipeline:
             mav_pitch_rad=mav_pitch,
             quaternion=quaternion,
             rate_frd_rad_s=rates,
-            norm=tilt.norm(m),
+            norm=norm,
             valid=valid,
             reason=reason,
         )
+
+
+def predict_forward(
+    m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float
+) -> np.ndarray:
+    """Lag compensation: m turned forward by the body rate over the filter delay, at most limit_deg.
+
+    dm/dt = -omega x m = m x omega (tilt.perpendicular_rate), so over a delay tau the gravity
+    direction moves by theta = |omega| tau about -omega_hat: m cos theta + (m x omega_hat) sin theta
+    (Rodrigues, omega perpendicular to m), which keeps |m|. (K, 3) rows; omega in FRD, rad/s.
+    """
+    omega = tilt.tilt_to_frd(rate_frd_rad_s)  # FRD <-> FLU is its own inverse
+    speed = np.linalg.norm(omega, axis=-1)
+    theta = np.minimum(speed * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
+    axis = omega / np.where(speed > 0, speed, 1.0)[..., None]
+    return m_tilt * np.cos(theta)[..., None] + np.cross(m_tilt, axis) * np.sin(theta)[..., None]
+
+
+def _make_filter(config: Config, sample_rate_hz: float) -> LowPass | TrackedFilter:
+    """The fixed low-pass (SPEC §6 as it was), or the tracked filter when notches or the adaptive cutoff are on."""
+    if config.filter.adaptive:
+        return TrackedFilter(config.filter, sample_rate_hz)
+    return LowPass(config.filter, sample_rate_hz)
+
+
+def _filter_delay_s(f: LowPass | TrackedFilter) -> float:
+    if isinstance(f, TrackedFilter):
+        return f.delay_s
+    return group_delay_dc_s(f.settings, f.sample_rate_hz)
+
+
+def _longest_delay_s(config: Config, sample_rate_hz: float) -> float:
+    """The low-pass's delay at its lowest cutoff (the adaptive floor): how long a clipped sample lingers."""
+    f = config.filter
+    lowest = min(f.cutoff_hz, f.cutoff_floor_hz) if f.adaptive_cutoff else f.cutoff_hz
+    return group_delay_dc_s(dataclasses.replace(f, cutoff_hz=lowest), sample_rate_hz)
+
+
+def _filter_structure(f: FilterSettings) -> tuple:
+    """The settings that shape the tracked filter's state (a change of any rebuilds it)."""
+    return (f.notch, f.adaptive_cutoff, f.order, f.notch_peaks, f.notch_harmonics, f.fft_length)
 
 
 def _inside_rails(block: SampleBlock) -> bool:

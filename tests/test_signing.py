@@ -132,6 +132,11 @@ def test_key_settings_errors_are_one_line_and_never_quote_the_key(tmp_path: Path
         text = str(exc.value)
         assert message in text and "\n" not in text
         assert near not in text and bad_hex not in text and KEY_HEX[:16] not in text
+    # A key written without quotes (a TOML integer) is not echoed either, in any base.
+    number = int(KEY_HEX, 16)
+    with pytest.raises(ConfigError) as exc:
+        config_from_dict({"mavlink": {"signing_key": number}})
+    assert str(exc.value) == "[mavlink].signing_key: must be a string of 64 hexadecimal digits, in quotes"
     # Inline keys are never in the settings' repr (logged settings, tracebacks of a caller).
     settings = MavlinkSettings(signing_key=KEY_HEX)
     assert KEY_HEX not in repr(settings) and KEY_HEX not in repr(Config(mavlink=settings))

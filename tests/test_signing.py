@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
+import re
 import subprocess
 import sys
 import time
@@ -461,6 +462,7 @@ def test_a_running_tiltlink_signs_and_answers_only_signed_requests(tmp_path: Pat
             _, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert "not signed with our key" in err
+    assert re.search(r"MAVLink signing: \d+ received message\(s\) ignored in all", err), err
     assert KEY_HEX not in err and KEY_HEX.upper() not in err
 
 

@@ -237,6 +237,11 @@ def run(
         summary.mavlink_not_sent,
         summary.gap_lost_samples,
     )
+    if mc.signature_rejected:
+        log.info(
+            "MAVLink signing: %d received message(s) ignored in all (unsigned, another key or replayed)",
+            mc.signature_rejected,
+        )
     return summary
 
 

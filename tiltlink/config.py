@@ -279,6 +279,9 @@ class SensorSettings:
     reconnect_min_s: float = 0.1  # a lost or missing sensor is reopened after this wait, doubling each failure
     reconnect_max_s: float = 0.5  # ... up to this wait (with probe_s, it bounds the recovery after a replug)
     gap_burst_s: float = 1.0  # lost-sample gaps closer than this are one burst: one warning, not one per gap
+    stuck_s: float = 0.5  # all axes bitwise unchanged for longer than this: the sensor is stuck (lost); 0: off
+    rate_tolerance: float = 0.2  # samples/s this far (a fraction) from the expected rate: warned once; 0: off
+    rate_stop_factor: float = 2.0  # beyond this factor either way no tilt is sent until the rate is back; 0: off
     sim: SimSettings = field(default_factory=SimSettings)
     csv: CsvSettings = field(default_factory=CsvSettings)
     serial: SerialSettings = field(default_factory=SerialSettings)
@@ -291,6 +294,14 @@ class SensorSettings:
         _check(0 < self.block_s <= 1.0, f"{key}.block_s", self.block_s, "must be in (0, 1] s")
         _check_backoff(key, self.reconnect_min_s, self.reconnect_max_s)
         _check(0 <= self.gap_burst_s <= 3600, f"{key}.gap_burst_s", self.gap_burst_s, "must be in [0, 3600] s")
+        _check(0 <= self.stuck_s <= 3600, f"{key}.stuck_s", self.stuck_s, "must be in [0, 3600] s (0: off)")
+        _check(0 <= self.rate_tolerance < 1, f"{key}.rate_tolerance", self.rate_tolerance, "must be in [0, 1) (0: off)")
+        _check(
+            self.rate_stop_factor == 0 or 1 + self.rate_tolerance < self.rate_stop_factor <= 100,
+            f"{key}.rate_stop_factor",
+            self.rate_stop_factor,
+            "must be 0 (off) or in (1 + rate_tolerance, 100]",
+        )
         self.sim.validate(f"{key}.sim")
         self.csv.validate(f"{key}.csv")
         self.serial.validate(f"{key}.serial")
@@ -389,6 +400,8 @@ class FilterSettings:
     # Lag compensation: the attitude predicted forward by the filter delay with the Kalman rate.
     lag_compensation: bool = False  # predict each tick forward by the filter's group delay
     lag_limit_deg: float = 5.0  # at most this much prediction (noise is not amplified beyond it)
+    lag_deadband_deg_s: float = 1.0  # rates below this are noise: no prediction (soft threshold)
+    lag_rate_smoothing_hz: float = 1.0  # the rate used is low-passed at this (0: the Kalman rate as is)
 
     def validate(self, key: str) -> None:
         _check(self.cutoff_hz >= 0.1, f"{key}.cutoff_hz", self.cutoff_hz, "must be >= 0.1 Hz")
@@ -416,6 +429,12 @@ class FilterSettings:
         )
         _check(self.calm_level_m_s2 > 0, f"{key}.calm_level_m_s2", self.calm_level_m_s2, "must be > 0 m/s^2")
         _check(0 < self.lag_limit_deg <= 45, f"{key}.lag_limit_deg", self.lag_limit_deg, "must be in (0, 45] deg")
+        dead = self.lag_deadband_deg_s
+        _check(0 <= dead <= 90 and math.isfinite(dead), f"{key}.lag_deadband_deg_s", dead, "must be in [0, 90] deg/s")
+        smooth = self.lag_rate_smoothing_hz
+        _check(
+            smooth >= 0 and math.isfinite(smooth), f"{key}.lag_rate_smoothing_hz", smooth, "must be >= 0 Hz (0: off)"
+        )
 
     @property
     def adaptive(self) -> bool:

@@ -33,11 +33,15 @@ without it the last batch and the footer of the .rrd file are lost.
 from __future__ import annotations
 
 import logging
+import os
 import queue
+import re
 import shutil
 import socket
 import threading
 import time
+import uuid
+from collections import deque
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -64,6 +68,9 @@ _CLOSE_TIMEOUT_S = 30.0  # close() gives the worker, then rerun's disconnect, th
 _BROKEN_CLOSE_TIMEOUT_S = 2.0  # ... and a sink that has failed only this long (it may never return)
 _MIN_FREE_BYTES = 64 * 2**20  # the file sink stops, with a complete file, below this much free disk
 _POLL_S = 0.05  # the worker looks at the queue this often (at most batch_s / 4)
+_MB = 1_000_000  # [rerun] rotate_mb, max_total_mb, live_memory_mb: decimal megabytes, as SD cards are sold
+# The names tiltlink gives its recordings in [rerun] dir: the only files the total-size cap may delete.
+_SEGMENT_NAME = re.compile(r"tiltlink-\d{8}T\d{6}Z(-\d+)?\.rrd")
 
 _RGB = [[230, 60, 60], [60, 180, 75], [60, 110, 230]]
 
@@ -145,8 +152,33 @@ class RerunLogger:
         self._epoch_ns: int | None = None
         self._orientation_bucket = -1
         self._styled: set[str] = set()  # entities whose static style is logged on their first data
+        # Rotation: every segment is a complete recording of its own (static data, blueprint, footer),
+        # all with one recording id so that a viewer opening several merges them into one timeline.
+        self._recording_id = str(uuid.uuid4())
+        self._rec_lock = threading.Lock()  # self._rec is swapped by the worker, sensor/info logged by the caller
+        self._sensor_info: rr.AnyValues | None = None
+        self._segment_started = 0.0  # host monotonic time the current segment was opened
+        self._segments: list[Path] = []  # the files of this run, oldest first
+        # Problems for the MAVLink side (one STATUSTEXT each), from any thread; see take_notices().
+        self._notices: deque[tuple[str, str]] = deque(maxlen=8)
+        self._overflow_reported = False
 
     # ------------------------------------------------------------------ public
+
+    @property
+    def segments(self) -> list[Path]:
+        """The .rrd files this logger has written, oldest first (more than one after a rotation)."""
+        return list(self._segments)
+
+    def take_notices(self) -> list[tuple[str, str]]:
+        """(severity, text of at most 50 characters) for each problem since the last call, once each.
+
+        The detailed reason has already gone to ``logging``; the caller sends these as STATUSTEXT.
+        """
+        taken = []
+        while self._notices:
+            taken.append(self._notices.popleft())
+        return taken
 
     @property
     def dropped_samples(self) -> int:
@@ -168,7 +200,9 @@ class RerunLogger:
     def open(self) -> Path | None:
         """Starts the sink and the worker. Returns the .rrd path (file sink) or None.
 
-        Raises OutputError (one line, naming the path or address) when the sink cannot be started.
+        Raises OutputError (one line, naming the path or address and the setting) when the sink
+        cannot be started. With ``[rerun] required = false`` it logs that line once as a WARNING
+        instead, queues a notice, and the run goes on without Rerun (every sample counted as dropped).
         """
         if self._opened:
             return self.path
@@ -180,23 +214,23 @@ class RerunLogger:
             return None
         if sink not in ("file", "live"):
             raise OutputError(f"[rerun].sink = {sink!r}: must be one of file, live, off")
-        blueprint = default_blueprint()
-        rec = rr.RecordingStream(self.recording_name)
         try:
             if sink == "file":
-                self.path = self._prepare_file()
-                try:
-                    rec.save(self.path, default_blueprint=blueprint)
-                except (RuntimeError, OSError) as exc:
-                    raise OutputError(f"{self.path}: cannot write the Rerun recording: {_one_line(exc)}") from exc
+                path = self._prepare_file()
+                rec = self._start_file(path)
+                self.path = path
+                self._segments.append(path)
+                self._segment_started = time.monotonic()
+                self._prune()
             else:
-                self._start_live(rec, blueprint)
-            rec.send_recording_name(self.recording_name if self.path is None else self.path.stem)
-            rec.send_recording_start_time_nanos(time.time_ns())
-            self._log_static(rec)
-        except BaseException:
-            rec.disconnect()
-            raise
+                rec = self._start_live()
+        except OutputError as exc:
+            if self.settings.required:
+                raise
+            self._opened = True  # as sink "off", but every sample is counted as dropped
+            _log.warning("%s; running on without Rerun logging ([rerun] required = false)", exc)
+            self._notices.append(("warning", "Rerun log off: cannot write it"))
+            return None
         self._rec = rec
         self._opened = True
         self._worker = threading.Thread(target=self._run, name="tiltlink-rerun", daemon=True)
@@ -213,6 +247,15 @@ class RerunLogger:
             self._queue.put_nowait((result, int(epoch_ns)))
         except queue.Full:
             self._dropped_main += len(result.block)
+            if not self._overflow_reported:  # once per run: a slow or stuck disk, or a viewer too slow
+                self._overflow_reported = True
+                _log.warning(
+                    "Rerun log %s cannot keep up (slow disk?): its queue of %d blocks is full; samples are "
+                    "dropped from the log (counted) until it catches up, MAVLink is not affected",
+                    self.path or "sink",
+                    self.settings.queue_blocks,
+                )
+                self._notices.append(("warning", "Rerun log behind: samples dropped"))
         self._queue_peak = max(self._queue_peak, self._queue.qsize())
 
     def describe_sensor(self, sample_rate_hz: float, range_low: np.ndarray, range_high: np.ndarray) -> None:
@@ -228,10 +271,12 @@ class RerunLogger:
             range_low=np.asarray(range_low, dtype=np.float64).reshape(3),
             range_high=np.asarray(range_high, dtype=np.float64).reshape(3),
         )
-        try:
-            self._rec.log("sensor/info", info, static=True)
-        except (RuntimeError, ValueError) as exc:
-            self._report_failure(exc)
+        with self._rec_lock:  # the worker may be starting a new segment (which logs it too)
+            self._sensor_info = info
+            try:
+                self._rec.log("sensor/info", info, static=True)
+            except (RuntimeError, ValueError) as exc:
+                self._report_failure(exc)
 
     def event(self, t_mono_ns: int, level: str, text: str) -> None:
         """Queues a text event (level "info", "warning" or "error"); never blocks."""
@@ -249,11 +294,12 @@ class RerunLogger:
         if self._closed:
             return
         self._closed = True
-        worker, rec = self._worker, self._rec
-        if worker is None or rec is None:
+        worker = self._worker
+        if worker is None or self._rec is None:
             return
         self._stop.set()
         worker.join(timeout=_CLOSE_TIMEOUT_S)
+        rec = self._rec  # after the join: a rotation may have replaced it
         if worker.is_alive():
             _log.error(
                 "Rerun logger: the worker did not finish in %.0f s; the recording may be incomplete", _CLOSE_TIMEOUT_S
@@ -297,26 +343,158 @@ class RerunLogger:
     # ------------------------------------------------------------------ open helpers
 
     def _prepare_file(self) -> Path:
-        if self.settings.path:
-            path = Path(self.settings.path)
-            folder = path.parent
-        else:
-            folder = Path(self.settings.dir)
-            path = folder / f"tiltlink-{_utc_stamp()}.rrd"
+        """The first file's path; a missing folder is created. OutputError names the folder and the setting."""
+        key = "[rerun] path" if self.settings.path else "[rerun] dir"
+        folder = Path(self.settings.path).parent if self.settings.path else Path(self.settings.dir)
         try:
             folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise OutputError(f"{folder}: cannot create the Rerun log folder: {exc.strerror or exc}") from exc
+            raise OutputError(f"{folder}: cannot create the Rerun log folder ({key}): {exc.strerror or exc}") from exc
         if not folder.is_dir():
-            raise OutputError(f"{folder}: the Rerun log folder is not a directory")
-        if not self.settings.path:
-            n = 1
-            while path.exists():  # two runs within a second: do not overwrite the first
-                n += 1
-                path = folder / f"tiltlink-{_utc_stamp()}-{n}.rrd"
+            raise OutputError(f"{folder}: the Rerun log folder ({key}) is not a directory")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise OutputError(f"{folder}: the Rerun log folder ({key}) is not writable")
+        return Path(self.settings.path) if self.settings.path else self._unique_name(folder)
+
+    def _new_stream(self) -> rr.RecordingStream:
+        return rr.RecordingStream(self.recording_name, recording_id=self._recording_id)
+
+    def _start_file(self, path: Path) -> rr.RecordingStream:
+        """A recording streaming to ``path`` with the blueprint and every static entity (sensor/info too)."""
+        rec = self._new_stream()
+        try:
+            try:
+                rec.save(path, default_blueprint=default_blueprint())
+            except (RuntimeError, OSError) as exc:
+                raise OutputError(
+                    f"{path}: cannot write the Rerun recording ([rerun] {'path' if self.settings.path else 'dir'}): "
+                    f"{_one_line(exc)}"
+                ) from exc
+            rec.send_recording_name(path.stem)
+            rec.send_recording_start_time_nanos(time.time_ns())
+            self._log_static(rec)
+            if self._sensor_info is not None:
+                rec.log("sensor/info", self._sensor_info, static=True)
+        except BaseException:
+            rec.disconnect()
+            raise
+        return rec
+
+    def _segment_path(self) -> Path:
+        """The next segment: a fresh timestamped name in [rerun] dir, or <stem>-<n>.rrd beside [rerun] path."""
+        if self.settings.path:
+            first = Path(self.settings.path)
+            return first.with_name(f"{first.stem}-{len(self._segments) + 1}{first.suffix or '.rrd'}")
+        return self._unique_name(Path(self.settings.dir))
+
+    @staticmethod
+    def _unique_name(folder: Path) -> Path:
+        path = folder / f"tiltlink-{_utc_stamp()}.rrd"
+        n = 1
+        while path.exists():  # two recordings within a second: do not overwrite the first
+            n += 1
+            path = folder / f"tiltlink-{_utc_stamp()}-{n}.rrd"
         return path
 
-    def _start_live(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
+    def _rotation_due(self) -> bool:
+        if self.path is None or self._failed:
+            return False
+        s = self.settings
+        if s.rotate_min > 0 and time.monotonic() - self._segment_started >= s.rotate_min * 60:
+            return True
+        if s.rotate_mb > 0:
+            try:
+                return self.path.stat().st_size >= s.rotate_mb * _MB
+            except OSError:
+                return False
+        return False
+
+    def _rotate(self) -> None:
+        """Worker: closes the current segment (footer) and goes on in a new file; then applies the size cap."""
+        old = self._rec
+        assert old is not None
+        path = self._segment_path()
+        try:
+            with self._rec_lock:
+                rec = self._start_file(path)
+                self._rec = rec
+        except OutputError as exc:
+            self._report_failure(exc)  # the current segment is kept and closed at close()
+            return
+        self._disconnect(old)
+        _log.info("Rerun log: %s closed, continuing in %s", self.path, path.name)
+        self.path = path
+        self._segments.append(path)
+        self._segment_started = time.monotonic()
+        self._styled.clear()  # per-entity styles are static data of each segment
+        self._prune()
+
+    def _prune(self) -> None:
+        """Deletes the oldest recordings while the folder's total exceeds [rerun] max_total_mb.
+
+        Only files tiltlink names (tiltlink-<UTC>.rrd in [rerun] dir; with [rerun] path, the segments
+        of this run), never the current one.
+        """
+        cap = self.settings.max_total_mb * _MB
+        if cap <= 0 or self.path is None:
+            return
+        folder = self.path.parent
+        if self.settings.path:
+            candidates = [p for p in self._segments if p != self.path]
+        else:
+            try:
+                candidates = [p for p in folder.iterdir() if _SEGMENT_NAME.fullmatch(p.name) and p != self.path]
+            except OSError as exc:
+                _log.warning("Rerun log: cannot list %s to keep it under [rerun] max_total_mb: %s", folder, exc)
+                return
+        sized = []
+        for p in candidates:
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            sized.append((st.st_mtime_ns, p.name, p, st.st_size))
+        sized.sort()
+        try:
+            current = self.path.stat().st_size
+        except OSError:
+            return
+        # Room is kept for the current segment to grow to rotate_mb, so the total stays under the cap.
+        budget = cap - max(current, self.settings.rotate_mb * _MB)
+        total = sum(size for *_, size in sized)
+        deleted = []
+        for _mtime, _name, p, size in sized:
+            if total <= budget:
+                break
+            try:
+                p.unlink()
+            except OSError as exc:
+                _log.warning("Rerun log: cannot delete %s (over [rerun] max_total_mb): %s", p, exc)
+                continue
+            total -= size
+            deleted.append(p.name)
+        if deleted:
+            self._segments = [p for p in self._segments if p.name not in deleted]
+            _log.info(
+                "Rerun log: deleted %d oldest recording(s) to stay under [rerun] max_total_mb = %g: %s",
+                len(deleted),
+                self.settings.max_total_mb,
+                ", ".join(deleted),
+            )
+
+    def _start_live(self) -> rr.RecordingStream:
+        rec = self._new_stream()
+        try:
+            self._serve(rec, default_blueprint())
+            rec.send_recording_name(self.recording_name)
+            rec.send_recording_start_time_nanos(time.time_ns())
+            self._log_static(rec)
+        except BaseException:
+            rec.disconnect()
+            raise
+        return rec
+
+    def _serve(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> None:
         address = f"{self.settings.bind}:{self.settings.port}"
         # rerun binds its gRPC server on a background thread and only logs a failure to listen;
         # try the address first so that a busy port is an OutputError here.
@@ -328,7 +506,12 @@ class RerunLogger:
         except OSError as exc:
             raise OutputError(f"{address}: cannot serve Rerun: {exc.strerror or exc}") from exc
         try:
-            server = rr.GrpcServerSink(bind_ip=self.settings.bind, port=self.settings.port)
+            # A viewer that never connects: the server buffers at most live_memory_mb (rerun's default is 1 GiB).
+            server = rr.GrpcServerSink(
+                bind_ip=self.settings.bind,
+                port=self.settings.port,
+                server_memory_limit=f"{round(self.settings.live_memory_mb * _MB)}B",
+            )
             rec.set_sinks(server, default_blueprint=blueprint)
         except (RuntimeError, ValueError) as exc:
             raise OutputError(f"{address}: cannot serve Rerun: {_one_line(exc)}") from exc
@@ -435,6 +618,8 @@ class RerunLogger:
         self._logged += samples
         if self.path is not None:
             self._check_free_space(self.path.parent)
+            if self._rotation_due():
+                self._rotate()
 
     def _check_free_space(self, folder: Path) -> None:
         """Stops logging, with a complete file, before the disk is full (a full disk wedges rerun 0.41)."""
@@ -450,6 +635,7 @@ class RerunLogger:
                 self.path,
                 free / 2**20,
             )
+            self._notices.append(("error", "Rerun log stopped: disk nearly full"))
 
     def _report_failure(self, exc: BaseException) -> None:
         self._sink_broken = True
@@ -463,6 +649,7 @@ class RerunLogger:
             type(exc).__name__,
             _one_line(exc),
         )
+        self._notices.append(("error", "Rerun log stopped: write failed"))
 
     def _send_batch(self, pending: list[tuple[BlockResult, int]], events: list[_Event]) -> None:
         """Sends one batch as columns, then flushes: a flush error is how a dead sink shows up."""

@@ -8,11 +8,20 @@ What a recording holds (``rerun_log``'s entity paths): ``sensor/raw`` (x, y, z i
 on the timelines ``t`` (duration since the run's epoch) and ``t_mono_ns`` (the exact int64 sample
 times), ``sensor/temp_c`` when the driver has a thermometer, the static ``sensor/info`` (nominal
 sample rate, clipping limits), and the estimate at ``angles/*``, ``health/norm``.
+
+A recording its run did not close (SIGKILL, power loss, a full disk) is read as far as it goes:
+it has no footer (rerun then scans the whole file), and its last message may be cut short, which
+makes rerun 0.41's reader refuse the whole file. The complete messages before the cut are then
+read from a copy of that prefix (the file itself is never modified), with one warning saying so.
 """
 
 from __future__ import annotations
 
 import logging
+import struct
+import tempfile
+import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +69,95 @@ def _column_values(batch: pa.RecordBatch, name: str) -> np.ndarray:
     return flat.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(column), -1)
 
 
+# RRD framing (rerun 0.41): a 12-byte stream header ("RRF2", version, options), then messages of
+# (kind: u64 LE, payload length: u64 LE, payload); kind 0 ends the stream (the footer follows).
+_STREAM_MAGIC = b"RRF2"
+_STREAM_HEADER = 12
+_MESSAGE_HEADER = struct.Struct("<QQ")
+_MESSAGE_KINDS = (1, 2, 3)  # store info, Arrow data, blueprint activation
+
+
+def complete_prefix_bytes(path: Path) -> int | None:
+    """Length of the file's leading run of whole messages, or None when it is not an RRD stream.
+
+    Equal to the file size for a file that ends on a message boundary; less for one cut mid-message.
+    """
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        if f.read(4) != _STREAM_MAGIC:
+            return None
+        offset = _STREAM_HEADER
+        while offset + _MESSAGE_HEADER.size <= size:
+            f.seek(offset)
+            kind, length = _MESSAGE_HEADER.unpack(f.read(_MESSAGE_HEADER.size))
+            end = offset + _MESSAGE_HEADER.size + length
+            if kind not in _MESSAGE_KINDS or end > size:
+                break
+            offset = end
+    return offset
+
+
+def _reader_chunks(path: Path) -> Iterator[rr.chunk.Chunk]:
+    """rerun's reader over ``path``; its "no footer" warning becomes one log line."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        reader = rr.chunk.RrdReader(path)
+    if any("footer" in str(w.message) for w in caught):
+        logger.warning(
+            "%s: the recording has no footer (its run did not close it: killed, power loss or a full disk); "
+            "reading it by a whole-file scan",
+            path,
+        )
+    yield from reader.stream()
+
+
+def _chunks(path: Path) -> Iterator[rr.chunk.Chunk]:
+    """Every chunk of the recording, and of an unclosed one, every chunk before the cut (see the module doc)."""
+    done = 0
+    try:
+        for chunk in _reader_chunks(path):
+            done += 1
+            yield chunk
+        return
+    except (OSError, ValueError, RuntimeError) as exc:
+        failure = exc
+    try:
+        prefix = complete_prefix_bytes(path)
+    except OSError:
+        prefix = None
+    size = path.stat().st_size
+    if prefix is None or prefix <= _STREAM_HEADER or prefix >= size:
+        if done:  # rerun read some of it: keep that
+            logger.warning("%s: read %d chunks, the rest is unreadable: %s", path, done, _one_line(failure))
+            return
+        raise failure
+    logger.warning(
+        "%s: the last message is cut short (its run stopped mid-write); reading the first %d of %d bytes",
+        path,
+        prefix,
+        size,
+    )
+    with tempfile.TemporaryDirectory(prefix="tiltlink-rrd-") as tmp:
+        copy = Path(tmp) / path.name
+        with path.open("rb") as src, copy.open("wb") as dst:
+            remaining = prefix
+            while remaining:
+                block = src.read(min(remaining, 1 << 20))
+                if not block:
+                    break
+                dst.write(block)
+                remaining -= len(block)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer": said above
+            for i, chunk in enumerate(rr.chunk.RrdReader(copy).stream()):
+                if i >= done:  # the ones before were already given
+                    yield chunk
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
 def read_rrd(path: str | Path) -> RrdRecording:
     """Reads the raw samples (and the recorded estimate) of a tiltlink .rrd. Raises InputError naming the file."""
     path = Path(path)
@@ -69,7 +167,7 @@ def read_rrd(path: str | Path) -> RrdRecording:
     info: dict[str, np.ndarray] = {}
     wanted = {"/sensor/raw", "/sensor/temp_c", *("/" + p for p in ESTIMATE_PATHS)}
     try:
-        for chunk in rr.chunk.RrdReader(path).stream():
+        for chunk in _chunks(path):
             entity = chunk.entity_path
             if entity == "/sensor/info":
                 batch = chunk.to_record_batch()

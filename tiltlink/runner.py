@@ -108,6 +108,8 @@ def run(
                 next_heartbeat_ns += heartbeat_period_ns
                 if next_heartbeat_ns < now:  # after a stall, do not burst
                     next_heartbeat_ns = now + heartbeat_period_ns
+            for severity, text in rerun.take_notices():  # a Rerun log problem (logged already): one STATUSTEXT
+                mav.send_statustext(severity, text)
             if driver is None:  # no sensor: MAVLink and Rerun go on, no attitude is sent
                 driver = sensor.take(min(_DOWN_POLL_S, max(0.0, (next_heartbeat_ns - now) / 1e9)))
                 now = time.monotonic_ns()

@@ -1,0 +1,454 @@
+"""Issue 5, Rerun and process faults: `tiltlink run` as a real process, heard on a real UDP socket.
+
+Every test runs the installed console script with a calm sim (no external acceleration, no
+vibration: every tick is valid, so ATTITUDE goes out at the configured 50 Hz) and counts the
+ATTITUDE messages that arrive on a raw UDP socket decoded by pymavlink's MAVLink 2 parser while
+the fault is on. The recordings are real .rrd files, read back with `tiltlink replay` and checked
+with `rerun rrd verify`.
+
+Faults: a log folder that cannot be created (error, or run on with ``required = false``); a full
+disk (RLIMIT_FSIZE in the child: Python ignores SIGXFSZ, so the writes fail with EFBIG, as on a
+full card); a slow disk (the .rrd path is a FIFO this test drains at 20 kB/s: rerun's writer
+blocks in write(2) exactly as on a stalled SD card); a live viewer that never connects (the gRPC
+server's buffer is capped by ``live_memory_mb``); rotation by size and age with a total cap;
+SIGKILL in the middle of a run.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+pytestmark = pytest.mark.slow
+
+RATE_HZ = 50.0  # [output] rate_hz (default)
+CALM = {"sensor.sim": {"ext_accel": False, "vibration_rms_g": 0.0}}
+
+
+def _tiltlink(*args: str) -> list[str]:
+    """The installed console script, as a user runs it (not the source tree on sys.path)."""
+    return [str(Path(sys.executable).with_name("tiltlink")), *args]
+
+
+def _rerun_cli() -> str:
+    return str(Path(sys.executable).with_name("rerun"))
+
+
+def _toml_value(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    return repr(value)
+
+
+def _write_config(path: Path, sections: dict[str, dict[str, object]]) -> Path:
+    lines = []
+    for name, values in sections.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+class Listener(threading.Thread):
+    """A raw UDP socket on 127.0.0.1; every MAVLink message kept with its arrival time (host monotonic)."""
+
+    def __init__(self) -> None:
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.received: list[tuple[float, object]] = []
+        self.lock = threading.Lock()
+        self.halt = threading.Event()
+        self.start()
+
+    def run(self) -> None:
+        while not self.halt.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            now = time.monotonic()
+            msgs = self.parser.parse_buffer(data) or []
+            with self.lock:
+                self.received.extend((now, m) for m in msgs)
+
+    def of_type(self, name: str) -> list[tuple[float, object]]:
+        with self.lock:
+            return [(t, m) for t, m in self.received if m.get_type() == name]
+
+    def statustexts(self) -> list[tuple[float, str]]:
+        return [(t, m.text) for t, m in self.of_type("STATUSTEXT")]
+
+    def close(self) -> None:
+        self.halt.set()
+        self.join(2)
+        self.sock.close()
+
+
+class RssSampler(threading.Thread):
+    """The resident memory of a process (VmRSS, KiB), sampled every 0.25 s: (host monotonic, KiB)."""
+
+    def __init__(self, pid: int) -> None:
+        super().__init__(daemon=True)
+        self.pid = pid
+        self.samples: list[tuple[float, int]] = []
+        self.start()
+
+    def run(self) -> None:
+        status = Path(f"/proc/{self.pid}/status")
+        while True:
+            try:
+                text = status.read_text()
+            except OSError:
+                return
+            match = re.search(r"^VmRSS:\s+(\d+) kB", text, re.MULTILINE)
+            if match is None:  # a zombie: the process has exited
+                return
+            self.samples.append((time.monotonic(), int(match.group(1))))
+            time.sleep(0.25)
+
+    def growth_mib(self, t_from: float, t_to: float) -> float:
+        """Largest RSS in [t_from, t_to] minus the RSS at t_from, MiB."""
+        inside = [kib for t, kib in self.samples if t_from <= t <= t_to]
+        assert len(inside) >= 4, self.samples
+        return (max(inside) - inside[0]) / 1024
+
+
+def _start(cfg: Path, listener: Listener, duration_s: float, cwd: Path, **popen: object) -> subprocess.Popen:
+    return subprocess.Popen(
+        _tiltlink(
+            "run", "--config", str(cfg), "--duration", str(duration_s), "--connect", f"udpout:127.0.0.1:{listener.port}"
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=cwd,
+        text=True,
+        **popen,
+    )
+
+
+def _attitude_rate(listener: Listener, t_from: float, t_to: float) -> tuple[float, float, int]:
+    """ATTITUDE arrivals in [t_from, t_to]: (rate over the window, largest gap between two, count)."""
+    arrivals = np.array([t for t, _ in listener.of_type("ATTITUDE") if t_from <= t <= t_to])
+    assert len(arrivals) > 10, f"{len(arrivals)} ATTITUDE in a {t_to - t_from:.1f} s window"
+    return len(arrivals) / (t_to - t_from), float(np.max(np.diff(arrivals))), len(arrivals)
+
+
+def _tiltlink_lines(stderr: str, level: str) -> list[str]:
+    """tiltlink's own log lines of a level (rerun's Rust logging has its own format)."""
+    return [line for line in stderr.splitlines() if f" {level} tiltlink" in line]
+
+
+def _logger_problems(stderr: str) -> list[str]:
+    """The Rerun logger's WARNING and ERROR lines (each problem must be one line, not one per sample)."""
+    return [
+        line for line in stderr.splitlines() if " tiltlink.rerun_log:" in line and re.search(r" (ERROR|WARNING) ", line)
+    ]
+
+
+def _accounting(stderr: str) -> dict[str, int]:
+    match = re.search(r"read (\d+) samples = Rerun logged (\d+) \+ dropped (\d+)", stderr)
+    assert match is not None, stderr
+    read, logged, dropped = map(int, match.groups())
+    return {"read": read, "logged": logged, "dropped": dropped}
+
+
+def _replay_rows(rrd: Path, out: Path) -> tuple[int, str]:
+    done = subprocess.run(_tiltlink("replay", str(rrd), "--out", str(out)), capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    return len(out.read_text().splitlines()) - 1, done.stderr
+
+
+def _verify(rrd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _report(name: str, **figures: object) -> None:
+    """Measured figures, printed for the README (pytest -s, or -rA shows them)."""
+    print(f"[{name}] " + ", ".join(f"{k}={v}" for k, v in figures.items()))
+
+
+# ----------------------------------------------------------------------------- log folder at start
+
+
+def test_a_log_folder_that_cannot_be_made_stops_the_start_or_with_required_false_is_run_without(tmp_path):
+    """A regular file where the folder's parent should be: no folder can be made there, root or not."""
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file")
+    folder = blocker / "logs"
+    required = _write_config(tmp_path / "required.toml", {"rerun": {"dir": str(folder)}, **CALM})
+    listener = Listener()
+    try:
+        done = subprocess.run(
+            _tiltlink(
+                "run", "--config", str(required), "--duration", "5", "--connect", f"udpout:127.0.0.1:{listener.port}"
+            ),
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=tmp_path,
+        )
+        # An output that cannot be written is exit 1 (as an unwritable replay --out), one line, no traceback.
+        assert done.returncode == 1, done.stderr
+        errors = [line for line in done.stderr.splitlines() if line.startswith("tiltlink: error:")]
+        assert len(errors) == 1 and "Traceback" not in done.stderr, done.stderr
+        assert str(folder) in errors[0] and "[rerun] dir" in errors[0], errors[0]
+        assert listener.of_type("ATTITUDE") == []  # nothing started
+    finally:
+        listener.close()
+
+    optional = _write_config(tmp_path / "optional.toml", {"rerun": {"dir": str(folder), "required": False}, **CALM})
+    listener = Listener()
+    try:
+        t0 = time.monotonic()
+        proc = _start(optional, listener, 6.0, tmp_path)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        warnings = [line for line in _tiltlink_lines(err, "WARNING") if "Rerun" in line]
+        assert len(warnings) == 1, err
+        assert str(folder) in warnings[0] and "[rerun] dir" in warnings[0] and "running on without" in warnings[0]
+        texts = [text for _, text in listener.statustexts() if "Rerun" in text]
+        assert texts == ["tiltlink: Rerun log off: cannot write it"], listener.statustexts()
+        # MAVLink as usual: from the first ATTITUDE to the end of the run.
+        first = listener.of_type("ATTITUDE")[0][0]
+        rate, gap, n = _attitude_rate(listener, first + 0.5, t0 + 6.0)
+        _report("no log folder", attitude_hz=round(rate, 2), max_gap_s=round(gap, 3), n=n)
+        assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
+        assert not folder.exists()
+        assert _accounting(err)["logged"] == 0
+    finally:
+        listener.close()
+
+
+# ----------------------------------------------------------------------------- sink faults during a run
+
+FAULT_RUN_S = 14.0
+FSIZE_LIMIT = 200_000  # bytes: the default sim writes ~95 kB/s, so the "disk" is full after ~2 s
+FIFO_DRAIN_BYTES_S = 20_000  # the slow disk takes a fifth of what tiltlink writes
+
+
+class SlowDisk(threading.Thread):
+    """The reading end of the FIFO tiltlink writes its .rrd to: FIFO_DRAIN_BYTES_S, then as fast as it can.
+
+    Everything read is kept, so that what got through can be checked as a recording.
+    """
+
+    def __init__(self, fifo: Path) -> None:
+        super().__init__(daemon=True)
+        os.mkfifo(fifo)
+        self.fd = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # before tiltlink opens it for writing
+        self.data = bytearray()
+        self.fast = threading.Event()
+        self.writer_seen = False
+        self.start()
+
+    def run(self) -> None:
+        step_s = 0.1
+        while True:
+            want = 1 << 20 if self.fast.is_set() else int(FIFO_DRAIN_BYTES_S * step_s)
+            try:
+                got = os.read(self.fd, want)
+            except BlockingIOError:  # the writer is there, nothing to read yet
+                self.writer_seen = True
+                got = None
+            if got == b"" and self.writer_seen:  # the writer closed it: the recording is complete
+                break
+            if got:
+                self.writer_seen = True
+                self.data.extend(got)
+            time.sleep(0.005 if self.fast.is_set() else step_s)
+        os.close(self.fd)
+
+
+def _limit_file_size() -> None:  # in the child, before exec: a "disk" that is full at FSIZE_LIMIT bytes
+    resource.setrlimit(resource.RLIMIT_FSIZE, (FSIZE_LIMIT, FSIZE_LIMIT))
+
+
+@pytest.fixture(scope="module")
+def sink_faults(tmp_path_factory):
+    """Three runs side by side: full disk, slow disk, live server nobody connects to.
+
+    Returns {name: dict(listener, stderr, returncode, t0, rss, ...)}.
+    """
+    tmp = tmp_path_factory.mktemp("sink_faults")
+    port = _free_port()
+    setups = {
+        "disk_full": ({"rerun": {"path": str(tmp / "full.rrd")}}, {"preexec_fn": _limit_file_size}),
+        "slow_disk": ({"rerun": {"path": str(tmp / "slow.rrd"), "queue_blocks": 64, "rotate_mb": 0.0}}, {}),
+        "live": (
+            {"rerun": {"sink": "live", "port": port, "live_memory_mb": 0.5}, "sensor.sim": {"rate_hz": 1000.0}},
+            {},
+        ),
+    }
+    slow = SlowDisk(tmp / "slow.rrd")
+    runs = {}
+    for name, (sections, popen) in setups.items():
+        sim = {**CALM["sensor.sim"], **sections.get("sensor.sim", {})}
+        cfg = _write_config(tmp / f"{name}.toml", {**sections, "sensor.sim": sim})
+        listener = Listener()
+        t0 = time.monotonic()
+        proc = _start(cfg, listener, FAULT_RUN_S, tmp, **popen)
+        runs[name] = {"listener": listener, "proc": proc, "t0": t0, "rss": RssSampler(proc.pid)}
+    runs["live"]["port"] = port
+    # The live run: a viewer connects only at the very end (tiltlink stops at FAULT_RUN_S): it gets
+    # what the server kept, no more than live_memory_mb.
+    late = tmp / "late.rrd"
+    time.sleep(max(0.0, runs["live"]["t0"] + FAULT_RUN_S - 3.0 - time.monotonic()))
+    viewer = subprocess.Popen(
+        [_rerun_cli(), f"rerun+http://127.0.0.1:{port}/proxy", "--save", str(late)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    time.sleep(max(0.0, runs["slow_disk"]["t0"] + FAULT_RUN_S - time.monotonic()))
+    slow.fast.set()  # tiltlink is closing: let it finish its file
+    for run in runs.values():
+        _, run["stderr"] = run["proc"].communicate(timeout=90)
+        run["returncode"] = run["proc"].returncode
+        run["t_end"] = time.monotonic()
+        run["listener"].close()
+    try:
+        viewer.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        viewer.send_signal(signal.SIGINT)
+        viewer.wait(timeout=10)
+    runs["live"]["late_rrd"] = late
+    slow.join(30)
+    runs["slow_disk"]["received"] = bytes(slow.data)
+    runs["slow_disk"]["copy"] = tmp / "slow-copy.rrd"
+    runs["slow_disk"]["copy"].write_bytes(slow.data)
+    runs["disk_full"]["rrd"] = tmp / "full.rrd"
+    runs["tmp"] = tmp
+    return runs
+
+
+def _rerun_notices(run: dict) -> list[tuple[float, str]]:
+    return [(t, text) for t, text in run["listener"].statustexts() if "Rerun" in text]
+
+
+def _last_attitude(run: dict) -> float:
+    return run["listener"].of_type("ATTITUDE")[-1][0]
+
+
+@pytest.mark.flaky(reruns=1)
+def test_disk_full_during_a_run_leaves_mavlink_at_its_rate_and_is_reported_once(sink_faults):
+    run = sink_faults["disk_full"]
+    err = run["stderr"]
+    assert run["returncode"] == 0, err
+    notices = _rerun_notices(run)
+    assert [text for _, text in notices] == ["tiltlink: Rerun log stopped: write failed"], notices
+    problems = _logger_problems(err)
+    assert len(problems) == 1 and "full.rrd" in problems[0] and "File too large" in err, err
+    t_fail, t_last = notices[0][0], _last_attitude(run)
+    assert t_last - t_fail > 6.0, "the disk filled too late to measure"
+    rate, gap, n = _attitude_rate(run["listener"], t_fail, t_last)
+    counts = _accounting(err)
+    _report(
+        "disk full",
+        attitude_hz=round(rate, 2),
+        max_gap_s=round(gap, 3),
+        n=n,
+        window_s=round(t_last - t_fail, 1),
+        **counts,
+    )
+    assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
+    assert counts["dropped"] > 0 and counts["logged"] + counts["dropped"] == counts["read"]
+    # What reached the disk before it filled is still a recording: replay reads it, up to the cut.
+    rrd = run["rrd"]
+    assert rrd.stat().st_size <= FSIZE_LIMIT
+    rows, replay_err = _replay_rows(rrd, sink_faults["tmp"] / "full.csv")
+    assert "cut short" in replay_err or "no footer" in replay_err, replay_err
+    assert rows >= counts["logged"] // 8 - 2  # 400 Hz -> 50 Hz ticks
+
+
+@pytest.mark.flaky(reruns=1)
+def test_a_slow_disk_leaves_mavlink_at_its_rate_with_a_bounded_queue(sink_faults):
+    run = sink_faults["slow_disk"]
+    err = run["stderr"]
+    assert run["returncode"] == 0, err
+    notices = _rerun_notices(run)
+    assert [text for _, text in notices] == ["tiltlink: Rerun log behind: samples dropped"], notices
+    problems = _logger_problems(err)
+    assert len(problems) == 1 and "cannot keep up" in problems[0], err
+    t_behind, t_last = notices[0][0], _last_attitude(run)
+    assert t_last - t_behind > 6.0
+    rate, gap, n = _attitude_rate(run["listener"], t_behind, t_last)
+    growth = run["rss"].growth_mib(t_behind, t_last)
+    counts = _accounting(err)
+    _report(
+        "slow disk",
+        attitude_hz=round(rate, 2),
+        max_gap_s=round(gap, 3),
+        n=n,
+        rss_growth_mib=round(growth, 1),
+        bytes_through=len(run["received"]),
+        **counts,
+    )
+    assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
+    assert counts["logged"] > 0 and counts["dropped"] > 0.3 * counts["read"]  # the disk took a fraction
+    assert counts["logged"] + counts["dropped"] == counts["read"]
+    assert re.search(r"queue peak (\d+) of 64", err), err
+    assert growth < 16.0, run["rss"].samples
+    # What the slow disk took is a complete recording, holding exactly the samples counted as logged.
+    copy = run["copy"]
+    assert _verify(copy).returncode == 0, _verify(copy).stderr
+    from tiltlink.rrd_input import read_rrd
+
+    assert len(read_rrd(copy).t_mono_ns) == counts["logged"]
+
+
+@pytest.mark.flaky(reruns=1)
+def test_a_live_viewer_that_never_connects_costs_no_mavlink_and_bounded_memory(sink_faults):
+    run = sink_faults["live"]
+    err = run["stderr"]
+    assert run["returncode"] == 0, err
+    assert _rerun_notices(run) == []
+    first, last = run["listener"].of_type("ATTITUDE")[0][0], _last_attitude(run)
+    rate, gap, n = _attitude_rate(run["listener"], first + 1.0, last)
+    growth = run["rss"].growth_mib(first + 4.0, last)
+    counts = _accounting(err)
+    assert counts["dropped"] == 0 and counts["logged"] == counts["read"]
+    # The viewer that connected at the end got only what the server kept (live_memory_mb = 0.5).
+    from tiltlink.rrd_input import read_rrd
+
+    late = read_rrd(run["late_rrd"])
+    kept_s = (late.t_mono_ns[-1] - late.t_mono_ns[0]) / 1e9
+    first_kept_s = (late.t_mono_ns[0] - late.epoch_ns) / 1e9
+    _report(
+        "live, no viewer",
+        attitude_hz=round(rate, 2),
+        max_gap_s=round(gap, 3),
+        n=n,
+        rss_growth_mib=round(growth, 1),
+        late_viewer_got_s=round(kept_s, 1),
+        first_kept_s=round(first_kept_s, 1),
+        late_bytes=run["late_rrd"].stat().st_size,
+        **counts,
+    )
+    assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
+    assert growth < 16.0, run["rss"].samples
+    assert first_kept_s > 1.0 and len(late.t_mono_ns) < counts["logged"], (first_kept_s, len(late.t_mono_ns))

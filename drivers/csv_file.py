@@ -24,6 +24,7 @@ from tiltlink.errors import InputError
 from tiltlink.samples import SampleBlock
 
 REQUIRED = ("time_s", "x", "y", "z")
+TIME_LIMIT_S = 9e9  # |time_s| below this: sample times are int64 nanoseconds (292 years)
 CHUNK_CHARS = 1 << 21  # text parsed at once by the vectorised path (~50 000 rows of a typical file)
 
 
@@ -92,13 +93,13 @@ class CsvSensor(Driver):
         self._columns = tuple(names.index(c) for c in REQUIRED)
         self._temp_column = names.index("temp_c") if "temp_c" in names else None
         self._width = len(names)
-        self._fill(self.settings.block_samples)
+        self._fill(max(self.settings.block_samples, 2))  # two rows at least, for the rate
         if self._error is not None and self._pending_rows < self.settings.block_samples:
             raise self._error  # as row by row: a bad row within the first block fails the open
         if self._pending_rows < 2:
             raise InputError(f"{self.path}: needs at least 2 samples to know the sample rate")
         head = self._pending[0] if len(self._pending[0]) >= 2 else np.concatenate(self._pending)
-        times = head[: self.settings.block_samples, 0]
+        times = head[: max(self.settings.block_samples, 2), 0]  # at least one interval
         self.sample_rate_hz = float(1.0 / np.median(np.diff(times)))
         self._first_time = float(times[0])
         self._start_ns = self._clock_ns()
@@ -195,7 +196,12 @@ class CsvSensor(Driver):
         if '"' in text:
             # Quoted fields may hold a newline: the csv module row by row from here to the end.
             self._row_mode = True
-            self._reader = csv.reader(itertools.chain(io.StringIO(text, newline=""), self._file_lines()))
+            try:  # the line cut off at the end of the chunk, whole (the reader takes each string as a line)
+                rest = self._carry + self._file.readline() if self._carry else ""  # type: ignore[union-attr]
+            except UnicodeDecodeError as exc:
+                raise InputError(f"{self.path}: not UTF-8 text ({exc.reason})") from exc
+            self._carry = ""
+            self._reader = csv.reader(itertools.chain(io.StringIO(text + rest, newline=""), self._file_lines()))
             return self._parse_rows(max(len(text) // 8, 1))
         data = self._parse_plain(text)
         if data is not None:
@@ -240,7 +246,7 @@ class CsvSensor(Driver):
         except ValueError:
             return None
         t = data[:, 0]
-        if not np.isfinite(t).all() or (rows > 1 and not (np.diff(t) > 0).all()):
+        if not (np.abs(t) < TIME_LIMIT_S).all() or (rows > 1 and not (np.diff(t) > 0).all()):
             return None
         if self._last_time is not None and not t[0] > self._last_time:
             return None
@@ -291,6 +297,8 @@ class CsvSensor(Driver):
             t = values[0]
             if not math.isfinite(t):  # math, not numpy: a tenth of the cost per row
                 raise InputError(f"{self.path}:{line}: time_s is not finite: {row[columns[0]].strip()!r}")
+            if not abs(t) < TIME_LIMIT_S:  # nanoseconds must fit an int64
+                raise InputError(f"{self.path}:{line}: time_s {t:g} is out of range (|time_s| < 9e9 s)")
             if self._last_time is not None and t <= self._last_time:
                 raise InputError(f"{self.path}:{line}: time_s {t:g} does not increase (previous {self._last_time:g})")
             self._last_time = t

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import select
 import time
 from collections.abc import Callable
@@ -52,7 +53,17 @@ def _crc_table() -> np.ndarray:
     return table
 
 
+def _crc_table16(table: np.ndarray) -> np.ndarray:
+    """The register after 16 more bits: crc' = T16[crc ^ (b0 << 8 | b1)] (two bytes a step)."""
+    crc = np.arange(1 << 16, dtype=np.uint16)
+    for _ in range(2):
+        crc = (crc << 8) ^ table[crc >> 8]
+    return crc
+
+
 _CRC_TABLE = _crc_table()
+_CRC_TABLE16 = _crc_table16(_CRC_TABLE)
+_KNOWN_LENGTH = np.isin(np.arange(256), list(FRAME_LENGTHS))  # len byte -> a frame length
 
 
 def crc16_ccitt_false(data: bytes | np.ndarray) -> int | np.ndarray:
@@ -62,8 +73,11 @@ def crc16_ccitt_false(data: bytes | np.ndarray) -> int | np.ndarray:
     """
     rows = np.frombuffer(data, dtype=np.uint8)[None, :] if isinstance(data, (bytes, bytearray)) else data
     crc = np.full(rows.shape[0], 0xFFFF, dtype=np.uint16)
-    for column in range(rows.shape[1]):
-        crc = (crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ rows[:, column]) & 0xFF]
+    first = rows.shape[1] % 2
+    if first:  # an odd length: one byte, then two at a time
+        crc = (crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ rows[:, 0]) & 0xFF]
+    for column in range(first, rows.shape[1], 2):
+        crc = _CRC_TABLE16[crc ^ ((rows[:, column].astype(np.uint16) << 8) | rows[:, column + 1])]
     return int(crc[0]) if isinstance(data, (bytes, bytearray)) else crc
 
 
@@ -105,11 +119,12 @@ def decode_binary(buffer: bytes) -> Decoded:
     empty = Decoded(raw=np.zeros((0, 3)), t_us=np.zeros(0, np.int64), seq=np.zeros(0, np.int64))
     if n < 2:
         empty.consumed = 0 if n and arr[-1] == 0xA5 else n
+        empty.noise_bytes = empty.consumed  # a lone byte that cannot start a frame is noise too
         return empty
     cand = np.flatnonzero((arr[:-1] == 0xA5) & (arr[1:] == 0x5A))
     has_len = cand + 2 < n
     lengths = np.where(has_len, arr[np.minimum(cand + 2, n - 1)], 0).astype(np.int64)
-    known = np.isin(lengths, list(FRAME_LENGTHS))
+    known = _KNOWN_LENGTH[lengths]
     size = 5 + lengths
     complete = has_len & known & (cand + size <= n)
     starts, ends, parts = [], [], []
@@ -188,9 +203,12 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     line_starts = np.concatenate([[0], newlines[:-1] + 1])
     comment = arr[line_starts] == 35  # '#'
     values: np.ndarray | None = None
-    if not comment.any() and np.all(per_line == width - 1):
+    # The fast path only for text made of number characters (float() alone would also take "1_0",
+    # form feeds, a CR inside a line); anything else goes line by line against _NUMBER.
+    plain = chunk.replace(b"\r\n", b"\n")
+    if not comment.any() and np.all(per_line == width - 1) and not plain.translate(None, _NUMBER_BYTES):
         try:
-            values = np.array(chunk.replace(b"\r", b"").replace(b"\n", b",")[:-1].split(b","), dtype=np.float64)
+            values = np.array(plain.replace(b"\n", b",")[:-1].split(b","), dtype=np.float64)
         except ValueError:
             values = None
     if values is not None:
@@ -198,24 +216,22 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     else:  # comments or damaged lines in this buffer: the slow path, line by line
         rows = []
         for line in chunk.split(b"\n")[:-1]:
-            text = line.strip()
+            text = line.strip(b" \t\r")
             if text.startswith(b"#"):
                 out.comments.append(text.decode("utf-8", "replace"))
                 continue
             if not text:
                 continue
             fields = text.split(b",")
-            try:
-                if len(fields) != width:
-                    raise ValueError
+            if len(fields) == width and all(_NUMBER.fullmatch(f) for f in fields):
                 rows.append([float(f) for f in fields])
-            except ValueError:
+            else:
                 out.bad_lines += 1
         table = np.array(rows, dtype=np.float64).reshape(-1, width)
     finite_time = True
     if "t_us" in columns:
         t = table[:, columns.index("t_us")]
-        finite_time = np.isfinite(t) & (t >= 0) & (t == np.floor(t))
+        finite_time = np.isfinite(t) & (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer
         if not np.all(finite_time):
             out.bad_lines += int(np.sum(~finite_time))
             table = table[finite_time]
@@ -225,6 +241,11 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
         out.temp_c = table[:, columns.index("temp_c")]
     return out
 
+
+# One ascii field (PROTOCOL.md): a decimal integer or fraction, or nan/inf as printf writes a failed
+# reading (the pipeline rejects it as non-finite), with spaces or tabs around it.
+_NUMBER = re.compile(rb"[ \t]*[+-]?(\d+\.?\d*([eE][+-]?\d+)?|\.\d+([eE][+-]?\d+)?|nan|inf|infinity)[ \t]*", re.I)
+_NUMBER_BYTES = b"0123456789+-.eE \t,\nnNaAiIfFtTyY"  # every byte such a line may hold
 
 AUTO_COLUMNS = {3: ("x", "y", "z"), 4: ("t_us", "x", "y", "z"), 5: ("t_us", "x", "y", "z", "temp_c")}
 
@@ -418,6 +439,15 @@ class SerialSensor(Driver):
                 gaps=(gap,),
             )
         raw, temp, t_us = decoded.raw, decoded.temp_c, decoded.t_us
+        if decoded.seq is None and t_us is not None:  # ascii: a line repeated (same t_us) is dropped
+            previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0] - 1], t_us[:-1]])
+            fresh = (t_us - previous) % _T_US_MODULUS != 0
+            if not fresh.all():
+                raw, t_us = raw[fresh], t_us[fresh]
+                temp = temp[fresh] if temp is not None else None
+                n = raw.shape[0]
+                if n == 0:
+                    return _empty(self._range)
         index_offset = np.zeros(n, np.int64)  # lost samples before each sample (for the index clock)
         if decoded.seq is not None:
             keep, lost_before, restart_at = self._sequence(decoded.seq)

@@ -112,8 +112,10 @@ class ClockMap:
         self._last_device_s = float(d[-1])
         self._last_emitted_s = float(pure_s[-1])
         t = self._host0_ns + np.round(pure_s * 1e9).astype(np.int64)
+        steps = np.arange(t.size, dtype=np.int64)
         if self._last_ns is not None:
-            t = np.maximum(t, self._last_ns + 1 + np.arange(t.size, dtype=np.int64))
+            t = np.maximum(t, self._last_ns + 1 + steps)
+        t = np.maximum.accumulate(t - steps) + steps  # strictly increasing within the block too
         self._last_ns = int(t[-1])
         return t
 

@@ -452,3 +452,130 @@ def test_a_live_viewer_that_never_connects_costs_no_mavlink_and_bounded_memory(s
     assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
     assert growth < 16.0, run["rss"].samples
     assert first_kept_s > 1.0 and len(late.t_mono_ns) < counts["logged"], (first_kept_s, len(late.t_mono_ns))
+
+
+# ----------------------------------------------------------------------------- rotation
+
+
+def _segment_samples(paths: list[Path]) -> list[np.ndarray]:
+    from tiltlink.rrd_input import read_rrd
+
+    return [read_rrd(p).t_mono_ns for p in paths]
+
+
+@pytest.mark.flaky(reruns=1)
+def test_rotation_by_size_and_age_keeps_complete_segments_under_the_total_cap(tmp_path):
+    """By size in [rerun] dir with a cap (and files tiltlink did not write beside them); by age with [rerun] path."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    foreign = {
+        "notes.rrd": b"not ours",
+        "tiltlink-backup.rrd": b"a name tiltlink never gives",
+        "flight-20200101T000000Z.rrd": b"someone else's",
+    }
+    for name, data in foreign.items():
+        (logs / name).write_bytes(data)
+    old = logs / "tiltlink-20200101T000000Z.rrd"  # an earlier run's recording: the first to go
+    old.write_bytes(b"\0" * 300_000)
+    os.utime(old, (1577836800, 1577836800))
+    cap_mb, rotate_mb = 0.6, 0.15
+    by_size = _write_config(
+        tmp_path / "size.toml", {"rerun": {"dir": str(logs), "rotate_mb": rotate_mb, "max_total_mb": cap_mb}, **CALM}
+    )
+    by_age = _write_config(
+        tmp_path / "age.toml",
+        {"rerun": {"path": str(tmp_path / "aged" / "run.rrd"), "rotate_mb": 0.0, "rotate_min": 0.04}, **CALM},
+    )
+    run_s = 9.0
+    listeners = {"size": Listener(), "age": Listener()}
+    t0 = time.monotonic()
+    procs = {
+        "size": _start(by_size, listeners["size"], run_s, tmp_path),
+        "age": _start(by_age, listeners["age"], run_s, tmp_path),
+    }
+    errs = {}
+    for name, proc in procs.items():
+        _, errs[name] = proc.communicate(timeout=90)
+        listeners[name].close()
+        assert proc.returncode == 0, errs[name]
+    t_end = time.monotonic()
+
+    # By size: the folder's tiltlink recordings stay under the cap; nobody else's file is touched.
+    for name, data in foreign.items():
+        assert (logs / name).read_bytes() == data
+    assert not old.exists()
+    segments = sorted(logs.glob("tiltlink-2*.rrd"))
+    total = sum(p.stat().st_size for p in segments)
+    deleted = re.findall(r"deleted \d+ oldest recording\(s\)[^:]*: (.*)", errs["size"])
+    assert any("tiltlink-20200101T000000Z.rrd" in d for d in deleted), errs["size"]
+    assert total <= cap_mb * 1_000_000, [(p.name, p.stat().st_size) for p in segments]
+    assert len(segments) >= 2
+    for p in segments:
+        assert _verify(p).returncode == 0, (p, _verify(p).stderr)
+    rows, _ = _replay_rows(segments[-1], tmp_path / "last.csv")
+    assert rows > 20
+    # Consecutive segments join without a lost sample: the next starts one sample period after the last.
+    times = _segment_samples(segments)
+    joins_s = [(b[0] - a[-1]) / 1e9 for a, b in zip(times, times[1:])]
+    assert all(0 < j < 2.5 / 400 for j in joins_s), joins_s
+
+    # By age: every segment kept (no cap), together exactly the samples logged, each complete.
+    aged = sorted((tmp_path / "aged").glob("run*.rrd"), key=lambda p: p.stat().st_mtime_ns)
+    assert [p.name for p in aged][:3] == ["run.rrd", "run-2.rrd", "run-3.rrd"], aged
+    for p in aged:
+        assert _verify(p).returncode == 0, (p, _verify(p).stderr)
+    times = _segment_samples(aged)
+    counts = _accounting(errs["age"])
+    assert sum(len(t) for t in times) == counts["logged"] == counts["read"]
+    spans_s = [(t[-1] - t[0]) / 1e9 for t in times[:-1]]
+    assert all(2.4 - 0.6 <= s <= 2.4 + 0.6 for s in spans_s), spans_s  # rotate_min = 0.04 min = 2.4 s
+
+    for name, listener in listeners.items():
+        first = listener.of_type("ATTITUDE")[0][0]
+        rate, gap, n = _attitude_rate(listener, first + 0.5, min(t_end, listener.of_type("ATTITUDE")[-1][0]))
+        _report(f"rotation by {name}", attitude_hz=round(rate, 2), max_gap_s=round(gap, 3), n=n)
+        assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
+        assert [t for _, t in listener.statustexts() if "Rerun" in t] == []
+    _report(
+        "rotation",
+        size_segments=[p.stat().st_size for p in segments],
+        total=total,
+        age_segments=len(aged),
+        wall_s=round(t_end - t0, 1),
+    )
+
+
+# ----------------------------------------------------------------------------- SIGKILL
+
+
+@pytest.mark.flaky(reruns=1)
+def test_after_sigkill_the_recording_so_far_replays(tmp_path):
+    rrd = tmp_path / "killed.rrd"
+    cfg = _write_config(tmp_path / "kill.toml", {"rerun": {"path": str(rrd)}, **CALM})
+    listener = Listener()
+    try:
+        proc = _start(cfg, listener, 60.0, tmp_path)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and len(listener.of_type("ATTITUDE")) < 250:  # 5 s of output
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate(timeout=30)
+        assert proc.returncode == -signal.SIGKILL
+        time.sleep(0.2)
+        published = listener.of_type("ATTITUDE")
+    finally:
+        listener.close()
+    assert len(published) >= 250
+    assert _verify(rrd).returncode != 0  # no footer: rerun's verify says so, the data is there
+    out = tmp_path / "killed.csv"
+    rows, err = _replay_rows(rrd, out)
+    warnings = [line for line in err.splitlines() if "WARNING" in line]
+    assert warnings and all("killed.rrd" in w for w in warnings) and "no footer" in err, err
+    # The ticks replayed cover the run up to the last batch (batch_s = 0.5 s) before the kill.
+    last_boot_s = published[-1][1].time_boot_ms / 1000
+    replay_last_s = float(out.read_text().splitlines()[-1].split(",")[0])
+    _report(
+        "sigkill", published=len(published), replayed_rows=rows, missing_tail_s=round(last_boot_s - replay_last_s, 2)
+    )
+    assert last_boot_s - replay_last_s < 1.5, (last_boot_s, replay_last_s)
+    assert rows >= len(published) - 1.5 * RATE_HZ

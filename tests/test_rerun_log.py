@@ -225,7 +225,7 @@ def test_events_static_geometry_and_blueprint(recording: tuple[RerunLogger, Path
         batch = chunk.to_record_batch()
         if "ViewBlueprint:class_identifier" in batch.schema.names:
             views += [v[0] for v in batch.column("ViewBlueprint:class_identifier").to_pylist() if v]
-    assert sorted(views) == ["3D", "TextLog"] + ["TimeSeries"] * 7
+    assert sorted(views) == ["3D", "TextLog"] + ["TimeSeries"] * 8
 
 
 def test_rrd_verify_passes_after_close(recording: tuple[RerunLogger, Path, list[BlockResult]]) -> None:
@@ -490,3 +490,72 @@ def test_nearly_full_disk_stops_logging_with_a_complete_file(
     assert logger.logged_samples + logger.dropped_samples == 20 * 40
     assert len(read_entity(logger.path, "sensor/raw")["t"]) == logger.logged_samples
     subprocess.run([rerun_cli(), "rrd", "verify", str(logger.path)], check=True, capture_output=True, timeout=60)
+
+
+# ----------------------------------------------------------------------------- reading an unclosed recording
+
+
+def _message_offsets(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, kind, end) of each message of an RRD stream (12-byte header, then u64 kind, u64 length)."""
+    import struct
+
+    offsets, offset = [], 12
+    while offset + 16 <= len(data):
+        kind, length = struct.unpack_from("<QQ", data, offset)
+        offsets.append((offset, kind, offset + 16 + length))
+        if kind == 0:
+            break
+        offset += 16 + length
+    return offsets
+
+
+def test_an_unclosed_recording_is_read_up_to_its_last_complete_message(
+    recording: tuple[RerunLogger, Path, list[BlockResult]], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """What SIGKILL or a full disk leaves: no footer, and maybe half a message at the end."""
+    from tiltlink.errors import InputError
+    from tiltlink.rrd_input import complete_prefix_bytes, read_rrd
+
+    _, path, results = recording
+    t_all = np.concatenate([r.block.t_mono_ns for r in results])
+    raw_all = np.concatenate([r.block.accel_raw for r in results])
+    data = path.read_bytes()
+    messages = _message_offsets(data)
+    end_of_stream = [offset for offset, kind, _ in messages if kind == 0]
+    assert end_of_stream, "a closed recording ends its stream with a kind-0 message and the footer"
+    data_messages = [(offset, end) for offset, kind, end in messages if kind == 2]
+    last_offset, last_end = data_messages[-1]
+    middle_offset, middle_end = data_messages[len(data_messages) // 2]
+    cuts = {
+        "no footer": end_of_stream[0],  # killed between two messages
+        "last message cut": (last_offset + last_end) // 2,  # killed in the middle of a write
+        "half the file": (middle_offset + middle_end) // 2,
+    }
+    counts = {}
+    for name, size in cuts.items():
+        cut = tmp_path / f"{name.replace(' ', '-')}.rrd"
+        cut.write_bytes(data[:size])
+        caplog.clear()
+        got = read_rrd(cut)
+        n = len(got.t_mono_ns)
+        counts[name] = n
+        np.testing.assert_array_equal(got.t_mono_ns, t_all[:n])  # a prefix of what was logged, exactly
+        assert got.accel_raw.tobytes() == raw_all[:n].tobytes()
+        warnings = [
+            r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "sensor/info" not in r.getMessage()
+        ]
+        assert warnings and all(cut.name in w for w in warnings), warnings
+        assert any("no footer" in w for w in warnings)
+        if name != "no footer":
+            assert complete_prefix_bytes(cut) < size
+            assert any("cut short" in w for w in warnings), warnings
+        else:
+            assert complete_prefix_bytes(cut) == size
+        assert cut.read_bytes() == data[:size]  # the file itself is never changed
+    assert counts["no footer"] == len(t_all)
+    # (the last message may hold another entity than sensor/raw)
+    assert 0 < counts["half the file"] < counts["last message cut"] <= len(t_all)
+    header_only = tmp_path / "header-only.rrd"
+    header_only.write_bytes(data[:12])
+    with pytest.raises(InputError, match="header-only.rrd"):
+        read_rrd(header_only)

@@ -54,6 +54,7 @@ import rerun.blueprint as rrb
 from tiltlink.config import RerunSettings
 from tiltlink.errors import OutputError
 from tiltlink.samples import BlockResult
+from tiltlink.vibration import VibrationReport
 
 _log = logging.getLogger(__name__)
 
@@ -80,6 +81,19 @@ class _Event:
     t_mono_ns: int
     level: str
     text: str
+
+
+@dataclass(frozen=True)
+class _Vibration:
+    """A vibration report (issue 8) queued for the worker, at the time of the block's last sample."""
+
+    t_mono_ns: int
+    epoch_ns: int
+    level_m_s2: np.ndarray  # (3,)
+    lines_hz: np.ndarray  # (K,) NaN: no line in that slot
+    clip_count: np.ndarray  # (3,)
+    cutoff_hz: float
+    delay_ms: float
 
 
 def _one_line(text: object) -> str:
@@ -111,6 +125,7 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3) vs MAVLink, deg"),
                 rrb.TimeSeriesView(origin="health", name="|m| and rejected ticks"),
                 rrb.TimeSeriesView(origin="rates", name="rates, deg/s"),
+                rrb.TimeSeriesView(origin="vibration", name="vibration: VIBE m/s², lines Hz, clipping, cutoff"),
             ),
             rrb.Vertical(
                 rrb.Spatial3DView(origin="world", name="orientation (FRD, zero yaw)"),
@@ -278,6 +293,24 @@ class RerunLogger:
             except (RuntimeError, ValueError) as exc:
                 self._report_failure(exc)
 
+    def log_vibration(self, t_mono_ns: int, epoch_ns: int, report: VibrationReport) -> None:
+        """Queues a vibration report (entities under ``vibration/``); never blocks, dropped when the queue is full."""
+        if self._worker is None or self._closed:
+            return
+        item = _Vibration(
+            int(t_mono_ns),
+            int(epoch_ns),
+            np.asarray(report.level_m_s2, np.float64).copy(),
+            np.asarray(report.freq_hz, np.float64).copy(),
+            np.asarray(report.clip_count, np.float64).copy(),
+            float(report.cutoff_hz),
+            1e3 * float(report.delay_s),
+        )
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self._dropped_events += 1
+
     def event(self, t_mono_ns: int, level: str, text: str) -> None:
         """Queues a text event (level "info", "warning" or "error"); never blocks."""
         if level not in EVENT_LEVELS:
@@ -315,6 +348,12 @@ class RerunLogger:
         self._disconnect(rec)
         if self._dropped_events:
             _log.warning("Rerun logger: %d events dropped (queue full)", self._dropped_events)
+        if len(self._segments) > 1:
+            _log.info(
+                "Rerun log: %d files of this run kept: %s",
+                len(self._segments),
+                ", ".join(p.name for p in self._segments),
+            )
 
     def _disconnect(self, rec: rr.RecordingStream) -> None:
         """rec.disconnect() (writes the footer), on a helper thread so that close() always returns.
@@ -577,8 +616,8 @@ class RerunLogger:
                     break
                 if not pending and not events:
                     first_wall = time.monotonic()
-                if isinstance(item, _Event):
-                    events.append(item)
+                if isinstance(item, (_Event, _Vibration)):
+                    events.append(item)  # type: ignore[arg-type]
                     continue
                 result, epoch_ns = item  # type: ignore[misc]
                 pending.append((result, epoch_ns))
@@ -609,6 +648,11 @@ class RerunLogger:
         if self._failed:
             self._dropped_worker += samples
             return
+        if samples and self._rotation_due():  # before a batch, so that no segment is left without samples
+            self._rotate()
+            if self._failed:
+                self._dropped_worker += samples
+                return
         try:
             self._send_batch(pending, events)
         except Exception as exc:  # the worker boundary: a sink error ends Rerun logging, never the run
@@ -618,8 +662,6 @@ class RerunLogger:
         self._logged += samples
         if self.path is not None:
             self._check_free_space(self.path.parent)
-            if self._rotation_due():
-                self._rotate()
 
     def _check_free_space(self, folder: Path) -> None:
         """Stops logging, with a complete file, before the disk is full (a full disk wedges rerun 0.41)."""
@@ -658,9 +700,31 @@ class RerunLogger:
         if pending:
             self._send_samples(rec, pending)
             self._send_ticks(rec, pending)
+        vibrations = [e for e in events if isinstance(e, _Vibration)]
+        events = [e for e in events if not isinstance(e, _Vibration)]
         if events:
             self._send_events(rec, events)
+        if vibrations:
+            self._send_vibrations(rec, vibrations)
         rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
+
+    def _send_vibrations(self, rec: rr.RecordingStream, items: list[_Vibration]) -> None:
+        """vibration/level (VIBE x, y, z, m/s^2), vibration/lines_hz (tracked lines), vibration/clipped
+        (samples at the rails per sensor axis, since start), vibration/cutoff_hz and vibration/delay_ms."""
+        t_mono = np.array([v.t_mono_ns for v in items], dtype=np.int64)
+        indexes = self._indexes(t_mono, np.array([v.epoch_ns for v in items], dtype=np.int64))
+        levels = np.stack([v.level_m_s2 for v in items])
+        rec.send_columns("vibration/level", indexes, rr.Scalars.columns(scalars=levels))
+        width = max(len(v.lines_hz) for v in items)
+        if width:
+            lines = np.full((len(items), width), np.nan)
+            for i, v in enumerate(items):
+                lines[i, : len(v.lines_hz)] = v.lines_hz
+            rec.send_columns("vibration/lines_hz", indexes, rr.Scalars.columns(scalars=lines))
+        clipped = np.stack([v.clip_count for v in items])
+        rec.send_columns("vibration/clipped", indexes, rr.Scalars.columns(scalars=clipped))
+        rec.send_columns("vibration/cutoff_hz", indexes, rr.Scalars.columns(scalars=[v.cutoff_hz for v in items]))
+        rec.send_columns("vibration/delay_ms", indexes, rr.Scalars.columns(scalars=[v.delay_ms for v in items]))
 
     @staticmethod
     def _indexes(t_mono_ns: np.ndarray, epoch_ns: np.ndarray) -> list[rr.TimeColumn]:

@@ -1,0 +1,125 @@
+"""Every setting, systematically: a wrong type or an extreme value is a one-line ConfigError naming the
+file and the key — or, when the value is accepted, the sim pipeline runs on it without an exception.
+
+This is the "bad input" half of issue 5 as a sweep rather than a list: it found a negative sim seed,
+a 1e12 Hz sim rate, 2**40 motors, a 1e-12 Hz cutoff and a 1e-12 Hz output rate that all passed
+validation and then crashed (ValueError, LinAlgError, OverflowError) or hung.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from tiltlink.drivers import create_driver
+
+from tiltlink.config import Config, ConfigError, load_config
+from tiltlink.mavlink_out import MavlinkOutput
+from tiltlink.pipeline import Pipeline
+
+
+def leaves(cls: type, path: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], Any]]:
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from leaves(tp, (*path, f.name))
+        else:
+            yield (*path, f.name), tp
+
+
+LEAVES = list(leaves(Config))
+
+
+def toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def write_config(tmp_path: Path, path: tuple[str, ...], value: Any) -> Path:
+    section, key = ".".join(path[:-1]), path[-1]
+    file = tmp_path / "sweep.toml"
+    file.write_text(f"[{section}]\n{key} = {toml_value(value)}\n", encoding="utf-8")
+    return file
+
+
+def wrong_type(tp: Any) -> Any:
+    if typing.get_origin(tp) is tuple:
+        return "not a list"
+    return {bool: 1, int: "1", float: "1.0", str: 1}[tp]
+
+
+def key_text(path: tuple[str, ...]) -> str:
+    """How errors spell a key: "[sensor].sim.rate_hz"."""
+    return f"[{path[0]}]." + ".".join(path[1:])
+
+
+@pytest.mark.parametrize(("path", "tp"), LEAVES, ids=[".".join(p) for p, _ in LEAVES])
+def test_a_wrong_type_names_the_file_and_the_key(tmp_path: Path, path: tuple[str, ...], tp: Any) -> None:
+    file = write_config(tmp_path, path, wrong_type(tp))
+    with pytest.raises(ConfigError) as caught:
+        load_config(file)
+    message = str(caught.value)
+    assert "\n" not in message
+    assert message.startswith(f"{file}: {key_text(path)}"), message
+    assert "must be" in message
+
+
+FLOAT_EXTREMES = [-1e12, -1.0, 0.0, 1e-12, 1e12]
+INT_EXTREMES = [-(2**40), -1, 0, 1, 2**40]
+
+
+def extremes(tp: Any) -> list[Any]:
+    if tp is float:
+        return FLOAT_EXTREMES
+    if tp is int:
+        return INT_EXTREMES
+    args = typing.get_args(tp) if typing.get_origin(tp) is tuple else ()
+    if args and all(a is float for a in args):
+        return [[v] * len(args) for v in FLOAT_EXTREMES]
+    return []
+
+
+NUMERIC = [(p, tp) for p, tp in LEAVES if extremes(tp)]
+
+
+def run_briefly(config: Config) -> None:
+    """What `tiltlink run` builds from a config, on the sim: driver, rate check, pipeline, MAVLink."""
+    if config.sensor.driver == "sim":
+        driver = create_driver(config, realtime=False)
+        driver.open()
+        try:
+            config.check_sample_rate(driver.sample_rate_hz)
+            pipeline = Pipeline(config, driver.sample_rate_hz)
+            for _ in range(3):
+                pipeline.process(driver.read(0.5))
+        finally:
+            driver.close()
+    settings = dataclasses.replace(config.mavlink, connect="udpout:127.0.0.1:9")  # discard port
+    with MavlinkOutput(settings) as link:
+        link.send_heartbeat(critical=False)
+
+
+@pytest.mark.parametrize(("path", "tp"), NUMERIC, ids=[".".join(p) for p, _ in NUMERIC])
+def test_extreme_values_are_refused_by_name_or_run(tmp_path: Path, path: tuple[str, ...], tp: Any) -> None:
+    for value in extremes(tp):
+        file = write_config(tmp_path, path, value)
+        try:
+            config = load_config(file)
+        except ConfigError as exc:
+            message = str(exc)
+            assert "\n" not in message and message.startswith(f"{file}: "), message
+            continue
+        try:
+            run_briefly(config)
+        except ConfigError as exc:  # refused once the sample rate is known (cutoff vs Nyquist etc.)
+            assert "\n" not in str(exc)

@@ -275,13 +275,15 @@ DRIVERS = ("sim", "csv", "serial", "iio", "adxl345", "mpu6050")
 @dataclass(frozen=True)
 class SensorSettings:
     driver: str = "sim"  # which driver reads the accelerometer: sim | csv | serial | iio | adxl345 | mpu6050
-    block_s: float = 0.01  # the main loop asks the driver for about this much data at a time
+    block_s: float = 0.02  # the main loop asks the driver for at most this much data at a time
+    align_reads: bool = True  # each read ends on the sample of the next output tick (sent as soon as it arrives)
     reconnect_min_s: float = 0.1  # a lost or missing sensor is reopened after this wait, doubling each failure
     reconnect_max_s: float = 0.5  # ... up to this wait (with probe_s, it bounds the recovery after a replug)
     gap_burst_s: float = 1.0  # lost-sample gaps closer than this are one burst: one warning, not one per gap
     stuck_s: float = 0.5  # all axes bitwise unchanged for longer than this: the sensor is stuck (lost); 0: off
     rate_tolerance: float = 0.2  # samples/s this far (a fraction) from the expected rate: warned once; 0: off
     rate_stop_factor: float = 2.0  # beyond this factor either way no tilt is sent until the rate is back; 0: off
+    rate_window_s: float = 2.0  # the sample rate is measured over windows of this much host time
     sim: SimSettings = field(default_factory=SimSettings)
     csv: CsvSettings = field(default_factory=CsvSettings)
     serial: SerialSettings = field(default_factory=SerialSettings)
@@ -302,6 +304,7 @@ class SensorSettings:
             self.rate_stop_factor,
             "must be 0 (off) or in (1 + rate_tolerance, 100]",
         )
+        _check(0.1 <= self.rate_window_s <= 600, f"{key}.rate_window_s", self.rate_window_s, "must be in [0.1, 600] s")
         self.sim.validate(f"{key}.sim")
         self.csv.validate(f"{key}.csv")
         self.serial.validate(f"{key}.serial")
@@ -395,10 +398,10 @@ class FilterSettings:
     # Adaptive cutoff: VIBE level of the notched signal -> cutoff between a floor and a ceiling.
     adaptive_cutoff: bool = False  # choose the cutoff from the vibration level (calm: ceiling)
     cutoff_floor_hz: float = 5.0  # lowest cutoff (strong vibration)
-    cutoff_ceiling_hz: float = 20.0  # highest cutoff (calm)
+    cutoff_ceiling_hz: float = 10.0  # highest cutoff (calm)
     calm_level_m_s2: float = 0.3  # vibration level (m/s^2) at and below which the cutoff is the ceiling
     # Lag compensation: the attitude predicted forward by the filter delay with the Kalman rate.
-    lag_compensation: bool = False  # predict each tick forward by the filter's group delay
+    lag_compensation: bool = True  # predict each tick forward by the filter's group delay (bench: it wins)
     lag_limit_deg: float = 5.0  # at most this much prediction (noise is not amplified beyond it)
     lag_deadband_deg_s: float = 1.0  # rates below this are noise: no prediction (soft threshold)
     lag_rate_smoothing_hz: float = 1.0  # the rate used is low-passed at this (0: the Kalman rate as is)
@@ -478,6 +481,7 @@ class MavlinkSettings:
     send_attitude: bool = True  # ATTITUDE
     send_quaternion: bool = True  # ATTITUDE_QUATERNION
     send_named_values: bool = True  # NAMED_VALUE_FLOAT TILT_PITCH / TILT_ROLL (paper's angles, deg)
+    vibration_hz: float = 0.0  # VIBRATION (id 241) from tiltlink's component at this rate, Hz (0: off)
     serial_write_timeout_s: float = 0.05  # a serial link never blocks longer than this per write
     reconnect_min_s: float = 0.1  # a lost or missing serial port / tcp: peer is reopened after this, doubling
     reconnect_max_s: float = 2.0  # ... up to this wait between attempts
@@ -495,6 +499,7 @@ class MavlinkSettings:
         _check(0 <= self.system_id <= 255, f"{key}.system_id", self.system_id, "must be in 0..255 (0: adopt)")
         _check(1 <= self.component_id <= 255, f"{key}.component_id", self.component_id, "must be in 1..255")
         _check(0 < self.heartbeat_hz <= 10, f"{key}.heartbeat_hz", self.heartbeat_hz, "must be in (0, 10] Hz")
+        _check(0 <= self.vibration_hz <= 50, f"{key}.vibration_hz", self.vibration_hz, "must be in [0, 50] Hz (0: off)")
         _check(self.critical_after_s > 0, f"{key}.critical_after_s", self.critical_after_s, "must be > 0 s")
         _check(
             0 < self.reject_warn_percent <= 100,

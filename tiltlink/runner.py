@@ -24,7 +24,7 @@ import numpy as np
 
 from tiltlink import commands as cmd
 from tiltlink.commands import Commands
-from tiltlink.config import Config
+from tiltlink.config import Config, SensorSettings
 from tiltlink.drivers import Driver, DriverError, create_driver
 from tiltlink.errors import ConfigError, InputError, OutputError
 from tiltlink.health import Event, Health
@@ -32,8 +32,9 @@ from tiltlink.mavlink_out import MavlinkOutput
 from tiltlink.params import ParamSpec, ParamTable, config_change, persist_settings
 from tiltlink.pipeline import Pipeline, PipelineCounters
 from tiltlink.rerun_log import RerunLogger
-from tiltlink.samples import Gap
+from tiltlink.samples import Gap, SampleBlock
 from tiltlink.sdnotify import SystemdNotifier
+from tiltlink.sensor_checks import SensorWatch
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,9 @@ class RunSummary:
     sensor_lost: int = 0  # times the sensor was found missing or lost
     gaps: int = 0  # Gap events from the driver (lost-sample runs, FIFO overruns, device restarts)
     gap_lost_samples: int = 0
+    sensor_stuck: int = 0  # stuck-sensor episodes ([sensor] stuck_s): no tilt sent while stuck
+    stuck_samples: int = 0  # samples withheld from the pipeline while stuck (read, not processed)
+    rate_episodes: int = 0  # sample rate beyond [sensor] rate_tolerance (or rate_stop_factor) episodes
     rerun_logged: int = 0  # samples whose batch reached the Rerun sink (after close: logged + dropped = read)
     rerun_queue_peak: int = 0  # most items waiting in the Rerun queue at once (bounded by queue_blocks)
     mavlink_sent: int = 0  # MAVLink messages written to the link
@@ -89,9 +93,12 @@ def run(
         services: _Services | None = None
         driver: Driver | None = None
         down_reason: str | None = None  # set while the sensor is known to be lost (announced once)
+        watch: SensorWatch | None = None  # stuck and sample-rate checks of the current connection
         gap_log = _GapLog(config.sensor.gap_burst_s)
         described = False
+        last_sample_ns: int | None = None  # time of the newest sample read (aligns reads to ticks)
         line = _StatusLine(status, rerun.path)
+        vibration = _VibrationOut(config)
         heartbeat_period_ns = round(1e9 / config.mavlink.heartbeat_hz)
         next_heartbeat_ns = start_ns
         if notifier is not None:
@@ -103,7 +110,8 @@ def run(
             if notifier is not None:
                 notifier.tick(now)
             if now >= next_heartbeat_ns:
-                mav.send_heartbeat(critical=down_reason is not None or health.critical(now))
+                held = watch is not None and watch.down  # stuck, or a rate the filter is not built for
+                mav.send_heartbeat(critical=down_reason is not None or held or health.critical(now))
                 summary.heartbeats += 1
                 next_heartbeat_ns += heartbeat_period_ns
                 if next_heartbeat_ns < now:  # after a stall, do not burst
@@ -136,7 +144,13 @@ def run(
                 if pipeline is not None:
                     finished.append(pipeline.counters)
                 pipeline = fresh
+                if vibration.wanted:
+                    pipeline.enable_vibration_report()
                 health = Health(current.mavlink, now)
+                if watch is not None:
+                    summary.sensor_stuck += watch.stuck_episodes
+                    summary.rate_episodes += watch.rate_episodes
+                watch = SensorWatch(current.sensor, driver.sample_rate_hz, paced=_paced(current))
                 if services is None:
                     services = _Services(config, config_path, driver.sample_rate_hz, pipeline, mav, rerun, health)
                     _announce(mav, rerun, now, Event("info", f"tiltlink started: {driver.describe()}"))
@@ -156,7 +170,7 @@ def run(
             if driver.exhausted:
                 break
             try:
-                block = driver.read(config.sensor.block_s)
+                block = driver.read(_read_s(config.sensor, pipeline, last_sample_ns, driver.sample_rate_hz))
             except DriverError as exc:
                 sensor.lost(driver)
                 driver = None
@@ -168,18 +182,32 @@ def run(
                 continue
             if probe is not None:
                 probe.read_ns = time.monotonic_ns()
+            if len(block):
+                last_sample_ns = int(block.t_mono_ns[-1])
+            step = watch.observe(block, time.monotonic_ns())
+            for event in step.events:
+                _announce(mav, rerun, time.monotonic_ns(), event)
+            summary.stuck_samples += step.held_samples
+            if step.resumed:  # back from stuck: a fresh pipeline (its filter holds the stuck value), as on reconnect
+                finished.append(pipeline.counters)
+                pipeline = Pipeline(pipeline.config, driver.sample_rate_hz, epoch_ns=pipeline.epoch_ns)
+                health = Health(pipeline.config.mavlink, time.monotonic_ns())
+                services.reconnected(pipeline, health)
+            block = step.block
             result = pipeline.process(block)
             services.observe(result.filtered_tilt_g)
             if not described and len(block):  # for an exact replay of the .rrd
                 rerun.describe_sensor(driver.sample_rate_hz, block.range_low, block.range_high)
                 described = True
             if pipeline.epoch_ns is not None:
-                summary.published_ticks += mav.send_ticks(result.ticks, pipeline.epoch_ns)
+                if not step.hold:  # stuck, or a rate beyond [sensor] rate_stop_factor: no attitude
+                    summary.published_ticks += mav.send_ticks(result.ticks, pipeline.epoch_ns)
                 if probe is not None:
                     probe.sent(result.ticks.t_mono_ns)
                 rerun.log(result, pipeline.epoch_ns)
+                vibration.after_block(block, pipeline, mav, rerun)
             now = time.monotonic_ns()
-            for event in health.update(result.ticks, now):
+            for event in health.update(result.ticks, now) if not step.stuck else ():  # stuck: announced already
                 _announce(mav, rerun, now, event)
             if block.gaps:
                 gap_event = gap_log.observe(block.gaps)
@@ -205,6 +233,9 @@ def run(
     summary.mavlink_sent = sum(mc.sent.values())
     summary.mavlink_not_sent = mc.unsent + mc.write_errors + mc.skipped + mc.link_down
     summary.gaps, summary.gap_lost_samples = gap_log.gaps, gap_log.lost
+    if watch is not None:
+        summary.sensor_stuck += watch.stuck_episodes
+        summary.rate_episodes += watch.rate_episodes
     summary.counters = _merge_counters([*finished, *([pipeline.counters] if pipeline is not None else [])])
     summary.wall_s = (time.monotonic_ns() - start_ns) / 1e9
     if probe is not None:
@@ -248,7 +279,28 @@ def run(
 
 
 _DOWN_POLL_S = 0.02  # while the sensor is down, the loop wakes this often (MAVLink poll, heartbeats)
+
+
+def _read_s(settings: SensorSettings, pipeline: Pipeline, last_sample_ns: int | None, rate_hz: float) -> float:
+    """How much to read next: ``block_s``, or with ``align_reads`` up to the sample that makes the next tick.
+
+    Ticks are the only output between blocks, so a read that ends on a tick's sample sends it as
+    soon as it arrives (tick age = processing time) and the loop wakes once per tick at most;
+    ``block_s`` stays the longest read. Half a sample period more, so that the tick's sample is
+    inside the read (a paced driver rounds the duration to whole samples).
+    """
+    next_tick_ns = pipeline.next_tick_ns() if settings.align_reads else None
+    if next_tick_ns is None or last_sample_ns is None or rate_hz <= 0:
+        return settings.block_s
+    until_s = (next_tick_ns - last_sample_ns) / 1e9 + 0.5 / rate_hz
+    return min(settings.block_s, max(until_s, 1.0 / rate_hz))
 _STATUSTEXT_CHARS = 50
+
+
+def _paced(config: Config) -> bool:
+    """False for a source read as fast as it goes (its samples per host second say nothing of its rate)."""
+    s = config.sensor
+    return not ((s.driver == "sim" and not s.sim.realtime) or (s.driver == "csv" and not s.csv.realtime))
 
 
 def _lost_text(reason: str) -> str:
@@ -407,6 +459,40 @@ class LatencyProbe:
 
     def save(self, path: str | Path) -> None:
         np.save(path, np.array(self._rows, dtype=np.int64).reshape(-1, 4))
+
+
+class _VibrationOut:
+    """The vibration report (issue 8): Rerun ``vibration/`` entities every 0.1 s of sample time while
+    logging, MAVLink VIBRATION at [mavlink] vibration_hz (0: off), both from Pipeline.vibration_report()."""
+
+    RERUN_PERIOD_NS = 100_000_000
+
+    def __init__(self, config: Config) -> None:
+        self._rerun = config.rerun.sink != "off"
+        hz = config.mavlink.vibration_hz
+        self._mav_period_ns = round(1e9 / hz) if hz > 0 else 0
+        self._next_rerun_ns: int | None = None
+        self._next_mav_ns: int | None = None
+
+    @property
+    def wanted(self) -> bool:
+        return self._rerun or self._mav_period_ns > 0
+
+    def after_block(self, block: SampleBlock, pipeline: Pipeline, mav: MavlinkOutput, rerun: RerunLogger) -> None:
+        if not self.wanted or not len(block) or pipeline.epoch_ns is None:
+            return
+        t = int(block.t_mono_ns[-1])
+        rerun_due = self._rerun and (self._next_rerun_ns is None or t >= self._next_rerun_ns)
+        mav_due = self._mav_period_ns > 0 and (self._next_mav_ns is None or t >= self._next_mav_ns)
+        if not (rerun_due or mav_due):
+            return
+        report = pipeline.vibration_report()
+        if rerun_due:
+            rerun.log_vibration(t, pipeline.epoch_ns, report)
+            self._next_rerun_ns = t + self.RERUN_PERIOD_NS
+        if mav_due:
+            mav.send_vibration(report, t, pipeline.epoch_ns)
+            self._next_mav_ns = t + self._mav_period_ns
 
 
 def _announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event) -> None:

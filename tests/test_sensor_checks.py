@@ -1,0 +1,341 @@
+"""Issue 5: a stuck sensor, a sample rate far from the configured one, clock jumps in device timestamps.
+
+Unit tests of tiltlink/sensor_checks.py, the default sim checked never to look stuck over a long
+run, and `tiltlink run` (the installed console script) reading a serial bridge played into a real
+pseudo-terminal (tests/serial_bridge_play.py), heard on a raw UDP socket by pymavlink.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
+from test_reliability import ThreadedListener
+from tiltlink.drivers.sim import SimSensor
+
+from tiltlink.config import SensorSettings, SimSettings
+from tiltlink.samples import SampleBlock
+from tiltlink.sensor_checks import RateMonitor, SensorWatch, StuckDetector
+from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
+
+MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 4, 5
+
+# ----------------------------------------------------------------------------- stuck: units
+
+
+def _split(n: int, rng: np.random.Generator) -> list[tuple[int, int]]:
+    cuts = np.sort(rng.choice(np.arange(1, n), size=min(n - 1, 7), replace=False))
+    return list(zip([0, *cuts], [*cuts, n]))
+
+
+def test_stuck_detector_flags_only_runs_longer_than_stuck_s_however_the_stream_is_split():
+    rate_hz = 1000
+    n = 3000
+    t = np.arange(n, dtype=np.int64) * 1_000_000  # 1 ms
+    rng = np.random.default_rng(0)
+    u = rng.normal(0, 1, (n, 3))
+    u[1000:1400] = u[1000]  # 0.4 s identical: shorter than 0.5 s
+    u[2000:2700] = [np.nan, 1.0, -0.0]  # 0.7 s identical, NaN included (bitwise)
+    u[2700, 2] = 0.0  # +0.0 differs bitwise from -0.0: the run ends here
+    want = np.zeros(n, bool)
+    want[2501:2700] = True  # from the first sample more than 0.5 s after the run began
+    whole = StuckDetector(0.5).update(t, u)
+    np.testing.assert_array_equal(whole, want)
+    for _ in range(5):
+        detector = StuckDetector(0.5)
+        parts = [detector.update(t[a:b], u[a:b]) for a, b in _split(n, rng)]
+        np.testing.assert_array_equal(np.concatenate(parts), want)
+    assert not StuckDetector(0.0).update(t, np.zeros((n, 3))).any()  # 0: off
+    assert rate_hz
+
+
+def _blocks(u: np.ndarray, block: int, rate_hz: float = 1000.0):
+    t = (np.arange(len(u)) * 1e9 / rate_hz).astype(np.int64)
+    for a in range(0, len(u), block):
+        yield SampleBlock(t[a : a + block], u[a : a + block])
+
+
+def test_sensor_watch_announces_stuck_once_and_back_once_and_withholds_the_stuck_samples():
+    rng = np.random.default_rng(1)
+    u = rng.normal(0, 1, (4000, 3))
+    u[1000:3000] = u[1000]  # stuck for 2 s
+    watch = SensorWatch(SensorSettings(stuck_s=0.5), 1000.0, paced=False)
+    events, kept, resumed_at, held = [], [], [], 0
+    for i, block in enumerate(_blocks(u, 10)):
+        step = watch.observe(block, 0)
+        events += [(i, e.severity, e.text) for e in step.events]
+        kept.append(step.block.t_mono_ns)
+        held += step.held_samples
+        if step.resumed:
+            resumed_at.append(i)
+        assert step.hold == step.stuck
+    kept_ns = np.concatenate(kept)
+    assert [e[1:] for e in events] == [("critical", "sensor lost: stuck (unchanged 0.5 s)"), ("notice", "sensor back")]
+    assert events[0][0] == 150  # 0.5 s into the run: block 150 holds sample 1501
+    assert resumed_at == [300]  # the block with the first changed sample
+    assert held == 3000 - 1501
+    processed = set((kept_ns // 1_000_000).tolist())
+    assert processed == set(range(1501)) | set(range(3000, 4000))
+
+
+# ----------------------------------------------------------------------------- stuck: the default never trips
+
+
+def _longest_identical_run(u: np.ndarray) -> int:
+    same = np.all(u[1:] == u[:-1], axis=1)
+    best = run = 0
+    for s in same:  # short loop: the runs are short
+        run = run + 1 if s else 0
+        best = max(best, run)
+    return best + 1
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{}, {"vibration_rms_g": 0.0, "ext_accel": False}],  # the default sim, and a quiet one (noise only)
+    ids=["default", "quiet"],
+)
+def test_the_sim_never_looks_stuck_over_ten_minutes(changes):
+    """The default stuck_s (0.5 s) against 10 minutes of the sim at its 400 Hz (240 000 samples):
+    the longest run of bitwise-identical samples is a few samples (the sim's noise, 2.7 mg rms, is
+    about one 12-bit ADC step of 2.4 mg), two orders of magnitude below the threshold."""
+    settings = SimSettings(**changes)
+    sim = SimSensor(settings, realtime=False)
+    sim.open()
+    watch = SensorWatch(SensorSettings(), sim.sample_rate_hz, paced=False)
+    longest = 0
+    tail = None
+    for _ in range(60):
+        block = sim.read(10.0)
+        step = watch.observe(block, 0)
+        assert not step.events and not step.stuck
+        u = block.accel_raw if tail is None else np.vstack([tail, block.accel_raw])
+        longest = max(longest, _longest_identical_run(u))
+        tail = block.accel_raw[-1:]
+    sim.close()
+    stuck_samples = SensorSettings().stuck_s * settings.rate_hz
+    print(f"\nsim {changes or 'default'}: longest identical run {longest} samples (stuck at > {stuck_samples:g})")
+    assert longest < stuck_samples / 20
+
+
+# ----------------------------------------------------------------------------- rate: units
+
+
+def _feed(monitor: RateMonitor, rate_hz: float, seconds: float, now_ns: int, block_s: float = 0.01):
+    verdicts = []
+    for _ in range(round(seconds / block_s)):
+        now_ns += round(block_s * 1e9)
+        verdict = monitor.update(round(rate_hz * block_s), now_ns)
+        if verdict is not None:
+            verdicts.append(verdict)
+    return verdicts, now_ns
+
+
+def test_rate_monitor_reports_each_episode_once_and_holds_beyond_the_stop_factor():
+    monitor = RateMonitor(1000.0, tolerance=0.2, stop_factor=2.0, window_s=0.5)
+    now = 0
+    monitor.update(5000, now)  # the first read: a backlog, not counted
+    v, now = _feed(monitor, 1000, 3, now)
+    assert len(v) == 5 and all(x.event is None for x in v) and not monitor.hold  # the first window: not judged
+    assert v[-1].rate_hz == pytest.approx(1000, rel=1e-3)
+    v, now = _feed(monitor, 700, 3, now)  # 30 % slow: a warning, once; still published
+    assert [x.event for x in v if x.event] == ["off"] and not any(x.hold for x in v)
+    assert monitor.text(next(x for x in v if x.event)) == "sample rate 700 Hz, expected 1000 Hz"
+    v, now = _feed(monitor, 400, 3, now)  # 2.5x slow: held
+    assert [x.event for x in v if x.event] == ["far"] and v[-1].hold and monitor.hold
+    assert monitor.text(next(x for x in v if x.event)) == "sample rate 400 Hz, not 1000: tilt held"
+    v, now = _feed(monitor, 800, 3, now)  # within the stop factor, not within half the tolerance: no event
+    assert [x.event for x in v if x.event] == [] and not monitor.hold
+    v, now = _feed(monitor, 1010, 3, now)
+    assert [x.event for x in v if x.event] == ["back"]
+    v, now = _feed(monitor, 2500, 3, now)  # too fast is as bad as too slow
+    assert [x.event for x in v if x.event] == ["far"] and monitor.hold
+    assert RateMonitor(1000.0, 0.0, 2.0).update(10, 0) is None  # tolerance 0: off
+
+
+# ----------------------------------------------------------------------------- through a real pty
+
+
+class ScriptedBridge(BridgePlayer):
+    """A bridge whose readings can be frozen (a stuck ADC or firmware), whose real sample rate can
+    change while it runs (t_us follows the real sampling), and whose clock can jump."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.frozen = threading.Event()
+        self._frozen_counts: np.ndarray | None = None
+        self.actual_rate_hz = self.rate_hz
+        self.clock_jumps: list[tuple[int, int]] = []  # (at seq, jump in us), applied once when reached
+        self._t_us = 0.0
+        self._jump_us = 0
+
+    def counts(self, n: int) -> np.ndarray:
+        c = super().counts(n)
+        if self.frozen.is_set():
+            if self._frozen_counts is None:
+                self._frozen_counts = c[0].copy()
+            return np.repeat(self._frozen_counts[None, :], n, axis=0)
+        self._frozen_counts = None
+        return c
+
+    def run(self) -> None:
+        seq = 0
+        next_s = time.monotonic()
+        self.first_write_s = next_s
+        while not self.stop.is_set() and seq < self.seconds * self.rate_hz:
+            c = self.counts(self.chunk)
+            parts = []
+            for i in range(self.chunk):
+                for at, jump in self.clock_jumps:
+                    if at == seq:
+                        self._jump_us += jump
+                parts.append(self._encode(seq, round(self._t_us + self._jump_us) % (1 << 32), c[i]))
+                self._t_us += 1e6 / self.actual_rate_hz
+                seq += 1
+            self._write(b"".join(parts))
+            next_s += self.chunk / self.actual_rate_hz
+            wait = next_s - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+
+
+def _tiltlink(*args: str) -> list[str]:
+    return [str(Path(sys.executable).with_name("tiltlink")), *args]
+
+
+def _run_bridge(tmp_path: Path, bridge: ScriptedBridge, pty: Pty, extra_sensor: str = "", fmt: str = "binary"):
+    cfg = tmp_path / "t.toml"
+    cfg.write_text(
+        f'[sensor]\ndriver = "serial"\n{extra_sensor}'
+        f'[sensor.serial]\nport = "{pty.path}"\nformat = "{fmt}"\nscale = {1 / COUNTS_PER_G!r}\n'
+        "rate_hz = 1000.0\nprobe_s = 0.1\n"
+        "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
+        "[mavlink]\nheartbeat_hz = 10.0\nstatustext_min_interval_s = 0.05\n"
+        '[rerun]\nsink = "off"\n'
+    )
+    listener = ThreadedListener()
+    listener.start()
+    bridge.start()
+    proc = subprocess.Popen(
+        _tiltlink("run", "--config", str(cfg), "--connect", f"udpout:127.0.0.1:{listener.port}"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=tmp_path,
+        text=True,
+    )
+    deadline = time.monotonic() + 20
+    while not listener.of_type("ATTITUDE") and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.01)
+    assert listener.of_type("ATTITUDE"), "no ATTITUDE at start"
+    return proc, listener
+
+
+def _stop(proc, listener, bridge, pty) -> str:
+    proc.terminate()
+    try:
+        _, err = proc.communicate(timeout=10)
+    finally:
+        bridge.stop.set()
+        bridge.join(2)
+        listener.close()
+        pty.close()
+    return err
+
+
+def _texts(listener, since: float = 0.0) -> list[tuple[float, str]]:
+    return [(t, m.text.removeprefix("tiltlink: ")) for t, m in listener.of_type("STATUSTEXT", since)]
+
+
+def _tilt(roll_deg: float, pitch_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    g = gravity_from_roll_pitch(np.radians(roll_deg), np.radians(pitch_deg))
+    return g, np.degrees(mav_roll_pitch_rad(g))
+
+
+@pytest.mark.slow
+def test_run_stuck_sensor_is_a_lost_sensor_and_publishing_resumes_within_a_second(tmp_path):
+    m_sensor, expected_deg = _tilt(15.0, -25.0)
+    pty = Pty()
+    bridge = ScriptedBridge(pty.master, m_sensor, rate_hz=1000.0, seconds=600.0, noise_g=0.003)
+    proc, listener = _run_bridge(tmp_path, bridge, pty, "stuck_s = 0.3\n")
+    try:
+        time.sleep(1.0)
+        frozen_at = time.monotonic()
+        bridge.frozen.set()
+        time.sleep(1.5)
+        bridge.frozen.clear()
+        back_at = time.monotonic()
+        time.sleep(1.5)
+        assert proc.poll() is None
+    finally:
+        err = _stop(proc, listener, bridge, pty)
+    texts = _texts(listener)
+    stuck = [t for t, x in texts if "stuck" in x]
+    back = [t for t, x in texts if x == "sensor back"]
+    assert len(stuck) == 1 and len(back) == 1, texts
+    assert frozen_at + 0.3 < stuck[0] < frozen_at + 1.0  # after stuck_s of identical samples
+    assert back_at < back[0] < back_at + 1.0
+    # No attitude while stuck (from detection, plus the UDP/read latency, until the values change) ...
+    held = [t for t, _ in listener.of_type("ATTITUDE") if stuck[0] + 0.05 < t < back_at]
+    assert not held, f"{len(held)} ATTITUDE sent while stuck"
+    # ... HEARTBEAT critical meanwhile, active before and after ...
+    beats = listener.of_type("HEARTBEAT")
+    during = [m.system_status for t, m in beats if stuck[0] + 0.15 < t < back_at]
+    assert during and set(during) == {MAV_STATE_CRITICAL}
+    assert {m.system_status for t, m in beats if t > back[0] + 0.3} == {MAV_STATE_ACTIVE}
+    assert {m.system_status for t, m in beats if 0 < t < frozen_at} == {MAV_STATE_ACTIVE}
+    # ... and the right attitude again within 1 s of the sensor changing again.
+    after = listener.of_type("ATTITUDE", back_at)
+    assert after and after[0][0] - back_at < 1.0, "no ATTITUDE within 1 s of the sensor coming back"
+    print(f"\nstuck detected {stuck[0] - frozen_at:.3f} s after freezing; attitude {after[0][0] - back_at:.3f} s after")
+    got = np.array([np.degrees([m.roll, m.pitch]) for _, m in after])
+    np.testing.assert_allclose(got, np.broadcast_to(expected_deg, got.shape), atol=1.0)
+    assert "stuck" in err
+
+
+@pytest.mark.slow
+def test_run_sample_rate_far_from_the_configured_one_warns_once_and_holds_the_tilt(tmp_path):
+    m_sensor, _ = _tilt(5.0, 10.0)
+    pty = Pty()
+    bridge = ScriptedBridge(pty.master, m_sensor, rate_hz=1000.0, seconds=600.0)
+    proc, listener = _run_bridge(tmp_path, bridge, pty, "rate_window_s = 0.5\nrate_tolerance = 0.25\n")
+    try:
+        time.sleep(1.2)
+        slow_at = time.monotonic()
+        bridge.actual_rate_hz = 600.0  # 40 % slow: warned, still published
+        time.sleep(1.6)
+        far_at = time.monotonic()
+        bridge.actual_rate_hz = 300.0  # beyond the factor 2: held
+        time.sleep(2.0)
+        fine_at = time.monotonic()
+        bridge.actual_rate_hz = 1000.0
+        time.sleep(1.6)
+        assert proc.poll() is None
+    finally:
+        err = _stop(proc, listener, bridge, pty)
+    texts = [x for _, x in _texts(listener)]
+    rate_texts = [x for x in texts if x.startswith("sample rate")]
+    assert len(rate_texts) == 3, texts
+    first = re.fullmatch(r"sample rate (\d+) Hz, expected 1000 Hz", rate_texts[0])
+    assert first and 540 < int(first.group(1)) < 660, rate_texts
+    assert rate_texts[1].endswith("Hz, not 1000: tilt held")  # a window may straddle the change
+    assert rate_texts[2].startswith("sample rate back: ")
+    far_text_at = next(t for t, x in _texts(listener) if x.endswith("tilt held"))
+    back_text_at = next(t for t, x in _texts(listener) if x.startswith("sample rate back"))
+    attitude = [t for t, _ in listener.of_type("ATTITUDE")]
+    assert any(slow_at + 0.8 < t < far_at for t in attitude)  # published while 40 % off
+    assert not [t for t in attitude if far_text_at + 0.05 < t < fine_at], "ATTITUDE sent at 300 Hz"
+    assert any(t > back_text_at for t in attitude)
+    beats = listener.of_type("HEARTBEAT")
+    assert {m.system_status for t, m in beats if far_text_at + 0.15 < t < fine_at} == {MAV_STATE_CRITICAL}
+    assert "sample rate" in err
+
+
+# ----------------------------------------------------------------------------- clock jumps

@@ -32,7 +32,7 @@ from tiltlink.drivers.timing import ClockMap, unwrap_counter
 
 from tiltlink.config import SerialSettings
 from tiltlink.errors import ConfigError
-from tiltlink.samples import GAP_DEVICE_RESTART, GAP_LOST_FRAMES, Gap, SampleBlock
+from tiltlink.samples import GAP_CLOCK_JUMP, GAP_DEVICE_RESTART, GAP_LOST_FRAMES, Gap, SampleBlock
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,9 @@ SYNC = b"\xa5\x5a"
 FRAME_LENGTHS = {12: (2, False), 14: (2, True), 18: (4, False), 20: (4, True)}
 _SEQ_MODULUS = 1 << 16
 _T_US_MODULUS = 1 << 32
+# t_us stepping forward by more than the host time since the previous read plus this is a clock jump
+# (no sample can be taken later than it is read); it covers the last sample's transfer delay.
+CLOCK_JUMP_MARGIN_S = 0.1
 
 
 def _crc_table() -> np.ndarray:
@@ -284,6 +287,8 @@ class SerialSensor(Driver):
         self.noise_bytes = 0
         self.bad_lines = 0
         self.restarts = 0
+        self.clock_jumps = 0  # t_us jumped (back with the sequence counter going on, or forward): resynced
+        self._last_read_ns: int | None = None  # host time of the previous read with device times
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -347,13 +352,14 @@ class SerialSensor(Driver):
     def close(self) -> None:
         if self._serial is not None:
             log.info(
-                "serial %s: %d lost frames, %d bad CRC, %d noise bytes, %d bad lines, %d restarts",
+                "serial %s: %d lost frames, %d bad CRC, %d noise bytes, %d bad lines, %d restarts, %d clock jumps",
                 self.port,
                 self.lost_frames,
                 self.bad_crc,
                 self.noise_bytes,
                 self.bad_lines,
                 self.restarts,
+                self.clock_jumps,
             )
             try:
                 self._serial.close()
@@ -471,12 +477,14 @@ class SerialSensor(Driver):
         else:
             lost_before = np.zeros(n, np.int64)
             restart_at = np.zeros(n, bool)
-        t_ns, restart_at = self._times(t_us, index_offset, restart_at, host_ns)
+        t_ns, restart_at, jump_at = self._times(t_us, index_offset, restart_at, host_ns)
         lost_before = np.where(restart_at, 0, lost_before)  # a restarted counter says nothing of losses
         for i in np.flatnonzero(lost_before):
             gaps.append(Gap(int(t_ns[i]), int(lost_before[i]), GAP_LOST_FRAMES))
         for i in np.flatnonzero(restart_at):
             gaps.append(Gap(int(t_ns[i]), 0, GAP_DEVICE_RESTART))
+        for i in np.flatnonzero(jump_at):
+            gaps.append(Gap(int(t_ns[i]), 0, GAP_CLOCK_JUMP))
         self.lost_frames += int(lost_before.sum())
         if gaps:
             gaps.sort(key=lambda g: g.t_mono_ns)
@@ -507,27 +515,42 @@ class SerialSensor(Driver):
 
     def _times(
         self, t_us: np.ndarray | None, index_offset: np.ndarray, restart: np.ndarray, host_ns: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Host times of the samples, and where the device restarted (its counter or clock went back)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Host times of the samples, where the device restarted, and where its clock jumped.
+
+        A restart: the sequence counter went back (binary), or t_us did (ascii: no counter to tell).
+        A clock jump: t_us went back while the counter went on (binary), or t_us stepped forward by
+        more than the host time since the previous read plus CLOCK_JUMP_MARGIN_S (either format).
+        Either way the clock is mapped afresh from that sample on: times never go back or run ahead.
+        """
         n = index_offset.shape[0]
+        jump = np.zeros(n, bool)
         if t_us is None:
             index = self._index + np.arange(n) + index_offset
             self._index = int(index[-1]) + 1
             rate = self.sample_rate_hz or self.settings.rate_hz or 1000.0
             device_s = index / rate
             self._clock.observe(float(device_s[-1]), host_ns)
-            return self._clock.to_host_ns(device_s), restart
-        # A step back of more than half the counter's range is a restart, not a wrap.
+            return self._clock.to_host_ns(device_s), restart, jump
+        # A step back of more than half the counter's range is a restart or a jump, not a wrap.
         previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0]], t_us[:-1]])
-        back = (t_us - previous) % _T_US_MODULUS > _T_US_MODULUS // 2
-        restart = restart | back
-        cuts = np.flatnonzero(restart)
+        step_us = (t_us - previous) % _T_US_MODULUS
+        back = step_us > _T_US_MODULUS // 2
+        elapsed_us = (host_ns - self._last_read_ns) / 1e3 if self._last_read_ns is not None else np.inf
+        self._last_read_ns = host_ns
+        jump = ~back & (step_us > elapsed_us + CLOCK_JUMP_MARGIN_S * 1e6)
+        if self.settings.format == "binary":
+            jump |= back & ~restart  # the counter goes on: the clock jumped, the bridge did not restart
+        else:
+            restart = restart | back
+        cuts = np.flatnonzero(restart | jump)
         parts = []
         for first, last in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [n]])):
             if first == last:
                 continue
-            if restart[first]:  # map the restarted clock afresh; earlier samples keep their times
-                self.restarts += 1
+            if restart[first] or jump[first]:  # map the clock afresh; earlier samples keep their times
+                self.restarts += int(restart[first])
+                self.clock_jumps += int(jump[first] and not restart[first])
                 self._clock = _continue_clock(self._clock)
                 self._last_t_us = None
             unwrapped = unwrap_counter(t_us[first:last], self._last_t_us, _T_US_MODULUS)
@@ -535,7 +558,7 @@ class SerialSensor(Driver):
             device_s = unwrapped / 1e6
             self._clock.observe(float(device_s[-1]), host_ns)
             parts.append(self._clock.to_host_ns(device_s))
-        return np.concatenate(parts), restart
+        return np.concatenate(parts), restart, jump & ~restart
 
 
 def _continue_clock(old: ClockMap) -> ClockMap:

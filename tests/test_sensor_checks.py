@@ -339,3 +339,39 @@ def test_run_sample_rate_far_from_the_configured_one_warns_once_and_holds_the_ti
 
 
 # ----------------------------------------------------------------------------- clock jumps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fmt", ["binary", "ascii"])
+def test_run_clock_jumps_in_device_timestamps_never_reach_the_filter(tmp_path, fmt):
+    """The bridge's t_us jumps 5 s ahead, later 3 s back, while it samples on at 1 kHz (binary: the
+    sequence counter goes on; ascii: no counter, a jump back reads as a restart). ATTITUDE's
+    time_boot_ms must go on with the host clock: never back, never a step of the jump's size."""
+    m_sensor, expected_deg = _tilt(-30.0, 12.0)
+    pty = Pty()
+    bridge = ScriptedBridge(pty.master, m_sensor, fmt=fmt, rate_hz=1000.0, seconds=600.0, temp_c=None)
+    bridge.clock_jumps = [(10**9, 0)]
+    proc, listener = _run_bridge(tmp_path, bridge, pty, fmt=fmt)
+    try:
+        time.sleep(1.0)
+        now_seq = round(bridge._t_us / 1000)
+        bridge.clock_jumps = [(now_seq + 200, 5_000_000), (now_seq + 1700, -3_000_000)]
+        time.sleep(2.5)
+        assert proc.poll() is None
+    finally:
+        err = _stop(proc, listener, bridge, pty)
+    att = listener.of_type("ATTITUDE")
+    arrival = np.array([t for t, _ in att])
+    boot_s = np.array([m.time_boot_ms for _, m in att]) / 1e3
+    assert np.all(np.diff(boot_s) > 0), "time_boot_ms went back or repeated"
+    assert np.max(np.diff(boot_s)) < 0.3  # 50 Hz ticks; a jump would show as a step of seconds
+    lag = arrival - boot_s  # host arrival minus sample time: constant but for delivery jitter
+    assert np.ptp(lag[5:]) < 0.3, f"sample times drifted from the host clock by {np.ptp(lag[5:]):.3f} s"
+    got = np.array([np.degrees([m.roll, m.pitch]) for _, m in att])
+    np.testing.assert_allclose(got, np.broadcast_to(expected_deg, got.shape), atol=1.0)
+    if fmt == "binary":
+        assert err.count("sensor clock jumped: sample times resynced") == 2, err[-3000:]
+        assert "2 clock jumps" in err
+    else:  # ahead: a jump; back: a restart (ascii has no counter to tell them apart)
+        assert "sensor clock jumped: sample times resynced" in err and "(device_restart)" in err, err[-3000:]
+        assert "1 restarts, 1 clock jumps" in err

@@ -32,7 +32,7 @@ from tiltlink.mavlink_out import MavlinkOutput
 from tiltlink.params import ParamSpec, ParamTable, config_change, persist_settings
 from tiltlink.pipeline import Pipeline, PipelineCounters
 from tiltlink.rerun_log import RerunLogger
-from tiltlink.samples import Gap, SampleBlock
+from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
 from tiltlink.sdnotify import SystemdNotifier
 from tiltlink.sensor_checks import SensorWatch
 
@@ -346,6 +346,8 @@ class _GapLog:
         if not new_burst:
             return None
         lost = sum(g.lost for g in gaps)
+        if not lost and all(g.kind == GAP_CLOCK_JUMP for g in gaps):
+            return Event("warning", "sensor clock jumped: sample times resynced")
         return Event("warning", f"sensor gap: {lost} samples lost ({gaps[0].kind})")
 
 

@@ -22,6 +22,7 @@ REASONS = (REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH)
 GAP_LOST_FRAMES = "lost_frames"  # serial: sequence counter skipped (noise, bad CRC, dropped bytes)
 GAP_FIFO_OVERRUN = "fifo_overrun"  # the chip's FIFO or the kernel buffer overflowed before it was read
 GAP_DEVICE_RESTART = "device_restart"  # the sequence counter or device clock jumped back: count unknown
+GAP_CLOCK_JUMP = "clock_jump"  # the device's timestamps jumped (back or ahead): times resynced to the host
 
 
 @dataclass(frozen=True)

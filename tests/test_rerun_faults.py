@@ -301,7 +301,7 @@ def sink_faults(tmp_path_factory):
         "disk_full": ({"rerun": {"path": str(tmp / "full.rrd")}}, {"preexec_fn": _limit_file_size}),
         "slow_disk": ({"rerun": {"path": str(tmp / "slow.rrd"), "queue_blocks": 64, "rotate_mb": 0.0}}, {}),
         "live": (
-            {"rerun": {"sink": "live", "port": port, "live_memory_mb": 0.5}, "sensor.sim": {"rate_hz": 1000.0}},
+            {"rerun": {"sink": "live", "port": port, "live_memory_mb": 0.1}, "sensor.sim": {"rate_hz": 1000.0}},
             {},
         ),
     }
@@ -317,14 +317,46 @@ def sink_faults(tmp_path_factory):
     runs["live"]["port"] = port
     # The live run: a viewer connects only at the very end (tiltlink stops at FAULT_RUN_S): it gets
     # what the server kept, no more than live_memory_mb.
+    # The full disk: when the file reaches the limit (polled here, while waiting for the others).
+    full_rrd, full_watch = tmp / "full.rrd", {}
+
+    def watch_full() -> None:
+        end = time.monotonic() + 60
+        while time.monotonic() < end and runs["disk_full"]["proc"].poll() is None:
+            if full_rrd.exists() and full_rrd.stat().st_size >= FSIZE_LIMIT:
+                full_watch["t"] = time.monotonic()
+                return
+            time.sleep(0.01)
+
+    watcher = threading.Thread(target=watch_full, daemon=True)
+    watcher.start()
+    # Start-up takes seconds on a loaded host: the run's own clock starts with its first ATTITUDE.
+    deadline = time.monotonic() + 60
+    for run in runs.values():
+        while not run["listener"].of_type("ATTITUDE") and time.monotonic() < deadline:
+            time.sleep(0.05)
+        attitudes = run["listener"].of_type("ATTITUDE")
+        run["t_first"] = attitudes[0][0] if attitudes else time.monotonic()
     late = tmp / "late.rrd"
-    time.sleep(max(0.0, runs["live"]["t0"] + FAULT_RUN_S - 3.0 - time.monotonic()))
+    time.sleep(max(0.0, runs["live"]["t_first"] + FAULT_RUN_S - 4.0 - time.monotonic()))
+    attitudes = runs["live"]["listener"].of_type("ATTITUDE")
+    runs["live"]["viewer_at_s"] = attitudes[-1][1].time_boot_ms / 1000 if attitudes else float("nan")
     viewer = subprocess.Popen(
-        [_rerun_cli(), f"rerun+http://127.0.0.1:{port}/proxy", "--save", str(late)],
+        [
+            _rerun_cli(),
+            f"rerun+http://127.0.0.1:{port}/proxy",
+            "--save",
+            str(late),
+            # its own local server on a free loopback port (the default is 9876 on all interfaces)
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(_free_port()),
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    time.sleep(max(0.0, runs["slow_disk"]["t0"] + FAULT_RUN_S - time.monotonic()))
+    time.sleep(max(0.0, runs["slow_disk"]["t_first"] + FAULT_RUN_S - 0.5 - time.monotonic()))
     slow.fast.set()  # tiltlink is closing: let it finish its file
     for run in runs.values():
         _, run["stderr"] = run["proc"].communicate(timeout=90)
@@ -341,7 +373,9 @@ def sink_faults(tmp_path_factory):
     runs["slow_disk"]["received"] = bytes(slow.data)
     runs["slow_disk"]["copy"] = tmp / "slow-copy.rrd"
     runs["slow_disk"]["copy"].write_bytes(slow.data)
-    runs["disk_full"]["rrd"] = tmp / "full.rrd"
+    watcher.join(5)
+    runs["disk_full"]["rrd"] = full_rrd
+    runs["disk_full"]["t_full"] = full_watch.get("t", float("inf"))
     runs["tmp"] = tmp
     return runs
 
@@ -362,17 +396,22 @@ def test_disk_full_during_a_run_leaves_mavlink_at_its_rate_and_is_reported_once(
     notices = _rerun_notices(run)
     assert [text for _, text in notices] == ["tiltlink: Rerun log stopped: write failed"], notices
     problems = _logger_problems(err)
-    assert len(problems) == 1 and "full.rrd" in problems[0] and "File too large" in err, err
-    t_fail, t_last = notices[0][0], _last_attitude(run)
-    assert t_last - t_fail > 6.0, "the disk filled too late to measure"
-    rate, gap, n = _attitude_rate(run["listener"], t_fail, t_last)
+    assert len(problems) == 1 and "full.rrd" in problems[0] and " ERROR " in problems[0], err
+    assert "File too large" in err  # rerun's own line: EFBIG, the RLIMIT_FSIZE "disk" is full
+    # From the moment the file stopped at the limit (this test watched it) to the end of the run.
+    t_full, t_last = run["t_full"], _last_attitude(run)
+    assert t_last - t_full > 6.0, "the disk filled too late to measure"
+    # Found at the next flush, or when the flush the writer died in times out (rerun 0.41 hangs it).
+    assert notices[0][0] - t_full < 12.0
+    rate, gap, n = _attitude_rate(run["listener"], t_full, t_last)
     counts = _accounting(err)
     _report(
         "disk full",
         attitude_hz=round(rate, 2),
         max_gap_s=round(gap, 3),
         n=n,
-        window_s=round(t_last - t_fail, 1),
+        window_s=round(t_last - t_full, 1),
+        reported_after_s=round(notices[0][0] - t_full, 1),
         **counts,
     )
     assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
@@ -432,7 +471,7 @@ def test_a_live_viewer_that_never_connects_costs_no_mavlink_and_bounded_memory(s
     growth = run["rss"].growth_mib(first + 4.0, last)
     counts = _accounting(err)
     assert counts["dropped"] == 0 and counts["logged"] == counts["read"]
-    # The viewer that connected at the end got only what the server kept (live_memory_mb = 0.5).
+    # The viewer that connected at the end got only what the server kept (live_memory_mb = 0.1).
     from tiltlink.rrd_input import read_rrd
 
     late = read_rrd(run["late_rrd"])
@@ -446,12 +485,16 @@ def test_a_live_viewer_that_never_connects_costs_no_mavlink_and_bounded_memory(s
         rss_growth_mib=round(growth, 1),
         late_viewer_got_s=round(kept_s, 1),
         first_kept_s=round(first_kept_s, 1),
+        viewer_connected_at_s=round(run["viewer_at_s"], 1),
         late_bytes=run["late_rrd"].stat().st_size,
         **counts,
     )
     assert abs(rate - RATE_HZ) <= 0.05 * RATE_HZ, rate
     assert growth < 16.0, run["rss"].samples
-    assert first_kept_s > 1.0 and len(late.t_mono_ns) < counts["logged"], (first_kept_s, len(late.t_mono_ns))
+    # It connected ~10 s into the run and got the live data from then on, and of the time before, only
+    # what the server kept: the last second or two, not the whole run.
+    assert run["viewer_at_s"] > 8.0, run["viewer_at_s"]
+    assert run["viewer_at_s"] - first_kept_s < 3.0, (run["viewer_at_s"], first_kept_s)
 
 
 # ----------------------------------------------------------------------------- rotation

@@ -438,6 +438,7 @@ def test_close_returns_when_rerun_cannot_disconnect(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     """The wedged-sink path, made deterministic: flush fails, then disconnect never returns."""
+    caplog.set_level("INFO", logger="tiltlink.rerun_log")
     logger = RerunLogger(RerunSettings(sink="file", path=str(tmp_path / "wedged.rrd"), batch_s=0.05))
     logger.open()
     rec = logger._rec
@@ -460,7 +461,8 @@ def test_close_returns_when_rerun_cannot_disconnect(
     monkeypatch.undo()
     rec.disconnect()
     messages = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "tiltlink.rerun_log"]
-    assert [level for level, _ in messages] == ["ERROR", "WARNING"], messages
+    # One failure, one ERROR; that the wedged sink was then abandoned is a detail of it.
+    assert [level for level, _ in messages] == ["ERROR", "INFO"], messages
     assert "Flush timed out" in messages[0][1] and "did not close" in messages[1][1]
     assert unregistered == [True]  # else rerun's atexit handler would wait for the dead writer
     assert logger.logged_samples == 0 and logger.dropped_samples == 10 * 40

@@ -176,7 +176,8 @@ class RerunLogger:
         self._segments: list[Path] = []  # the files of this run, oldest first
         # Problems for the MAVLink side (one STATUSTEXT each), from any thread; see take_notices().
         self._notices: deque[tuple[str, str]] = deque(maxlen=8)
-        self._overflow_reported = False
+        self._overflowed = False  # main thread: the queue was full at least once
+        self._overflow_reported = False  # worker: said so (or the sink failed, which says more)
 
     # ------------------------------------------------------------------ public
 
@@ -262,15 +263,7 @@ class RerunLogger:
             self._queue.put_nowait((result, int(epoch_ns)))
         except queue.Full:
             self._dropped_main += len(result.block)
-            if not self._overflow_reported:  # once per run: a slow or stuck disk, or a viewer too slow
-                self._overflow_reported = True
-                _log.warning(
-                    "Rerun log %s cannot keep up (slow disk?): its queue of %d blocks is full; samples are "
-                    "dropped from the log (counted) until it catches up, MAVLink is not affected",
-                    self.path or "sink",
-                    self.settings.queue_blocks,
-                )
-                self._notices.append(("warning", "Rerun log behind: samples dropped"))
+            self._overflowed = True  # reported by the worker once its sink has taken a batch (see _report_overflow)
         self._queue_peak = max(self._queue_peak, self._queue.qsize())
 
     def describe_sensor(self, sample_rate_hz: float, range_low: np.ndarray, range_high: np.ndarray) -> None:
@@ -347,7 +340,12 @@ class RerunLogger:
                 self._report_failure(exc)
         self._disconnect(rec)
         if self._dropped_events:
-            _log.warning("Rerun logger: %d events dropped (queue full)", self._dropped_events)
+            # After a reported sink failure or overflow this is part of it (the same full queue).
+            _log.log(
+                logging.INFO if self._failed or self._overflow_reported else logging.WARNING,
+                "Rerun logger: %d events dropped (queue full)",
+                self._dropped_events,
+            )
         if len(self._segments) > 1:
             _log.info(
                 "Rerun log: %d files of this run kept: %s",
@@ -367,7 +365,10 @@ class RerunLogger:
         closer.start()
         closer.join(timeout=_BROKEN_CLOSE_TIMEOUT_S if self._sink_broken else _CLOSE_TIMEOUT_S)
         if closer.is_alive():
-            _log.warning("Rerun sink did not close (its writer has failed); abandoning it so that the process can exit")
+            _log.log(
+                logging.INFO if self._failed else logging.WARNING,  # a failure already reported: a detail of it
+                "Rerun sink did not close (its writer has failed); abandoning it so that the process can exit",
+            )
             rr.unregister_shutdown()
 
     def __enter__(self) -> RerunLogger:
@@ -660,8 +661,25 @@ class RerunLogger:
             self._dropped_worker += samples
             return
         self._logged += samples
+        if self._overflowed and not self._overflow_reported:
+            self._report_overflow()
         if self.path is not None:
             self._check_free_space(self.path.parent)
+
+    def _report_overflow(self) -> None:
+        """Once per run, after a batch that did reach the sink: a slow sink, not a dead one.
+
+        A sink that dies makes the queue overflow too, while the worker waits on it; then only the
+        failure is reported (``_report_failure``), so that one fault gives one message.
+        """
+        self._overflow_reported = True
+        _log.warning(
+            "Rerun log %s cannot keep up (slow disk?): its queue of %d blocks was full; samples are "
+            "dropped from the log (counted) until it catches up, MAVLink is not affected",
+            self.path or "sink",
+            self.settings.queue_blocks,
+        )
+        self._notices.append(("warning", "Rerun log behind: samples dropped"))
 
     def _check_free_space(self, folder: Path) -> None:
         """Stops logging, with a complete file, before the disk is full (a full disk wedges rerun 0.41)."""
@@ -684,6 +702,7 @@ class RerunLogger:
         if self._failed:
             return
         self._failed = True
+        self._overflow_reported = True  # an overflow while waiting on a dying sink is part of this
         where = self.path if self.path is not None else f"{self.settings.bind}:{self.settings.port}"
         _log.error(
             "Rerun sink %s failed (%s: %s); Rerun logging stopped, samples from here on are counted as dropped",

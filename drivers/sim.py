@@ -46,6 +46,7 @@ _MIN_ALIAS_HZ = 20.0
 _EXT_RAMP_S = 0.15  # raised-cosine onset/offset of an external-acceleration episode
 _EXT_HORIZONTAL = 0.25  # horizontal part of an episode, relative to its vertical part
 _MAX_READ_S = 1.0  # a paced read never returns more than this (catch-up after a stall)
+_READAHEAD_S = 0.25  # short reads are served from samples generated this far ahead in one call
 _HOLD_FOREVER_S = 1e12  # end of the hold that move_to() appends
 
 # Canonical orientations visited first (roll, pitch, yaw in degrees, intrinsic ZYX), so that a
@@ -108,6 +109,9 @@ class SimSensor(Driver):
         self._rail_low, self._rail_high = np.minimum(rail_a, rail_b), np.maximum(rail_a, rail_b)
         self._start_ns: int | None = None
         self._next_index = 0
+        self._ahead: SampleBlock | None = None  # read-ahead: samples _ahead_first .. generated in one call
+        self._ahead_first = 0
+        self._ahead_rng_state: dict | None = None  # the noise generator before the read-ahead was drawn
         # Calibration-relevant imperfections (all off by default, so the default output is unchanged).
         (xy, xz, yz) = settings.misalignment
         undo = np.array([[1.0, xy, xz], [xy, 1.0, yz], [xz, yz, 1.0]])
@@ -119,10 +123,12 @@ class SimSensor(Driver):
     # ------------------------------------------------------------------ Driver
 
     def open(self) -> None:
+        self._drop_readahead()
         self._start_ns = self._clock_ns()
         self._next_index = 0
 
     def close(self) -> None:
+        self._drop_readahead()
         self._start_ns = None
 
     def describe(self) -> str:
@@ -142,9 +148,46 @@ class SimSensor(Driver):
             count = max(1, min(count, int(_MAX_READ_S * self.sample_rate_hz)))
         else:
             count = want
-        block = self.samples(self._next_index, count)
+        block = self._take(count)
         self._next_index += count
         return block
+
+    def _take(self, count: int) -> SampleBlock:
+        """Samples next_index .. +count from the read-ahead, generated _READAHEAD_S at a time.
+
+        Generating costs mostly per call (~200 us for 10 samples, ~1 us per sample beyond), so
+        short reads share one generation call. The samples are the same as generating each read
+        on its own (split invariance); the noise stream is rewound if the read-ahead is dropped.
+        """
+        ahead = self._ahead
+        if ahead is None or self._next_index + count > self._ahead_first + len(ahead.t_mono_ns):
+            self._drop_readahead()
+            chunk = max(count, int(_READAHEAD_S * self.sample_rate_hz))
+            if chunk == count:  # a large read: no read-ahead
+                return self.samples(self._next_index, count)
+            self._ahead_rng_state = self._noise_rng.bit_generator.state
+            ahead = self._ahead = self.samples(self._next_index, chunk)
+            self._ahead_first = self._next_index
+        i = self._next_index - self._ahead_first
+        j = i + count
+        return SampleBlock(
+            t_mono_ns=ahead.t_mono_ns[i:j],
+            accel_raw=ahead.accel_raw[i:j],
+            temp_c=None if ahead.temp_c is None else ahead.temp_c[i:j],
+            range_low=self._rail_low,
+            range_high=self._rail_high,
+        )
+
+    def _drop_readahead(self) -> None:
+        """Forgets the samples generated ahead; the noise stream goes back to where the reads are."""
+        if self._ahead is None:
+            return
+        if self.settings.noise_density_ug > 0:
+            self._noise_rng.bit_generator.state = self._ahead_rng_state
+            used = self._next_index - self._ahead_first
+            if used > 0:
+                self._noise_rng.standard_normal((used, 3))
+        self._ahead = None
 
     # ------------------------------------------------------------------ generation
 
@@ -191,6 +234,7 @@ class SimSensor(Driver):
         about x, then pitch, nose up positive), turned at ``rate_deg_s`` about a fixed axis.
         Returns the sim time (s) at which the pose is reached.
         """
+        self._drop_readahead()  # generated with the old profile
         t_now = self._next_index / self.sample_rate_hz
         rot_now, _ = self._body_to_world(np.array([t_now]))
         current = rot_now[0]

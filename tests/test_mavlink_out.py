@@ -257,6 +257,54 @@ def test_udpout_heartbeat_and_ticks_on_the_wire() -> None:
         assert nv_roll.value == pytest.approx(ticks.roll_deg[i], rel=1e-6)
 
 
+def test_tick_messages_are_byte_identical_to_pymavlink_pack() -> None:
+    """send_ticks packs the tick messages itself: every datagram equals pymavlink's encode().pack() of the same values.
+
+    Values that exercise MAVLink 2's trailing-zero trimming (zero rates, an all-zero tick), -0.0,
+    NaN and inf, time_boot_ms clamped at both ends, and enough messages for the sequence to wrap.
+    """
+    count = 80  # 320 tick messages: seq wraps past 255
+    ticks = make_ticks([True] * count, [20_000_000 * i for i in range(count)], seed=3)
+    ticks.rate_frd_rad_s[::3] = 0.0
+    ticks.rate_frd_rad_s[1::5, 1] = -0.0
+    for field in (ticks.mav_roll_rad, ticks.mav_pitch_rad, ticks.pitch_deg, ticks.roll_deg):
+        field[7] = 0.0
+    ticks.quaternion[7] = 0.0
+    ticks.rate_frd_rad_s[7] = 0.0
+    ticks.t_mono_ns[7] = EPOCH_NS  # time_boot_ms 0: an all-zero payload keeps one byte
+    ticks.t_mono_ns[8] = EPOCH_NS - 10**9  # before the epoch: clamped to 0
+    ticks.t_mono_ns[9] = EPOCH_NS + 2**33 * 10**6  # clamped to 2**32 - 1
+    ticks.pitch_deg[10], ticks.roll_deg[10], ticks.mav_roll_rad[11] = np.nan, np.inf, -np.inf
+    with udp_listener() as listener, MavlinkOutput(
+        settings(f"udpout:127.0.0.1:{listener.getsockname()[1]}", component_id=42)
+    ) as out:
+        datagrams = []
+        for part in (slice(0, count // 2), slice(count // 2, count)):  # two halves: the receive buffer holds ~250
+            batch = TickBatch(**{f.name: getattr(ticks, f.name)[part] for f in dataclasses.fields(ticks)})
+            assert out.send_ticks(batch, EPOCH_NS) == count // 2
+            datagrams += recv_datagrams(listener, 4 * (count // 2))
+    reference = mavlink2.MAVLink(None, srcSystem=1, srcComponent=42)
+    expected = []
+    for i in range(count):
+        ms = int(time_boot_ms(ticks.t_mono_ns[i : i + 1], EPOCH_NS)[0])
+        rr, pr = float(ticks.rate_frd_rad_s[i, 0]), float(ticks.rate_frd_rad_s[i, 1])
+        q = [float(v) for v in ticks.quaternion[i]]
+        for msg in (
+            reference.attitude_encode(ms, float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i]), 0.0, rr, pr, 0.0),
+            reference.attitude_quaternion_encode(ms, *q, rr, pr, 0.0, (0.0, 0.0, 0.0, 0.0)),
+            reference.named_value_float_encode(ms, b"TILT_PITCH", float(ticks.pitch_deg[i])),
+            reference.named_value_float_encode(ms, b"TILT_ROLL", float(ticks.roll_deg[i])),
+        ):
+            expected.append(msg.pack(reference))
+            reference.seq = (reference.seq + 1) % 256
+    assert len(datagrams) == len(expected)
+    for n, (got, want) in enumerate(zip(datagrams, expected, strict=True)):
+        assert got == want, f"message {n}: {got.hex()} != {want.hex()}"
+    decoded = decode_datagrams(datagrams)  # and pymavlink's parser takes every one (CRC, lengths)
+    assert [m.get_type() for m in decoded[:4]] == ["ATTITUDE", "ATTITUDE_QUATERNION"] + ["NAMED_VALUE_FLOAT"] * 2
+    assert decoded[4 * 9].time_boot_ms == 2**32 - 1 and decoded[4 * 8].time_boot_ms == 0
+
+
 @pytest.mark.parametrize(
     ("switches", "expected"),
     [

@@ -35,6 +35,7 @@ import hashlib
 import hmac
 import logging
 import socket
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -247,15 +248,57 @@ def _param_name(param_id: Any) -> str:
     return str(param_id).split("\x00", 1)[0]
 
 
-def _tick_slice(ticks: TickBatch, i: int) -> TickBatch:
-    """Tick i of a batch, as a batch of one (kept for MAV_CMD_REQUEST_MESSAGE)."""
-    return TickBatch(**{f.name: getattr(ticks, f.name)[i : i + 1].copy() for f in dataclasses.fields(ticks)})
-
-
 def time_boot_ms(t_mono_ns: np.ndarray, epoch_ns: int) -> np.ndarray:
     """MAVLink time_boot_ms: (t - epoch) // 1 ms, clamped to uint32 (0 .. 2**32 - 1)."""
     elapsed_ms = (np.asarray(t_mono_ns, dtype=np.int64) - np.int64(epoch_ns)) // 1_000_000
     return np.clip(elapsed_ms, 0, _UINT32_MAX)
+
+
+def _boot_ms(t_mono_ns: int, epoch_ns: int) -> int:
+    """time_boot_ms of one tick, in Python ints (the same floor division and clamp)."""
+    return min(max((t_mono_ns - epoch_ns) // 1_000_000, 0), _UINT32_MAX)
+
+
+_ATTITUDE = mavlink2.MAVLink_attitude_message
+_ATTITUDE_QUATERNION = mavlink2.MAVLink_attitude_quaternion_message
+_NAMED_VALUE_FLOAT = mavlink2.MAVLink_named_value_float_message
+_V2_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink_header.pack for MAVLink 2
+_CRC = struct.Struct("<H")
+
+
+class _TickMessage:
+    """A per-tick message whose pack() gives the bytes pymavlink's does, with fewer Python calls.
+
+    pymavlink builds a message, a header object and a bytearray for every message (most of the
+    ~10 us each costs here). This packs the payload with the message class's own struct (fields
+    in wire order), trims trailing zero bytes as MAVLink 2 does (at least one kept), and takes
+    pymavlink's CRC (``x25crc`` over header and payload, then the class's crc_extra). A signed
+    link packs through pymavlink, which adds the signature. ``args`` are the class's constructor
+    arguments, ``wire`` its payload values in wire order (when they differ).
+    """
+
+    __slots__ = ("_cls", "_args", "_wire")
+
+    def __init__(self, cls: type, args: tuple, wire: tuple | None = None) -> None:
+        self._cls, self._args, self._wire = cls, args, args if wire is None else wire
+
+    def get_type(self) -> str:
+        return self._cls.msgname
+
+    def pack(self, mav: mavlink2.MAVLink) -> bytes:
+        cls = self._cls
+        if mav.signing.sign_outgoing:
+            return cls(*self._args).pack(mav)
+        payload = cls.unpacker.pack(*self._wire)
+        payload = payload.rstrip(b"\0") or payload[:1]
+        msg_id = cls.id
+        buf = _V2_HEADER.pack(
+            mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+            msg_id & 0xFFFF, msg_id >> 16,
+        ) + payload  # fmt: skip
+        crc = mavlink2.x25crc(buf[1:])
+        crc.accumulate(bytes((cls.crc_extra,)))
+        return buf + _CRC.pack(crc.crc)
 
 
 class _SigningMAVLink(mavlink2.MAVLink):
@@ -330,7 +373,7 @@ class MavlinkOutput:
         self._early: deque[Any] = deque(maxlen=_EARLY_REQUESTS)
         self.intervals = MessageIntervals()  # per-tick message rates (MAV_CMD_SET_MESSAGE_INTERVAL)
         self._gcs_sources: set[tuple[int, int]] = set()  # (system, component) that sent a GCS HEARTBEAT
-        self._last_tick: tuple[TickBatch, int] | None = None  # the last valid tick and its epoch
+        self._last_tick: tuple[TickBatch, int, int] | None = None  # the last valid tick: (batch, index, epoch)
         self._last_critical = False
         self._tick_period_us = 0
         self._reconnect_at_s = 0.0  # while the link is down: when to try again
@@ -658,8 +701,8 @@ class MavlinkOutput:
             return MAV_RESULT_DENIED
         if self._last_tick is None:
             return MAV_RESULT_TEMPORARILY_REJECTED
-        ticks, epoch_ns = self._last_tick
-        for msg in self._tick_messages(ticks, 0, int(time_boot_ms(ticks.t_mono_ns[:1], epoch_ns)[0]), {message_id}):
+        ticks, i, epoch_ns = self._last_tick
+        for msg in self._tick_messages(ticks, i, _boot_ms(int(ticks.t_mono_ns[i]), epoch_ns), {message_id}):
             self._send(msg)
         return MAV_RESULT_ACCEPTED
 
@@ -763,38 +806,33 @@ class MavlinkOutput:
         valid = np.flatnonzero(np.asarray(ticks.valid, dtype=bool))
         if valid.size == 0:
             return 0
-        last = int(valid[-1])
-        self._last_tick = (_tick_slice(ticks, last), epoch_ns)
-        boot_ms = time_boot_ms(ticks.t_mono_ns[valid], epoch_ns)
+        self._last_tick = (ticks, int(valid[-1]), epoch_ns)  # a batch's arrays are never changed later
         published = 0
-        for i, ms in zip(valid.tolist(), boot_ms.tolist(), strict=True):
-            t_ns = int(ticks.t_mono_ns[i])
+        t_mono_ns = ticks.t_mono_ns
+        for i in valid.tolist():
+            t_ns = int(t_mono_ns[i])
             due = {m for m in TICK_MESSAGES if self.intervals.due(m, t_ns)}
-            wrote = [self._send(msg) for msg in self._tick_messages(ticks, i, ms, due)]
+            wrote = [self._send(msg) for msg in self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due)]
             published += any(wrote)
         return published
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int]) -> list[Any]:
         """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""
-        _, mav = self._require_open()
+        self._require_open()
         settings = self._settings
-        roll_rate = float(ticks.rate_frd_rad_s[i, 0])
-        pitch_rate = float(ticks.rate_frd_rad_s[i, 1])
+        roll_rate, pitch_rate, _ = ticks.rate_frd_rad_s[i].tolist()
         messages = []
         if settings.send_attitude and MSG_ATTITUDE in due:
-            messages.append(
-                mav.attitude_encode(
-                    ms, float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i]), 0.0, roll_rate, pitch_rate, 0.0
-                )
-            )
+            roll, pitch = float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i])
+            messages.append(_TickMessage(_ATTITUDE, (ms, roll, pitch, 0.0, roll_rate, pitch_rate, 0.0)))
         if settings.send_quaternion and MSG_ATTITUDE_QUATERNION in due:
-            w, x, y, z = (float(q) for q in ticks.quaternion[i])
-            messages.append(
-                mav.attitude_quaternion_encode(ms, w, x, y, z, roll_rate, pitch_rate, 0.0, (0.0, 0.0, 0.0, 0.0))
-            )
+            w, x, y, z = ticks.quaternion[i].tolist()
+            args = (ms, w, x, y, z, roll_rate, pitch_rate, 0.0, (0.0, 0.0, 0.0, 0.0))
+            messages.append(_TickMessage(_ATTITUDE_QUATERNION, args, (*args[:8], 0.0, 0.0, 0.0, 0.0)))
         if settings.send_named_values and MSG_NAMED_VALUE_FLOAT in due:
-            messages.append(mav.named_value_float_encode(ms, b"TILT_PITCH", float(ticks.pitch_deg[i])))
-            messages.append(mav.named_value_float_encode(ms, b"TILT_ROLL", float(ticks.roll_deg[i])))
+            for name, value in ((b"TILT_PITCH", ticks.pitch_deg[i]), (b"TILT_ROLL", ticks.roll_deg[i])):
+                value = float(value)
+                messages.append(_TickMessage(_NAMED_VALUE_FLOAT, (ms, name, value), (ms, value, name)))
         return messages
 
     def send_statustext(self, severity: str, text: str) -> None:

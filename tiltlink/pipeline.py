@@ -137,6 +137,16 @@ class Pipeline:
         ticks = self._ticks(t[at], filtered[at], last_nonfinite[at], last_clip[at], delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
 
+    def next_tick_ns(self) -> int | None:
+        """The sample time from which on the next output tick is taken (None before the first sample).
+
+        The first sample at or after it becomes the next tick (``process`` puts a tick on the first
+        sample of each new tick period), so a read that ends there sends the tick without waiting.
+        """
+        if self.epoch_ns is None:
+            return None
+        return self._grid_origin_ns + (self._last_tick_index + 1) * self.tick_period_ns
+
     def reconfigure(self, config: Config) -> None:
         """Applies run-time changes (MAVLink parameters) without a restart and without a jump in the output.
 

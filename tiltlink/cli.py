@@ -1,7 +1,8 @@
 """Command line (SPEC §7): argument parsing and wiring only.
 
-Exit codes: 0 done, 1 a runtime failure (sensor or link could not be used), 2 a usage, config
-or input error. A user's mistake is one line on stderr, never a traceback.
+Exit codes: 0 done, 1 a runtime failure (sensor or link could not be used, an output such as the
+Rerun log folder or replay --out cannot be written: the config is valid, the disk is not), 2 a usage,
+config or input error. A user's mistake is one line on stderr, never a traceback.
 """
 
 from __future__ import annotations

@@ -18,13 +18,27 @@ Entity paths (fixed: the replay-from-rrd reader relies on them):
   angles/mav/{roll,pitch}_deg, rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
   world/sensor/gravity (Arrows3D), events (TextLog)
 
-Failures during the run never reach the main loop; each is reported once through ``logging`` and
-the logger becomes a counter of dropped samples:
+Files ([rerun] sink = "file"): the folder is created when missing; one that cannot be created or
+written is an OutputError naming it and the setting (exit 1), or with ``required = false`` one
+WARNING and the run goes on without Rerun. The recording is split into segments, each a complete
+.rrd (blueprint, static entities, sensor/info, footer) with the same recording id, when the
+current one reaches ``rotate_mb`` or ``rotate_min``; before each new segment the oldest files
+named tiltlink-<UTC>.rrd in the folder (with [rerun] path: this run's segments) are deleted while
+the total plus one full segment would exceed ``max_total_mb``. Live: the gRPC server buffers at
+most ``live_memory_mb`` for viewers that connect late (rerun's own default is 1 GiB).
+
+Failures during the run never reach the main loop; each is reported once through ``logging``, once
+as a notice the caller sends as STATUSTEXT (``take_notices``), and the logger becomes a counter of
+dropped samples:
   * below ``_MIN_FREE_BYTES`` free on the file's disk, logging stops while the sink still works,
     so that close() leaves a complete file;
   * a sink that dies anyway (rerun's file writer stops on a write error without raising) is found
-    by the worker's ``flush`` after each batch, which raises. close() then never waits on it for
-    long (see ``_disconnect`` for the rerun 0.41 hang this avoids).
+    by the worker's ``flush`` after each batch, which raises (or times out after _FLUSH_TIMEOUT_S
+    when the writer died during that flush). close() then never waits on it for long (see
+    ``_disconnect`` for the rerun 0.41 hang this avoids);
+  * a sink slower than the data (slow disk): the queue fills and log() drops and counts samples;
+    reported once, after a batch did get through (a dying sink fills the queue too, and then only
+    its failure is reported).
 
 Call ``close()`` on every exit path, SIGTERM included (the CLI turns SIGTERM into a stop of the main loop):
 without it the last batch and the footer of the .rrd file are lost.

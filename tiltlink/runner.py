@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import re
 import threading
 import time
@@ -286,14 +287,16 @@ def _read_s(settings: SensorSettings, pipeline: Pipeline, last_sample_ns: int | 
 
     Ticks are the only output between blocks, so a read that ends on a tick's sample sends it as
     soon as it arrives (tick age = processing time) and the loop wakes once per tick at most;
-    ``block_s`` stays the longest read. Half a sample period more, so that the tick's sample is
-    inside the read (a paced driver rounds the duration to whole samples).
+    ``block_s`` stays the longest read. The duration is a whole number of sample periods, the
+    fewest that reach the tick's sample (a paced driver reads round(duration x rate) samples).
     """
     next_tick_ns = pipeline.next_tick_ns() if settings.align_reads else None
     if next_tick_ns is None or last_sample_ns is None or rate_hz <= 0:
         return settings.block_s
-    until_s = (next_tick_ns - last_sample_ns) / 1e9 + 0.5 / rate_hz
-    return min(settings.block_s, max(until_s, 1.0 / rate_hz))
+    samples = math.ceil((next_tick_ns - last_sample_ns) * rate_hz / 1e9 - 1e-3)  # 1e-3: ns rounding of times
+    return min(settings.block_s, max(samples, 1) / rate_hz)
+
+
 _STATUSTEXT_CHARS = 50
 
 

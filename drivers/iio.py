@@ -40,7 +40,7 @@ from tiltlink.drivers.base import Driver, DriverError
 from tiltlink.drivers.timing import ClockMap
 
 from tiltlink.config import IioSettings
-from tiltlink.samples import SampleBlock
+from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
 
 log = logging.getLogger(__name__)
 
@@ -162,6 +162,8 @@ class IioSensor(Driver):
         self._next_poll_ns = 0
         self._last_data_ns = 0
         self._last_t_ns: int | None = None
+        self.clock_jumps = 0  # timestamps that went back (or, CLOCK_REALTIME, off the host clock): resynced
+        self._stamp_correction_ns = 0  # added to the stamps since the last jump, so that they go on
         self._realtime_to_mono_ns = 0
         self.range_low = np.full(3, -np.inf)
         self.range_high = np.full(3, np.inf)
@@ -443,12 +445,23 @@ class IioSensor(Driver):
         self._last_data_ns = host_ns
         scans = np.frombuffer(data, dtype=np.uint8, count=n * self._scan_bytes).reshape(n, self._scan_bytes)
         raw = np.column_stack([self._by_name[f"in_accel_{a}"].decode(scans) for a in AXES]).astype(np.float64)
+        gaps: tuple[Gap, ...] = ()
         if "in_timestamp" in self._by_name:
             t_ns = self._by_name["in_timestamp"].decode(scans)
-            if self._timestamp_is_realtime:
+            if self._timestamp_is_realtime:  # the offset follows a step of the wall clock (NTP, RTC)
+                self._realtime_to_mono_ns = time.monotonic_ns() - time.time_ns()
                 t_ns = t_ns + self._realtime_to_mono_ns
-            if self._last_t_ns is not None:  # never backwards, never repeated
-                t_ns = np.maximum(t_ns, self._last_t_ns + 1 + np.arange(n, dtype=np.int64))
+            stamps_ns = t_ns
+            t_ns = stamps_ns + self._stamp_correction_ns
+            if self._stamp_correction_ns and t_ns[-1] > host_ns:  # a correction from a delayed read: lowered
+                self._stamp_correction_ns -= int(t_ns[-1] - host_ns)
+                t_ns = stamps_ns + self._stamp_correction_ns
+            if not self._plausible(t_ns, host_ns):  # the stamps jumped: back to the raw ones, or resynced
+                t_ns = stamps_ns if self._plausible(stamps_ns, host_ns) else self._resync_times(n, host_ns)
+                self._stamp_correction_ns = int(t_ns[-1] - stamps_ns[-1])
+                self.clock_jumps += 1
+                log.warning("%s: timestamps jumped; sample times resynced", self._where)
+                gaps = (Gap(int(t_ns[0]), 0, GAP_CLOCK_JUMP),)
             self._last_t_ns = int(t_ns[-1])
         else:
             t_ns = self._index_times(n, host_ns)
@@ -456,5 +469,32 @@ class IioSensor(Driver):
         if "in_temp" in self._by_name:
             temp = (self._by_name["in_temp"].decode(scans) + self._temp_offset) * self._temp_scale / 1000.0
         return SampleBlock(
-            t_ns, (raw + self._offset) * self._scale, temp_c=temp, range_low=self.range_low, range_high=self.range_high
+            t_ns,
+            (raw + self._offset) * self._scale,
+            temp_c=temp,
+            range_low=self.range_low,
+            range_high=self.range_high,
+            gaps=gaps,
         )
+
+    def _plausible(self, t_ns: np.ndarray, host_ns: int) -> bool:
+        """Kernel timestamps that go on from the last ones; CLOCK_REALTIME ones also within the host's reach.
+
+        CLOCK_MONOTONIC stamps (the usual case) are the host's own clock: only a step back shows a fault.
+        CLOCK_REALTIME stamps (kernels before 4.10) jump with the wall clock: a stamp later than the
+        read, or older than the kernel buffer plus a second, is a jump.
+        """
+        if np.any(np.diff(t_ns) <= 0) or (self._last_t_ns is not None and t_ns[0] <= self._last_t_ns):
+            return False
+        if self._timestamp_is_realtime:
+            backlog_ns = round(1e9 * (self.settings.buffer_samples / self.sample_rate_hz + 1.0))
+            return bool(t_ns[-1] <= host_ns + 5_000_000 and t_ns[0] >= host_ns - backlog_ns)
+        return True
+
+    def _resync_times(self, n: int, host_ns: int) -> np.ndarray:
+        """A block whose stamps jumped: the nominal spacing, the last sample at the read, after the last time."""
+        period_ns = 1e9 / self.sample_rate_hz
+        t = host_ns - np.round(period_ns * np.arange(n - 1, -1, -1)).astype(np.int64)
+        if self._last_t_ns is not None:
+            t = np.maximum(t, self._last_t_ns + 1 + np.arange(n, dtype=np.int64))
+        return t

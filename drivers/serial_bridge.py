@@ -139,7 +139,7 @@ def decode_binary(buffer: bytes) -> Decoded:
         body = arr[pos[:, None] + np.arange(2, 3 + length)]  # len byte + payload, (K, length + 1)
         received = arr[pos + 3 + length].astype(np.uint16) | (arr[pos + 4 + length].astype(np.uint16) << 8)
         ok = crc16_ccitt_false(body) == received
-        bad_crc_positions.append(pos[~ok])
+        bad_crc_positions.append(np.stack([pos[~ok], pos[~ok] + 5 + length]))
         pos, body = pos[ok], body[ok]
         if pos.size == 0:
             continue
@@ -175,11 +175,19 @@ def decode_binary(buffer: bytes) -> Decoded:
         consumed = int(pending[0])
     else:
         consumed = n - 1 if arr[-1] == 0xA5 and n - 1 >= last_end else n
-    bad = np.concatenate(bad_crc_positions) if bad_crc_positions else np.zeros(0, np.int64)
-    if bad.size and start.size:
-        j = np.searchsorted(start, bad, side="right") - 1
-        inside = (j >= 0) & (bad < end[np.maximum(j, 0)])
-        bad = bad[~inside]
+    bad, bad_end = np.concatenate(bad_crc_positions, axis=1) if bad_crc_positions else np.zeros((2, 0), np.int64)
+    if bad.size and start.size:  # a candidate overlapping a valid frame is a false sync (noise), not a bad frame
+        j = np.searchsorted(start, bad_end, side="left") - 1
+        overlaps = (j >= 0) & (end[np.maximum(j, 0)] > bad)
+        bad, bad_end = bad[~overlaps], bad_end[~overlaps]
+    # A damaged candidate reaching into the kept tail may yet overlap a frame completed by the next
+    # read: it is kept too and judged then. Candidates in the kept tail are counted with that read.
+    while bad.size:
+        waiting = (bad < consumed) & (bad_end > consumed)
+        if not waiting.any():
+            break
+        consumed = int(bad[waiting].min())
+    bad = bad[bad < consumed]
     return Decoded(
         raw=axes,
         t_us=t_us,

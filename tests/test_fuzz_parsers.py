@@ -756,3 +756,31 @@ def test_serial_driver_decode_on_damaged_streams_keeps_times_increasing():
                     last_ns = int(t[-1])
                     if fmt == "binary":
                         assert {tuple(map(float, r)) for r in block.accel_raw} <= originals
+
+
+def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite():
+    """A bridge printing a failed reading (printf's nan/inf, or an overflowing 1e999): the ascii
+    parser keeps them as non-finite samples (not bad lines: the sample existed), the CSV reader
+    takes them in x/y/z, and the pipeline never publishes a tick whose window holds one."""
+    from tiltlink.config import Config
+    from tiltlink.pipeline import Pipeline
+    from tiltlink.samples import REASON_NONFINITE, SampleBlock
+
+    lines = [b"%d,0,0,4096\n" % (1000 * i) for i in range(400)]
+    lines[200] = b"200000,nan,0,4096\n"
+    lines[250] = b"250000,0,-inf,4096\n"
+    lines[300] = b"300000,0,0,1e999\n"
+    d = decode_ascii(b"".join(lines), ("t_us", "x", "y", "z"))
+    assert d.bad_lines == 0 and len(d.raw) == 400
+    assert np.isnan(d.raw[200, 0]) and d.raw[250, 1] == -np.inf and d.raw[300, 2] == np.inf
+    config = Config()
+    pipeline = Pipeline(config, 1000.0)
+    t_ns = d.t_us * 1000
+    cal = config.calibration
+    u_volts = np.asarray(cal.offset) + np.asarray(cal.gain) * (d.raw / 4096)  # counts -> the driver unit
+    result = pipeline.process(SampleBlock(t_ns, u_volts))
+    ticks = result.ticks
+    bad = (ticks.t_mono_ns >= 200_000_000) & (ticks.t_mono_ns < 220_000_000)
+    assert bad.any() and not ticks.valid[bad].any()
+    assert set(ticks.reason[~ticks.valid]) == {REASON_NONFINITE}
+    assert np.isfinite(result.filtered_tilt_g).all()  # held out of the filter: its state stays finite

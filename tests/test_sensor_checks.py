@@ -7,6 +7,8 @@ pseudo-terminal (tests/serial_bridge_play.py), heard on a raw UDP socket by pyma
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
 import subprocess
 import sys
@@ -324,7 +326,7 @@ def test_run_sample_rate_far_from_the_configured_one_warns_once_and_holds_the_ti
     rate_texts = [x for x in texts if x.startswith("sample rate")]
     assert len(rate_texts) == 3, texts
     first = re.fullmatch(r"sample rate (\d+) Hz, expected 1000 Hz", rate_texts[0])
-    assert first and 540 < int(first.group(1)) < 660, rate_texts
+    assert first and 500 < int(first.group(1)) < 750, rate_texts  # a window may straddle the change
     assert rate_texts[1].endswith("Hz, not 1000: tilt held")  # a window may straddle the change
     assert rate_texts[2].startswith("sample rate back: ")
     far_text_at = next(t for t, x in _texts(listener) if x.endswith("tilt held"))
@@ -375,3 +377,68 @@ def test_run_clock_jumps_in_device_timestamps_never_reach_the_filter(tmp_path, f
     else:  # ahead: a jump; back: a restart (ascii has no counter to tell them apart)
         assert "sensor clock jumped: sample times resynced" in err and "(device_restart)" in err, err[-3000:]
         assert "1 restarts, 1 clock jumps" in err
+
+
+@pytest.mark.parametrize("clock", ["realtime", "monotonic"])
+def test_iio_timestamp_jumps_are_resynced_never_backwards_or_ahead(tmp_path, clock):
+    """An IIO device whose kernel stamps jump: CLOCK_REALTIME (kernels before 4.10) stepped 30 s
+    ahead, then 20 s back (NTP, an RTC set); or CLOCK_MONOTONIC stamps going back (a driver bug).
+    Every block's times go on from the last and never run ahead of the read."""
+    from test_driver_iio import encode_scans, make_device
+    from tiltlink.drivers.iio import IioSensor, ScanElement, layout
+
+    from tiltlink.config import IioSettings
+
+    types = {
+        "in_accel_x": (0, "le:s16/16>>0"),
+        "in_accel_y": (1, "le:s16/16>>0"),
+        "in_accel_z": (2, "le:s16/16>>0"),
+        "in_timestamp": (3, "le:s64/64>>0"),
+    }
+    make_device(tmp_path, 0, "lis3dh", types, rate_hz=1000.0, timestamp_clock=clock == "monotonic")
+    elements, size = layout([ScanElement.parse(c, i, t) for c, (i, t) in types.items()])
+    writer = os.open(tmp_path / "dev" / "iio:device0", os.O_RDWR)
+    os.set_blocking(writer, False)
+    rng = np.random.default_rng(2)
+    driver = IioSensor(IioSettings(root=str(tmp_path), mode="buffered", rate_hz=1000.0, buffer_samples=256))
+    now = time.time_ns if clock == "realtime" else time.monotonic_ns
+    jumps = {300: 30_000_000_000, 800: -20_000_000_000} if clock == "realtime" else {300: -2_000_000_000}
+    stop = threading.Event()
+
+    def kernel():  # 10 scans every 10 ms, stamped by the (jumping) clock
+        k, offset = 0, 0
+        while not stop.is_set() and k < 1500:
+            offset += sum(v for at, v in jumps.items() if k <= at < k + 10)
+            t = now() + offset - 1_000_000 * np.arange(9, -1, -1)
+            counts = rng.integers(-500, 500, (10, 3))
+            values = {f"in_accel_{a}": counts[:, i] for i, a in enumerate("xyz")}
+            values["in_timestamp"] = t
+            with contextlib.suppress(BlockingIOError):  # nobody reads yet: a full buffer drops scans
+                os.write(writer, encode_scans(elements, size, values, rng))
+            k += 10
+            time.sleep(0.01)
+
+    times, reads, gaps = [], [], []
+    thread = threading.Thread(target=kernel, daemon=True)
+    try:
+        with driver:
+            thread.start()
+            deadline = time.monotonic() + 10
+            while thread.is_alive() and time.monotonic() < deadline:
+                block = driver.read(0.02)
+                reads.append(time.monotonic_ns())
+                times.append(block.t_mono_ns)
+                gaps += [g.kind for g in block.gaps]
+                if len(block):
+                    assert block.t_mono_ns[-1] <= reads[-1], "a sample time later than its read"
+    finally:
+        stop.set()
+        thread.join(2)
+        os.close(writer)
+    t = np.concatenate(times)
+    assert len(t) > 1000
+    assert np.all(np.diff(t) > 0)
+    assert np.max(np.diff(t)) < 0.2e9  # no step of the jump's size (the reads come every 20 ms)
+    assert np.mean(np.diff(t) > 500_000) > 0.98  # spaced as sampled (1 ms), not squeezed behind a stamp gone back
+    assert driver.clock_jumps >= len(jumps) and gaps.count("clock_jump") == driver.clock_jumps
+    assert driver.clock_jumps <= 2 * len(jumps) + 1  # a jump resyncs a block or two, not every block after it

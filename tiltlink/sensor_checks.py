@@ -78,9 +78,7 @@ class RateVerdict:
 class RateMonitor:
     """Samples per second of host time over windows, against ``nominal_hz`` (see the module docstring)."""
 
-    def __init__(
-        self, nominal_hz: float, tolerance: float, stop_factor: float, window_s: float = 2.0
-    ) -> None:
+    def __init__(self, nominal_hz: float, tolerance: float, stop_factor: float, window_s: float = 2.0) -> None:
         self.nominal_hz = float(nominal_hz)
         self._tolerance = tolerance
         self._stop_factor = stop_factor

@@ -561,3 +561,35 @@ def test_an_unclosed_recording_is_read_up_to_its_last_complete_message(
     header_only.write_bytes(data[:12])
     with pytest.raises(InputError, match="header-only.rrd"):
         read_rrd(header_only)
+
+
+def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(tmp_path: Path) -> None:
+    """[rerun] path: segments NAME.rrd, NAME-2.rrd, ...; the cap deletes only those, oldest first."""
+    from tiltlink.rrd_input import read_rrd
+
+    bystander = tmp_path / "run-0.rrd"  # looks like a segment name, but this run did not write it
+    bystander.write_bytes(b"x" * 300_000)
+    settings = RerunSettings(
+        sink="file", path=str(tmp_path / "run.rrd"), batch_s=0.05, rotate_mb=0.05, max_total_mb=0.5
+    )
+    logger = RerunLogger(settings)
+    logger.open()
+    results = make_results(seed=12, blocks=120)
+    for result in results:
+        logger.log(result, EPOCH_NS)
+        time.sleep(0.004)
+    logger.close()
+    kept = logger.segments
+    names = [p.name for p in kept]
+    assert len(names) >= 2 and all(p.exists() for p in kept), names
+    written = sorted(tmp_path.glob("run*.rrd"))
+    assert bystander.read_bytes() == b"x" * 300_000
+    assert sorted([*kept, bystander]) == written, (names, [p.name for p in written])  # nothing else deleted
+    numbers = [1 if n == "run.rrd" else int(n[len("run-") : -len(".rrd")]) for n in names]
+    assert numbers == sorted(numbers) and numbers[0] > 1, names  # the oldest went first
+    assert sum(p.stat().st_size for p in kept) <= 0.5e6
+    # The kept segments are the end of the run, each complete, joined without a gap.
+    t_all = np.concatenate([r.block.t_mono_ns for r in results])
+    t_kept = np.concatenate([read_rrd(p).t_mono_ns for p in kept])
+    np.testing.assert_array_equal(t_kept, t_all[len(t_all) - len(t_kept) :])
+    subprocess.run([rerun_cli(), "rrd", "verify", *map(str, kept)], check=True, capture_output=True, timeout=60)

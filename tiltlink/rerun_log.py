@@ -139,7 +139,6 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3) vs MAVLink, deg"),
                 rrb.TimeSeriesView(origin="health", name="|m| and rejected ticks"),
                 rrb.TimeSeriesView(origin="rates", name="rates, deg/s"),
-                rrb.TimeSeriesView(origin="vibration", name="vibration: VIBE m/s², lines Hz, clipping, cutoff"),
             ),
             rrb.Vertical(
                 rrb.Spatial3DView(origin="world", name="orientation (FRD, zero yaw)"),
@@ -187,7 +186,8 @@ class RerunLogger:
         self._rec_lock = threading.Lock()  # self._rec is swapped by the worker, sensor/info logged by the caller
         self._sensor_info: rr.AnyValues | None = None
         self._segment_started = 0.0  # host monotonic time the current segment was opened
-        self._segments: list[Path] = []  # the files of this run, oldest first
+        self._segments: list[Path] = []  # the files of this run still there, oldest first
+        self._segments_started = 0  # files this run has begun (numbers the [rerun] path segments)
         # Problems for the MAVLink side (one STATUSTEXT each), from any thread; see take_notices().
         self._notices: deque[tuple[str, str]] = deque(maxlen=8)
         self._overflowed = False  # main thread: the queue was full at least once
@@ -250,6 +250,7 @@ class RerunLogger:
                 rec = self._start_file(path)
                 self.path = path
                 self._segments.append(path)
+                self._segments_started = 1
                 self._segment_started = time.monotonic()
                 self._prune()
             else:
@@ -438,7 +439,7 @@ class RerunLogger:
         """The next segment: a fresh timestamped name in [rerun] dir, or <stem>-<n>.rrd beside [rerun] path."""
         if self.settings.path:
             first = Path(self.settings.path)
-            return first.with_name(f"{first.stem}-{len(self._segments) + 1}{first.suffix or '.rrd'}")
+            return first.with_name(f"{first.stem}-{self._segments_started + 1}{first.suffix or '.rrd'}")
         return self._unique_name(Path(self.settings.dir))
 
     @staticmethod
@@ -479,6 +480,7 @@ class RerunLogger:
         _log.info("Rerun log: %s closed, continuing in %s", self.path, path.name)
         self.path = path
         self._segments.append(path)
+        self._segments_started += 1
         self._segment_started = time.monotonic()
         self._styled.clear()  # per-entity styles are static data of each segment
         self._prune()

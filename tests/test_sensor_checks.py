@@ -145,7 +145,7 @@ def test_rate_monitor_reports_each_episode_once_and_holds_beyond_the_stop_factor
     now = 0
     monitor.update(5000, now)  # the first read: a backlog, not counted
     v, now = _feed(monitor, 1000, 3, now)
-    assert len(v) == 5 and all(x.event is None for x in v) and not monitor.hold  # the first window: not judged
+    assert len(v) == 4 and all(x.event is None for x in v) and not monitor.hold  # the first window: not judged
     assert v[-1].rate_hz == pytest.approx(1000, rel=1e-3)
     v, now = _feed(monitor, 700, 3, now)  # 30 % slow: a warning, once; still published
     assert [x.event for x in v if x.event] == ["off"] and not any(x.hold for x in v)
@@ -157,9 +157,22 @@ def test_rate_monitor_reports_each_episode_once_and_holds_beyond_the_stop_factor
     assert [x.event for x in v if x.event] == [] and not monitor.hold
     v, now = _feed(monitor, 1010, 3, now)
     assert [x.event for x in v if x.event] == ["back"]
-    v, now = _feed(monitor, 2500, 3, now)  # too fast is as bad as too slow
-    assert [x.event for x in v if x.event] == ["far"] and monitor.hold
+    v, now = _feed(monitor, 2500, 3, now)  # too fast is as bad as too slow (a window across the change: "off" first)
+    assert [x.event for x in v if x.event] in (["far"], ["off", "far"]) and monitor.hold
     assert RateMonitor(1000.0, 0.0, 2.0).update(10, 0) is None  # tolerance 0: off
+
+
+def test_rate_monitor_a_stalled_reader_is_not_a_rate_episode():
+    monitor = RateMonitor(1000.0, tolerance=0.2, stop_factor=2.0, window_s=0.5)
+    now = 0
+    monitor.update(0, now)
+    v, now = _feed(monitor, 1000, 2, now)
+    for _ in range(5):  # 0.4 s without a read returning samples, then the backlog at once (a loaded host)
+        v, now = _feed(monitor, 0, 0.4, now)
+        now += 10_000_000
+        monitor.update(410, now)
+        w, now = _feed(monitor, 1000, 1.3, now)
+        assert not [x.event for x in v + w if x.event] and not monitor.hold
 
 
 # ----------------------------------------------------------------------------- through a real pty
@@ -307,18 +320,18 @@ def test_run_sample_rate_far_from_the_configured_one_warns_once_and_holds_the_ti
     m_sensor, _ = _tilt(5.0, 10.0)
     pty = Pty()
     bridge = ScriptedBridge(pty.master, m_sensor, rate_hz=1000.0, seconds=600.0)
-    proc, listener = _run_bridge(tmp_path, bridge, pty, "rate_window_s = 0.5\nrate_tolerance = 0.25\n")
+    proc, listener = _run_bridge(tmp_path, bridge, pty, "rate_window_s = 0.3\nrate_tolerance = 0.25\n")
     try:
         time.sleep(1.2)
         slow_at = time.monotonic()
         bridge.actual_rate_hz = 600.0  # 40 % slow: warned, still published
-        time.sleep(1.6)
+        time.sleep(2.0)
         far_at = time.monotonic()
         bridge.actual_rate_hz = 300.0  # beyond the factor 2: held
         time.sleep(2.0)
         fine_at = time.monotonic()
         bridge.actual_rate_hz = 1000.0
-        time.sleep(1.6)
+        time.sleep(2.0)
         assert proc.poll() is None
     finally:
         err = _stop(proc, listener, bridge, pty)

@@ -10,7 +10,8 @@ sample rate far from the one the pipeline was built for. No I/O; the run loop ac
   or a bridge repeating its last reading does it for ever. Treated like a lost sensor.
 * **Rate** (``[sensor] rate_tolerance``, ``rate_stop_factor``): samples counted per second of host
   time over ``rate_window_s`` windows (the first read and window, which may hold a backlog, not judged),
-  against the rate the filter and the Kalman were designed for.
+  against the rate the filter and the Kalman were designed for. The rate over two windows, two such
+  rates in a row, decides: a stalled reader (one short window, then one long) is not an episode.
   Off by more than the tolerance: reported once per episode. Off by more than the stop factor (either
   way): attitude is not published until it is back, because the low-pass runs per sample, so its
   cutoff and delay move with the real rate: at twice the rate the 5 Hz filter becomes 10 Hz and lets
@@ -86,6 +87,8 @@ class RateMonitor:
         self._start_ns: int | None = None  # the window opens at the end of the first read
         self._count = 0
         self._settling = True  # the first window may still hold reads delayed by start-up: not judged
+        self._last_window: tuple[int, int] | None = None  # (samples, ns) of the last window
+        self._previous = (False, False, False)  # the last two-window rate was (far, off, back)
         self.state = "ok"  # "ok" | "off" | "far"
         self.hold = False
         self.rate_hz: float | None = None
@@ -101,16 +104,25 @@ class RateMonitor:
         elapsed_ns = now_ns - self._start_ns
         if elapsed_ns < self._window_ns:
             return None
-        rate = self._count * 1e9 / elapsed_ns
-        self._start_ns, self._count = now_ns, 0
+        count, self._start_ns, self._count = self._count, now_ns, 0
         if self._settling:
             self._settling = False
             return None
+        # The rate over the last two windows: a stalled reader's short window is made up by the next.
+        previous, self._last_window = self._last_window, (count, elapsed_ns)
+        if previous is None:
+            return None
+        rate = (count + previous[0]) * 1e9 / (elapsed_ns + previous[1])
         self.rate_hz = rate
         ratio = rate / self.nominal_hz
-        far = self._stop_factor > 0 and not (1 / self._stop_factor <= ratio <= self._stop_factor)
-        off = abs(ratio - 1) > self._tolerance
-        back = abs(ratio - 1) <= self._tolerance / 2  # hysteresis: no flapping at the tolerance
+        now = (
+            self._stop_factor > 0 and not (1 / self._stop_factor <= ratio <= self._stop_factor),  # far
+            abs(ratio - 1) > self._tolerance,  # off
+            abs(ratio - 1) <= self._tolerance / 2,  # back (hysteresis: no flapping at the tolerance)
+        )
+        # ... and two such rates in a row decide.
+        far, off, back = (a and b for a, b in zip(now, self._previous))
+        previous_far, self._previous = self._previous[0], now
         event = None
         if far and self.state != "far":
             self.state, event = "far", "far"
@@ -118,7 +130,7 @@ class RateMonitor:
             self.state, event = "off", "off"
         elif back and self.state != "ok":
             self.state, event = "ok", "back"
-        elif self.state == "far" and not far:
+        elif self.state == "far" and not now[0] and not previous_far:
             self.state = "off"  # within the stop factor again, not yet within the tolerance
         self.hold = self.state == "far"
         return RateVerdict(rate, event, self.hold)

@@ -15,7 +15,7 @@ from tiltlink.notch import TrackedFilter, notch_sos
 from tiltlink.pipeline import Pipeline, predict_forward
 
 FS = 1000.0
-TRACKED = FilterSettings(notch=True, adaptive_cutoff=True)
+TRACKED = FilterSettings(notch=True, adaptive_cutoff=True, cutoff_ceiling_hz=20.0)
 
 
 def _sweep_config(**filter_changes: object) -> Config:
@@ -175,7 +175,7 @@ def test_notches_follow_a_moving_line_and_remove_it() -> None:
 def test_adaptive_cutoff_is_the_ceiling_when_calm_and_lower_when_shaking() -> None:
     rng = np.random.default_rng(4)
     calm = np.tile([0.0, 0.0, 1.0], (4000, 1)) + rng.normal(0, 0.002, (4000, 3))
-    f = TrackedFilter(FilterSettings(adaptive_cutoff=True), FS)
+    f = TrackedFilter(FilterSettings(adaptive_cutoff=True, cutoff_ceiling_hz=20.0), FS)
     f.process(calm)
     assert f.cutoff_hz == pytest.approx(20.0)
     t = np.arange(4000) / FS
@@ -219,10 +219,10 @@ def test_lag_compensation_removes_the_lag_of_a_steady_turn() -> None:
         true = np.degrees(np.arctan2(truth[:, 1], truth[:, 2]))
         return float(np.median(np.abs((est - true + 180) % 360 - 180)))
 
-    plain = lag_deg(_sweep_config(adaptive_cutoff=False, notch=False))  # the fixed 5 Hz: 45 ms x 30 deg/s
-    assert plain == pytest.approx(1.35, abs=0.08)
-    compensated = lag_deg(_sweep_config(lag_compensation=True))
-    assert compensated < 0.2
+    plain = lag_deg(_sweep_config(adaptive_cutoff=False, notch=False, lag_compensation=False))
+    assert plain == pytest.approx(1.35, abs=0.08)  # the fixed 5 Hz: 45 ms x 30 deg/s
+    assert lag_deg(_sweep_config(adaptive_cutoff=False, notch=False, lag_compensation=True)) < 0.2
+    assert lag_deg(_sweep_config(lag_compensation=True)) < 0.2
 
 
 # ----------------------------------------------------------------------------- in the pipeline

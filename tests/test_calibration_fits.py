@@ -148,7 +148,9 @@ def _pipeline_config(model: CalibrationModel) -> Config:
         offset_temp_coeffs=tuple(tuple(r) for r in values["offset_temp_coeffs"]),
         gain_temp_coeffs=tuple(tuple(r) for r in values["gain_temp_coeffs"]),
     )
-    return dataclasses.replace(Config(), calibration=settings)
+    # The fixed low-pass (issue 8's lag compensation off): a jump between poses is no rotation it can predict.
+    fixed = dataclasses.replace(Config().filter, lag_compensation=False)
+    return dataclasses.replace(Config(), calibration=settings, filter=fixed)
 
 
 def _static_errors_deg(config: Config, settings, directions: np.ndarray, hold_s=1.0, settle_s=0.5) -> np.ndarray:

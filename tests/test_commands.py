@@ -213,7 +213,10 @@ def _run(pipeline: Pipeline, blocks: list[SampleBlock], change_at: int | None = 
 def test_filter_and_rate_changes_do_not_jump_and_converge_to_the_new_settings(change: dict) -> None:
     blocks = _stream(12.0)
     change_at = len(blocks) // 3  # at 4 s
-    old, new = _config(), _config(**change)
+    # A new output rate is compared with ticks at every sample: lag compensation (issue 8) predicts with the
+    # Kalman rate, which depends on the tick rate, so that case pins the fixed low-pass alone.
+    pin = {"filter": {"lag_compensation": False}} if "output" in change else {}
+    old, new = _config(**pin), _config(**change, **pin)
     t, roll, _ = _run(Pipeline(old, RATE_HZ), blocks, change_at, new)
     t_change = int(blocks[change_at].t_mono_ns[0])
     step_before = np.abs(np.diff(roll[t < t_change]))[-50:].max()
@@ -222,7 +225,7 @@ def test_filter_and_rate_changes_do_not_jump_and_converge_to_the_new_settings(ch
     assert jump < 3 * step_before + 0.05, (jump, step_before)
     # A fresh pipeline with the new settings from the start: the same ticks once the old state has faded.
     # A new output rate starts its grid at the last tick: the reference ticks at every sample instead.
-    reference = _config(output={"rate_hz": RATE_HZ}) if "output" in change else new
+    reference = _config(output={"rate_hz": RATE_HZ}, **pin) if "output" in change else new
     t_ref, roll_ref, _ = _run(Pipeline(reference, RATE_HZ), blocks)
     late = t > t_change + 4_000_000_000
     common, a, b = np.intersect1d(t[late], t_ref, return_indices=True)
@@ -235,8 +238,15 @@ def test_filter_and_rate_changes_do_not_jump_and_converge_to_the_new_settings(ch
 def test_trim_change_rotates_the_state_exactly_and_delta_u_applies_at_once() -> None:
     blocks = [SampleBlock(b.t_mono_ns, 1.05 * b.accel_raw) for b in _stream(6.0)]  # |m| = 1.05
     change_at = len(blocks) // 2
-    new = _config(mount={"trim_roll_deg": 4.0}, calibration={"offset": (0.0,) * 3, "gain": (1.0,) * 3, "delta_u": 0.1})
-    t, roll, valid = _run(Pipeline(_config(), RATE_HZ), blocks, change_at, new)
+    # The fixed low-pass alone (issue 8's lag compensation off): with it the output also depends on the
+    # Kalman rate, whose history differs here (no valid tick before the change in one run, all in the other).
+    fixed = {"lag_compensation": False}
+    new = _config(
+        mount={"trim_roll_deg": 4.0},
+        calibration={"offset": (0.0,) * 3, "gain": (1.0,) * 3, "delta_u": 0.1},
+        filter=fixed,
+    )
+    t, roll, valid = _run(Pipeline(_config(filter=fixed), RATE_HZ), blocks, change_at, new)
     t_ref, roll_ref, valid_ref = _run(Pipeline(new, RATE_HZ), blocks)
     after = t >= blocks[change_at].t_mono_ns[0]
     # The filter is linear: the rotated state is the state the new trim would have had all along.

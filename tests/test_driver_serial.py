@@ -363,6 +363,7 @@ def serial_runs(tmp_path_factory):
             '[sensor]\ndriver = "serial"\n'
             f'[sensor.serial]\nport = "{port}"\nformat = "{case["fmt"]}"\nscale = {1 / COUNTS_PER_G!r}\n'
             "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
+            "[filter]\nlag_compensation = false\n"  # the driver's figures with the fixed low-pass (issue 8)
             '[rerun]\nsink = "off"\n'
         )
         listener = Listener()

@@ -3,9 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, config_from_dict
@@ -164,3 +170,94 @@ def test_fixed_filter_reports_on_request_only() -> None:
     report = pipeline.vibration_report()
     assert np.all(report.level_m_s2 > 0.5)  # 1 g RMS of motor lines
     assert report.cutoff_hz == 5.0 and report.delay_s == pytest.approx(0.045, abs=1e-4)
+
+
+# ----------------------------------------------------------------------------- outputs: MAVLink, Rerun, watch
+
+
+def _rrd_values(path: Path, entity: str) -> np.ndarray:
+    import pyarrow as pa
+    import rerun as rr
+
+    rows = []
+    for chunk in rr.chunk.RrdReader(path).stream():
+        if chunk.entity_path != "/" + entity or chunk.is_static:
+            continue
+        column = chunk.to_record_batch().column("Scalars:scalars")
+        flat = column.flatten()
+        if pa.types.is_fixed_size_list(flat.type):
+            flat = flat.flatten()
+        rows.append(flat.to_numpy(zero_copy_only=False).reshape(len(column), -1))
+    return np.vstack(rows) if rows else np.zeros((0, 0))
+
+
+@pytest.mark.flaky(reruns=2)
+def test_run_sends_vibration_from_its_component_and_logs_it_to_rerun(tmp_path: Path) -> None:
+    """A real `tiltlink run` (sim at 1 kHz, 1 g lines): VIBRATION on UDP, vibration/ entities in the .rrd."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+    rrd = tmp_path / "vib.rrd"
+    config = tmp_path / "tiltlink.toml"
+    config.write_text(
+        "[sensor.sim]\nrate_hz = 1000.0\next_accel = false\n"
+        "[filter]\nnotch = true\nadaptive_cutoff = true\n"
+        f'[mavlink]\nconnect = "udpout:127.0.0.1:{sock.getsockname()[1]}"\nvibration_hz = 5.0\n'
+        f'[rerun]\nsink = "file"\npath = "{rrd.as_posix()}"\n',
+        encoding="utf-8",
+    )
+    exe = Path(sys.executable).with_name("tiltlink")
+    proc = subprocess.Popen(
+        [str(exe), "run", "--config", str(config), "--duration", "4"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    vibration = []
+    deadline = time.monotonic() + 30
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                data = sock.recv(65536)
+            except TimeoutError:
+                continue
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() == "VIBRATION":
+                    vibration.append((msg.get_srcComponent(), msg))
+        _, err = proc.communicate(timeout=20)
+    finally:
+        sock.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert {c for c, _ in vibration} == {191}
+    assert len(vibration) >= 8  # 5 Hz over ~4 s, generous for a loaded machine
+    msgs = [m for _, m in vibration]
+    assert all(m.vibration_x > 0.5 and m.vibration_z > 0.5 for m in msgs[2:])  # 1 g of motor lines, m/s^2
+    assert all(b.time_usec > a.time_usec for a, b in zip(msgs, msgs[1:]))
+    assert all(m.clipping_0 == 0 and m.clipping_1 == 0 and m.clipping_2 == 0 for m in msgs)
+    level = _rrd_values(rrd, "vibration/level")
+    lines = _rrd_values(rrd, "vibration/lines_hz")
+    cutoff = _rrd_values(rrd, "vibration/cutoff_hz")
+    assert level.shape[1] == 3 and len(level) >= 20  # 10 Hz of sample time
+    assert lines.shape == (len(level), 4) and np.isfinite(lines[-1]).sum() >= 2
+    assert np.all((cutoff >= 5.0) & (cutoff <= 10.0))
+    assert _rrd_values(rrd, "vibration/clipped").shape == (len(level), 3)
+
+
+def test_watch_shows_tiltlinks_vibration_only() -> None:
+    from tiltlink.watch import Watch, render
+
+    clock = [100.0]
+    w = Watch(clock=lambda: clock[0])
+    tiltlink_hb = {"type": 18, "autopilot": 8, "system_status": 4}  # ONBOARD_CONTROLLER, INVALID, ACTIVE
+    w.on_message("HEARTBEAT", 1, 191, tiltlink_hb)
+    w.on_message("HEARTBEAT", 1, 1, {"type": 2, "autopilot": 3, "system_status": 4})
+    w.on_message("VIBRATION", 1, 1, {"vibration_x": 99.0, "vibration_y": 99.0, "vibration_z": 99.0, "clipping_0": 7})
+    text = render(w.snapshot(), 100.5, "test")
+    assert "VIBRATION                ---" in text and "99.00" not in text  # the autopilot's is not tiltlink's
+    w.on_message("VIBRATION", 1, 191, {"vibration_x": 1.5, "vibration_y": 2.25, "vibration_z": 12.0, "clipping_0": 3})
+    text = render(w.snapshot(), 100.5, "test")
+    assert "VIBRATION (VIBE, m/s²)   x   1.50  y   2.25  z  12.00  clipped samples 3  (0.5 s ago)" in text

@@ -262,18 +262,33 @@ _SWITCHES_OFF = {"notch": False, "adaptive_cutoff": False, "lag_compensation": F
 CONFIGURATIONS: dict[str, dict[str, Any]] = {
     "fixed 5 Hz": {**_SWITCHES_OFF, "cutoff_hz": 5.0, "order": 2},
     "fixed 5 Hz + lag comp.": {**_SWITCHES_OFF, "cutoff_hz": 5.0, "order": 2, "lag_compensation": True},
-    "notch + 20 Hz": {**_SWITCHES_OFF, "notch": True, "cutoff_hz": 20.0, "order": 2},
-    "adaptive": {**_SWITCHES_OFF, "notch": True, "adaptive_cutoff": True, "order": 2},
-    "adaptive + lag comp.": {
+    "notch + 5 Hz + lag comp.": {
+        **_SWITCHES_OFF,
+        "notch": True,
+        "cutoff_hz": 5.0,
+        "order": 2,
+        "lag_compensation": True,
+    },
+    "adaptive 5-20 Hz": {
         **_SWITCHES_OFF,
         "notch": True,
         "adaptive_cutoff": True,
         "order": 2,
+        "cutoff_floor_hz": 5.0,
+        "cutoff_ceiling_hz": 20.0,
+    },
+    "adaptive 5-10 Hz + lag comp.": {
+        **_SWITCHES_OFF,
+        "notch": True,
+        "adaptive_cutoff": True,
+        "order": 2,
+        "cutoff_floor_hz": 5.0,
+        "cutoff_ceiling_hz": 10.0,
         "lag_compensation": True,
     },
 }
 FIXED = "fixed 5 Hz"
-ADAPTIVE = "adaptive + lag comp."  # the configuration the issue's targets are about
+ADAPTIVE = "adaptive 5-10 Hz + lag comp."  # the configuration the issue's targets are about
 VIBRATION_HIGHPASS_HZ = 15.0  # attenuation: vibration is what lies above this (rotation is far below)
 
 
@@ -369,11 +384,13 @@ def _run_configuration(
     config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, **overrides))
     pipeline = Pipeline(config, sim.sample_rate_hz)
     tick_m, tick_valid, delays, cutoffs, m_in, m_out = [], [], [], [], [], []
+    step = int(sim.sample_rate_hz)  # 1 s pieces: delay and cutoff sampled each second
     for block in blocks:
-        for i in range(0, len(block), int(sim.sample_rate_hz)):  # 1 s pieces: delay and cutoff sampled each second
+        for i in range(0, len(block), step):
             piece = SampleBlock(
-                block.t_mono_ns[i : i + int(sim.sample_rate_hz)],
-                block.accel_raw[i : i + int(sim.sample_rate_hz)],
+                block.t_mono_ns[i : i + step],
+                block.accel_raw[i : i + step],
+                temp_c=None if block.temp_c is None else block.temp_c[i : i + step],
                 range_low=block.range_low,
                 range_high=block.range_high,
             )
@@ -517,6 +534,37 @@ def measure_throughput(plan: Plan, block_sizes: tuple[int, ...] = (4096, 16384))
         ahrs_angles=med["ahrs angles"],
         runs=runs,
     )
+
+
+def measure_configuration_throughput(plan: Plan, block: int = 16384) -> dict[str, float]:
+    """Median samples/s of Pipeline.process for each of CONFIGURATIONS on the default sim's samples.
+
+    Interleaved runs in the same process, so the ratios to the fixed filter hold under load.
+    """
+    from tiltlink.drivers.sim import SimSensor
+
+    config = Config()
+    n = 1_000_000 if not plan.quick else 200_000
+    sim = SimSensor(config.sensor.sim, realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    samples = sim.samples(0, n)
+    fs = sim.sample_rate_hz
+    runs: dict[str, list[float]] = {name: [] for name in CONFIGURATIONS}
+    for _ in range(3):
+        for name, overrides in CONFIGURATIONS.items():
+            pipeline = Pipeline(dataclasses.replace(config, filter=dataclasses.replace(config.filter, **overrides)), fs)
+            start = time.perf_counter()
+            for i in range(0, n, block):
+                pipeline.process(
+                    SampleBlock(
+                        samples.t_mono_ns[i : i + block],
+                        samples.accel_raw[i : i + block],
+                        range_low=samples.range_low,
+                        range_high=samples.range_high,
+                    )
+                )
+            runs[name].append(n / (time.perf_counter() - start))
+    return {name: statistics.median(v) for name, v in runs.items()}
 
 
 # ----------------------------------------------------------------------------- replay
@@ -778,6 +826,7 @@ class BenchReport:
     filters: dict[float, list[FilterRow]]
     targets: list[tuple[str, str, bool]]  # (target, measured, met)
     elapsed_s: float = 0.0
+    config_throughput: dict[str, float] = field(default_factory=dict)  # configuration -> samples/s
 
 
 def missing_extra() -> list[str]:
@@ -820,7 +869,8 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
 
     scenario_list, notes = scenarios(plan)
     accuracy = [run_scenario(s) for s in scenario_list]
-    say(_md_accuracy(accuracy, notes) + _md_configurations(accuracy))
+    config_throughput = measure_configuration_throughput(plan)
+    say(_md_accuracy(accuracy, notes) + _md_configurations(accuracy, config_throughput))
 
     throughput = measure_throughput(plan)
     say(_md_throughput(throughput))
@@ -842,6 +892,7 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
     say(_md_filters(filters))
 
     report = BenchReport(plan, machine_line(), accuracy, notes, throughput, replay, streams, stages, filters, [])
+    report.config_throughput = config_throughput
     report.targets = _targets(report)
     say(_md_targets(report.targets))
     report.elapsed_s = time.perf_counter() - started
@@ -918,7 +969,7 @@ def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
             )
         )
     if any(res.configs for res in r.accuracy):
-        best, default = best_configuration(r.accuracy), default_configuration()
+        best, default = best_configuration(r.accuracy, r.config_throughput or None), default_configuration()
         out.append(("defaults = best configuration overall", f"best {best}; defaults {default}", best == default))
     for key in ("push_horizontal", "push_any"):
         if key in by_key:
@@ -972,10 +1023,22 @@ def overall(results: list[ScenarioResult]) -> dict[str, tuple[float, float]]:
     return out
 
 
-def best_configuration(results: list[ScenarioResult]) -> str:
-    """The configuration with the lowest geometric-mean RMS ratio over all scenarios."""
+CHEAP_RATIO = 0.8  # a configuration for the defaults keeps >= this share of the fixed filter's throughput
+
+
+def best_configuration(results: list[ScenarioResult], throughput: dict[str, float] | None = None) -> str:
+    """The lowest geometric-mean RMS ratio over all scenarios, among the configurations that keep the
+    pipeline's throughput (>= CHEAP_RATIO of the fixed filter's in the same run, when measured)."""
     scores = overall(results)
-    return min(scores, key=lambda k: scores[k][0] if np.isfinite(scores[k][0]) else np.inf)
+    names = [
+        k for k in scores if throughput is None or throughput.get(k, 0.0) >= CHEAP_RATIO * throughput.get(FIXED, 0.0)
+    ]
+    return min(names or list(scores), key=lambda k: scores[k][0] if np.isfinite(scores[k][0]) else np.inf)
+
+
+def best_accuracy(results: list[ScenarioResult]) -> str:
+    """The lowest geometric-mean RMS ratio whatever it costs."""
+    return best_configuration(results, None)
 
 
 def default_configuration() -> str | None:
@@ -987,7 +1050,7 @@ def default_configuration() -> str | None:
     return None
 
 
-def _md_configurations(results: list[ScenarioResult]) -> str:
+def _md_configurations(results: list[ScenarioResult], throughput: dict[str, float] | None = None) -> str:
     if not any(r.configs for r in results):
         return ""
     text = (
@@ -1018,16 +1081,23 @@ def _md_configurations(results: list[ScenarioResult]) -> str:
     header = ["scenario", "configuration", "RMS °", "p95 °", "available %", "false accepts %", "lag °"]
     text += _table(header + ["delay ms", "attenuation dB", "cutoff Hz"], rows)
     scores = overall(results)
-    best = best_configuration(results)
-    text += "\nOverall, RMS over the fixed 5 Hz filter's across all scenarios (lower is better):\n\n"
-    text += _table(
-        ["configuration", "geometric mean", "worst scenario", "defaults"],
-        [
-            [name, _f(g, 3), _f(w, 3), "yes" if name == default_configuration() else ""]
-            for name, (g, w) in scores.items()
-        ],
+    text += (
+        "\nOverall: RMS over the fixed 5 Hz filter's, geometric mean and worst over all scenarios (lower is "
+        "better); pipeline throughput on the default sim's samples (blocks of 16384, median of 3 interleaved "
+        "runs) and its ratio to the fixed filter's in the same run:\n\n"
     )
-    text += f"\nBest overall: **{best}**.\n\n"
+    rows = []
+    for name, (g, w) in scores.items():
+        rate = throughput.get(name, float("nan")) if throughput else float("nan")
+        fixed = throughput.get(FIXED, float("nan")) if throughput else float("nan")
+        default = "yes" if name == default_configuration() else ""
+        rows.append([name, _f(g, 3), _f(w, 3), _f(rate / 1e6), _f(rate / fixed), default])
+    text += _table(["configuration", "RMS ratio, geometric mean", "worst", "M samples/s", "× fixed", "defaults"], rows)
+    best = best_configuration(results, throughput)
+    text += (
+        f"\nBest overall (the lowest geometric mean among configurations keeping ≥ {CHEAP_RATIO:.0%} of the fixed "
+        f"filter's throughput): **{best}**; most accurate whatever the cost: **{best_accuracy(results)}**.\n\n"
+    )
     return text
 
 
@@ -1154,7 +1224,8 @@ def _plots(r: BenchReport, out: Path) -> None:
         fig.savefig(out / f"accuracy_{res.scenario.key}.png", dpi=90)
         plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, (ax, ax_cfg) = plt.subplots(1, 2, figsize=(12, 4.2))
+    _plot_configuration_points(ax_cfg, r.accuracy)
     rows = r.filters[400.0]
     for order in FILTER_ORDERS:
         sel = [row for row in rows if row.order == order]
@@ -1186,6 +1257,23 @@ def _plots(r: BenchReport, out: Path) -> None:
     plt.close(fig)
 
 
+def _plot_configuration_points(ax: Any, results: list[ScenarioResult]) -> None:
+    """Each configuration's delay-vs-attenuation point in each vibration scenario (issue 8)."""
+    markers = "osD^v<>"
+    for j, res in enumerate(r for r in results if r.configs):
+        points = [(c.delay_ms, c.attenuation_db, name) for name, c in res.configs.items()]
+        if not all(np.isfinite(a) for _, a, _ in points):
+            continue
+        for i, (delay, att, name) in enumerate(points):
+            ax.plot(delay, att, markers[j % len(markers)], color=f"C{i}", ms=5, label=name if j == 0 else None)
+        ax.plot([p[0] for p in points], [p[1] for p in points], color="0.8", lw=0.5, zorder=0)
+        ax.annotate(res.scenario.key, (points[0][0], points[0][1]), fontsize=6)
+    ax.set_xlabel("group delay at DC (ms), median over the run")
+    ax.set_ylabel(f"vibration above {VIBRATION_HIGHPASS_HZ:g} Hz removed (dB)")
+    ax.set_title("[filter] configurations in the vibration scenarios (markers: scenario)", fontsize=9)
+    ax.legend(fontsize=6)
+
+
 def render(r: BenchReport) -> str:
     """report.md."""
     buf = io.StringIO()
@@ -1210,7 +1298,7 @@ def render(r: BenchReport) -> str:
     )
     for res in r.accuracy:
         w(f"![{res.scenario.key}](accuracy_{res.scenario.key}.png)\n\n")
-    w(_md_configurations(r.accuracy))
+    w(_md_configurations(r.accuracy, r.config_throughput))
     w(_md_throughput(r.throughput))
     w(_md_replay(r.replay))
     w(_md_streams(r.streams, r.plan))

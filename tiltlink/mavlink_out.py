@@ -64,6 +64,7 @@ from tiltlink.errors import OutputError
 from tiltlink.params import ParamTable
 from tiltlink.samples import TickBatch
 from tiltlink.signing import load_signing_key, signing_timestamp_now
+from tiltlink.vibration import VibrationReport
 
 logger = logging.getLogger(__name__)
 
@@ -834,6 +835,19 @@ class MavlinkOutput:
                 value = float(value)
                 messages.append(_TickMessage(_NAMED_VALUE_FLOAT, (ms, name, value), (ms, value, name)))
         return messages
+
+    def send_vibration(self, report: VibrationReport, t_mono_ns: int, epoch_ns: int) -> bool:
+        """VIBRATION (id 241) from tiltlink's component (issue 8): VIBE per tilt-frame axis, m/s^2, and clipping.
+
+        time_usec: since the run's epoch (like time_boot_ms). clipping_0: samples of tiltlink's one
+        accelerometer with any axis at its rails since start; clipping_1/2 (other accelerometers): 0.
+        A level not measured (NaN) is sent as 0. Returns whether it was written.
+        """
+        _, mav = self._require_open()
+        usec = max(0, (int(t_mono_ns) - int(epoch_ns)) // 1000)
+        x, y, z = (float(v) if np.isfinite(v) else 0.0 for v in report.level_m_s2)
+        clip = min(int(report.clip_total), 2**32 - 1)
+        return self._send(mav.vibration_encode(usec, x, y, z, clip, 0, 0))
 
     def send_statustext(self, severity: str, text: str) -> None:
         """Queues a STATUSTEXT (<= 50 bytes UTF-8) and sends it now if the rate limit allows, else from poll().

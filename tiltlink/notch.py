@@ -5,8 +5,8 @@ SPEC §6's low-pass at the sensor rate becomes, when ``[filter] notch`` or ``ada
     m_tilt -> notch bank (one notch per tracked line and harmonic) -> Butterworth low-pass -> ...
 
 * The lines come from ``vibration.PeakTracker`` on the input (raw, normalised, mounted samples),
-  one analysis every half FFT window. Each analysis's lines are matched to the notch slots by
-  nearest frequency (``scipy.optimize.linear_sum_assignment`` on |ln f_new / f_old|), so a slot
+  one analysis every half FFT window. Each analysis's lines, strongest first, take the notch
+  slot nearest in |ln f_new / f_old| (a free one when none is within a factor e^0.5), so a slot
   follows its line as it moves; a slot whose line is not seen for ``_HOLD_FRAMES`` analyses is
   switched off (an identity section). A notch is ArduPilot's (NotchFilter::calculate, with the
   bandwidth as a ratio of the centre: Q = 1 / notch_bandwidth_ratio):
@@ -27,17 +27,18 @@ The group delay at DC of the chain in use (notches plus low-pass) is known for e
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import linear_sum_assignment
 
 from tiltlink.config import FilterSettings
 from tiltlink.filters import VaryingSos, butterworth_sos, group_delay_dc_sos_s
-from tiltlink.vibration import PeakTracker, VibeLevel, alias_hz
+from tiltlink.vibration import PeakTracker, VibeLevel
 
 _HOLD_FRAMES = 4  # a slot keeps its notch this many analyses after its line was last seen
 _NEW_SLOT_COST = 0.5  # |ln f ratio| beyond which a line takes a free slot rather than an occupied one
-_RETUNE_RTOL = 2e-3  # notch centres that moved less than this (relative) keep their coefficients
+_RETUNE_RTOL = 5e-3  # notch centres that moved less than this (relative) keep their coefficients
 _GRID_PER_OCTAVE = 8
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])
 
@@ -226,32 +227,44 @@ class TrackedFilter:
     # ------------------------------------------------------------------ decisions at each analysis
 
     def _next_notches(self, freq_hz: np.ndarray, amplitude_g: np.ndarray) -> np.ndarray | None:
-        """Matches one analysis's lines to the slots; the new notch centres, or None when none moved."""
+        """Matches one analysis's lines to the slots; the new notch centres, or None when none moved.
+
+        Greedy, strongest line first: the free slot nearest in |ln f_new / f_old| when within
+        _NEW_SLOT_COST, else an empty slot, else the nearest free one. Plain floats: a handful of
+        slots per analysis, where numpy's per-call cost would dominate.
+        """
         s = self.settings
-        new = np.flatnonzero(np.isfinite(freq_hz))
-        seen = np.zeros(len(self._slots), dtype=bool)
-        if new.size:
-            old = self._slots
-            with np.errstate(invalid="ignore", divide="ignore"):
-                cost = np.abs(np.log(freq_hz[new][:, None] / old[None, :]))
-            cost = np.where(np.isfinite(old)[None, :], cost, _NEW_SLOT_COST)
-            rows, cols = linear_sum_assignment(cost)
-            self._slots[cols] = freq_hz[new][rows]
-            self._slot_amp[cols] = amplitude_g[new][rows]
-            seen[cols] = True
-        self._slot_age = np.where(seen, 0, self._slot_age + 1)
-        lost = self._slot_age > _HOLD_FRAMES
-        self._slots[lost] = np.nan
-        self._slot_amp[lost] = 0.0
-        harmonics = np.arange(1, s.notch_harmonics + 1)
-        centres = alias_hz(self._slots[:, None] * harmonics[None, :], self.sample_rate_hz).reshape(-1)
-        same_nan = np.isnan(centres) == np.isnan(self._centres)
-        with np.errstate(invalid="ignore"):
-            close = np.isnan(centres) | (np.abs(centres - self._centres) <= _RETUNE_RTOL * centres)
-        if np.all(same_nan & close):
+        slots, amps, ages = self._slots.tolist(), self._slot_amp.tolist(), self._slot_age.tolist()
+        free = list(range(len(slots)))
+        for f, a in zip(freq_hz.tolist(), amplitude_g.tolist()):
+            if f != f or not free:  # NaN: no more lines in this analysis
+                break
+            near = min(free, key=lambda j: abs(math.log(f / slots[j])) if slots[j] == slots[j] else math.inf)
+            if not (slots[near] == slots[near] and abs(math.log(f / slots[near])) <= _NEW_SLOT_COST):
+                empty = [j for j in free if slots[j] != slots[j]]
+                near = empty[0] if empty else near
+            free.remove(near)
+            slots[near], amps[near], ages[near] = f, a, -1
+        for j in range(len(slots)):
+            ages[j] += 1
+            if ages[j] > _HOLD_FRAMES:
+                slots[j], amps[j] = math.nan, 0.0
+        self._slots = np.array(slots)
+        self._slot_amp = np.array(amps)
+        self._slot_age = np.array(ages, dtype=np.int64)
+        fs = self.sample_rate_hz
+        centres = []
+        for f in slots:
+            for h in range(1, s.notch_harmonics + 1):
+                g = f * h
+                centres.append(abs(g - fs * round(g / fs)) if g == g else math.nan)
+        old = self._centres.tolist()
+        if all(
+            (c != c and o != o) or (c == c and o == o and abs(c - o) <= _RETUNE_RTOL * c) for c, o in zip(centres, old)
+        ):
             return None
-        self._centres = centres
-        return centres
+        self._centres = np.array(centres)
+        return self._centres
 
     def _notch_designs(self, centres: list[np.ndarray | None]) -> list[np.ndarray | None]:
         """The notch sections for each analysis that moved a centre (designed together), None for the others."""

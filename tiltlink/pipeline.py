@@ -12,6 +12,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import signal
 
 from tiltlink import tilt
 from tiltlink.calibration import CalibrationModel
@@ -30,6 +31,7 @@ from tiltlink.samples import (
 from tiltlink.vibration import VibeLevel, VibrationReport
 
 _NEVER = np.iinfo(np.int64).min // 2
+_PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
 
 
 @dataclass
@@ -70,6 +72,8 @@ class Pipeline:
         self._vibe: VibeLevel | None = VibeLevel(sample_rate_hz) if config.filter.adaptive else None
         self.clip_count = np.zeros(3, dtype=np.int64)  # samples at/over the rails, per sensor axis
         self.clip_total = 0  # samples with any axis at/over the rails
+        self._rate_zi: np.ndarray | None = None  # lag compensation's rate smoother (1, 3)
+        self._delay_zi: np.ndarray | None = None  # ... and its delay follower (1, 1)
         # After a clipped sample the filter output is wrong for about its settling time.
         self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, sample_rate_hz))
         self.counters = PipelineCounters()
@@ -212,6 +216,38 @@ class Pipeline:
 
     # ------------------------------------------------------------------ helpers
 
+    def _smoothed_rates(self, rates: np.ndarray) -> np.ndarray:
+        """The rate used for lag compensation: the Kalman rate through a first-order low-pass over ticks.
+
+        ArduPilot's LowPassFilter form (alpha = dt / (dt + 1 / 2 pi fc), dt the tick period), state
+        carried across blocks and starting on the first tick; lag_rate_smoothing_hz 0: the rate as is.
+        """
+        fc = self.config.filter.lag_rate_smoothing_hz
+        if fc <= 0 or len(rates) == 0:
+            return rates
+        dt = self.tick_period_ns / 1e9
+        alpha = dt / (dt + 1.0 / (2 * np.pi * fc))
+        if self._rate_zi is None:
+            self._rate_zi = (1.0 - alpha) * rates[:1]
+        out, self._rate_zi = signal.lfilter([alpha], [1.0, alpha - 1.0], rates, axis=0, zi=self._rate_zi)
+        return out
+
+    def _prediction_delay_s(self, delay_s: np.ndarray) -> np.ndarray:
+        """The delay lag compensation predicts over: the filter's, through a first-order low-pass over ticks.
+
+        After a change of coefficients (a new cutoff, the adaptive cutoff's steps) the output's
+        actual lag moves to the new group delay over the filter's settling, not at once; following
+        it with a time constant of _PREDICTION_DELAY_TAU_S keeps the prediction, and so the output,
+        free of a step (rate x change of delay).
+        """
+        dt = self.tick_period_ns / 1e9
+        alpha = dt / (dt + _PREDICTION_DELAY_TAU_S)
+        d = np.asarray(delay_s, dtype=np.float64).reshape(-1, 1)
+        if self._delay_zi is None:
+            self._delay_zi = (1.0 - alpha) * d[:1]
+        out, self._delay_zi = signal.lfilter([alpha], [1.0, alpha - 1.0], d, axis=0, zi=self._delay_zi)
+        return out[:, 0]
+
     def _count_clips(self, block: SampleBlock) -> None:
         u = block.accel_raw
         with np.errstate(invalid="ignore"):
@@ -266,8 +302,10 @@ class Pipeline:
         dt_s = (t - previous_tick) / 1e9
         rates = self._rates.update(dt_s, m, valid)
         norm = tilt.norm(m)  # eq. 13 is on the filtered sample, before any prediction
-        if self.config.filter.lag_compensation:
-            m = predict_forward(m, rates, delay_s, self.config.filter.lag_limit_deg)
+        f = self.config.filter
+        if f.lag_compensation:
+            tau = self._prediction_delay_s(delay_s)
+            m = predict_forward(m, self._smoothed_rates(rates), tau, f.lag_limit_deg, f.lag_deadband_deg_s)
         pitch_deg, roll_deg = tilt.seed_angles_deg(m)
         mav_roll, mav_pitch = tilt.mav_roll_pitch_rad(m)
         quaternion = tilt.zero_yaw_quaternion(mav_roll, mav_pitch)
@@ -296,17 +334,29 @@ class Pipeline:
 
 
 def predict_forward(
-    m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float
+    m_tilt: np.ndarray,
+    rate_frd_rad_s: np.ndarray,
+    delay_s: np.ndarray,
+    limit_deg: float,
+    deadband_deg_s: float = 0.0,
 ) -> np.ndarray:
     """Lag compensation: m turned forward by the body rate over the filter delay, at most limit_deg.
 
     dm/dt = -omega x m = m x omega (tilt.perpendicular_rate), so over a delay tau the gravity
     direction moves by theta = |omega| tau about -omega_hat: m cos theta + (m x omega_hat) sin theta
     (Rodrigues, omega perpendicular to m), which keeps |m|. (K, 3) rows; omega in FRD, rad/s.
+    Below ``deadband_deg_s`` w0 the rate is taken as noise: |omega| is shrunk to
+    |omega| (1 - (w0 / |omega|)^2), zero at and below w0 (a soft threshold, ~4 % less at 5 w0).
     """
     omega = tilt.tilt_to_frd(rate_frd_rad_s)  # FRD <-> FLU is its own inverse
     speed = np.linalg.norm(omega, axis=-1)
-    theta = np.minimum(speed * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
+    w0 = np.radians(deadband_deg_s)
+    if w0 > 0:
+        above = speed > w0
+        shrunk = np.where(above, speed - w0 * w0 / np.where(above, speed, 1.0), 0.0)  # |w| (1 - (w0/|w|)^2)
+    else:
+        shrunk = speed
+    theta = np.minimum(shrunk * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
     axis = omega / np.where(speed > 0, speed, 1.0)[..., None]
     return m_tilt * np.cos(theta)[..., None] + _cross(m_tilt, axis) * np.sin(theta)[..., None]
 

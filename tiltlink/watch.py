@@ -83,6 +83,9 @@ class ComponentState:
     output_rate_hz: float | None = None  # TILT_RATE_HZ
     rate_asked_s: float | None = None  # when TILT_RATE_HZ was last asked for
     first_attitude_s: float | None = None
+    vibration_m_s2: tuple[float, float, float] | None = None  # VIBRATION x, y, z (issue 8)
+    clipping: int | None = None  # VIBRATION clipping_0: samples at the rails since tiltlink started
+    vibration_s: float | None = None  # when the last VIBRATION came
 
     @property
     def is_tiltlink(self) -> bool:
@@ -139,6 +142,10 @@ class Watch:
                     state.attitude_times_s.popleft()
             elif name == "NAMED_VALUE_FLOAT" and str(fields.get("name", "")).startswith("TILT_"):
                 state.full_range_deg[str(fields["name"])] = float(fields["value"])
+            elif name == "VIBRATION":
+                state.vibration_m_s2 = tuple(float(fields[f"vibration_{a}"]) for a in "xyz")  # type: ignore[assignment]
+                state.clipping = int(fields["clipping_0"])
+                state.vibration_s = now
             elif name == "PARAM_VALUE" and fields.get("param_id") == "TILT_RATE_HZ":
                 state.output_rate_hz = float(fields["param_value"])
             listeners = list(self.listeners)
@@ -239,6 +246,14 @@ def render(states: list[ComponentState], now_s: float, where: str) -> str:
             + ("    ---" if fr_pitch is None else f"{fr_pitch:+7.2f}")
             + " deg"
         )
+        if s.vibration_m_s2 is None:
+            lines.append("  VIBRATION                ---  (tiltlink sends it with [mavlink] vibration_hz > 0)")
+        else:
+            vx, vy, vz = s.vibration_m_s2
+            lines.append(
+                f"  VIBRATION (VIBE, m/s²)   x {vx:6.2f}  y {vy:6.2f}  z {vz:6.2f}  clipped samples {s.clipping}"
+                + (f"  ({now_s - s.vibration_s:.1f} s ago)" if s.vibration_s is not None else "")
+            )
         if s.roll_rad is not None and s.pitch_rad is not None:
             lines.extend("  " + row for row in attitude_indicator(s.roll_rad, s.pitch_rad))
         for text in s.statustexts:

@@ -87,3 +87,19 @@ def test_block_rates_are_perpendicular_rate_bit_for_bit() -> None:
     m, dm = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
     m[0] = 0.0
     np.testing.assert_array_equal(_rates(m, dm), tilt_to_frd(perpendicular_rate(m, dm)))
+
+
+@pytest.mark.parametrize("pattern", ["all", "bursts"])
+def test_one_tick_blocks_give_the_bits_of_one_block(pattern: str) -> None:
+    """Streaming hands over a tick per block: that path (plain floats inside a steady run) is bit-identical."""
+    rng = np.random.default_rng(11)
+    k = 3000
+    dt, m = _ticks(rng, k, 0.02, jitter=False)
+    dt[700::900] += 3e-4  # a few ticks at another interval: the steady run ends and is found again
+    valid = _valid(rng, k, pattern)
+    settings = RatesSettings()
+    whole = RateEstimator(settings).update(dt, m, valid)
+    one_by_one = RateEstimator(settings)
+    ticks = [one_by_one.update(dt[i : i + 1], m[i : i + 1], valid[i : i + 1]) for i in range(k)]
+    assert one_by_one.steady_ticks > k // 3
+    np.testing.assert_array_equal(np.vstack(ticks), whole)

@@ -109,6 +109,10 @@ class RateEstimator:
         m_tilt = np.asarray(m_tilt, dtype=np.float64)
         valid = np.asarray(valid, dtype=bool)
         k = len(valid)
+        if k == 1 and self._run_state is not None and self._steady is not None and valid[0]:
+            dt = float(dt_s[0])
+            if dt > 0 and abs(dt - self._dt) < _DT_TOLERANCE_S:  # what _steady_run_end accepts
+                return self._steady_tick(m_tilt[0].tolist())
         m_out = np.zeros((k, 3))
         v_out = np.zeros((k, 3))
         have = np.zeros(k, dtype=bool)
@@ -194,6 +198,35 @@ class RateEstimator:
             self._p = (p11, p12, p22)
             self._steady = None
         self._m, self._v = m, v
+
+    def _steady_tick(self, z: list[float]) -> np.ndarray:
+        """One valid tick inside a steady run (the streaming case: a tick per block), as plain floats.
+
+        The arithmetic of ``_steady_run`` on one row, operation for operation: w = K z, the 2-tap
+        FIR on w, then lfilter's transposed direct form II step (y = z0 + u; z0 = z1 + 0 u - d1 y;
+        z1 = 0 u - d2 y), and ``_rates``. The same bits (a test compares both paths); ~5x cheaper.
+        """
+        k1, k2 = self._steady
+        dt = self._f12
+        a11, a12, a21, a22 = 1.0 - k1, (1.0 - k1) * dt, -k2, 1.0 - k2 * dt
+        d1, d2 = -(a11 + a22), a11 * a22 - a12 * a21
+        w_prev, zi = self._run_state
+        p = w_prev.tolist()
+        s0, s1 = zi.tolist()
+        w = [k1 * z[0], k1 * z[1], k1 * z[2], k2 * z[0], k2 * z[1], k2 * z[2]]
+        u = [w[j] - a22 * p[j] + a12 * p[j + 3] for j in range(3)]
+        u += [w[j + 3] + a21 * p[j] - a11 * p[j + 3] for j in range(3)]
+        y = [s0[j] + 1.0 * u[j] for j in range(6)]
+        n0 = [s1[j] + u[j] * 0.0 - y[j] * d1 for j in range(6)]
+        n1 = [u[j] * 0.0 - y[j] * d2 for j in range(6)]
+        self._run_state = (np.array(w), np.array([n0, n1]))
+        self.steady_ticks += 1
+        m, dm = y[:3], y[3:]
+        self._m, self._v = m, dm
+        cross = (dm[1] * m[2] - dm[2] * m[1], dm[2] * m[0] - dm[0] * m[2], dm[0] * m[1] - dm[1] * m[0])
+        n2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
+        n2 = n2 if n2 > 0 else 1.0
+        return np.array([[cross[0] / n2 * 1.0, cross[1] / n2 * -1.0, cross[2] / n2 * -1.0]])
 
     def _steady_run(self, z: np.ndarray, m_out: np.ndarray, v_out: np.ndarray) -> None:
         """x_k = A x_(k-1) + K z_k with A = (I - K H) F, over a run of valid ticks (one lfilter call).

@@ -593,3 +593,38 @@ def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(t
     t_kept = np.concatenate([read_rrd(p).t_mono_ns for p in kept])
     np.testing.assert_array_equal(t_kept, t_all[len(t_all) - len(t_kept) :])
     subprocess.run([rerun_cli(), "rrd", "verify", *map(str, kept)], check=True, capture_output=True, timeout=60)
+
+
+def test_not_required_a_sink_that_cannot_start_is_one_warning_and_a_counter(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        for settings, notice in (
+            (RerunSettings(sink="live", port=port, required=False), "Rerun live off: cannot serve it"),
+            (
+                RerunSettings(sink="file", dir=str(tmp_path / "f" / "x"), required=False),
+                "Rerun log off: cannot write it",
+            ),
+        ):
+            if settings.sink == "file":
+                (tmp_path / "f").write_text("a file, not a folder")
+            caplog.clear()
+            logger = RerunLogger(settings)
+            assert logger.open() is None
+            assert logger.take_notices() == [("warning", notice)]
+            assert logger.take_notices() == []  # once
+            results = make_results(seed=13, blocks=3)
+            for result in results:
+                logger.log(result, EPOCH_NS)
+            logger.event(EPOCH_NS, "info", "nobody records this")
+            logger.close()
+            assert (logger.logged_samples, logger.dropped_samples) == (0, 3 * 40)
+            warnings = [r.getMessage() for r in caplog.records if r.name == "tiltlink.rerun_log"]
+            assert len(warnings) == 1 and "required = false" in warnings[0], warnings
+            where = f"127.0.0.1:{port}" if settings.sink == "live" else "[rerun] dir"
+            assert where in warnings[0], warnings
+    with pytest.raises(OutputError, match=r"\[rerun\] dir"):
+        RerunLogger(RerunSettings(sink="file", dir=str(tmp_path / "f" / "x"))).open()

@@ -46,6 +46,7 @@ without it the last batch and the footer of the .rrd file are lost.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -188,6 +189,7 @@ class RerunLogger:
         self._segment_started = 0.0  # host monotonic time the current segment was opened
         self._segments: list[Path] = []  # the files of this run still there, oldest first
         self._segments_started = 0  # files this run has begun (numbers the [rerun] path segments)
+        self._largest_segment = 0  # bytes of the largest finished segment (room kept for the current one)
         # Problems for the MAVLink side (one STATUSTEXT each), from any thread; see take_notices().
         self._notices: deque[tuple[str, str]] = deque(maxlen=8)
         self._overflowed = False  # main thread: the queue was full at least once
@@ -260,7 +262,9 @@ class RerunLogger:
                 raise
             self._opened = True  # as sink "off", but every sample is counted as dropped
             _log.warning("%s; running on without Rerun logging ([rerun] required = false)", exc)
-            self._notices.append(("warning", "Rerun log off: cannot write it"))
+            self._notices.append(
+                ("warning", "Rerun log off: cannot write it" if sink == "file" else "Rerun live off: cannot serve it")
+            )
             return None
         self._rec = rec
         self._opened = True
@@ -477,6 +481,8 @@ class RerunLogger:
             self._report_failure(exc)  # the current segment is kept and closed at close()
             return
         self._disconnect(old)
+        with contextlib.suppress(OSError):  # closed, footer and all: what the next segment will weigh too
+            self._largest_segment = max(self._largest_segment, self.path.stat().st_size)
         _log.info("Rerun log: %s closed, continuing in %s", self.path, path.name)
         self.path = path
         self._segments.append(path)
@@ -515,8 +521,9 @@ class RerunLogger:
             current = self.path.stat().st_size
         except OSError:
             return
-        # Room is kept for the current segment to grow to rotate_mb, so the total stays under the cap.
-        budget = cap - max(current, self.settings.rotate_mb * _MB)
+        # Room is kept for the current segment to grow as big as the others (rotate_mb, plus the layout,
+        # static data and footer every segment carries, ~0.1 MB), so the total stays under the cap.
+        budget = cap - max(current, self.settings.rotate_mb * _MB, self._largest_segment)
         total = sum(size for *_, size in sized)
         deleted = []
         for _mtime, _name, p, size in sized:

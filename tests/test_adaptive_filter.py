@@ -277,3 +277,27 @@ def test_filter_settings_errors_name_the_key() -> None:
     config = config_from_dict({"filter": {"adaptive_cutoff": True, "cutoff_ceiling_hz": 250.0}})
     with pytest.raises(ConfigError, match=r"\[filter\]\.cutoff_ceiling_hz = 250\.0: must be below the Nyquist"):
         Pipeline(config, 400.0)
+
+
+def test_no_prediction_until_the_ticks_have_been_valid_for_lag_settle_s() -> None:
+    """After rejected ticks the Kalman rate is not a rotation yet: those ticks are the unpredicted ones."""
+    config = _sweep_config(notch=False, adaptive_cutoff=False, lag_compensation=True)
+    sim = _sim(config)
+    blocks = [sim.read(0.5) for _ in range(12)]
+    bad = blocks[6]
+    u = bad.accel_raw.copy()
+    u[100:300] = np.nan  # 0.2 s of non-finite samples at t = 3.1 s: rejected ticks
+    blocks[6] = dataclasses.replace(bad, accel_raw=u)
+
+    def ticks(cfg: Config):
+        p = Pipeline(cfg, FS)
+        out = [p.process(b).ticks for b in blocks]
+        return np.concatenate([k.t_mono_ns for k in out]) / 1e9, np.concatenate([k.m_tilt for k in out])
+
+    t, predicted = ticks(config)
+    _, plain = ticks(dataclasses.replace(config, filter=dataclasses.replace(config.filter, lag_compensation=False)))
+    same = np.all(np.abs(predicted - plain) < 1e-12, axis=1)
+    resumed = t[np.flatnonzero(~same & (t > 3.1))[0]]  # the first predicted tick after the rejects
+    assert same[(t > 3.1) & (t < resumed)].all()
+    assert 0.5 <= resumed - 3.3 < 0.5 + 0.1  # valid again from ~3.3 s (the filter's hold-off), then 0.5 s
+    assert not same[t > 5.0].any() and same[t < 0.5].all()  # predicting in a steady turn, not at the start

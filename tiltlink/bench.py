@@ -13,6 +13,12 @@ against the sim's truth):
 The error of a tick is the angle between the estimated and the true gravity direction (degrees),
 which needs no convention for roll near pitch ±90° and no angle wrapping.
 
+Filter configurations (issue 8): the same samples also go through the pipeline with each of
+``CONFIGURATIONS`` (fixed 5 Hz, with lag compensation, tracked notches, adaptive cutoff), scored
+the same way, with the lag (mean error along the motion), the chain's delay and the vibration it
+removed (its delay-vs-attenuation point), and each one's throughput; the defaults should be the
+best of those that keep the fixed filter's throughput (a target).
+
 Cost: pipeline throughput in memory against ``ahrs.filters.Tilt`` on the same samples (medians of
 repeated runs in the same process, as ratios); ``tiltlink replay`` wall time; ``tiltlink run`` as a
 child process (CPU from /proc/<pid>/stat over the steady part of the run, peak RSS from wait4,
@@ -72,13 +78,13 @@ class Plan:
     stream_s: float
     stream_warmup_s: float
     stream_rates_hz: tuple[float, ...]
-    stream_block_variants: tuple[tuple[float, float], ...]  # (rate Hz, [sensor] block_s), Rerun on
+    stream_block_variants: tuple[tuple[float, float, bool], ...]  # (rate Hz, [sensor] block_s, align_reads), Rerun on
 
     @classmethod
     def make(cls, quick: bool) -> Plan:
         if quick:
             return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0, 3200.0), ())
-        variants = ((1000.0, 0.02), (3200.0, 0.02))
+        variants = ((1000.0, 0.01, False), (3200.0, 0.01, False))  # the loop before aligned reads: 100 wake-ups/s
         return cls(False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants)
 
 
@@ -625,13 +631,20 @@ class StreamCost:
     rate_hz: float
     rerun: bool
     block_s: float
+    aligned: bool  # [sensor] align_reads: each read ends on a tick's sample
     duration_s: float
     cpu_pct: float  # steady state: /proc utime+stime over wall, after the warm-up
     cpu_pct_lifetime: float  # whole process (start-up included), from wait4
     peak_rss_mb: float  # VmHWM shortly before the end of the run
     latency_ms: dict[str, float]  # processing: read done -> MAVLink sent
-    age_ms: dict[str, float]  # newest tick's sample time -> sent (includes waiting for the block)
+    age_ms: dict[str, float]  # newest tick's sample time -> sent (includes waiting for the rest of the block)
     attitude_bytes: int
+
+
+def _default_loop(s: StreamCost) -> bool:
+    """A run with the default [sensor] block_s and align_reads (the targets are judged on these)."""
+    sensor = Config().sensor
+    return s.block_s == sensor.block_s and s.aligned == sensor.align_reads
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -650,8 +663,13 @@ def _proc_hwm_mb(pid: int) -> float:
     return float("nan")
 
 
-def measure_stream(plan: Plan, work: Path, rate_hz: float, rerun: bool, block_s: float | None = None) -> StreamCost:
-    """``tiltlink run`` with the sim at rate_hz for plan.stream_s, MAVLink to a local UDP reader."""
+def measure_stream(
+    plan: Plan, work: Path, rate_hz: float, rerun: bool, block_s: float | None = None, aligned: bool | None = None
+) -> StreamCost:
+    """``tiltlink run`` with the sim at rate_hz for plan.stream_s, MAVLink to a local UDP reader.
+
+    block_s, aligned: [sensor] block_s and align_reads (None: the defaults).
+    """
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     sock.settimeout(0.2)
@@ -669,10 +687,11 @@ def measure_stream(plan: Plan, work: Path, rate_hz: float, rerun: bool, block_s:
     reader = threading.Thread(target=drain, daemon=True)
     reader.start()
     block_s = Config().sensor.block_s if block_s is None else block_s
-    tag = f"{int(rate_hz)}_{'rerun' if rerun else 'norerun'}_{block_s:g}"
+    aligned = Config().sensor.align_reads if aligned is None else aligned
+    tag = f"{int(rate_hz)}_{'rerun' if rerun else 'norerun'}_{block_s:g}{'' if aligned else '_unaligned'}"
     config_path = work / f"stream_{tag}.toml"
     config_path.write_text(
-        f"[sensor]\nblock_s = {block_s!r}\n[sensor.sim]\nrate_hz = {rate_hz!r}\n"
+        f"[sensor]\nblock_s = {block_s!r}\nalign_reads = {str(aligned).lower()}\n[sensor.sim]\nrate_hz = {rate_hz!r}\n"
         f'[mavlink]\nconnect = "udpout:127.0.0.1:{port}"\n'
         f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{(work / f"stream_{tag}.rrd").as_posix()}"\n',
         encoding="utf-8",
@@ -707,6 +726,7 @@ def measure_stream(plan: Plan, work: Path, rate_hz: float, rerun: bool, block_s:
         rate_hz=rate_hz,
         rerun=rerun,
         block_s=block_s,
+        aligned=aligned,
         duration_s=plan.stream_s,
         cpu_pct=100.0 * (cpu1 - cpu0) / (wall1 - wall0),
         cpu_pct_lifetime=100.0 * (usage.ru_utime + usage.ru_stime) / wall,
@@ -883,8 +903,8 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
         for rate in plan.stream_rates_hz:
             for rerun in (True, False):
                 streams.append(measure_stream(plan, work, rate, rerun))
-        for rate, block_s in plan.stream_block_variants:
-            streams.append(measure_stream(plan, work, rate, True, block_s))
+        for rate, block_s, aligned in plan.stream_block_variants:
+            streams.append(measure_stream(plan, work, rate, True, block_s, aligned))
         stages = [measure_stages(rate) for rate in plan.stream_rates_hz]
         say(_md_streams(streams, plan) + _md_stages(stages))
 
@@ -928,17 +948,17 @@ def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
             r.replay.median_s <= replay_target,
         )
     )
-    default_block_s = Config().sensor.block_s
-    for s in r.streams:
-        if not s.rerun or s.block_s != default_block_s:
+    defaults = [s for s in r.streams if _default_loop(s)]
+    for s in defaults:
+        if not s.rerun:
             continue
         limit = {1000.0: 3.0, 3200.0: 6.0}.get(s.rate_hz)
         if limit is not None:
             out.append((f"CPU ≤ {limit:g} % at {s.rate_hz:g} Hz, Rerun on", f"{s.cpu_pct:.1f} %", s.cpu_pct <= limit))
     rss = max(s.peak_rss_mb for s in r.streams)
     out.append(("RSS ≤ 250 MB", f"{rss:.0f} MB (largest run)", rss <= 250))
-    p99 = max(s.latency_ms["p99"] for s in r.streams)
-    out.append(("p99 processing latency ≤ 2 ms", f"{p99:.2f} ms (worst run)", p99 <= 2.0))
+    p99 = max(s.latency_ms["p99"] for s in defaults or r.streams)
+    out.append(("p99 processing latency ≤ 2 ms", f"{p99:.2f} ms (worst run, default loop)", p99 <= 2.0))
     by_key = {a.scenario.key: a for a in r.accuracy}
     if "vibration_3g" in by_key:
         sc = by_key["vibration_3g"].scored
@@ -1136,6 +1156,7 @@ def _md_streams(streams: list[StreamCost], plan: Plan) -> str:
                 f"{s.rate_hz:g}",
                 "on" if s.rerun else "off",
                 f"{s.block_s:g}",
+                "yes" if s.aligned else "no",
                 f"{s.cpu_pct:.2f}",
                 f"{s.cpu_pct_lifetime:.2f}",
                 f"{s.peak_rss_mb:.0f}",
@@ -1151,9 +1172,13 @@ def _md_streams(streams: list[StreamCost], plan: Plan) -> str:
         f"{plan.stream_s:g} s per run; "
         f"CPU % of one core over the run after a {plan.stream_warmup_s:g} s warm-up (and over the whole process, "
         "start-up included); latency from reading a block to its MAVLink messages being sent (processing only; "
-        "the filter's group delay is in the filter table); tick age adds the wait for the rest of the block.\n\n"
+        "the filter's group delay is in the filter table); tick age runs from the newest tick's sample time to "
+        "the send, so it adds the wait for the rest of its block. block s is `[sensor] block_s` (the longest "
+        "read); aligned is `[sensor] align_reads` (each read ends on the sample of the next 50 Hz tick: one "
+        "wake-up per tick and no wait after the tick's sample). The rows with block 0.01 s, not aligned, are "
+        "the loop as it was before aligned reads (100 wake-ups/s), for comparison in the same run.\n\n"
     )
-    header = ["rate Hz", "Rerun", "block s", "CPU %", "CPU % incl. start", "peak RSS MB"]
+    header = ["rate Hz", "Rerun", "block s", "aligned", "CPU %", "CPU % incl. start", "peak RSS MB"]
     header += ["latency p50 ms", "latency p99 ms", "latency max ms", "tick age p50 ms", "tick age p99 ms"]
     return text + _table(header, rows) + "\n"
 
@@ -1244,7 +1269,7 @@ def _plots(r: BenchReport, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for rerun in (True, False):
         sel = sorted(
-            (s for s in r.streams if s.rerun == rerun and s.block_s == Config().sensor.block_s), key=lambda s: s.rate_hz
+            (s for s in r.streams if s.rerun == rerun and _default_loop(s)), key=lambda s: s.rate_hz
         )
         ax.plot([s.rate_hz for s in sel], [s.cpu_pct for s in sel], "o-", label=f"Rerun {'on' if rerun else 'off'}")
     ax.set_xlabel("sensor rate (Hz)")
@@ -1260,10 +1285,9 @@ def _plots(r: BenchReport, out: Path) -> None:
 def _plot_configuration_points(ax: Any, results: list[ScenarioResult]) -> None:
     """Each configuration's delay-vs-attenuation point in each vibration scenario (issue 8)."""
     markers = "osD^v<>"
-    for j, res in enumerate(r for r in results if r.configs):
+    shaken = [r for r in results if r.configs and all(np.isfinite(c.attenuation_db) for c in r.configs.values())]
+    for j, res in enumerate(shaken):
         points = [(c.delay_ms, c.attenuation_db, name) for name, c in res.configs.items()]
-        if not all(np.isfinite(a) for _, a, _ in points):
-            continue
         for i, (delay, att, name) in enumerate(points):
             ax.plot(delay, att, markers[j % len(markers)], color=f"C{i}", ms=5, label=name if j == 0 else None)
         ax.plot([p[0] for p in points], [p[1] for p in points], color="0.8", lw=0.5, zorder=0)

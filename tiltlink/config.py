@@ -405,6 +405,7 @@ class FilterSettings:
     lag_limit_deg: float = 5.0  # at most this much prediction (noise is not amplified beyond it)
     lag_deadband_deg_s: float = 1.0  # rates below this are noise: no prediction (soft threshold)
     lag_rate_smoothing_hz: float = 1.0  # the rate used is low-passed at this (0: the Kalman rate as is)
+    lag_settle_s: float = 0.5  # predict only after this long of valid ticks (the rate settles after rejects)
 
     def validate(self, key: str) -> None:
         _check(self.cutoff_hz >= 0.1, f"{key}.cutoff_hz", self.cutoff_hz, "must be >= 0.1 Hz")
@@ -434,6 +435,7 @@ class FilterSettings:
         _check(0 < self.lag_limit_deg <= 45, f"{key}.lag_limit_deg", self.lag_limit_deg, "must be in (0, 45] deg")
         dead = self.lag_deadband_deg_s
         _check(0 <= dead <= 90 and math.isfinite(dead), f"{key}.lag_deadband_deg_s", dead, "must be in [0, 90] deg/s")
+        _check(0 <= self.lag_settle_s <= 60, f"{key}.lag_settle_s", self.lag_settle_s, "must be in [0, 60] s")
         smooth = self.lag_rate_smoothing_hz
         _check(
             smooth >= 0 and math.isfinite(smooth), f"{key}.lag_rate_smoothing_hz", smooth, "must be >= 0 Hz (0: off)"

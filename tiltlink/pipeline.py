@@ -74,6 +74,7 @@ class Pipeline:
         self.clip_total = 0  # samples with any axis at/over the rails
         self._rate_zi: np.ndarray | None = None  # lag compensation's rate smoother (1, 3)
         self._delay_zi: np.ndarray | None = None  # ... and its delay follower (1, 1)
+        self._last_invalid_tick_ns: int | None = None  # ... and its settling (the first tick counts as a reject)
         # After a clipped sample the filter output is wrong for about its settling time.
         self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, sample_rate_hz))
         self.counters = PipelineCounters()
@@ -248,6 +249,20 @@ class Pipeline:
         out, self._delay_zi = signal.lfilter([alpha], [1.0, alpha - 1.0], d, axis=0, zi=self._delay_zi)
         return out[:, 0]
 
+    def _valid_long_enough(self, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """1.0 for ticks that end at least lag_settle_s of valid ticks, else 0.0 (carried across blocks).
+
+        After rejected ticks (an external acceleration, clipping) the Kalman rate holds what it had,
+        then jumps with the first valid ticks: the rate is not a rotation to predict with until it settles.
+        """
+        if self._last_invalid_tick_ns is None:
+            self._last_invalid_tick_ns = int(t[0])
+        start = np.where(valid, _NEVER, t)  # the latest invalid tick up to each tick
+        last_invalid = np.maximum(np.maximum.accumulate(start), self._last_invalid_tick_ns)
+        self._last_invalid_tick_ns = int(last_invalid[-1])
+        settled = valid & (t - last_invalid >= round(self.config.filter.lag_settle_s * 1e9))
+        return settled.astype(np.float64)
+
     def _count_clips(self, block: SampleBlock) -> None:
         u = block.accel_raw
         with np.errstate(invalid="ignore"):
@@ -304,7 +319,7 @@ class Pipeline:
         norm = tilt.norm(m)  # eq. 13 is on the filtered sample, before any prediction
         f = self.config.filter
         if f.lag_compensation:
-            tau = self._prediction_delay_s(delay_s)
+            tau = self._prediction_delay_s(delay_s) * self._valid_long_enough(valid, t)
             m = predict_forward(m, self._smoothed_rates(rates), tau, f.lag_limit_deg, f.lag_deadband_deg_s)
         pitch_deg, roll_deg = tilt.seed_angles_deg(m)
         mav_roll, mav_pitch = tilt.mav_roll_pitch_rad(m)

@@ -401,8 +401,9 @@ def test_disk_full_during_a_run_leaves_mavlink_at_its_rate_and_is_reported_once(
     # From the moment the file stopped at the limit (this test watched it) to the end of the run.
     t_full, t_last = run["t_full"], _last_attitude(run)
     assert t_last - t_full > 6.0, "the disk filled too late to measure"
-    # Found at the next flush, or when the flush the writer died in times out (rerun 0.41 hangs it).
-    assert notices[0][0] - t_full < 12.0
+    # Found at the next flush, or (when rerun 0.41's writer died during a flush, which then hangs)
+    # between two flush slices, where the file is seen at its size limit.
+    assert notices[0][0] - t_full < 3.0
     rate, gap, n = _attitude_rate(run["listener"], t_full, t_last)
     counts = _accounting(err)
     _report(

@@ -453,6 +453,7 @@ def test_close_returns_when_rerun_cannot_disconnect(
     monkeypatch.setattr(rec, "disconnect", never.wait)
     monkeypatch.setattr(rerun_log.rr, "unregister_shutdown", lambda: unregistered.append(True))
     monkeypatch.setattr(rerun_log, "_BROKEN_CLOSE_TIMEOUT_S", 0.2)
+    monkeypatch.setattr(rerun_log, "_FLUSH_TIMEOUT_S", 0.3)
     results = make_results(seed=10, blocks=10)
     for result in results:
         logger.log(result, EPOCH_NS)

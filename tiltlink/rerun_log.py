@@ -33,9 +33,10 @@ dropped samples:
   * below ``_MIN_FREE_BYTES`` free on the file's disk, logging stops while the sink still works,
     so that close() leaves a complete file;
   * a sink that dies anyway (rerun's file writer stops on a write error without raising) is found
-    by the worker's ``flush`` after each batch, which raises (or times out after _FLUSH_TIMEOUT_S
-    when the writer died during that flush). close() then never waits on it for long (see
-    ``_disconnect`` for the rerun 0.41 hang this avoids);
+    by the worker's ``flush`` after each batch, which raises. When the writer dies during that
+    flush, the flush only times out; a file that cannot grow (RLIMIT_FSIZE, a full disk) is then
+    found between flush slices within ~0.5 s (``_flush``). close() then never waits on it for long
+    (see ``_disconnect`` for the rerun 0.41 hang this avoids);
   * a sink slower than the data (slow disk): the queue fills and log() drops and counts samples;
     reported once, after a batch did get through (a dying sink fills the queue too, and then only
     its failure is reported).
@@ -51,6 +52,7 @@ import logging
 import os
 import queue
 import re
+import resource
 import shutil
 import socket
 import threading
@@ -80,6 +82,8 @@ TIMELINE_MONO = "t_mono_ns"
 EVENT_LEVELS = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}
 
 _FLUSH_TIMEOUT_S = 10.0  # a sink that cannot take one batch in this long is treated as failed
+_FLUSH_SLICE_S = 0.5  # ... checked this often for a file that cannot grow (see _flush)
+_FULL_BYTES = 2**20  # less free than this on the file's disk while a flush waits: the disk is full
 _CLOSE_TIMEOUT_S = 30.0  # close() gives the worker, then rerun's disconnect, this long each
 _BROKEN_CLOSE_TIMEOUT_S = 2.0  # ... and a sink that has failed only this long (it may never return)
 _MIN_FREE_BYTES = 64 * 2**20  # the file sink stops, with a complete file, below this much free disk
@@ -704,6 +708,22 @@ class RerunLogger:
         )
         self._notices.append(("warning", "Rerun log behind: samples dropped"))
 
+    def _file_cannot_grow(self) -> str | None:
+        """Why the current file cannot take another byte, or None (it may be a slow disk)."""
+        if self.path is None:
+            return None
+        try:
+            size = self.path.stat().st_size
+            free = _free_bytes(self.path.parent)
+        except OSError:
+            return None
+        limit, _ = resource.getrlimit(resource.RLIMIT_FSIZE)
+        if limit != resource.RLIM_INFINITY and size >= limit:
+            return f"the file is at the process's file size limit ({limit} bytes)"
+        if free < _FULL_BYTES:
+            return f"the disk is full ({free} bytes free)"
+        return None
+
     def _check_free_space(self, folder: Path) -> None:
         """Stops logging, with a complete file, before the disk is full (a full disk wedges rerun 0.41)."""
         try:
@@ -748,7 +768,29 @@ class RerunLogger:
             self._send_events(rec, events)
         if vibrations:
             self._send_vibrations(rec, vibrations)
-        rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
+        self._flush(rec)
+
+    def _flush(self, rec: rr.RecordingStream) -> None:
+        """rec.flush() in slices of _FLUSH_SLICE_S, up to _FLUSH_TIMEOUT_S in all.
+
+        Between slices, a file that cannot grow (at the process's RLIMIT_FSIZE, or on a disk with
+        almost nothing free) is a failure at once: when rerun 0.41's writer dies during a flush, that
+        flush only ever times out, and a slow disk would look the same for the whole timeout.
+        """
+        deadline = time.monotonic() + _FLUSH_TIMEOUT_S
+        while True:
+            started = time.monotonic()
+            slice_s = max(0.01, min(_FLUSH_SLICE_S, deadline - started))
+            try:
+                rec.flush(timeout_sec=slice_s)
+                return
+            except RuntimeError as exc:
+                if "timed out" not in str(exc).lower() or time.monotonic() >= deadline:
+                    raise
+                full = self._file_cannot_grow()
+                if full is not None:
+                    raise RuntimeError(f"{_one_line(exc)}: {full}") from exc
+                time.sleep(max(0.0, started + slice_s - time.monotonic()))  # never a busy loop
 
     def _send_vibrations(self, rec: rr.RecordingStream, items: list[_Vibration]) -> None:
         """vibration/level (VIBE x, y, z, m/s^2), vibration/lines_hz (tracked lines), vibration/clipped

@@ -629,3 +629,25 @@ def test_not_required_a_sink_that_cannot_start_is_one_warning_and_a_counter(
             assert where in warnings[0], warnings
     with pytest.raises(OutputError, match=r"\[rerun\] dir"):
         RerunLogger(RerunSettings(sink="file", dir=str(tmp_path / "f" / "x"))).open()
+
+
+@pytest.mark.parametrize(
+    ("toml", "message"),
+    [
+        ("rotate_mb = -1.0", "[rerun].rotate_mb = -1.0: must be >= 0 (0: off)"),
+        ("rotate_min = inf", "[rerun].rotate_min = inf: must be finite"),
+        ("max_total_mb = 150.0", "[rerun].max_total_mb = 150.0: must be 0 (keep all) or >= 2 x rotate_mb (200 MB)"),
+        ("live_memory_mb = 0.0", "[rerun].live_memory_mb = 0.0: must be in [0.1, 1e6] MB"),
+        ('required = "yes"', "[rerun].required"),
+    ],
+)
+def test_rerun_rotation_and_memory_settings_are_checked(tmp_path: Path, toml: str, message: str) -> None:
+    from tiltlink.config import load_config
+    from tiltlink.errors import ConfigError
+
+    path = tmp_path / "bad.toml"
+    path.write_text(f"[rerun]\n{toml}\n")
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert message in str(caught.value) and "bad.toml" in str(caught.value)
+    assert "\n" not in str(caught.value)

@@ -594,6 +594,9 @@ def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(t
     t_kept = np.concatenate([read_rrd(p).t_mono_ns for p in kept])
     np.testing.assert_array_equal(t_kept, t_all[len(t_all) - len(t_kept) :])
     subprocess.run([rerun_cli(), "rrd", "verify", *map(str, kept)], check=True, capture_output=True, timeout=60)
+    # One recording id for all segments: a viewer opening several shows one recording.
+    ids = {entry.recording_id for p in kept for entry in rr.chunk.RrdReader(p).recordings()}
+    assert len(ids) == 1, ids
 
 
 def test_not_required_a_sink_that_cannot_start_is_one_warning_and_a_counter(

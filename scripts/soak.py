@@ -103,14 +103,16 @@ class Listener(threading.Thread):
         self.sock.close()
 
 
-def write_config(out: Path, port: int, rate_hz: float, output_hz: float) -> Path:
+def write_config(
+    out: Path, port: int, rate_hz: float, output_hz: float, sink: str = "file", rerun_extra: tuple[str, ...] = ()
+) -> Path:
     config = out / "soak.toml"
     config.write_text(
         "# written by scripts/soak.py\n"
         f'[sensor]\ndriver = "sim"\n[sensor.sim]\nrate_hz = {rate_hz!r}\nrealtime = true\n'
         f"[output]\nrate_hz = {output_hz!r}\n"
         f'[mavlink]\nconnect = "udpout:127.0.0.1:{port}"\n'
-        f'[rerun]\nsink = "file"\ndir = "{out / "logs"}"\n',
+        f'[rerun]\nsink = "{sink}"\ndir = "{out / "logs"}"\n' + "".join(f"{item}\n" for item in rerun_extra),
         encoding="utf-8",
     )
     return config
@@ -132,7 +134,7 @@ def soak(args: argparse.Namespace) -> dict[str, Any]:
     duration_s = args.minutes * 60.0
     listener = Listener()
     listener.start()
-    config = write_config(out, listener.port, args.rate_hz, args.output_hz)
+    config = write_config(out, listener.port, args.rate_hz, args.output_hz, args.rerun_sink, tuple(args.rerun))
     log_path = out / "tiltlink.log"
     samples: list[dict[str, float]] = []
     started = time.monotonic()
@@ -244,6 +246,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period (default: %(default)s)")
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="sim sample rate (default: %(default)s)")
     parser.add_argument("--output-hz", type=float, default=50.0, help="[output] rate_hz (default: %(default)s)")
+    parser.add_argument("--rerun-sink", choices=("file", "off"), default="file", help="(default: %(default)s)")
+    parser.add_argument(
+        "--rerun", action="append", default=[], metavar="KEY=VALUE", help="another [rerun] setting (TOML)"
+    )
     parser.add_argument("--out", default="soak", help="folder for the config, log, .rrd and soak.json")
     args = parser.parse_args(argv)
     if args.warmup_min is None:

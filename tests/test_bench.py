@@ -89,11 +89,12 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     replay = by_header[("samples", "ticks", "median wall s", "runs s", "start-up s")]
     assert _number(replay[0][0]) == 100_000 and _number(replay[0][1]) > 0
     streaming = next(
-        rows for header, rows in by_header.items() if header[:4] == ("rate Hz", "Rerun", "block s", "CPU %")
+        rows for header, rows in by_header.items() if header[:5] == ("rate Hz", "Rerun", "block s", "aligned", "CPU %")
     )
     assert {(r[0], r[1]) for r in streaming} == {("1000", "on"), ("1000", "off"), ("3200", "on"), ("3200", "off")}
     for row in streaming:
-        assert all(_number(c) >= 0 for c in row[2:])
+        assert row[3] in ("yes", "no")
+        assert all(_number(c) >= 0 for c in [row[2], *row[4:]])
     filters = [t[1:] for t in tables if tuple(t[0][:3]) == ("order", "cutoff Hz", "delay ms")]
     assert len(filters) == 2
     assert all(_number(r[2]) > 0 for t in filters for r in t)  # group delay is positive for every design

@@ -301,3 +301,18 @@ def test_no_prediction_until_the_ticks_have_been_valid_for_lag_settle_s() -> Non
     assert same[(t > 3.1) & (t < resumed)].all()
     assert 0.5 <= resumed - 3.3 < 0.5 + 0.1  # valid again from ~3.3 s (the filter's hold-off), then 0.5 s
     assert not same[t > 5.0].any() and same[t < 0.5].all()  # predicting in a steady turn, not at the start
+
+
+def test_tracked_filter_transform_state_equals_filtering_the_rotated_input() -> None:
+    """A new mount trim mid-stream: as if the rotated samples had been filtered all along (the tracker's
+    summed power and the VIBE total are rotation-invariant, the linear stages rotate their state)."""
+    from scipy.spatial.transform import Rotation
+
+    x = _signal(4000, seed=9)
+    r = Rotation.from_euler("xy", [4.0, -2.5], degrees=True).as_matrix()
+    f = TrackedFilter(TRACKED, FS)
+    f.process(x[:2500])
+    f.transform_state(r)
+    after = f.process(x[2500:] @ r.T)
+    reference = TrackedFilter(TRACKED, FS).process(x @ r.T)[2500:]
+    np.testing.assert_allclose(after, reference, rtol=0, atol=1e-9)

@@ -1043,7 +1043,10 @@ def overall(results: list[ScenarioResult]) -> dict[str, tuple[float, float]]:
     return out
 
 
-CHEAP_RATIO = 0.8  # a configuration for the defaults keeps >= this share of the fixed filter's throughput
+# A configuration for the defaults keeps at least this share of the fixed filter's throughput: the
+# tracked filter's per-analysis Python costs ~5x, lag compensation's per-tick work a few %, and a
+# loaded machine moves single figures by 20 % or more, so the line sits between the two.
+CHEAP_RATIO = 0.5
 
 
 def best_configuration(results: list[ScenarioResult], throughput: dict[str, float] | None = None) -> str:

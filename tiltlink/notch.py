@@ -182,7 +182,7 @@ class TrackedFilter:
                 snr_db=s.track_snr_db,
                 channels=self.channels,
             )
-            tracker._buffer, tracker._count = self._tracker._buffer, self._tracker._count
+            tracker.continue_from(self._tracker)
             self._tracker = tracker
         if self._notch is not None:
             self._notch.set_sos(
@@ -210,8 +210,8 @@ class TrackedFilter:
         self._lowpass.transform_state(a)
         if self._notch is not None:
             self._notch.transform_state(a)
-        if self._tracker is not None and len(self._tracker._buffer):
-            self._tracker._buffer = self._tracker._buffer @ a.T
+        if self._tracker is not None:
+            self._tracker.transform_buffer(a)
         if self._level is not None:
             self._level.transform_state(a)
 

@@ -128,6 +128,15 @@ class PeakTracker:
         self._buffer = np.zeros((0, self.channels))
         self._count = 0
 
+    def continue_from(self, other: PeakTracker) -> None:
+        """Takes over another tracker's window and sample count (new settings, same stream)."""
+        self._buffer, self._count = other._buffer.copy(), other._count
+
+    def transform_buffer(self, matrix: ArrayLike) -> None:
+        """A linear map of the channels of the window (a new mount trim: the samples as they would have been)."""
+        if len(self._buffer):
+            self._buffer = self._buffer @ np.asarray(matrix, dtype=np.float64).T
+
     def frame_positions(self, start_count: int, n: int) -> np.ndarray:
         """In-block positions of the frame ends for a block of n samples starting at sample count start_count."""
         first = max(self.fft_length, (start_count // self.hop + 1) * self.hop)

@@ -280,7 +280,7 @@ class SensorSettings:
     reconnect_min_s: float = 0.1  # a lost or missing sensor is reopened after this wait, doubling each failure
     reconnect_max_s: float = 0.5  # ... up to this wait (with probe_s, it bounds the recovery after a replug)
     gap_burst_s: float = 1.0  # lost-sample gaps closer than this are one burst: one warning, not one per gap
-    stuck_s: float = 0.5  # all axes bitwise unchanged for longer than this: the sensor is stuck (lost); 0: off
+    stuck_s: float = 0.5  # all axes bitwise unchanged for longer than this: a stuck sensor (lost); 0: off; not sim/csv
     rate_tolerance: float = 0.2  # samples/s this far (a fraction) from the expected rate: warned once; 0: off
     rate_stop_factor: float = 2.0  # beyond this factor either way no tilt is sent until the rate is back; 0: off
     rate_window_s: float = 2.0  # the sample rate is measured over windows of this much host time

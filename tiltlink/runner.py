@@ -151,7 +151,8 @@ def run(
                 if watch is not None:
                     summary.sensor_stuck += watch.stuck_episodes
                     summary.rate_episodes += watch.rate_episodes
-                watch = SensorWatch(current.sensor, driver.sample_rate_hz, paced=_paced(current))
+                live = current.sensor.driver not in ("sim", "csv")  # hardware can get stuck; a recording cannot
+                watch = SensorWatch(current.sensor, driver.sample_rate_hz, paced=_paced(current), live=live)
                 if services is None:
                     services = _Services(config, config_path, driver.sample_rate_hz, pipeline, mav, rerun, health)
                     _announce(mav, rerun, now, Event("info", f"tiltlink started: {driver.describe()}"))

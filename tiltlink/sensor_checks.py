@@ -160,12 +160,14 @@ class SensorWatch:
     """The stuck and rate checks for one sensor connection (a new one after each reconnect).
 
     ``paced``: False for a source read as fast as it goes (sim or csv with realtime = false), whose
-    rate per host second means nothing: only the stuck check runs.
+    rate per host second means nothing: no rate check. ``live``: False for a source tiltlink makes
+    or plays (sim, csv): a recording, or a synthetic one, plays what it holds, constant rows
+    included: no stuck check.
     """
 
-    def __init__(self, settings: SensorSettings, nominal_hz: float, *, paced: bool = True) -> None:
+    def __init__(self, settings: SensorSettings, nominal_hz: float, *, paced: bool = True, live: bool = True) -> None:
         self._stuck_s = settings.stuck_s
-        self._stuck = StuckDetector(settings.stuck_s)
+        self._stuck = StuckDetector(settings.stuck_s if live else 0.0)
         tolerance = settings.rate_tolerance if paced else 0.0
         self.rate = RateMonitor(nominal_hz, tolerance, settings.rate_stop_factor, settings.rate_window_s)
         self.stuck = False

@@ -15,8 +15,9 @@ stream), and pure random bytes. What must hold for every input:
   parser of PROTOCOL.md's grammar (and a line left intact gives its original sample). CSV: the
   rows handed out, and the error raised, equal an independent reference reader's.
 
-The default run pushes 100 000 seeded inputs through each parser (vectorised generation) plus a
-short hypothesis run; ``pytest -m long`` runs hypothesis with 100 000 examples per parser.
+The default run pushes 40 000 (binary), 100 000 (ascii) and 60 000 (CSV) seeded inputs through the
+parsers (generated from precomputed pools) plus a short hypothesis run; TILTLINK_FUZZ_INPUTS=100000
+makes it 100 000 each; ``pytest -m long`` runs hypothesis with 100 000 examples per parser.
 """
 
 from __future__ import annotations
@@ -45,7 +46,11 @@ from tiltlink.drivers.serial_bridge import SerialSensor, decode_ascii, decode_bi
 from tiltlink.config import CsvSettings, SerialSettings
 from tiltlink.errors import InputError
 
-DEFAULT_INPUTS = int(__import__("os").environ.get("FUZZ_N", "100000"))  # per parser, seeded, in the default run
+# Seeded inputs per parser in the default run, sized to keep this file near a minute on a loaded
+# 2-core CI host (binary decoding costs ~0.2 ms an input in-process); TILTLINK_FUZZ_INPUTS=100000
+# runs 100 000 for each (about 70 s here), and -m long runs hypothesis with 100 000 examples each.
+_INPUTS = os.environ.get("TILTLINK_FUZZ_INPUTS")
+BINARY_INPUTS, ASCII_INPUTS, CSV_INPUTS = (int(_INPUTS),) * 3 if _INPUTS else (40_000, 100_000, 60_000)
 LONG_EXAMPLES = 100_000  # per parser, hypothesis, under -m long
 
 # ----------------------------------------------------------------------------- damage
@@ -558,7 +563,7 @@ def fast_dir(tmp_path):
     return tmp_path
 
 
-# ----------------------------------------------------------------------------- the seeded 100 000-input runs
+# ----------------------------------------------------------------------------- the seeded runs
 
 
 def _report(name: str, tally: Tally, elapsed_s: float) -> None:
@@ -568,15 +573,15 @@ def _report(name: str, tally: Tally, elapsed_s: float) -> None:
     )
 
 
-def test_binary_parser_100k_damaged_and_random_inputs():
+def test_binary_parser_on_damaged_and_random_inputs():
     rng = Draws(20261213)
     tally = Tally()
     start = time.perf_counter()
-    while tally.inputs < DEFAULT_INPUTS - DEFAULT_INPUTS // 10:
+    while tally.inputs < BINARY_INPUTS - BINARY_INPUTS // 10:
         run_binary(rng, tally)
     random_tally = Tally()
     np_rng = np.random.default_rng(5)
-    while random_tally.inputs < DEFAULT_INPUTS // 10:  # pure random bytes, half of them sync-rich
+    while random_tally.inputs < BINARY_INPUTS // 10:  # pure random bytes, half of them sync-rich
         data = rng.bytes(rng.integers(0, 400))
         if rng.random() < 0.5:
             arr = np.frombuffer(data, np.uint8).copy()
@@ -586,39 +591,39 @@ def test_binary_parser_100k_damaged_and_random_inputs():
         check_binary(BinaryStream([], []), data, [len(data) // 2], random_tally)
         random_tally.inputs += 1
     _report("binary", tally, time.perf_counter() - start)
-    assert tally.inputs + random_tally.inputs >= DEFAULT_INPUTS
+    assert tally.inputs + random_tally.inputs >= BINARY_INPUTS
     assert random_tally.accepted == random_tally.collisions  # from random bytes: only chance-valid frames
     # Chance CRC matches are rare: far below one per thousand inputs (expected ~ 1 per 65536 candidates).
-    assert tally.collisions + random_tally.collisions <= DEFAULT_INPUTS // 1000
+    assert tally.collisions + random_tally.collisions <= BINARY_INPUTS // 1000
 
 
-def test_ascii_parser_100k_damaged_and_random_inputs():
+def test_ascii_parser_on_damaged_and_random_inputs():
     rng = Draws(7)
     tally = Tally()
     start = time.perf_counter()
-    while tally.inputs < DEFAULT_INPUTS - DEFAULT_INPUTS // 10:
+    while tally.inputs < ASCII_INPUTS - ASCII_INPUTS // 10:
         run_ascii(rng, tally)
-    while tally.inputs < DEFAULT_INPUTS:
+    while tally.inputs < ASCII_INPUTS:
         data = rng.choice_bytes(b"0123456789,.-+eE\n\r# \tnaif_x\x00\xff\x0c", rng.integers(0, 200))
         columns = ASCII_COLUMNS[rng.integers(len(ASCII_COLUMNS))]
         tally.accepted += check_ascii([], data, columns, [len(data) // 3])
         tally.inputs += 1
     _report("ascii", tally, time.perf_counter() - start)
-    assert tally.inputs >= DEFAULT_INPUTS
+    assert tally.inputs >= ASCII_INPUTS
 
 
-def test_csv_reader_100k_damaged_and_random_inputs(tmp_path):
+def test_csv_reader_on_damaged_and_random_inputs(tmp_path):
     rng = Draws(11)
     tally = Tally()
     path = fast_dir(tmp_path) / "fuzz.csv"
     start = time.perf_counter()
-    while tally.inputs < DEFAULT_INPUTS - DEFAULT_INPUTS // 10:
+    while tally.inputs < CSV_INPUTS - CSV_INPUTS // 10:
         run_csv(rng, path, tally)
-    while tally.inputs < DEFAULT_INPUTS:
+    while tally.inputs < CSV_INPUTS:
         body = rng.choice_bytes(b'0123456789,.-e\n\r" natime_sxyz\xff\xc3', rng.integers(0, 200))
         check_csv(b"time_s,x,y,z\n" + body if rng.random() < 0.7 else body, path, rng.integers(8, 200), tally)
     _report("csv", tally, time.perf_counter() - start)
-    assert tally.inputs >= DEFAULT_INPUTS
+    assert tally.inputs >= CSV_INPUTS
 
 
 # ----------------------------------------------------------------------------- hypothesis

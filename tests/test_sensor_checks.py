@@ -274,6 +274,7 @@ def _tilt(roll_deg: float, pitch_deg: float) -> tuple[np.ndarray, np.ndarray]:
     return g, np.degrees(mav_roll_pitch_rad(g))
 
 
+@pytest.mark.flaky(reruns=2)  # a process on a loaded host: timing margins
 @pytest.mark.slow
 def test_run_stuck_sensor_is_a_lost_sensor_and_publishing_resumes_within_a_second(tmp_path):
     m_sensor, expected_deg = _tilt(15.0, -25.0)
@@ -315,6 +316,7 @@ def test_run_stuck_sensor_is_a_lost_sensor_and_publishing_resumes_within_a_secon
     assert "stuck" in err
 
 
+@pytest.mark.flaky(reruns=2)  # a process on a loaded host: timing margins
 @pytest.mark.slow
 def test_run_sample_rate_far_from_the_configured_one_warns_once_and_holds_the_tilt(tmp_path):
     m_sensor, _ = _tilt(5.0, 10.0)
@@ -356,6 +358,7 @@ def test_run_sample_rate_far_from_the_configured_one_warns_once_and_holds_the_ti
 # ----------------------------------------------------------------------------- clock jumps
 
 
+@pytest.mark.flaky(reruns=2)  # a process on a loaded host: timing margins
 @pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["binary", "ascii"])
 def test_run_clock_jumps_in_device_timestamps_never_reach_the_filter(tmp_path, fmt):

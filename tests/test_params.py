@@ -204,6 +204,7 @@ def _config_text(csv: Path, cutoff_hz: float) -> str:
         f'path = "{csv}"\nrealtime = true\n'
         "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
         f"[filter]  # the low-pass\ncutoff_hz = {cutoff_hz}  # tuned from the ground\n"
+        "lag_compensation = false  # the plain low-pass's step response (issue 8's prediction off)\n"
         '[rerun]\nsink = "off"\n'
         "[mavlink]\npersist_params = true\n"
     )

@@ -550,7 +550,7 @@ def measure_configuration_throughput(plan: Plan, block: int = 16384) -> dict[str
     from tiltlink.drivers.sim import SimSensor
 
     config = Config()
-    n = 1_000_000 if not plan.quick else 200_000
+    n = 1_000_000 if not plan.quick else 100_000
     sim = SimSensor(config.sensor.sim, realtime=False, clock_ns=lambda: 0)
     sim.open()
     samples = sim.samples(0, n)
@@ -1290,15 +1290,19 @@ def _plot_configuration_points(ax: Any, results: list[ScenarioResult]) -> None:
     markers = "osD^v<>"
     shaken = [r for r in results if r.configs and all(np.isfinite(c.attenuation_db) for c in r.configs.values())]
     for j, res in enumerate(shaken):
-        points = [(c.delay_ms, c.attenuation_db, name) for name, c in res.configs.items()]
-        for i, (delay, att, name) in enumerate(points):
-            ax.plot(delay, att, markers[j % len(markers)], color=f"C{i}", ms=5, label=name if j == 0 else None)
-        ax.plot([p[0] for p in points], [p[1] for p in points], color="0.8", lw=0.5, zorder=0)
-        ax.annotate(res.scenario.key, (points[0][0], points[0][1]), fontsize=6)
+        for i, c in enumerate(res.configs.values()):
+            ax.plot(c.delay_ms, c.attenuation_db, markers[j % len(markers)], color=f"C{i}", ms=5, alpha=0.8)
+    colours = [ax.plot([], [], "s", color=f"C{i}", label=name)[0] for i, name in enumerate(CONFIGURATIONS)]
+    shapes = [
+        ax.plot([], [], markers[j % len(markers)], color="0.4", label=res.scenario.key)[0]
+        for j, res in enumerate(shaken)
+    ]
+    first = ax.legend(handles=colours, fontsize=6, loc="lower right", title="configuration", title_fontsize=6)
+    ax.add_artist(first)
+    ax.legend(handles=shapes, fontsize=6, loc="upper left", title="scenario", title_fontsize=6)
     ax.set_xlabel("group delay at DC (ms), median over the run")
     ax.set_ylabel(f"vibration above {VIBRATION_HIGHPASS_HZ:g} Hz removed (dB)")
-    ax.set_title("[filter] configurations in the vibration scenarios (markers: scenario)", fontsize=9)
-    ax.legend(fontsize=6)
+    ax.set_title("[filter] configurations in the vibration scenarios", fontsize=9)
 
 
 def render(r: BenchReport) -> str:

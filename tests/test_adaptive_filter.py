@@ -316,3 +316,35 @@ def test_tracked_filter_transform_state_equals_filtering_the_rotated_input() -> 
     after = f.process(x[2500:] @ r.T)
     reference = TrackedFilter(TRACKED, FS).process(x @ r.T)[2500:]
     np.testing.assert_allclose(after, reference, rtol=0, atol=1e-9)
+
+
+def test_trim_change_with_lag_compensation_is_exact() -> None:
+    """A new mount trim rotates the low-pass, the Kalman filter and the rate smoother: the predicted
+    output is the one a pipeline with the new trim from the start gives (a step would be predicted on)."""
+    from tiltlink import tilt
+    from tiltlink.config import replace
+    from tiltlink.samples import SampleBlock
+
+    rate = 400.0
+    rng = np.random.default_rng(1)
+    t_s = np.arange(int(10 * rate)) / rate
+    m = tilt.gravity_from_roll_pitch(np.radians(-10 + 3.0 * t_s), np.radians(5 * np.sin(0.4 * t_s)))
+    m = m + rng.normal(0, 0.002, m.shape)
+    t_ns = 10**12 + np.round(t_s * 1e9).astype(np.int64)
+    blocks = [SampleBlock(t_ns[i : i + 37], m[i : i + 37]) for i in range(0, len(t_s), 37)]
+    old = replace(Config(), calibration={"offset": (0.0,) * 3, "gain": (1.0,) * 3}, filter={"lag_compensation": True})
+    new = replace(old, mount={"trim_roll_deg": 4.0})
+    changed = Pipeline(old, rate)
+    out = []
+    for i, block in enumerate(blocks):
+        if i == len(blocks) // 2:
+            changed.reconfigure(new)
+        out.append(changed.process(block).ticks)
+    fresh = Pipeline(new, rate)
+    ref = [fresh.process(b).ticks for b in blocks]
+    t = np.concatenate([k.t_mono_ns for k in out])
+    after = t >= blocks[len(blocks) // 2].t_mono_ns[0]
+    for name in ("mav_roll_rad", "rate_frd_rad_s"):
+        got = np.concatenate([getattr(k, name) for k in out])[after]
+        want = np.concatenate([getattr(k, name) for k in ref])[after]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg=name)

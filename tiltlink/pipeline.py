@@ -169,6 +169,10 @@ class Pipeline:
             rotation = tilt.mount_rotation(mount_matrix(old.mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
             change = rotation @ self._rotation.T
             self._lowpass.transform_state(change)
+            self._rates.transform_state(change)
+            if self._rate_zi is not None:  # FRD rates: the same rotation seen through FRD = diag(1, -1, -1) FLU
+                frd = np.diag([1.0, -1.0, -1.0])
+                self._rate_zi = self._rate_zi @ (frd @ change @ frd).T
             if self._hold is not None:
                 self._hold = change @ self._hold
             self._rotation = rotation

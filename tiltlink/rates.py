@@ -90,6 +90,22 @@ class RateEstimator:
         self._steady = None
         self._run_state = None
 
+    def transform_state(self, matrix: np.ndarray) -> None:
+        """A linear map of the tilt frame (a new mount trim, R_new @ R_old.T): as if the mapped m had been filtered.
+
+        F, Q, H, R and P are the same 2 x 2 block on every axis, so mapping m and dm/dt (and a steady
+        run's lfilter state, the same recursion on each column) is the filter of the mapped ticks:
+        the rates do not see the trim as a step (issue 8: lag compensation predicts with them).
+        """
+        a = np.asarray(matrix, dtype=np.float64)
+        self._m = (a @ np.asarray(self._m)).tolist()
+        self._v = (a @ np.asarray(self._v)).tolist()
+        if self._run_state is not None:
+            w_prev, zi = self._run_state
+            w = np.concatenate([a @ w_prev[:3], a @ w_prev[3:]])
+            z = np.hstack([zi[:, :3] @ a.T, zi[:, 3:] @ a.T])
+            self._run_state = (w, z)
+
     def _set_dt(self, dt: float) -> None:
         if self._dt is not None and abs(dt - self._dt) < _DT_TOLERANCE_S:
             return

@@ -288,9 +288,10 @@ def test_tick_messages_are_byte_identical_to_pymavlink_pack() -> None:
     for i in range(count):
         ms = int(time_boot_ms(ticks.t_mono_ns[i : i + 1], EPOCH_NS)[0])
         rr, pr = float(ticks.rate_frd_rad_s[i, 0]), float(ticks.rate_frd_rad_s[i, 1])
+        roll, pitch = float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i])
         q = [float(v) for v in ticks.quaternion[i]]
         for msg in (
-            reference.attitude_encode(ms, float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i]), 0.0, rr, pr, 0.0),
+            reference.attitude_encode(ms, roll, pitch, 0.0, rr, pr, 0.0),
             reference.attitude_quaternion_encode(ms, *q, rr, pr, 0.0, (0.0, 0.0, 0.0, 0.0)),
             reference.named_value_float_encode(ms, b"TILT_PITCH", float(ticks.pitch_deg[i])),
             reference.named_value_float_encode(ms, b"TILT_ROLL", float(ticks.roll_deg[i])),

@@ -148,6 +148,12 @@ class RateEstimator:
                     self._started = True
                 i += 1
                 continue
+            if not valid_list[i]:  # a run of invalid ticks: prediction only, x = F x
+                end = self._invalid_run_end(valid, i)
+                self._predict_run(dt_s[i:end], m_out[i:end], v_out[i:end])
+                have[i:end] = True
+                i = end
+                continue
             if self._steady is not None:
                 end = self._steady_run_end(dt_s, valid, i)
                 if end > i:
@@ -180,6 +186,38 @@ class RateEstimator:
         bad = np.flatnonzero(~ok)
         return i + int(bad[0]) if bad.size else len(valid)
 
+    @staticmethod
+    def _invalid_run_end(valid: np.ndarray, i: int) -> int:
+        good = np.flatnonzero(valid[i:])
+        return i + int(good[0]) if good.size else len(valid)
+
+    def _predict_run(self, dt_s: np.ndarray, m_out: np.ndarray, v_out: np.ndarray) -> None:
+        """``_step(dt, z, False)`` over a run of invalid ticks, the same bits: m_k = m_(k-1) + dt_k v, v fixed.
+
+        m is an accumulate (np.cumsum adds strictly left to right, as the loop does); P takes the
+        predict equations tick by tick on plain floats (data-independent, a few hundred ns a tick).
+        """
+        self._run_state = None
+        self._steady = None
+        v = self._v
+        steps = np.where(dt_s > 0, dt_s, 0.0)
+        acc = np.empty((len(dt_s) + 1, 3))
+        acc[0] = self._m
+        np.multiply(steps[:, None], np.asarray(v)[None, :], out=acc[1:])
+        np.cumsum(acc, axis=0, out=acc)
+        m_out[:] = acc[1:]
+        v_out[:] = v
+        p11, p12, p22 = self._p
+        for dt in dt_s.tolist():
+            if dt > 0:
+                self._set_dt(dt)
+                f12 = self._f12
+                q11, q12, q22 = self._q
+                fp11, fp12 = p11 + f12 * p12, p12 + f12 * p22
+                p11, p12, p22 = fp11 + fp12 * f12 + q11, fp12 + q12, p22 + q22
+        self._p = (p11, p12, p22)
+        self._m = acc[-1].tolist()
+
     def _step(self, dt: float, z: list[float], valid: bool) -> None:
         """One tick of filterpy's predict() and update() on the per-axis 2-state filter (plain floats)."""
         self._run_state = None
@@ -208,8 +246,11 @@ class RateEstimator:
             t21, t22 = a21 * p11 + p12, a21 * p12 + p22
             p11, p12, p22 = t11 * a11 + k1 * r2 * k1, t11 * a21 + t12 + k1 * r2 * k2, t21 * a21 + t22 + k2 * r2 * k2
             self._p = (p11, p12, p22)
-            if predicted and self._steady is None and _close(self._p, before):
-                self._steady = (k1, k2)
+            if predicted and self._steady is None:
+                b11, b12, b22 = before  # P at its fixed point: one tick moved it < _STEADY_RTOL
+                tol = _STEADY_RTOL * max(abs(p11), abs(p12), abs(p22))
+                if abs(p11 - b11) <= tol and abs(p12 - b12) <= tol and abs(p22 - b22) <= tol:
+                    self._steady = (k1, k2)
         else:
             self._p = (p11, p12, p22)
             self._steady = None
@@ -265,21 +306,17 @@ class RateEstimator:
         else:
             w_prev, zi = self._run_state
         prev = np.vstack([w_prev, w[:-1]])
-        u = np.empty_like(w)
-        u[:, :3] = w[:, :3] - a22 * prev[:, :3] + a12 * prev[:, 3:]
-        u[:, 3:] = w[:, 3:] + a21 * prev[:, :3] - a11 * prev[:, 3:]
+        u = np.empty((6, w.shape[0]))  # a row per state: lfilter runs along contiguous memory (same bits)
+        u[:3] = (w[:, :3] - a22 * prev[:, :3] + a12 * prev[:, 3:]).T
+        u[3:] = (w[:, 3:] + a21 * prev[:, :3] - a11 * prev[:, 3:]).T
         den = [1.0, -(a11 + a22), a11 * a22 - a12 * a21]
-        y, zf = signal.lfilter([1.0], den, u, axis=0, zi=zi)
-        self._run_state = (w[-1].copy(), zf)
+        yt, zf = signal.lfilter([1.0], den, u, axis=-1, zi=zi.T)
+        y = yt.T
+        self._run_state = (w[-1].copy(), np.ascontiguousarray(zf.T))
         m_out[:] = y[:, :3]
         v_out[:] = y[:, 3:]
         self._m = y[-1, :3].tolist()
         self._v = y[-1, 3:].tolist()
-
-
-def _close(p: tuple[float, float, float], q: tuple[float, float, float]) -> bool:
-    scale = max(abs(p[0]), abs(p[1]), abs(p[2]))
-    return all(abs(a - b) <= _STEADY_RTOL * scale for a, b in zip(p, q))
 
 
 class FilterpyRateEstimator:

@@ -61,6 +61,15 @@ def test_no_file_means_defaults():
         ({"calibration": {"gain": [0.3, 0.0, 0.3]}}, "[calibration].gain = [0.3, 0.0, 0.3]: every gain must be finite"),
         ({"calibration": {"gain": [0.3, 0.3]}}, "[calibration].gain = [0.3, 0.3]: must be a list of 3 numbers"),
         ({"calibration": {"delta_u": 0}}, "[calibration].delta_u = 0.0: must be in (0, 1)"),
+        (  # s(T) = 1 - 0.04 dT reaches 0 at 50 deg C: a divide by zero inside the chip's range
+            {"calibration": {"gain_temp_coeffs": [[-0.04, 0, 0], [0, 0, 0], [0, 0, 0]]}},
+            "[calibration].gain_temp_coeffs = [[-0.04, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]: the relative "
+            "gain s(T) divides the reading and must stay >= 0.5 from -40 to 85 deg C; x: -1.4 at 85.0 deg C",
+        ),
+        (  # the lowest point of a quadratic inside the range, not at its ends
+            {"calibration": {"gain_temp_coeffs": [[0, 0, 0], [0, 0, 0], [-0.04, 5e-4, 0]]}},
+            "must stay >= 0.5 from -40 to 85 deg C; z: 0.2 at 65.0 deg C",
+        ),
         ({"mount": {"axes": "FFU"}}, "[mount].axes = 'FFU': two axes point along the same line"),
         ({"mount": {"axes": "FRU"}}, "[mount].axes = 'FRU': left-handed"),
         ({"mount": {"axes": "XYZ"}}, "[mount].axes = 'XYZ': must be three letters"),
@@ -91,6 +100,49 @@ def test_errors_name_the_file(tmp_path):
         load_config(path)
     with pytest.raises(ConfigError, match=r"missing.toml: no such config file"):
         load_config(tmp_path / "missing.toml")
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b'{"filter": {"cutoff_hz": 3}}\n', "not valid TOML: Invalid statement (at line 1, column 1)"),  # JSON
+        (b"filter:\n  cutoff_hz: 3\n", "not valid TOML: Expected '=' after a key"),  # YAML
+        (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", "not UTF-8 text (invalid start byte at byte 0)"),  # binary
+        (None, "cannot read: Is a directory"),
+    ],
+    ids=["json", "yaml", "binary", "directory"],
+)
+def test_a_config_file_that_is_not_toml_is_one_line_naming_it_and_exit_2(tmp_path, capsys, content, message):
+    from tiltlink.cli import main
+
+    path = tmp_path / "tiltlink.toml"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert str(exc.value).startswith(f"{path}: {message}") and "\n" not in str(exc.value), str(exc.value)
+    assert main(["run", "--config", str(path), "--duration", "1", "--connect", "udpout:127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"tiltlink: error: {exc.value}"], err
+
+
+def test_a_calibration_that_divides_by_zero_names_the_file_the_key_and_the_range_and_exits_2(tmp_path, capsys):
+    from tiltlink.cli import main
+
+    path = tmp_path / "cal.toml"
+    cases = {
+        "gain = [0.3, 0.0, 0.3]": "[calibration].gain = [0.3, 0.0, 0.3]: every gain must be finite and non-zero",
+        "misalignment = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]": "[calibration].misalignment = ",
+        "gain_temp_coeffs = [[0.0, 0.0, 0.0], [-0.02, 0.0, 0.0], [0.0, 0.0, 0.0]]": "must stay >= 0.5 from -40 to 85",
+    }
+    for line, message in cases.items():
+        path.write_text(f"[calibration]\n{line}\n", encoding="utf-8")
+        assert main(["run", "--config", str(path), "--duration", "1", "--connect", "udpout:127.0.0.1:9"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"tiltlink: error: {path}: "), err
+        assert message in err[0], err
 
 
 def test_every_right_handed_mount_is_accepted_and_only_those():

@@ -41,6 +41,30 @@ def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
         raise ConfigError(f"{key} = {value!r}: {allowed}")
 
 
+# Operating range of the accelerometers tiltlink reads (ADXL345, MPU-6050, LIS3DH, ADXL335: -40..85 deg C).
+CHIP_TEMP_RANGE_C = (-40.0, 85.0)
+MIN_GAIN_SCALE = 0.5  # s(T) below this: a calibration that (nearly) divides by zero, not a real chip's drift
+
+
+def _lowest_on(coeffs: tuple[float, ...], lo: float, hi: float) -> tuple[float, float]:
+    """(min of 1 + sum_k c_k x^(k+1) over x in [lo, hi], the x where it is); k = 0..2 (up to cubic)."""
+    c = (list(coeffs) + [0.0, 0.0, 0.0])[:3]
+
+    def s(x: float) -> float:
+        return 1.0 + c[0] * x + c[1] * x * x + c[2] * x**3
+
+    xs = [lo, hi]
+    a, b, d = 3.0 * c[2], 2.0 * c[1], c[0]  # s'(x) = a x^2 + b x + d
+    if a != 0.0:
+        disc = b * b - 4.0 * a * d
+        if disc >= 0.0:
+            xs += [(-b + sign * math.sqrt(disc)) / (2.0 * a) for sign in (1.0, -1.0)]
+    elif b != 0.0:
+        xs.append(-d / b)
+    inside = [x for x in xs if lo <= x <= hi]
+    return min((s(x), x) for x in inside)
+
+
 def _check_backoff(key: str, min_s: float, max_s: float) -> None:
     """A reconnect backoff: reconnect_min_s in (0, 60], reconnect_max_s in [reconnect_min_s, 60]."""
     _check(0 < min_s <= 60, f"{key}.reconnect_min_s", min_s, "must be in (0, 60] s")
@@ -348,6 +372,16 @@ class CalibrationSettings:
             "every gain must be finite and non-zero (it divides the reading, eq. 8)",
         )
         _check(0 < self.delta_u < 1, f"{key}.delta_u", self.delta_u, "must be in (0, 1)")
+        lo_c, hi_c = CHIP_TEMP_RANGE_C
+        for axis, row in zip("xyz", self.gain_temp_coeffs):
+            lowest, at = _lowest_on(row, lo_c - self.temp_ref_c, hi_c - self.temp_ref_c)
+            _check(
+                lowest >= MIN_GAIN_SCALE,
+                f"{key}.gain_temp_coeffs",
+                [list(r) for r in self.gain_temp_coeffs],
+                f"the relative gain s(T) divides the reading and must stay >= {MIN_GAIN_SCALE:g} from "
+                f"{lo_c:g} to {hi_c:g} deg C; {axis}: {lowest:.3g} at {self.temp_ref_c + at:.1f} deg C",
+            )
 
 
 @dataclass(frozen=True)

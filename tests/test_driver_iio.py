@@ -399,3 +399,151 @@ def test_tiltlink_run_reads_a_buffered_iio_device(tmp_path):
     assert np.max(np.abs(np.array(named["TILT_ROLL"]) - beta3)) < 0.3
     assert np.max(np.abs(np.array(named["TILT_PITCH"]) - alpha3)) < 0.3
     assert (tmp_path / "sys/bus/iio/devices/iio:device0/buffer/enable").read_text() == "0"  # disabled on exit
+
+
+@pytest.mark.flaky(reruns=2)  # a real process, a kernel thread and sockets on a loaded host
+@pytest.mark.slow
+def test_tiltlink_run_survives_the_iio_device_removed_and_back(tmp_path):
+    """Issue 5, IIO device removed: the device's sysfs folder and /dev node vanish (a module unloaded,
+    a sensor unplugged) and come back, 3 times, each time with a different tilt. `tiltlink run` goes on:
+    while the device is gone no ATTITUDE, HEARTBEAT critical, one STATUSTEXT each way; after it is back
+    only the new tilt is published."""
+    import subprocess
+    import sys
+
+    from pymavlink.dialects.v20 import common as mavlink2
+    from test_reliability import ThreadedListener
+
+    from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
+
+    types = {
+        "in_accel_x": (0, "le:s16/16>>0"),
+        "in_accel_y": (1, "le:s16/16>>0"),
+        "in_accel_z": (2, "le:s16/16>>0"),
+        "in_timestamp": (3, "le:s64/64>>0"),
+    }
+    lsb_per_g = 2048
+    elements, size = layout([ScanElement.parse(c, i, t) for c, (i, t) in types.items()])
+    tilts_deg = [(10.0, -20.0), (-35.0, 5.0)]
+    gravity = [gravity_from_roll_pitch(*np.radians(t)) for t in tilts_deg]
+    expected = [np.degrees(mav_roll_pitch_rad(g)) for g in gravity]
+    devices = tmp_path / "sys" / "bus" / "iio" / "devices"
+    node = tmp_path / "dev" / "iio:device0"
+    devices.mkdir(parents=True)
+    node.parent.mkdir()
+    lock = threading.Lock()
+    state = {"fd": None, "m": gravity[0]}
+    rng = np.random.default_rng(5)
+
+    def plug(k: int) -> None:
+        """A whole device built aside and moved in (the /dev node first, already with its writer)."""
+        stage = tmp_path / f"stage{k}"
+        made = make_device(stage, 0, "mpu6050", types, scale=9.80665 / lsb_per_g, rate_hz=1000.0)
+        fd = os.open(stage / "dev" / "iio:device0", os.O_RDWR | os.O_NONBLOCK)
+        os.rename(stage / "dev" / "iio:device0", node)
+        with lock:
+            state["fd"], state["m"] = fd, gravity[k % 2]
+        os.rename(made, devices / "iio:device0")
+
+    def unplug() -> None:
+        shutil.rmtree(devices / "iio:device0")
+        node.unlink()
+        with lock:
+            fd, state["fd"] = state["fd"], None
+        os.close(fd)  # the reader sees the end of the stream
+
+    stop = threading.Event()
+
+    def kernel() -> None:  # 10 scans every 10 ms, stamped with CLOCK_MONOTONIC, while a device is there
+        while not stop.is_set():
+            with lock:
+                fd, m = state["fd"], state["m"]
+                if fd is not None:
+                    counts = np.round((m + rng.normal(0, 0.002, (10, 3))) * lsb_per_g).astype(np.int64)
+                    values = {f"in_accel_{a}": counts[:, i] for i, a in enumerate("xyz")}
+                    values["in_timestamp"] = time.monotonic_ns() - 1_000_000 * np.arange(9, -1, -1)
+                    with contextlib.suppress(BlockingIOError):
+                        os.write(fd, encode_scans(elements, size, values, rng))
+            time.sleep(0.01)
+
+    plug(0)
+    thread = threading.Thread(target=kernel, daemon=True)
+    thread.start()
+    cfg = tmp_path / "iio.toml"
+    cfg.write_text(
+        f'[sensor]\ndriver = "iio"\n[sensor.iio]\nroot = "{tmp_path}"\ntimeout_s = 0.5\n'
+        "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [9.80665, 9.80665, 9.80665]\n"
+        '[mavlink]\nheartbeat_hz = 10.0\nstatustext_min_interval_s = 0.05\n[rerun]\nsink = "off"\n'
+    )
+    listener = ThreadedListener()
+    listener.start()
+    proc = subprocess.Popen(
+        [
+            str(Path(sys.executable).with_name("tiltlink")),
+            "run",
+            "--config",
+            str(cfg),
+            "--connect",
+            f"udpout:127.0.0.1:{listener.port}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    cycles = 3
+    unplugged_at, plugged_at, first_at = [], [], []
+    try:
+        deadline = time.monotonic() + 30
+        while not listener.of_type("ATTITUDE") and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            time.sleep(0.02)
+        assert listener.of_type("ATTITUDE"), "no ATTITUDE at start"
+        for k in range(cycles):
+            time.sleep(1.0)
+            unplugged_at.append(time.monotonic())
+            unplug()
+            time.sleep(1.0)
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            plugged_at.append(time.monotonic())
+            plug(k + 1)
+            deadline = plugged_at[-1] + 10
+            while not listener.of_type("ATTITUDE", since=plugged_at[-1]) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            back = listener.of_type("ATTITUDE", since=plugged_at[-1])
+            assert back, f"no ATTITUDE within 10 s of replug {k}"
+            first_at.append(back[0][0])
+        time.sleep(0.5)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+        stop.set()
+        thread.join(5)
+        with lock:
+            if state["fd"] is not None:
+                os.close(state["fd"])
+        listener.close()
+    assert proc.returncode == 0, err[-2000:]
+    assert "Traceback" not in err
+    recovery_s = np.array(first_at) - np.array(plugged_at)
+    print(f"\nIIO device back: first ATTITUDE after {', '.join(f'{r * 1e3:.0f}' for r in recovery_s)} ms")
+    assert np.max(recovery_s) < 3.0  # backoff <= 0.5 s + an open; the serial replug test measures the 1 s
+    texts = [(t, m.text.removeprefix("tiltlink: ")) for t, m in listener.of_type("STATUSTEXT")]
+    lost = [t for t, x in texts if x.startswith("sensor lost: ")]
+    lost_texts = [x for _, x in texts if x.startswith("sensor lost: ")]
+    back_texts = [t for t, x in texts if x == "sensor back"]
+    assert len(lost) == cycles and len(back_texts) == cycles, texts
+    assert all(x.startswith("sensor lost: IIO iio:device") and "device gone" in x for x in lost_texts), texts
+    attitude = listener.of_type("ATTITUDE")
+    beats = listener.of_type("HEARTBEAT")
+    for k in range(cycles):
+        assert unplugged_at[k] < lost[k] < plugged_at[k] and plugged_at[k] < back_texts[k] < first_at[k] + 0.5
+        assert not [t for t, _ in attitude if lost[k] + 0.05 < t < plugged_at[k]], f"ATTITUDE while gone ({k})"
+        down = [m.system_status for t, m in beats if lost[k] + 0.15 < t < plugged_at[k]]
+        assert down and set(down) == {mavlink2.MAV_STATE_CRITICAL}, (k, down)
+    # Every ATTITUDE is the tilt of the device that was there when it arrived.
+    bounds = [0.0, *plugged_at, float("inf")]
+    for k in range(cycles + 1):
+        inside = np.array([np.degrees([m.roll, m.pitch]) for t, m in attitude if bounds[k] <= t < bounds[k + 1]])
+        assert len(inside), f"no ATTITUDE from device {k}"
+        assert np.max(np.abs(inside - expected[k % 2])) < 0.5, k

@@ -785,7 +785,29 @@ def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite
     u_volts = np.asarray(cal.offset) + np.asarray(cal.gain) * (d.raw / 4096)  # counts -> the driver unit
     result = pipeline.process(SampleBlock(t_ns, u_volts))
     ticks = result.ticks
-    bad = (ticks.t_mono_ns >= 200_000_000) & (ticks.t_mono_ns < 220_000_000)
-    assert bad.any() and not ticks.valid[bad].any()
+    # Each bad sample spoils exactly the tick whose window (the previous tick, this tick] holds it.
+    assert (ticks.t_mono_ns[~ticks.valid] // 1_000_000).tolist() == [200, 260, 300]
     assert set(ticks.reason[~ticks.valid]) == {REASON_NONFINITE}
     assert np.isfinite(result.filtered_tilt_g).all()  # held out of the filter: its state stays finite
+
+    # Published: the valid ticks only, every field finite (pymavlink decodes what went on the wire).
+    import socket
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from tiltlink.config import MavlinkSettings
+    from tiltlink.mavlink_out import MavlinkOutput
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.bind(("127.0.0.1", 0))
+        gcs.settimeout(2.0)
+        with MavlinkOutput(MavlinkSettings(connect=f"udpout:127.0.0.1:{gcs.getsockname()[1]}")) as out:
+            out.send_ticks(ticks, epoch_ns=0)
+        parser = mavlink2.MAVLink(None)
+        sent = []
+        while len([m for m in sent if m.get_type() == "ATTITUDE"]) < int(ticks.valid.sum()):
+            sent += parser.parse_buffer(gcs.recv(65536)) or []
+    attitude = [m for m in sent if m.get_type() == "ATTITUDE"]
+    assert [m.time_boot_ms for m in attitude] == (ticks.t_mono_ns[ticks.valid] // 1_000_000).tolist()
+    fields = [v for m in sent for v in m.to_dict().values() if isinstance(v, float)]
+    assert fields and all(math.isfinite(v) for v in fields)

@@ -275,9 +275,10 @@ def test_tick_messages_are_byte_identical_to_pymavlink_pack() -> None:
     ticks.t_mono_ns[8] = EPOCH_NS - 10**9  # before the epoch: clamped to 0
     ticks.t_mono_ns[9] = EPOCH_NS + 2**33 * 10**6  # clamped to 2**32 - 1
     ticks.pitch_deg[10], ticks.roll_deg[10], ticks.mav_roll_rad[11] = np.nan, np.inf, -np.inf
-    with udp_listener() as listener, MavlinkOutput(
-        settings(f"udpout:127.0.0.1:{listener.getsockname()[1]}", component_id=42)
-    ) as out:
+    with (
+        udp_listener() as listener,
+        MavlinkOutput(settings(f"udpout:127.0.0.1:{listener.getsockname()[1]}", component_id=42)) as out,
+    ):
         datagrams = []
         for part in (slice(0, count // 2), slice(count // 2, count)):  # two halves: the receive buffer holds ~250
             batch = TickBatch(**{f.name: getattr(ticks, f.name)[part] for f in dataclasses.fields(ticks)})
@@ -468,6 +469,31 @@ def test_udpin_sends_are_noops_until_a_peer_has_sent() -> None:
             out.send_heartbeat(critical=False)
             (message,) = decode_datagrams(recv_datagrams(peer, 1))
             assert message.get_type() == "HEARTBEAT" and message.get_srcSystem() == 1
+
+
+def test_udpout_with_nobody_listening_never_fails_and_a_late_peer_gets_what_follows(caplog) -> None:
+    """Issue 5, UDP peer absent: datagrams to a closed port (ICMP port unreachable) are no error, no log line."""
+    port = free_port(socket.SOCK_DGRAM)  # nobody bound to it
+    with MavlinkOutput(settings(f"udpout:127.0.0.1:{port}", statustext_min_interval_s=0.0)) as out:
+        for i in range(50):
+            out.send_heartbeat(critical=False)
+            out.send_ticks(make_ticks([True] * 4, [20_000_000 * (4 * i + k) for k in range(4)]), EPOCH_NS)
+            out.send_statustext("info", "nobody listens")
+            out.poll()
+        assert out.link_up
+        assert (out.counters.write_errors, out.counters.read_errors, out.counters.link_down) == (0, 0, 0)
+        assert out.counters.sent["HEARTBEAT"] == 50 and out.counters.sent["ATTITUDE"] == 200
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+            peer.bind(("127.0.0.1", port))  # the GCS starts late, on the same port
+            peer.settimeout(0.05)
+            out.send_heartbeat(critical=False)
+            out.send_ticks(make_ticks([True], [20_000_000 * 200]), EPOCH_NS)
+            messages = decode_datagrams(recv_datagrams(peer, 4))
+            assert [m.get_type() for m in messages][:2] == ["HEARTBEAT", "ATTITUDE"]
+            assert messages[1].time_boot_ms == 4000
+        assert out.counters.write_errors == 0
+    assert not [r for r in caplog.records if r.levelname in ("WARNING", "ERROR")], caplog.text
 
 
 # ----------------------------------------------------------------------------- 5. serial over a pseudo-terminal

@@ -373,7 +373,8 @@ def test_a_serial_autopilot_port_missing_at_start_and_unplugged_later_is_reopene
     link = tmp_path / "serial" / "by-id" / "usb-ArduPilot_fmuv3-if00"
     link.parent.mkdir(parents=True)
     cfg = tmp_path / "ap.toml"
-    cfg.write_text('[rerun]\nsink = "off"\n[mavlink]\nreconnect_max_s = 0.5\n')
+    rrd = tmp_path / "ap.rrd"
+    cfg.write_text(f'[rerun]\npath = "{rrd}"\n[mavlink]\nreconnect_max_s = 0.5\n')
     received: list = []
     lock = threading.Lock()
     proc = subprocess.Popen(
@@ -398,6 +399,7 @@ def test_a_serial_autopilot_port_missing_at_start_and_unplugged_later_is_reopene
         pty.close()
 
     try:
+        _wait_started(proc, rrd)
         time.sleep(1.0)
         assert proc.poll() is None, proc.communicate()[1][-2000:]  # no port yet: it runs on
         first_plug = time.monotonic()
@@ -427,6 +429,31 @@ def test_a_serial_autopilot_port_missing_at_start_and_unplugged_later_is_reopene
     wall_s, samples = _samples_over_wall(err)
     assert samples >= 0.9 * 400 * (wall_s - 1.0)  # the sim's 400 Hz, all read (start-up aside)
     assert "link down" in err and "link back" in err
+    _assert_recorded_throughout(rrd, err)
+
+
+def _wait_started(proc: subprocess.Popen, rrd: Path) -> None:
+    """Until the run has opened its recording (start-up, rerun's import included, takes seconds on a loaded host)."""
+    deadline = time.monotonic() + 30
+    while not rrd.exists() and time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.05)
+    assert rrd.exists(), "no recording: tiltlink did not start"
+
+
+def _assert_recorded_throughout(rrd: Path, err: str) -> None:
+    """The Rerun log went on while the MAVLink link was away: every sample read is in it, without a hole."""
+    import re
+
+    from tiltlink.rrd_input import read_rrd
+
+    found = re.search(r"read (\d+) samples = Rerun logged (\d+) \+ dropped (\d+)", err)
+    assert found, err[-2000:]
+    read, logged, dropped = map(int, found.groups())
+    assert logged == read and dropped == 0, found.group(0)
+    t_ns = read_rrd(rrd).t_mono_ns
+    assert len(t_ns) == logged
+    assert np.max(np.diff(t_ns)) < 0.01e9  # the sim's 2.5 ms samples, none missing while the link was down
 
 
 @pytest.mark.slow
@@ -436,7 +463,8 @@ def test_a_tcp_autopilot_absent_at_start_and_gone_later_is_reconnected(tmp_path)
     port = probe.getsockname()[1]
     probe.close()
     cfg = tmp_path / "tcp.toml"
-    cfg.write_text('[rerun]\nsink = "off"\n[mavlink]\nreconnect_max_s = 0.5\n')
+    rrd = tmp_path / "tcp.rrd"
+    cfg.write_text(f'[rerun]\npath = "{rrd}"\n[mavlink]\nreconnect_max_s = 0.5\n')
     received: list = []
     lock = threading.Lock()
     proc = subprocess.Popen(
@@ -473,6 +501,7 @@ def test_a_tcp_autopilot_absent_at_start_and_gone_later_is_reconnected(tmp_path)
         server.close()
 
     try:
+        _wait_started(proc, rrd)
         time.sleep(1.0)
         assert proc.poll() is None, proc.communicate()[1][-2000:]  # nobody listening: it runs on
         first = time.monotonic()
@@ -500,6 +529,7 @@ def test_a_tcp_autopilot_absent_at_start_and_gone_later_is_reconnected(tmp_path)
     wall_s, samples = _samples_over_wall(err)
     assert samples >= 0.9 * 400 * (wall_s - 1.0)
     assert "link down" in err and "link back" in err
+    _assert_recorded_throughout(rrd, err)
 
 
 # ----------------------------------------------------------------------------- systemd watchdog
@@ -629,6 +659,7 @@ def test_a_bridge_that_stops_sending_is_a_lost_sensor_and_is_back_when_it_sends_
     lost = [(t, x) for t, x in texts if x.startswith("sensor lost: ")]
     assert [x for _, x in lost] == ["sensor lost: no valid sample for 0.5 s"], texts
     assert silent + 0.4 < lost[0][0] < silent + 1.5
+    assert not [t for t, _ in listener.of_type("ATTITUDE") if lost[0][0] + 0.05 < t < resumed], "ATTITUDE while lost"
     assert [x for _, x in texts if x == "sensor back"] == ["sensor back"]
     beats = [msg.system_status for t, msg in listener.of_type("HEARTBEAT") if silent + 1.0 < t < resumed]
     assert beats and set(beats) == {mavlink2.MAV_STATE_CRITICAL}

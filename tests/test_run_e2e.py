@@ -250,7 +250,9 @@ def test_replay_gives_the_same_angles_as_the_live_run(runs, tmp_path):
         assert np.radians(r["mav_pitch_deg"]) == pytest.approx(m.pitch, abs=1e-6)
 
 
-def test_sigterm_closes_the_recording(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_closes_the_recording(tmp_path, signum):
+    """SIGTERM (systemd stop) and SIGINT (Ctrl-C): exit 0, the recording closed with its footer, verified."""
     listener = Listener()
     rrd = tmp_path / "term.rrd"
     cfg = _write_config(tmp_path / "term.toml", rrd)
@@ -266,13 +268,14 @@ def test_sigterm_closes_the_recording(tmp_path):
         while time.monotonic() < deadline and len(listener.messages["ATTITUDE"]) < 100:
             listener.pump()
         assert len(listener.messages["ATTITUDE"]) >= 100
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
         listener.close()
     assert proc.returncode == 0, err
+    assert "Traceback" not in err and f"{signal.Signals(signum).name}: stopping" in err, err[-2000:]
     verify = subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
 

@@ -373,6 +373,42 @@ def test_commands_for_another_system_are_ignored_and_any_system_needs_the_settin
                 out.close()
 
 
+def test_messages_for_another_component_or_system_are_not_acted_on() -> None:
+    """PARAM_SET, PARAM_REQUEST_* and COMMAND_LONG addressed to the autopilot (component 1) or to another
+    system change nothing and get no answer; parameters also answer the component broadcast (0), commands not."""
+    config = Config()
+    with GcsPeer() as gcs:
+        settings = MavlinkSettings(connect=f"udpout:127.0.0.1:{gcs.port}", system_id=1)
+        out = MavlinkOutput(settings)
+        out.open()
+        table = ParamTable(config, 400.0)
+        out.attach(table, Commands(out.intervals, out.request_message, None), tick_period_us=20_000)
+        try:
+            out.send_heartbeat(critical=False)
+            assert gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT", out.poll)
+            gcs.heartbeat()
+            set_cutoff = (b"TILT_LPF_HZ", 2.0, mavlink2.MAV_PARAM_TYPE_REAL32)
+            request = (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, 0, cmd.MSG_ATTITUDE, -1, 0, 0, 0, 0, 0)
+            for target in ((1, 1), (2, 191), (2, 0), (1, 190)):
+                gcs.send(gcs.mav.param_set_encode(*target, *set_cutoff))
+                gcs.send(gcs.mav.param_request_list_encode(*target))
+                gcs.send(gcs.mav.param_request_read_encode(*target, b"TILT_LPF_HZ", -1))
+                gcs.send(gcs.mav.command_long_encode(*target, *request))
+            gcs.send(gcs.mav.command_long_encode(1, 0, *request))  # a command to every component: not ours to ack
+            answered = gcs.wait_for(lambda m: m.get_type() in ("PARAM_VALUE", "COMMAND_ACK"), out.poll, 1.0)
+            assert answered is None, answered
+            assert table.config.filter.cutoff_hz == config.filter.cutoff_hz and out.intervals.intervals_us == {}
+            # The same messages to us are acted on: the filter of the table changes, the interval is set.
+            gcs.send(gcs.mav.param_set_encode(1, 0, *set_cutoff))
+            value = _answered(gcs, out, "PARAM_VALUE", 5)
+            assert (value.param_id, value.param_value) == ("TILT_LPF_HZ", 2.0) and table.config.filter.cutoff_hz == 2.0
+            gcs.send(gcs.mav.command_long_encode(1, 191, *request))
+            assert _answered(gcs, out, "COMMAND_ACK", 5).result == mavlink2.MAV_RESULT_ACCEPTED
+            assert out.intervals.intervals_us == {cmd.MSG_ATTITUDE: -1}
+        finally:
+            out.close()
+
+
 # ----------------------------------------------------------------------------- a running `tiltlink run`
 
 

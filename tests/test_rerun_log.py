@@ -573,6 +573,7 @@ def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(t
     settings = RerunSettings(
         sink="file", path=str(tmp_path / "run.rrd"), batch_s=0.05, rotate_mb=0.05, max_total_mb=0.5
     )
+    threads_before = len(os.listdir("/proc/self/task"))  # OS threads: rerun's own are not in threading
     logger = RerunLogger(settings)
     logger.open()
     results = make_results(seed=12, blocks=120)
@@ -583,6 +584,11 @@ def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(t
     kept = logger.segments
     names = [p.name for p in kept]
     assert len(names) >= 2 and all(p.exists() for p in kept), names
+    # One rerun stream moves from file to file: rerun never ends a stream's threads (rerun-io/rerun#2116),
+    # so a stream per segment left 4 threads behind at every rotation (the 30-minute soak saw 13 -> 21).
+    started = max(1 if n == "run.rrd" else int(n[len("run-") : -len(".rrd")]) for n in names)
+    assert started >= 5, names
+    assert len(os.listdir("/proc/self/task")) <= threads_before + 6  # the run's two streams: 2 threads each
     written = sorted(tmp_path.glob("run*.rrd"))
     assert bystander.read_bytes() == b"x" * 300_000
     assert sorted([*kept, bystander]) == written, (names, [p.name for p in written])  # nothing else deleted
@@ -597,6 +603,7 @@ def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(t
     # One recording id for all segments: a viewer opening several shows one recording.
     ids = {entry.recording_id for p in kept for entry in rr.chunk.RrdReader(p).recordings()}
     assert len(ids) == 1, ids
+    assert all(rr.chunk.RrdReader(p).blueprints() for p in kept), "every segment opens with the default layout"
 
 
 def test_not_required_a_sink_that_cannot_start_is_one_warning_and_a_counter(

@@ -188,7 +188,8 @@ class RerunLogger:
         # Rotation: every segment is a complete recording of its own (static data, blueprint, footer),
         # all with one recording id so that a viewer opening several merges them into one timeline.
         self._recording_id = str(uuid.uuid4())
-        self._rec_lock = threading.Lock()  # self._rec is swapped by the worker, sensor/info logged by the caller
+        self._rec_lock = threading.Lock()  # the worker moves self._rec to a new file; the caller logs sensor/info
+        self._blueprint_stream: rr.RecordingStream | None = None  # one for the run (see _save)
         self._sensor_info: rr.AnyValues | None = None
         self._segment_started = 0.0  # host monotonic time the current segment was opened
         self._segments: list[Path] = []  # the files of this run still there, oldest first
@@ -348,7 +349,7 @@ class RerunLogger:
             return
         self._stop.set()
         worker.join(timeout=_CLOSE_TIMEOUT_S)
-        rec = self._rec  # after the join: a rotation may have replaced it
+        rec = self._rec
         if worker.is_alive():
             _log.error(
                 "Rerun logger: the worker did not finish in %.0f s; the recording may be incomplete", _CLOSE_TIMEOUT_S
@@ -422,12 +423,20 @@ class RerunLogger:
     def _new_stream(self) -> rr.RecordingStream:
         return rr.RecordingStream(self.recording_name, recording_id=self._recording_id)
 
-    def _start_file(self, path: Path) -> rr.RecordingStream:
-        """A recording streaming to ``path`` with the blueprint and every static entity (sensor/info too)."""
-        rec = self._new_stream()
+    def _start_file(self, path: Path, rec: rr.RecordingStream | None = None) -> rr.RecordingStream:
+        """A recording streaming to ``path`` with the blueprint and every static entity (sensor/info too).
+
+        With ``rec`` (a rotation), that stream moves to the new file: rerun finishes the old file
+        (footer and all) before ``save`` returns, and keeps it when the new one cannot be created.
+        One stream for the whole run, because rerun 0.41 never ends a Python stream's threads
+        (rerun-io/rerun#2116: disconnected, never dropped); a new stream per segment leaked 4
+        threads at every rotation in the 30-minute soak.
+        """
+        reuse = rec is not None
+        rec = rec if rec is not None else self._new_stream()
         try:
             try:
-                rec.save(path, default_blueprint=default_blueprint())
+                self._save(rec, path)
             except (RuntimeError, OSError) as exc:
                 raise OutputError(
                     f"{path}: cannot write the Rerun recording ([rerun] {'path' if self.settings.path else 'dir'}): "
@@ -439,9 +448,39 @@ class RerunLogger:
             if self._sensor_info is not None:
                 rec.log("sensor/info", self._sensor_info, static=True)
         except BaseException:
-            rec.disconnect()
+            if not reuse:
+                rec.disconnect()
             raise
         return rec
+
+    def _save(self, rec: rr.RecordingStream, path: Path) -> None:
+        """``rec.save(path, default_blueprint=default_blueprint())``, without a new blueprint stream per file.
+
+        rerun 0.41's save() builds the blueprint in a new blueprint stream, and a stream's two
+        threads never end (rerun-io/rerun#2116): two threads more at every rotation. One blueprint
+        stream for the run, given a fresh memory sink and the blueprint again for each file, stores
+        the same blueprint. This is rerun's private API (pyproject pins rerun-sdk to 0.41.x); a test
+        checks that every segment holds the blueprint and that rotations leave no thread behind.
+        """
+        import rerun_bindings
+        from rerun.recording_stream import RecordingStream
+
+        if self._blueprint_stream is None:
+            self._blueprint_stream = RecordingStream._from_native(
+                rerun_bindings.new_blueprint(
+                    application_id=self.recording_name,
+                    make_default=False,
+                    make_thread_default=False,
+                    default_enabled=True,
+                )
+            )
+        stream = self._blueprint_stream
+        memory = stream.memory_recording()
+        stream.set_time("blueprint", sequence=0)
+        default_blueprint().to_blueprint()._log_to_stream(stream)
+        rerun_bindings.save(
+            path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=True
+        )
 
     def _segment_path(self) -> Path:
         """The next segment: a fresh timestamped name in [rerun] dir, or <stem>-<n>.rrd beside [rerun] path."""
@@ -474,17 +513,15 @@ class RerunLogger:
 
     def _rotate(self) -> None:
         """Worker: closes the current segment (footer) and goes on in a new file; then applies the size cap."""
-        old = self._rec
-        assert old is not None
+        rec = self._rec
+        assert rec is not None
         path = self._segment_path()
         try:
             with self._rec_lock:
-                rec = self._start_file(path)
-                self._rec = rec
+                self._start_file(path, rec)
         except OutputError as exc:
             self._report_failure(exc)  # the current segment is kept and closed at close()
             return
-        self._disconnect(old)
         with contextlib.suppress(OSError):  # closed, footer and all: what the next segment will weigh too
             self._largest_segment = max(self._largest_segment, self.path.stat().st_size)
         _log.info("Rerun log: %s closed, continuing in %s", self.path, path.name)

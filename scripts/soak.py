@@ -6,10 +6,14 @@ real UDP socket on 127.0.0.1 counting what it sends, samples the child's residen
 (``VmRSS`` in /proc/PID/status), thread count and open file descriptors every ``--sample-s``
 seconds, and at the end checks:
 
-* **memory growth < 5 %**: the median RSS of the last ``--window-min`` minutes against the median
-  RSS of the ``--window-min`` minutes right after the warm-up (``--warmup-min``: the filters settle,
-  Rerun's batcher and the allocator reach their working set). The least-squares RSS slope after the
-  warm-up is reported too (MiB/h), so a slow leak hidden in the noise shows up as a number.
+* **memory growth < 5 %**: the highest and the lowest RSS of the last ``--window-min`` minutes
+  against those of the ``--window-min`` minutes right after the warm-up (``--warmup-min``: the
+  filters settle, Rerun's batcher and the allocator reach their working set); growth is the larger
+  of the two changes. RSS is a sawtooth with Rerun file logging: rerun keeps each chunk's index
+  entry until it writes the file's footer, and a rotation (``[rerun] rotate_min``, 10 min) frees it.
+  A window of one rotation period (the default, 10 min) holds a whole tooth, so the sawtooth
+  compares like with like and a leak raises both its peaks and its troughs. The median growth and
+  the least-squares RSS slope after the warm-up (MiB/h) are reported too, and the sawtooth's height.
 * **queues bounded**: the Rerun queue peak reported by the run is <= ``[rerun] queue_blocks``,
   threads and file descriptors do not grow after the warm-up.
 * **every sample and tick accounted for**: from the run's ``accounting:`` log line at exit,
@@ -194,11 +198,17 @@ def evaluate(
     }
     if early and late:
         base, end = statistics.median(early), statistics.median(late)
-        growth = (end - base) / base
+        peak_growth = (max(late) - max(early)) / max(early)
+        trough_growth = (min(late) - min(early)) / min(early)
+        growth = max(peak_growth, trough_growth)
         report.update(
             rss_after_warmup_kib=base,
             rss_end_kib=end,
             rss_growth_percent=round(100 * growth, 2),
+            rss_peak_growth_percent=round(100 * peak_growth, 2),
+            rss_trough_growth_percent=round(100 * trough_growth, 2),
+            rss_median_growth_percent=round(100 * (end - base) / base, 2),
+            rss_sawtooth_kib=[max(early) - min(early), max(late) - min(late)],
             rss_slope_mib_per_h=round(slope_per_hour([s["t_s"] for s in after], [s["VmRSS"] / 1024 for s in after]), 2),
             threads=[min(s["Threads"] for s in after), max(s["Threads"] for s in after)],
             fds=[min(s["fds"] for s in after), max(s["fds"] for s in after)],
@@ -242,7 +252,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--minutes", type=float, default=30.0, help="run length (default: %(default)s)")
     parser.add_argument("--warmup-min", type=float, default=None, help="default: 3, or a tenth of a short run")
-    parser.add_argument("--window-min", type=float, default=None, help="median window, default: 2 (or a tenth)")
+    parser.add_argument(
+        "--window-min", type=float, default=None, help="RSS window, default: 10 (a rotate_min period) or a third"
+    )
     parser.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period (default: %(default)s)")
     parser.add_argument("--rate-hz", type=float, default=1000.0, help="sim sample rate (default: %(default)s)")
     parser.add_argument("--output-hz", type=float, default=50.0, help="[output] rate_hz (default: %(default)s)")
@@ -255,9 +267,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.warmup_min is None:
         args.warmup_min = min(3.0, args.minutes / 10)
     if args.window_min is None:
-        args.window_min = min(2.0, args.minutes / 10)
+        args.window_min = min(10.0, args.minutes / 3)
     if args.warmup_min + 2 * args.window_min > args.minutes:
-        parser.error("--minutes must cover the warm-up and two median windows")
+        parser.error("--minutes must cover the warm-up and two RSS windows")
     return args
 
 

@@ -55,15 +55,24 @@ GOOD = (
 
 
 def test_soak_verdict_passes_a_flat_trace_and_catches_a_leak_and_a_lost_sample(tmp_path: Path) -> None:
-    """The checks themselves (fast, default run): flat memory passes; 6 % growth or one lost sample fails."""
+    """The checks themselves (fast, default run): flat memory and a sawtooth pass; a leak or one lost sample fails."""
     flat = [200_000.0 + (i % 3) for i in range(121)]
     report = _report(tmp_path, flat, GOOD)
     assert report["passed"], report["checks"]
     assert report["rss_growth_percent"] < 0.01 and report["accounting"]["read"] == 600_000
-    leak = [200_000.0 * (1 + 0.0006 * i) for i in range(121)]  # +7 % over 10 min
+    leak = [200_000.0 * (1 + 0.0012 * i) for i in range(121)]  # +14 % over 10 min: windows 3.3 min apart, +8 %
     report = _report(tmp_path, leak, GOOD)
     assert not report["checks"]["memory growth < 5 %"]
-    assert report["rss_slope_mib_per_h"] > 50
+    assert report["rss_slope_mib_per_h"] > 100
+    # Rerun's footer index: +12 % over each 2-minute segment, back at each rotation; no growth.
+    sawtooth = [200_000.0 * (1 + 0.12 * (i % 24) / 24) for i in range(121)]
+    report = _report(tmp_path, sawtooth, GOOD)
+    assert report["checks"]["memory growth < 5 %"], report
+    assert report["rss_median_growth_percent"] != report["rss_growth_percent"]
+    assert min(report["rss_sawtooth_kib"]) > 0.1 * 200_000
+    # The same sawtooth on a leak: its troughs and peaks both rise.
+    report = _report(tmp_path, [v * (1 + 0.0012 * i) for i, v in enumerate(sawtooth)], GOOD)
+    assert not report["checks"]["memory growth < 5 %"]
     lost = GOOD.replace("dropped 1000", "dropped 999")
     assert not _report(tmp_path, flat, lost)["checks"]["read = Rerun logged + dropped"]
     assert not _report(tmp_path, flat, GOOD.replace("rejected 1000", "rejected 999"))["checks"][

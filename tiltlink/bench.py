@@ -1271,9 +1271,7 @@ def _plots(r: BenchReport, out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for rerun in (True, False):
-        sel = sorted(
-            (s for s in r.streams if s.rerun == rerun and _default_loop(s)), key=lambda s: s.rate_hz
-        )
+        sel = sorted((s for s in r.streams if s.rerun == rerun and _default_loop(s)), key=lambda s: s.rate_hz)
         ax.plot([s.rate_hz for s in sel], [s.cpu_pct for s in sel], "o-", label=f"Rerun {'on' if rerun else 'off'}")
     ax.set_xlabel("sensor rate (Hz)")
     ax.set_ylabel("CPU (% of one core)")

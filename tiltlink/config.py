@@ -571,7 +571,7 @@ class RerunSettings:
     orientation_hz: float = 10.0  # rate of the 3D orientation view
     required: bool = True  # true: no start without the log (exit 1); false: run on without it (one warning)
     rotate_mb: float = 100.0  # file: start a new tiltlink-*.rrd once the current one is this big, MB (0: never)
-    rotate_min: float = 60.0  # file: ... or this old, minutes (0: never)
+    rotate_min: float = 10.0  # file: ... or this old, minutes (0: never); bounds rerun's footer index in memory
     max_total_mb: float = 2000.0  # file: oldest tiltlink-*.rrd of the folder deleted beyond this total, MB (0: off)
     live_memory_mb: float = 64.0  # live: the server keeps at most this much for late viewers (oldest dropped), MB
 

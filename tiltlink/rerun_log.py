@@ -24,8 +24,11 @@ WARNING and the run goes on without Rerun. The recording is split into segments,
 .rrd (blueprint, static entities, sensor/info, footer) with the same recording id, when the
 current one reaches ``rotate_mb`` or ``rotate_min``; before each new segment the oldest files
 named tiltlink-<UTC>.rrd in the folder (with [rerun] path: this run's segments) are deleted while
-the total plus one full segment would exceed ``max_total_mb``. Live: the gRPC server buffers at
-most ``live_memory_mb`` for viewers that connect late (rerun's own default is 1 GiB).
+the total plus one full segment would exceed ``max_total_mb``. rerun keeps an index entry per chunk
+in memory until it writes a file's footer (~2.5 MB a minute at batch_s = 0.5 s, whatever the sample
+rate): ``rotate_min`` (10 min) bounds that memory (the 30-minute soak saw a ~25 MB sawtooth).
+Live: the gRPC server buffers at most ``live_memory_mb`` for viewers that connect late (rerun's own
+default is 1 GiB).
 
 Failures during the run never reach the main loop; each is reported once through ``logging``, once
 as a notice the caller sends as STATUSTEXT (``take_notices``), and the logger becomes a counter of

@@ -75,7 +75,7 @@ def test_no_file_means_defaults():
         ({"mount": {"axes": "XYZ"}}, "[mount].axes = 'XYZ': must be three letters"),
         ({"output": {"rate_hz": 0}}, "[output].rate_hz = 0.0: must be >= 0.1 Hz"),
         ({"sensor": {"driver": "i2c"}}, "[sensor].driver = 'i2c': must be one of sim, csv"),
-        ({"sensor": {"sim": {"rate_hz": -400}}}, "[sensor].sim.rate_hz = -400.0: must be in (0, 100000] Hz"),
+        ({"sensor": {"sim": {"rate_hz": -400}}}, "[sensor].sim.rate_hz = -400.0: must be in [1, 100000] Hz"),
         ({"sensor": {"sim": 3}}, "[sensor].sim must be a table"),
         ({"mavlink": {"component_id": 300}}, "[mavlink].component_id = 300: must be in 1..255"),
         ({"mavlink": {"send_attitude": "yes"}}, "[mavlink].send_attitude = 'yes': must be true or false"),

@@ -118,8 +118,11 @@ def test_extreme_values_are_refused_by_name_or_run(tmp_path: Path, path: tuple[s
         except ConfigError as exc:
             message = str(exc)
             assert "\n" not in message and message.startswith(f"{file}: "), message
+            # the key and what is allowed (a range, a limit, or the other setting it must fit)
+            assert path[-1] in message and ("must" in message or "allowed" in message), message
             continue
         try:
             run_briefly(config)
         except ConfigError as exc:  # refused once the sample rate is known (cutoff vs Nyquist etc.)
-            assert "\n" not in str(exc)
+            message = str(exc)  # names the setting it conflicts with (cutoff_hz vs the sensor's Nyquist, ...)
+            assert "\n" not in message and "must" in message, message

@@ -117,7 +117,7 @@ class SimSettings:
 
     def validate(self, key: str) -> None:
         _check(self.seed >= 0, f"{key}.seed", self.seed, "must be >= 0")
-        _check(0 < self.rate_hz <= 100_000, f"{key}.rate_hz", self.rate_hz, "must be in (0, 100000] Hz")
+        _check(1 <= self.rate_hz <= 100_000, f"{key}.rate_hz", self.rate_hz, "must be in [1, 100000] Hz")
         _check(all(abs(b) > 0 for b in self.gain), f"{key}.gain", list(self.gain), "every gain must be non-zero")
         _check(self.range_g > 1, f"{key}.range_g", self.range_g, "must be > 1 g")
         _check(self.bandwidth_hz > 0, f"{key}.bandwidth_hz", self.bandwidth_hz, "must be > 0")

@@ -266,10 +266,14 @@ def check_binary(
     tally.accepted += len(got)
     if not collision:
         # Completeness: every intact original frame is accepted (its CRC is right, nothing valid overlaps it).
+        # Two intact frames can share a byte (a deletion made the CRC's last byte, 0xA5 by chance, the
+        # next frame's sync): a byte belongs to one frame, so only the first of the two can be accepted.
         accepted = set(got)
-        for key, at in zip(stream.keys, expected_positions):
-            if at >= 0:
-                assert key in accepted, f"intact frame {key} at byte {at} not accepted"
+        for key, at, frame in zip(stream.keys, expected_positions, stream.frames):
+            if at < 0 or key in accepted:
+                continue
+            shared = any(s < at + len(frame) and at < e for s, e in accepted_spans)
+            assert shared, f"intact frame {key} at byte {at} not accepted"
 
 
 def run_binary(rng: Draws, tally: Tally) -> None:

@@ -44,7 +44,8 @@ def _one_error_line(capsys) -> str:
     ],
 )
 @pytest.mark.parametrize("command", ["run", "replay"])
-def test_bad_config_is_one_line_and_exit_2(tmp_path, capsys, toml, message, command):
+def test_bad_config_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, toml, message, command):
+    monkeypatch.chdir(tmp_path)  # the default [rerun] dir, logs/, is relative to where tiltlink runs
     cfg = _config(tmp_path, toml)
     csv_path = tmp_path / "in.csv"
     csv_path.write_text("time_s,x,y,z\n" + "".join(f"{i / 400},1.5,1.5,1.8\n" for i in range(10)))
@@ -58,7 +59,7 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path, capsys, toml, message, comm
     assert line.startswith("tiltlink: error: ") and message in line
     assert str(Path(cfg).name) in line or "Nyquist" in line or "sensor rate" in line
     assert not out.exists()
-    assert not list(tmp_path.glob("*.rrd")) and not (tmp_path / "logs").exists()
+    assert not list(tmp_path.rglob("*.rrd"))  # an error at start leaves no recording, even an empty one
 
 
 @pytest.mark.parametrize(

@@ -342,6 +342,15 @@ class RerunLogger:
         except queue.Full:
             self._dropped_events += 1
 
+    def discard(self) -> None:
+        """Closes and deletes the files this logger wrote: a run that stops at start (a setting that
+        does not fit the sensor, exit 2) leaves no recording behind."""
+        self.close()
+        for path in self._segments:
+            with contextlib.suppress(OSError):
+                path.unlink()
+        self._segments = []
+
     def close(self) -> None:
         """Sends what is queued, flushes and disconnects, so the .rrd is complete. Idempotent."""
         if self._closed:

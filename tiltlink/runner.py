@@ -135,8 +135,9 @@ def run(
                 try:
                     fresh = Pipeline(current, driver.sample_rate_hz, epoch_ns=epoch_ns)
                 except ConfigError as exc:
-                    if services is None:
-                        raise  # at start: the configuration does not fit this sensor (exit 2)
+                    if services is None:  # at start: the configuration does not fit this sensor (exit 2)
+                        rerun.discard()  # nothing was recorded: no empty recording left behind
+                        raise
                     # Reconnected at a rate the settings cannot take (a bad probe?): down again, retried.
                     sensor.lost(driver)
                     driver = None

@@ -15,9 +15,9 @@ stream), and pure random bytes. What must hold for every input:
   parser of PROTOCOL.md's grammar (and a line left intact gives its original sample). CSV: the
   rows handed out, and the error raised, equal an independent reference reader's.
 
-The default run pushes 40 000 (binary), 100 000 (ascii) and 60 000 (CSV) seeded inputs through the
-parsers (generated from precomputed pools) plus a short hypothesis run; TILTLINK_FUZZ_INPUTS=100000
-makes it 100 000 each; ``pytest -m long`` runs hypothesis with 100 000 examples per parser.
+The default run pushes 100 000 seeded inputs through each parser (generated from precomputed
+pools) plus a short hypothesis run; TILTLINK_FUZZ_INPUTS=N sets another count; ``pytest -m long``
+runs hypothesis with 100 000 examples per parser.
 """
 
 from __future__ import annotations
@@ -46,11 +46,11 @@ from tiltlink.drivers.serial_bridge import SerialSensor, decode_ascii, decode_bi
 from tiltlink.config import CsvSettings, SerialSettings
 from tiltlink.errors import InputError
 
-# Seeded inputs per parser in the default run, sized to keep this file near a minute on a loaded
-# 2-core CI host (binary decoding costs ~0.2 ms an input in-process); TILTLINK_FUZZ_INPUTS=100000
-# runs 100 000 for each (about 70 s here), and -m long runs hypothesis with 100 000 examples each.
+# Seeded inputs per parser in the default run: issue 5's 100 000 each (about 2 minutes for this file
+# on a loaded 2-core host; binary decoding costs ~0.2 ms an input in-process). TILTLINK_FUZZ_INPUTS=N
+# sets another count; -m long runs hypothesis with 100 000 examples each.
 _INPUTS = os.environ.get("TILTLINK_FUZZ_INPUTS")
-BINARY_INPUTS, ASCII_INPUTS, CSV_INPUTS = (int(_INPUTS),) * 3 if _INPUTS else (40_000, 100_000, 60_000)
+BINARY_INPUTS, ASCII_INPUTS, CSV_INPUTS = (int(_INPUTS),) * 3 if _INPUTS else (100_000, 100_000, 100_000)
 LONG_EXAMPLES = 100_000  # per parser, hypothesis, under -m long
 
 # ----------------------------------------------------------------------------- damage

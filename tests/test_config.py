@@ -135,6 +135,7 @@ def test_a_calibration_that_divides_by_zero_names_the_file_the_key_and_the_range
     cases = {
         "gain = [0.3, 0.0, 0.3]": "[calibration].gain = [0.3, 0.0, 0.3]: every gain must be finite and non-zero",
         "misalignment = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]": "[calibration].misalignment = ",
+        "misalignment = [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]": "(determinant > 0.5)",  # a mirror
         "gain_temp_coeffs = [[0.0, 0.0, 0.0], [-0.02, 0.0, 0.0], [0.0, 0.0, 0.0]]": "must stay >= 0.5 from -40 to 85",
     }
     for line, message in cases.items():

@@ -359,7 +359,7 @@ class CalibrationSettings:
         rows = [list(r) for r in self.misalignment]
         det = _det3(self.misalignment)
         _check(
-            all(math.isfinite(v) for r in self.misalignment for v in r) and abs(det) > 0.5,
+            all(math.isfinite(v) for r in self.misalignment for v in r) and det > 0.5,  # not a mirror (det < 0)
             f"{key}.misalignment",
             rows,
             "must be a finite 3x3 matrix close to the identity (determinant > 0.5)",

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from installed import tiltlink_argv as _tiltlink
 from tiltlink.drivers import create_driver
 from tiltlink.drivers.iio import IioSensor, ScanElement, layout, list_devices
 
@@ -313,7 +314,6 @@ def test_iio_settings_and_dispatch(tmp_path):
 def test_tiltlink_run_reads_a_buffered_iio_device(tmp_path):
     """`tiltlink run` on a sysfs-shaped root whose /dev/iio:device0 a thread fills at 1 kHz."""
     import subprocess
-    import sys
     from collections import defaultdict
 
     from test_run_e2e import Listener
@@ -358,16 +358,7 @@ def test_tiltlink_run_reads_a_buffered_iio_device(tmp_path):
     listener = Listener()
     try:
         proc = subprocess.Popen(
-            [
-                str(Path(sys.executable).with_name("tiltlink")),
-                "run",
-                "--config",
-                str(cfg),
-                "--duration",
-                "4",
-                "--connect",
-                f"udpout:127.0.0.1:{listener.port}",
-            ],
+            _tiltlink("run", "--config", str(cfg), "--duration", "4", "--connect", f"udpout:127.0.0.1:{listener.port}"),
             stderr=subprocess.PIPE,
             text=True,
             cwd=tmp_path,
@@ -409,7 +400,6 @@ def test_tiltlink_run_survives_the_iio_device_removed_and_back(tmp_path):
     while the device is gone no ATTITUDE, HEARTBEAT critical, one STATUSTEXT each way; after it is back
     only the new tilt is published."""
     import subprocess
-    import sys
 
     from pymavlink.dialects.v20 import common as mavlink2
     from test_reliability import ThreadedListener
@@ -478,14 +468,7 @@ def test_tiltlink_run_survives_the_iio_device_removed_and_back(tmp_path):
     listener = ThreadedListener()
     listener.start()
     proc = subprocess.Popen(
-        [
-            str(Path(sys.executable).with_name("tiltlink")),
-            "run",
-            "--config",
-            str(cfg),
-            "--connect",
-            f"udpout:127.0.0.1:{listener.port}",
-        ],
+        _tiltlink("run", "--config", str(cfg), "--connect", f"udpout:127.0.0.1:{listener.port}"),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,

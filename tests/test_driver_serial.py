@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import re
 import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+from installed import tiltlink_argv as _tiltlink
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
 from test_run_e2e import Listener
 from tiltlink.drivers import create_driver
@@ -325,10 +325,6 @@ def test_serial_settings_are_validated():
 # ----------------------------------------------------------------------------- tiltlink run, end to end
 
 RUN_S = 5.0
-
-
-def _tiltlink(*args: str) -> list[str]:
-    return [str(Path(sys.executable).with_name("tiltlink")), *args]
 
 
 @pytest.fixture(scope="module")

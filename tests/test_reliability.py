@@ -13,13 +13,13 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from installed import tiltlink_argv as _tiltlink
 from pymavlink.dialects.v20 import common as mavlink2
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
 
@@ -29,11 +29,6 @@ CYCLES = 20
 UP_S = 0.5  # the bridge plays this long after tiltlink publishes again
 DOWN_S = 0.3  # unplugged this long
 TILTS_DEG = ((10.0, -20.0), (35.0, 5.0))  # (roll, pitch), alternating per connection
-
-
-def _tiltlink(*args: str) -> list[str]:
-    """The installed console script, as a user runs it (not the source tree on sys.path)."""
-    return [str(Path(sys.executable).with_name("tiltlink")), *args]
 
 
 class ThreadedListener(threading.Thread):

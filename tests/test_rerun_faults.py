@@ -29,17 +29,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from installed import tiltlink_argv as _tiltlink
 from pymavlink.dialects.v20 import common as mavlink2
 
 pytestmark = pytest.mark.slow
 
 RATE_HZ = 50.0  # [output] rate_hz (default)
 CALM = {"sensor.sim": {"ext_accel": False, "vibration_rms_g": 0.0}}
-
-
-def _tiltlink(*args: str) -> list[str]:
-    """The installed console script, as a user runs it (not the source tree on sys.path)."""
-    return [str(Path(sys.executable).with_name("tiltlink")), *args]
 
 
 def _rerun_cli() -> str:

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from installed import tiltlink_argv as _tiltlink
 from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.drivers.sim import SimSensor
 
@@ -29,11 +30,6 @@ from tiltlink.tilt import gravity_from_roll_pitch
 pytestmark = pytest.mark.slow
 
 RUN_S = 10.0
-
-
-def _tiltlink(*args: str) -> list[str]:
-    """The installed console script, as a user runs it (not the source tree on sys.path)."""
-    return [str(Path(sys.executable).with_name("tiltlink")), *args]
 
 
 class Listener:

@@ -11,13 +11,13 @@ import contextlib
 import os
 import re
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from installed import tiltlink_argv as _tiltlink
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
 from test_reliability import ThreadedListener
 from tiltlink.drivers.sim import SimSensor
@@ -219,10 +219,6 @@ class ScriptedBridge(BridgePlayer):
             wait = next_s - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-
-
-def _tiltlink(*args: str) -> list[str]:
-    return [str(Path(sys.executable).with_name("tiltlink")), *args]
 
 
 def _run_bridge(tmp_path: Path, bridge: ScriptedBridge, pty: Pty, extra_sensor: str = "", fmt: str = "binary"):

@@ -207,16 +207,21 @@ class RateEstimator:
         np.cumsum(acc, axis=0, out=acc)
         m_out[:] = acc[1:]
         v_out[:] = v
-        p11, p12, p22 = self._p
+        p = self._p
         for dt in dt_s.tolist():
             if dt > 0:
-                self._set_dt(dt)
-                f12 = self._f12
-                q11, q12, q22 = self._q
-                fp11, fp12 = p11 + f12 * p12, p12 + f12 * p22
-                p11, p12, p22 = fp11 + fp12 * f12 + q11, fp12 + q12, p22 + q22
-        self._p = (p11, p12, p22)
+                p = self._predict_p(dt, p)
+        self._p = p
         self._m = acc[-1].tolist()
+
+    def _predict_p(self, dt: float, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        """P = F P F' + Q for a tick interval dt > 0, per axis (p11, p12, p22), plain floats."""
+        self._set_dt(dt)
+        f12 = self._f12
+        q11, q12, q22 = self._q
+        p11, p12, p22 = p
+        fp11, fp12 = p11 + f12 * p12, p12 + f12 * p22
+        return fp11 + fp12 * f12 + q11, fp12 + q12, p22 + q22
 
     def _step(self, dt: float, z: list[float], valid: bool) -> None:
         """One tick of filterpy's predict() and update() on the per-axis 2-state filter (plain floats)."""
@@ -226,12 +231,8 @@ class RateEstimator:
         m, v = self._m, self._v
         predicted = dt > 0
         if predicted:
-            self._set_dt(dt)
+            p11, p12, p22 = self._predict_p(dt, (p11, p12, p22))  # P = F P F' + Q; x = F x
             f12 = self._f12
-            q11, q12, q22 = self._q
-            # P = F P F' + Q; x = F x
-            fp11, fp12 = p11 + f12 * p12, p12 + f12 * p22
-            p11, p12, p22 = fp11 + fp12 * f12 + q11, fp12 + q12, p22 + q22
             m = [m[0] + f12 * v[0], m[1] + f12 * v[1], m[2] + f12 * v[2]]
         if valid:
             r2 = self._r2

@@ -9,19 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import signal
 
+from tiltlink import kernels
 from tiltlink.config import FilterSettings
-
-try:  # the compiled loop inside signal.sosfilt: the same arithmetic without its per-call checks and copies
-    from scipy.signal._sosfilt import _sosfilt
-except ImportError:  # pragma: no cover - a scipy that moved it: the public function, same results
-    _sosfilt = None
 
 
 def butterworth_sos(settings: FilterSettings, sample_rate_hz: float) -> np.ndarray:
-    """Second-order sections of the digital Butterworth low-pass (scipy.signal.butter)."""
-    return signal.butter(settings.order, settings.cutoff_hz, btype="low", output="sos", fs=sample_rate_hz)
+    """Second-order sections of the digital Butterworth low-pass (scipy.signal.butter's, same bits)."""
+    return kernels.butter_lowpass_sos(settings.order, settings.cutoff_hz, sample_rate_hz)
 
 
 def group_delay_dc_s(settings: FilterSettings, sample_rate_hz: float) -> float:
@@ -53,7 +48,7 @@ class LowPass:
         self.sample_rate_hz = float(sample_rate_hz)
         self.channels = channels
         self._sos = butterworth_sos(settings, sample_rate_hz)
-        self._zi_unit = signal.sosfilt_zi(self._sos)  # (sections, 2): state of a settled unit step
+        self._zi_unit = kernels.sosfilt_zi(self._sos)  # (sections, 2): state of a settled unit step
         self._zi: np.ndarray | None = None  # (sections, 2, channels) once started
         self._last_y: np.ndarray | None = None  # (channels,) the last output, for retune()
 
@@ -68,15 +63,12 @@ class LowPass:
             return x.copy()
         if self._zi is None:
             self._zi = self._zi_unit[:, :, None] * x[0][None, None, :]
-        if _sosfilt is None:
-            y, self._zi = signal.sosfilt(self._sos, x, axis=0, zi=self._zi)
-        else:
-            # What signal.sosfilt(axis=0) does for float64: channels as C-contiguous rows, state
-            # (channels, sections, 2), filtered in place; ~40 us less per call at streaming block sizes.
-            rows = np.array(x.T, dtype=np.float64, order="C")
-            zi = np.ascontiguousarray(self._zi.transpose(2, 0, 1))
-            _sosfilt(self._sos, rows, zi)
-            y, self._zi = rows.T, zi.transpose(1, 2, 0)
+        # What signal.sosfilt(axis=0) does for float64: channels as C-contiguous rows, state
+        # (channels, sections, 2), filtered in place; ~40 us less per call at streaming block sizes.
+        rows = np.array(x.T, dtype=np.float64, order="C")
+        zi = np.ascontiguousarray(self._zi.transpose(2, 0, 1))
+        kernels.sosfilt_inplace(self._sos, rows, zi)
+        y, self._zi = rows.T, zi.transpose(1, 2, 0)
         self._last_y = y[-1].copy()
         return y
 
@@ -88,7 +80,7 @@ class LowPass:
         """
         self.settings = settings
         self._sos = butterworth_sos(settings, self.sample_rate_hz)
-        self._zi_unit = signal.sosfilt_zi(self._sos)
+        self._zi_unit = kernels.sosfilt_zi(self._sos)
         if self._zi is not None and self._last_y is not None:
             self._zi = self._zi_unit[:, :, None] * self._last_y[None, None, :]
 
@@ -121,11 +113,9 @@ class LowPass:
 
 def _sosfilt_rows(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """signal.sosfilt(sos, x, axis=0, zi=zi) for float64 (N, channels) x and (sections, 2, channels) zi."""
-    if _sosfilt is None:
-        return signal.sosfilt(sos, x, axis=0, zi=zi)
     rows = np.array(x.T, dtype=np.float64, order="C")
     z = np.ascontiguousarray(zi.transpose(2, 0, 1))
-    _sosfilt(np.ascontiguousarray(sos, dtype=np.float64), rows, z)
+    kernels.sosfilt_inplace(np.ascontiguousarray(sos, dtype=np.float64), rows, z)
     return rows.T, z.transpose(1, 2, 0)
 
 
@@ -169,7 +159,7 @@ class VaryingSos:
         if n == 0:
             return x.copy()
         if self._zi is None:
-            self._zi = signal.sosfilt_zi(self._sos)[:, :, None] * x[0][None, None, :]
+            self._zi = kernels.sosfilt_zi(self._sos)[:, :, None] * x[0][None, None, :]
             self._x_hist = np.vstack([x[0], x[0]])
         y, self._zi = _sosfilt_rows(self._sos, x, self._zi)
         self._x_hist = np.vstack([self._x_hist, x[-2:]])[-2:]
@@ -178,7 +168,7 @@ class VaryingSos:
     def start_settled(self, value: ArrayLike) -> None:
         """Starts settled on ``value`` (channels,): as if that input had been there forever."""
         v = np.asarray(value, dtype=np.float64).reshape(self.channels)
-        self._zi = signal.sosfilt_zi(self._sos)[:, :, None] * v[None, None, :]
+        self._zi = kernels.sosfilt_zi(self._sos)[:, :, None] * v[None, None, :]
         self._x_hist = np.vstack([v, v])
 
     def set_sos(self, sos: ArrayLike) -> None:

@@ -12,9 +12,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import signal
 
-from tiltlink import tilt
+from tiltlink import kernels, tilt
 from tiltlink.calibration import CalibrationModel
 from tiltlink.config import Config, FilterSettings, mount_matrix
 from tiltlink.filters import LowPass, group_delay_dc_s
@@ -234,7 +233,7 @@ class Pipeline:
         alpha = dt / (dt + 1.0 / (2 * np.pi * fc))
         if self._rate_zi is None:
             self._rate_zi = (1.0 - alpha) * rates[:1]
-        out, self._rate_zi = signal.lfilter([alpha], [1.0, alpha - 1.0], rates, axis=0, zi=self._rate_zi)
+        out, self._rate_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), rates, 0, self._rate_zi)
         return out
 
     def _prediction_delay_s(self, delay_s: np.ndarray) -> np.ndarray:
@@ -250,7 +249,7 @@ class Pipeline:
         d = np.asarray(delay_s, dtype=np.float64).reshape(-1, 1)
         if self._delay_zi is None:
             self._delay_zi = (1.0 - alpha) * d[:1]
-        out, self._delay_zi = signal.lfilter([alpha], [1.0, alpha - 1.0], d, axis=0, zi=self._delay_zi)
+        out, self._delay_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), d, 0, self._delay_zi)
         return out[:, 0]
 
     def _valid_long_enough(self, valid: np.ndarray, t: np.ndarray) -> np.ndarray:

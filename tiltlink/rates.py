@@ -23,12 +23,15 @@ patterns and block splits.
 
 from __future__ import annotations
 
-import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
-from scipy import signal
+from typing import TYPE_CHECKING
 
+import numpy as np
+
+from tiltlink import kernels
 from tiltlink.config import RatesSettings
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
 from tiltlink.tilt import perpendicular_rate, tilt_to_frd
 
 _DT_TOLERANCE_S = 1e-9  # a dt this close to the previous one reuses its F and Q
@@ -37,6 +40,8 @@ _STEADY_RTOL = 1e-13  # P is at its fixed point when one valid tick changes it l
 
 def _model(settings: RatesSettings, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """The 6-state F and Q for a tick interval dt (state order mx, my, mz, vx, vy, vz)."""
+    from filterpy.common import Q_discrete_white_noise  # filterpy imports scipy.stats: ~1 s, the definition only
+
     f1 = np.array([[1.0, dt], [0.0, 1.0]])
     q1 = Q_discrete_white_noise(dim=2, dt=dt, var=settings.process_noise**2)
     eye = np.eye(3)
@@ -45,7 +50,18 @@ def _model(settings: RatesSettings, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return f, q
 
 
+def axis_q(settings: RatesSettings, dt: float) -> tuple[float, float, float]:
+    """Per-axis (q11, q12, q22) of Q_discrete_white_noise(dim=2, dt, var=process_noise^2): its arithmetic, same bits.
+
+    filterpy builds [[.25 dt^4, .5 dt^3], [.5 dt^3, dt^2]] and multiplies by var (tests/test_rates.py compares).
+    """
+    var = settings.process_noise**2
+    return 0.25 * dt**4 * var, 0.5 * dt**3 * var, dt**2 * var
+
+
 def _new_filter(settings: RatesSettings) -> KalmanFilter:
+    from filterpy.kalman import KalmanFilter
+
     kf = KalmanFilter(dim_x=6, dim_z=3)
     kf.H = np.hstack([np.eye(3), np.zeros((3, 3))])
     kf.R = np.eye(3) * settings.measurement_noise**2
@@ -72,8 +88,7 @@ class RateEstimator:
 
     def __init__(self, settings: RatesSettings) -> None:
         self.settings = settings
-        self._kf = _new_filter(settings)  # the model's definition: H, R here, F and Q per dt
-        self._r2 = float(self._kf.R[0, 0])
+        self._r2 = float(settings.measurement_noise**2)  # R = I r^2 (as _new_filter sets it)
         self._dt: float | None = None
         self._f12 = 0.0  # F = [[1, dt], [0, 1]] per axis
         self._q = (0.0, 0.0, 0.0)  # per-axis Q: (q11, q12, q22)
@@ -110,10 +125,8 @@ class RateEstimator:
         if self._dt is not None and abs(dt - self._dt) < _DT_TOLERANCE_S:
             return
         self._dt = dt
-        self._kf.F, self._kf.Q = _model(self.settings, dt)
-        self._f12 = float(self._kf.F[0, 3])
-        q = self._kf.Q
-        self._q = (float(q[0, 0]), float(q[0, 3]), float(q[3, 3]))
+        self._f12 = dt
+        self._q = axis_q(self.settings, dt)
         self._steady = None
 
     def update(self, dt_s: np.ndarray, m_tilt: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -311,7 +324,7 @@ class RateEstimator:
         u[:3] = (w[:, :3] - a22 * prev[:, :3] + a12 * prev[:, 3:]).T
         u[3:] = (w[:, 3:] + a21 * prev[:, :3] - a11 * prev[:, 3:]).T
         den = [1.0, -(a11 + a22), a11 * a22 - a12 * a21]
-        yt, zf = signal.lfilter([1.0], den, u, axis=-1, zi=zi.T)
+        yt, zf = kernels.lfilter(np.array([1.0]), np.array(den), u, -1, np.ascontiguousarray(zi.T))
         y = yt.T
         self._run_state = (w[-1].copy(), np.ascontiguousarray(zf.T))
         m_out[:] = y[:, :3]

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy import signal
+
+from tiltlink import kernels
 
 STANDARD_GRAVITY_M_S2 = 9.80665
 VIBE_FLOOR_HZ = 5.0  # ArduPilot AP_INERTIAL_SENSOR_ACCEL_VIBE_FLOOR_FILT_HZ
@@ -42,8 +43,8 @@ class VibeLevel:
         self.channels = channels
         a_floor = first_order_alpha(VIBE_FLOOR_HZ, sample_rate_hz)
         a_smooth = first_order_alpha(VIBE_SMOOTH_HZ, sample_rate_hz)
-        self._floor = ([a_floor], [1.0, a_floor - 1.0])
-        self._smooth = ([a_smooth], [1.0, a_smooth - 1.0])
+        self._floor = (np.array([a_floor]), np.array([1.0, a_floor - 1.0]))
+        self._smooth = (np.array([a_smooth]), np.array([1.0, a_smooth - 1.0]))
         self._z_floor: np.ndarray | None = None  # (1, channels) lfilter state
         self._z_smooth = np.zeros((1, channels))
         self.level_m_s2 = np.zeros(channels)  # after the last sample
@@ -60,9 +61,9 @@ class VibeLevel:
             return np.zeros((0, self.channels))
         if self._z_floor is None:  # the floor starts on the first sample (no start-up step)
             self._z_floor = (1.0 - self._floor[0][0]) * x[:1]
-        floor, self._z_floor = signal.lfilter(*self._floor, x, axis=0, zi=self._z_floor)
+        floor, self._z_floor = kernels.lfilter(*self._floor, x, 0, self._z_floor)
         diff2 = ((x - floor) * STANDARD_GRAVITY_M_S2) ** 2
-        mean2, self._z_smooth = signal.lfilter(*self._smooth, diff2, axis=0, zi=self._z_smooth)
+        mean2, self._z_smooth = kernels.lfilter(*self._smooth, diff2, 0, self._z_smooth)
         level = np.sqrt(np.maximum(mean2, 0.0))
         self.level_m_s2 = level[-1].copy()
         return level
@@ -111,6 +112,8 @@ class PeakTracker:
         self.hop = self.fft_length // 2
         self.peaks = int(peaks)
         self.channels = channels
+        from scipy import signal  # only with the tracked filter: scipy.signal takes ~1 s to import
+
         self._window = signal.get_window("hann", self.fft_length)  # periodic Hann
         self._amp_scale = 2.0 / self._window.sum()  # |X| of A sin at a bin centre is A sum(w) / 2
         freqs = np.fft.rfftfreq(self.fft_length, 1.0 / self.sample_rate_hz)

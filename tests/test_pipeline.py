@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 
 import numpy as np
 import pytest
 from tiltlink.drivers.sim import SimSensor
 
+from tiltlink import tilt
 from tiltlink.config import Config, ConfigError, FilterSettings, OutputSettings, replace
 from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
@@ -178,3 +180,39 @@ def test_settings_types_are_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         FilterSettings().cutoff_hz = 3.0  # type: ignore[misc]
     assert OutputSettings().rate_hz == 50.0
+
+
+def test_tick_reasons_are_eq13_of_tilt_validity_reason():
+    """The pipeline's reason codes give tilt.validity_reason's reasons (strict bounds, nonfinite first) and norms."""
+    rng = np.random.default_rng(21)
+    du = Config().calibration.delta_u
+    n = 3000
+    directions = rng.normal(size=(n, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    norms = rng.choice([1.0 - du, 1.0 + du, 1.0, 0.5, 1.5, np.nextafter(1.0 - du, 2.0)], size=n)
+    m = directions * norms[:, None]
+    m[::97] = 1.0 - du, 0.0, 0.0  # exactly on a bound: not valid (eq. 13 is strict)
+    m[5::101, 1] = np.nan
+    m[7::103, 2] = np.inf
+    # Each sample a tick: a 50 Hz output on 50 Hz samples, no filter memory to speak of at the ticks' own samples.
+    # (The pipeline never hands an infinite m to _ticks, non-finite samples are held; here it may warn.)
+    pipeline = Pipeline(Config(), 50.0)
+    never = np.full(n, np.iinfo(np.int64).min // 2)
+    with np.errstate(invalid="ignore"):
+        ticks = pipeline._ticks(np.arange(1, n + 1) * 20_000_000, np.ascontiguousarray(m.T), never, never, np.zeros(n))
+    assert list(ticks.reason) == list(tilt.validity_reason(m, du))
+    np.testing.assert_array_equal(ticks.norm[np.isfinite(ticks.norm)], tilt.norm(m)[np.isfinite(ticks.norm)])
+    assert pipeline.counters.rejected == Counter(r for r in tilt.validity_reason(m, du) if r)
+
+
+def test_lag_prediction_on_rows_is_predict_forward_bit_for_bit():
+    from tiltlink.pipeline import _predict_rows, predict_forward
+
+    rng = np.random.default_rng(22)
+    m = rng.normal(size=(2000, 3))
+    rates = rng.normal(size=(2000, 3)) * rng.choice([0.0, 1e-3, 0.5], size=(2000, 1))
+    tau = rng.uniform(0.0, 0.05, size=2000)
+    for deadband in (0.0, 0.5):
+        expected = predict_forward(m, rates, tau, 3.0, deadband)
+        got = _predict_rows(np.ascontiguousarray(m.T), rates, tau, 3.0, deadband).T
+        np.testing.assert_array_equal(got, expected)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -87,6 +89,42 @@ def test_block_rates_are_perpendicular_rate_bit_for_bit() -> None:
     m, dm = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
     m[0] = 0.0
     np.testing.assert_array_equal(_rates(m, dm), tilt_to_frd(perpendicular_rate(m, dm)))
+
+
+def test_row_layout_rates_are_the_same_bits() -> None:
+    """_rates_rows (the block path's (3, K) layout) gives _rates's bits, NaNs and signed zeros included."""
+    from tiltlink.rates import _rates, _rates_rows
+
+    rng = np.random.default_rng(12)
+    m, dm = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    m[0], m[1, 2], dm[2, 0], m[3] = 0.0, np.nan, np.inf, -0.0
+    have = rng.random(500) > 0.1
+    expected = _rates(m, dm)
+    expected[~have] = 0.0
+    got = _rates_rows(np.ascontiguousarray(m.T), np.ascontiguousarray(dm.T), have)
+    np.testing.assert_array_equal(got.view(np.int64), expected.view(np.int64))
+
+
+@pytest.mark.parametrize("pattern", ["random", "bursts"])
+def test_cached_covariances_and_gains_are_the_bits_computed_afresh(pattern: str) -> None:
+    """Covariances and gains come from caches after the first reject run: the bits are those of a cold estimator.
+
+    Each block is run through a warm estimator and through a copy of it with its caches emptied just before,
+    so every tick taken from a cache is compared with the same tick computed without.
+    """
+    rng = np.random.default_rng(5)
+    k = 4000
+    dt, m = _ticks(rng, k, 0.02, jitter=False)
+    valid = _valid(rng, k, pattern)
+    settings = RatesSettings()
+    warm = RateEstimator(settings)
+    for start in range(0, k, 500):
+        cold = copy.deepcopy(warm)
+        cold._schedules, cold._predictions = {}, {}  # (the fixed point per dt is state: kept)
+        stop = start + 500
+        expected = cold.update(dt[start:stop], m[start:stop], valid[start:stop])
+        np.testing.assert_array_equal(warm.update(dt[start:stop], m[start:stop], valid[start:stop]), expected)
+    assert len(warm._predictions) < (~valid).sum()  # reject runs shared cached covariances
 
 
 @pytest.mark.parametrize("pattern", ["all", "bursts"])

@@ -213,3 +213,21 @@ def test_perpendicular_rate_sign_is_the_body_rate():
     m = np.array([np.sin(th), 0.0, np.cos(th)])
     dm = np.array([np.cos(th), 0.0, -np.sin(th)]) * rate
     np.testing.assert_allclose(np.degrees(tilt.tilt_to_frd(tilt.perpendicular_rate(m, dm))), [0, 5, 0], atol=1e-12)
+
+
+def test_tick_angles_is_the_separate_functions_bit_for_bit():
+    rng = np.random.default_rng(11)
+    m = rng.normal(size=(4000, 3))
+    special = [0.0, -0.0, 1.0, -1.0, 1e-300, np.nan, np.inf, -np.inf]
+    m = np.vstack([m, np.array([[a, b, c] for a in special for b in special for c in special])])
+    pitch, roll, mav_roll, mav_pitch, q = tilt.tick_angles(np.ascontiguousarray(m.T))
+    ref_pitch, ref_roll = tilt.seed_angles_deg(m)
+    ref_mav_roll, ref_mav_pitch = tilt.mav_roll_pitch_rad(m)
+    for got, ref in [
+        (pitch, ref_pitch),
+        (roll, ref_roll),
+        (mav_roll, ref_mav_roll),
+        (mav_pitch, ref_mav_pitch),
+        (q, tilt.zero_yaw_quaternion(ref_mav_roll, ref_mav_pitch)),
+    ]:
+        np.testing.assert_array_equal(got.view(np.int64), ref.view(np.int64))  # bits, signed zeros and NaNs

@@ -61,16 +61,23 @@ class LowPass:
         x = np.asarray(block, dtype=np.float64).reshape(-1, self.channels)
         if x.shape[0] == 0:
             return x.copy()
+        return self.process_rows(np.array(x.T, dtype=np.float64, order="C")).T
+
+    def process_rows(self, rows: np.ndarray) -> np.ndarray:
+        """The same filter on a C-contiguous float64 (channels, N) block, filtered in place and returned.
+
+        What signal.sosfilt(axis=0) does for float64: channels as C-contiguous rows, state
+        (channels, sections, 2); ~40 us less per call at streaming block sizes than the public function.
+        """
+        if rows.shape[1] == 0:
+            return rows
         if self._zi is None:
-            self._zi = self._zi_unit[:, :, None] * x[0][None, None, :]
-        # What signal.sosfilt(axis=0) does for float64: channels as C-contiguous rows, state
-        # (channels, sections, 2), filtered in place; ~40 us less per call at streaming block sizes.
-        rows = np.array(x.T, dtype=np.float64, order="C")
+            self._zi = self._zi_unit[:, :, None] * rows[:, 0][None, None, :]
         zi = np.ascontiguousarray(self._zi.transpose(2, 0, 1))
         kernels.sosfilt_inplace(self._sos, rows, zi)
-        y, self._zi = rows.T, zi.transpose(1, 2, 0)
-        self._last_y = y[-1].copy()
-        return y
+        self._zi = zi.transpose(1, 2, 0)
+        self._last_y = rows[:, -1].copy()
+        return rows
 
     def retune(self, settings: FilterSettings) -> None:
         """New cutoff or order at run time, without a jump: the new filter starts settled on the last output.

@@ -22,6 +22,8 @@ from tiltlink.rates import RateEstimator
 from tiltlink.samples import (
     REASON_CLIPPED,
     REASON_NONFINITE,
+    REASON_NORM_HIGH,
+    REASON_NORM_LOW,
     REASON_VALID,
     BlockResult,
     SampleBlock,
@@ -30,6 +32,9 @@ from tiltlink.samples import (
 from tiltlink.vibration import VibeLevel, VibrationReport
 
 _NEVER = np.iinfo(np.int64).min // 2
+# Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
+_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH = range(5)
+_REASON_OF_CODE = np.array([REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH], object)
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
 
 
@@ -60,6 +65,9 @@ class Pipeline:
         self._gain = np.asarray(cal.gain, dtype=np.float64)
         # The full model (issue 3): cross-axis matrix, temperature terms when the block has temp_c.
         self._calibration = CalibrationModel.from_settings(cal)
+        self._eq8 = bool(np.array_equal(self._calibration.misalignment, np.eye(3)))  # m = (U - a) / b
+        self._offset_col = self._calibration.offset.reshape(3, 1).astype(np.float64)
+        self._gain_col = self._calibration.gain.reshape(3, 1).astype(np.float64)
         self._delta_u = cal.delta_u
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
         self._lowpass: LowPass | TrackedFilter = _make_filter(config, sample_rate_hz)
@@ -97,20 +105,28 @@ class Pipeline:
             self.epoch_ns = int(t[0])
             self._grid_origin_ns = self.epoch_ns
 
-        m_tilt = tilt.to_tilt_frame(self._calibration.normalise(block.accel_raw, block.temp_c), self._rotation)
+        rows = self._tilt_rows(block)  # (3, N): normalised and mounted, a contiguous row per axis
+        tracked = isinstance(self._lowpass, TrackedFilter)
+        # (N, 3) for the paths that work on samples as rows: C-contiguous for those that filter, since
+        # numpy's reductions add in another order along a strided axis, and a block split must not matter.
+        m_tilt = np.ascontiguousarray(rows.T) if tracked or self._vibe is not None else rows.T
         # Fast paths (same results): a block with no non-finite and no clipped sample, the usual case,
         # is checked with whole-block min/max instead of per-row tests.
-        all_finite = bool(np.isfinite(m_tilt.min()) and np.isfinite(m_tilt.max()))
-        tracked = isinstance(self._lowpass, TrackedFilter)
+        all_finite = bool(np.isfinite(rows.min()) and np.isfinite(rows.max()))
         delay_rows: np.ndarray | None = None  # per-sample filter delay (the tracked filter's changes)
+        filtered_rows: np.ndarray | None = None  # (3, N) when the fixed low-pass filtered the whole block
         if all_finite:  # what _hold_nonfinite does for an all-finite block
-            self._hold = m_tilt[-1].copy()
-            filtered = self._lowpass.process(m_tilt)
+            self._hold = rows[:, -1].copy()
             if tracked:
+                filtered = self._lowpass.process(m_tilt)
                 delay_rows = self._lowpass.delay_s_rows()
+            else:
+                filtered_rows = self._lowpass.process_rows(rows.copy())
+                filtered = filtered_rows.T
             if self._vibe is not None:
                 self._vibe.process(m_tilt)
         else:
+            m_tilt = np.ascontiguousarray(m_tilt)
             finite = np.all(np.isfinite(m_tilt), axis=1)
             filled = self._hold_nonfinite(m_tilt, finite)
             started = ~np.isnan(filled[:, 0])
@@ -138,8 +154,33 @@ class Pipeline:
         if at.size:
             self._last_tick_index = int(tick_index[at[-1]])
         delay_s = delay_rows[at] if delay_rows is not None else np.full(at.shape, self.group_delay_s)
-        ticks = self._ticks(t[at], filtered[at], last_nonfinite[at], last_clip[at], delay_s)
+        m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
+        ticks = self._ticks(t[at], m_at, last_nonfinite[at], last_clip[at], delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _tilt_rows(self, block: SampleBlock) -> np.ndarray:
+        """eq. 8 (or the full calibration model), then the mount: (3, N) C-contiguous, a row per tilt-frame axis.
+
+        Rows rather than (N, 3): numpy's loops then run along the samples, not along three columns
+        (eq. 8 on a 16384-sample block: ~4 ns a sample instead of ~16). The same arithmetic per element.
+        """
+        u = block.accel_raw
+        if self._eq8 and (block.temp_c is None or not self._calibration.has_temperature):
+            m_sensor = np.empty((3, u.shape[0]))
+            np.subtract(u.T, self._offset_col, out=m_sensor)
+            np.divide(m_sensor, self._gain_col, out=m_sensor)
+        else:
+            m_sensor = np.ascontiguousarray(self._calibration.normalise(u, block.temp_c).T)
+        # The mount as three multiply-adds per row, not a matmul: BLAS sums a single column (a one-sample
+        # block) in another order than a wide block, and any split of the stream must give the same bits.
+        r = self._rotation
+        out = np.empty_like(m_sensor)
+        with np.errstate(invalid="ignore"):
+            for i in range(3):
+                np.multiply(m_sensor[0], r[i, 0], out=out[i])
+                out[i] += m_sensor[1] * r[i, 1]
+                out[i] += m_sensor[2] * r[i, 2]
+        return out
 
     def next_tick_ns(self) -> int | None:
         """The sample time from which on the next output tick is taken (None before the first sample).
@@ -298,12 +339,20 @@ class Pipeline:
         return last
 
     def _ticks(
-        self, t: np.ndarray, m: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray, delay_s: np.ndarray
+        self, t: np.ndarray, m_rows: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray, delay_s: np.ndarray
     ) -> TickBatch:
+        """The output ticks from the filtered samples they were taken at, ``m_rows`` (3, K) C-contiguous."""
         k = t.shape[0]
         if k == 0:
             return _empty_ticks()
-        reason = tilt.validity_reason(m, self._delta_u)
+        mx, my, mz = m_rows
+        with np.errstate(invalid="ignore", over="ignore"):
+            norm = np.sqrt(mx * mx + my * my + mz * mz)  # eq. 13 on the filtered sample, before any prediction
+            finite = np.isfinite(mx) & np.isfinite(my) & np.isfinite(mz)
+            # tilt.validity_reason as codes (tests/test_pipeline.py compares): strict bounds, nonfinite first
+            code = (norm <= 1.0 - self._delta_u).astype(np.int8) * _CODE_NORM_LOW
+            code += (norm >= 1.0 + self._delta_u).astype(np.int8) * _CODE_NORM_HIGH
+        code[~finite] = _CODE_NONFINITE
         first = self._last_tick_ns is None
         previous_tick = np.concatenate([[t[0] if first else self._last_tick_ns], t[:-1]])
         # A tick's window is the samples after the previous tick up to and including its own
@@ -311,34 +360,32 @@ class Pipeline:
         window_start = previous_tick.copy()
         if first:
             window_start[0] = t[0] - 1
-        clipped = t - last_clip < self._clip_holdoff_ns
-        reason = np.where(clipped & (reason != REASON_NONFINITE), REASON_CLIPPED, reason)
-        reason = np.where(last_nonfinite > window_start, REASON_NONFINITE, reason)
-        reason = reason.astype(object)
-        valid = reason == REASON_VALID
+        code[(t - last_clip < self._clip_holdoff_ns) & (code != _CODE_NONFINITE)] = _CODE_CLIPPED
+        code[last_nonfinite > window_start] = _CODE_NONFINITE
+        reason = _REASON_OF_CODE[code]
+        valid = code == _CODE_VALID
 
         dt_s = (t - previous_tick) / 1e9
-        rates = self._rates.update(dt_s, m, valid)
-        norm = tilt.norm(m)  # eq. 13 is on the filtered sample, before any prediction
+        rates = self._rates.update(dt_s, m_rows.T, valid)
         f = self.config.filter
         if f.lag_compensation:
             tau = self._prediction_delay_s(delay_s) * self._valid_long_enough(valid, t)
-            m = predict_forward(m, self._smoothed_rates(rates), tau, f.lag_limit_deg, f.lag_deadband_deg_s)
-        pitch_deg, roll_deg = tilt.seed_angles_deg(m)
-        mav_roll, mav_pitch = tilt.mav_roll_pitch_rad(m)
-        quaternion = tilt.zero_yaw_quaternion(mav_roll, mav_pitch)
+            m_rows = _predict_rows(m_rows, self._smoothed_rates(rates), tau, f.lag_limit_deg, f.lag_deadband_deg_s)
+        pitch_deg, roll_deg, mav_roll, mav_pitch, quaternion = tilt.tick_angles(m_rows)
         self._last_tick_ns = int(t[-1])
 
-        if valid.any():
+        counts = np.bincount(code, minlength=len(_REASON_OF_CODE))
+        if counts[_CODE_VALID]:
             last = int(np.flatnonzero(valid)[-1])
             self.last_valid_tick = (float(pitch_deg[last]), float(roll_deg[last]))
         c = self.counters
         c.ticks += k
-        c.valid += int(valid.sum())
-        c.rejected.update(str(r) for r in reason[~valid])
+        c.valid += int(counts[_CODE_VALID])
+        for index in np.flatnonzero(counts[1:]).tolist():
+            c.rejected[_REASON_OF_CODE[index + 1]] += int(counts[index + 1])
         return TickBatch(
             t_mono_ns=t.copy(),
-            m_tilt=m,
+            m_tilt=m_rows.T,
             pitch_deg=pitch_deg,
             roll_deg=roll_deg,
             mav_roll_rad=mav_roll,
@@ -377,6 +424,30 @@ def predict_forward(
     theta = np.minimum(shrunk * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
     axis = omega / np.where(speed > 0, speed, 1.0)[..., None]
     return m_tilt * np.cos(theta)[..., None] + _cross(m_tilt, axis) * np.sin(theta)[..., None]
+
+
+def _predict_rows(
+    m_rows: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float
+) -> np.ndarray:
+    """predict_forward on (3, K) rows of m (the pipeline's tick layout): the same operations, so the same bits."""
+    wx, wy, wz = rate_frd_rad_s[:, 0], -rate_frd_rad_s[:, 1], -rate_frd_rad_s[:, 2]  # tilt_to_frd
+    speed = np.sqrt(wx * wx + wy * wy + wz * wz)
+    w0 = np.radians(deadband_deg_s)
+    if w0 > 0:
+        above = speed > w0
+        shrunk = np.where(above, speed - w0 * w0 / np.where(above, speed, 1.0), 0.0)
+    else:
+        shrunk = speed
+    theta = np.minimum(shrunk * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
+    safe = np.where(speed > 0, speed, 1.0)
+    ax, ay, az = wx / safe, wy / safe, wz / safe
+    mx, my, mz = m_rows
+    cos, sin = np.cos(theta), np.sin(theta)
+    out = np.empty_like(m_rows)
+    np.add(mx * cos, (my * az - mz * ay) * sin, out=out[0])
+    np.add(my * cos, (mz * ax - mx * az) * sin, out=out[1])
+    np.add(mz * cos, (mx * ay - my * ax) * sin, out=out[2])
+    return out
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

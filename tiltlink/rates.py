@@ -36,6 +36,11 @@ from tiltlink.tilt import perpendicular_rate, tilt_to_frd
 
 _DT_TOLERANCE_S = 1e-9  # a dt this close to the previous one reuses its F and Q
 _STEADY_RTOL = 1e-13  # P is at its fixed point when one valid tick changes it less than this
+_SCHEDULE_MAX = 10_000  # ticks of a cached gain schedule (P converges in tens)
+_FIXED_POINT_TICKS = 200  # at most this many more ticks to where P repeats exactly
+_TRAJECTORY_MAX = 2048  # cached covariances per start of a reject run
+_ONE = np.array([1.0])
+_SCHEDULE_CACHE = 512  # cached schedules and reject-run covariances (cleared when full)
 
 
 def _model(settings: RatesSettings, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -83,6 +88,29 @@ def _rates(m: np.ndarray, dm: np.ndarray) -> np.ndarray:
     return tilt_to_frd(cross / np.where(n2 > 0, n2, 1.0))
 
 
+def _rates_rows(m: np.ndarray, dm: np.ndarray, have: np.ndarray) -> np.ndarray:
+    """_rates on (3, K) rows of m and dm/dt as (K, 3) FRD rates; 0 where ``have`` is False. The same bits."""
+    cross = np.empty_like(m)
+    np.subtract(dm[1] * m[2], dm[2] * m[1], out=cross[0])
+    np.subtract(dm[2] * m[0], dm[0] * m[2], out=cross[1])
+    np.subtract(dm[0] * m[1], dm[1] * m[0], out=cross[2])
+    n2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
+    cross /= np.where(n2 > 0, n2, 1.0)
+    rates = np.empty((m.shape[1], 3))
+    rates[:, 0] = cross[0]
+    np.multiply(cross[1], -1.0, out=rates[:, 1])  # tilt_to_frd's product (not a negation: NaN signs)
+    np.multiply(cross[2], -1.0, out=rates[:, 2])
+    if not have.all():
+        rates[~have] = 0.0
+    return rates
+
+
+def _settled(before: tuple[float, float, float], after: tuple[float, float, float]) -> bool:
+    """P at its fixed point: one valid tick moved each element by less than _STEADY_RTOL of the largest."""
+    tol = _STEADY_RTOL * max(abs(after[0]), abs(after[1]), abs(after[2]))
+    return abs(after[0] - before[0]) <= tol and abs(after[1] - before[1]) <= tol and abs(after[2] - before[2]) <= tol
+
+
 class RateEstimator:
     """The CV Kalman filter on m over blocks of ticks; equal to FilterpyRateEstimator tick by tick."""
 
@@ -99,6 +127,10 @@ class RateEstimator:
         self._steady: tuple[float, float] | None = None  # (k1, k2) once P is at its fixed point
         self._run_state: tuple[np.ndarray, np.ndarray] | None = None  # lfilter state inside a steady run
         self.steady_ticks = 0  # diagnostics: ticks computed on the fixed-point (lfilter) path
+        # P depends only on P before and the tick intervals: cached covariance and gain trajectories
+        self._schedules: dict[tuple, tuple] = {}  # (P, dt) -> _gain_schedule's result
+        self._fixed: dict[float, tuple] = {}  # dt -> _fixed_point's result
+        self._predictions: dict[tuple, list] = {}  # (P, dt) -> P after 0, 1, 2, ... predictions (reject runs)
 
     def reset(self) -> None:
         self._started = False
@@ -142,67 +174,69 @@ class RateEstimator:
             dt = float(dt_s[0])
             if dt > 0 and abs(dt - self._dt) < _DT_TOLERANCE_S:  # what _steady_run_end accepts
                 return self._steady_tick(m_tilt[0].tolist())
-        m_out = np.zeros((k, 3))
-        v_out = np.zeros((k, 3))
-        have = np.zeros(k, dtype=bool)
-        dt_list, valid_list = dt_s.tolist(), valid.tolist()  # plain floats: cheap to index tick by tick
+        z_rows = np.ascontiguousarray(m_tilt.T)  # (3, K): numpy's loops along the ticks, not along 3 columns
+        m_out = np.zeros((3, k))
+        v_out = np.zeros((3, k))
+        have = np.ones(k, dtype=bool)
+        dt_list = dt_s.tolist()  # plain floats: cheap to index tick by tick
         stepped: list[int] = []
         stepped_m: list[list[float]] = []
         stepped_v: list[list[float]] = []
-        i = 0
-        while i < k:
+        edges = np.flatnonzero(valid[1:] != valid[:-1]) + 1
+        bounds = [0, *edges.tolist(), k]
+        for start, stop in zip(bounds[:-1], bounds[1:]):  # runs of all-valid or all-invalid ticks
+            is_valid = bool(valid[start])
+            i = start
             if not self._started:
-                if valid_list[i]:
-                    self._m = m_tilt[i].tolist()
-                    self._v = [0.0, 0.0, 0.0]
-                    self._p = (self._r2, 0.0, 1.0)
-                    self._steady = None
-                    self._run_state = None
-                    self._started = True
-                i += 1
-                continue
-            if not valid_list[i]:  # a run of invalid ticks: prediction only, x = F x
-                end = self._invalid_run_end(valid, i)
-                self._predict_run(dt_s[i:end], m_out[i:end], v_out[i:end])
-                have[i:end] = True
-                i = end
-                continue
-            if self._steady is not None:
-                end = self._steady_run_end(dt_s, valid, i)
-                if end > i:
-                    self._steady_run(m_tilt[i:end], m_out[i:end], v_out[i:end])
-                    have[i:end] = True
-                    self.steady_ticks += end - i
-                    if end < k:
-                        self._run_state = None  # the run ends inside this block
-                    i = end
+                if not is_valid:
+                    have[start:stop] = False
                     continue
-            self._step(dt_list[i], m_tilt[i].tolist(), valid_list[i])
-            stepped.append(i)
-            stepped_m.append(self._m)
-            stepped_v.append(self._v)
-            i += 1
+                self._m = z_rows[:, i].tolist()
+                self._v = [0.0, 0.0, 0.0]
+                self._p = (self._r2, 0.0, 1.0)
+                self._steady = None
+                self._run_state = None
+                self._started = True
+                have[i] = False
+                i += 1
+            if not is_valid:  # prediction only, x = F x
+                self._predict_run(dt_s[start:stop], m_out[:, start:stop], v_out[:, start:stop])
+                continue
+            while i < stop:
+                if self._steady is not None:
+                    end = self._steady_run_end(dt_s, i, stop)
+                    if end > i:
+                        self._steady_run(z_rows[:, i:end], m_out[:, i:end], v_out[:, i:end])
+                        self.steady_ticks += end - i
+                        if end < k:
+                            self._run_state = None  # the run ends inside this block
+                        i = end
+                        continue
+                dt = dt_list[i]
+                if dt > 0:
+                    self._set_dt(dt)
+                    end = self._steady_run_end(dt_s, i, stop)  # valid ticks at this dt: one gain schedule
+                    done = self._recover(z_rows, i, end, stepped_m, stepped_v)
+                    stepped.extend(range(i, i + done))
+                    i += done
+                    continue
+                self._step(dt, z_rows[:, i].tolist(), True)
+                stepped.append(i)
+                stepped_m.append(self._m)
+                stepped_v.append(self._v)
+                i += 1
         if stepped:
-            m_out[stepped] = stepped_m
-            v_out[stepped] = stepped_v
-            have[stepped] = True
-        rates = np.zeros((k, 3))
-        if have.any():
-            rates[have] = _rates(m_out[have], v_out[have])
-        return rates
+            m_out[:, stepped] = np.array(stepped_m).T
+            v_out[:, stepped] = np.array(stepped_v).T
+        return _rates_rows(m_out, v_out, have)
 
     # ------------------------------------------------------------------ the two paths
 
-    def _steady_run_end(self, dt_s: np.ndarray, valid: np.ndarray, i: int) -> int:
-        """End of the run of ticks from i that are valid with the current dt (P stays at its fixed point)."""
-        ok = valid[i:] & (dt_s[i:] > 0) & (np.abs(dt_s[i:] - self._dt) < _DT_TOLERANCE_S)
-        bad = np.flatnonzero(~ok)
-        return i + int(bad[0]) if bad.size else len(valid)
-
-    @staticmethod
-    def _invalid_run_end(valid: np.ndarray, i: int) -> int:
-        good = np.flatnonzero(valid[i:])
-        return i + int(good[0]) if good.size else len(valid)
+    def _steady_run_end(self, dt_s: np.ndarray, i: int, stop: int) -> int:
+        """End of the run of (valid) ticks i..stop-1 at the current dt (P stays at its fixed point)."""
+        dt = dt_s[i:stop]
+        bad = np.flatnonzero(~((dt > 0) & (np.abs(dt - self._dt) < _DT_TOLERANCE_S)))
+        return i + int(bad[0]) if bad.size else stop
 
     def _predict_run(self, dt_s: np.ndarray, m_out: np.ndarray, v_out: np.ndarray) -> None:
         """``_step(dt, z, False)`` over a run of invalid ticks, the same bits: m_k = m_(k-1) + dt_k v, v fixed.
@@ -214,18 +248,32 @@ class RateEstimator:
         self._steady = None
         v = self._v
         steps = np.where(dt_s > 0, dt_s, 0.0)
-        acc = np.empty((len(dt_s) + 1, 3))
-        acc[0] = self._m
-        np.multiply(steps[:, None], np.asarray(v)[None, :], out=acc[1:])
-        np.cumsum(acc, axis=0, out=acc)
-        m_out[:] = acc[1:]
-        v_out[:] = v
+        acc = np.empty((3, len(dt_s) + 1))  # rows: m_out and v_out are (3, n)
+        acc[:, 0] = self._m
+        np.multiply(steps[None, :], np.asarray(v)[:, None], out=acc[:, 1:])
+        np.cumsum(acc, axis=1, out=acc)
+        m_out[:] = acc[:, 1:]
+        v_out[:] = np.asarray(v)[:, None]
         p = self._p
-        for dt in dt_s.tolist():
-            if dt > 0:
+        dts = dt_s.tolist()
+        if len(dts) > 1 and dts[0] > 0 and dt_s.min() == dt_s.max():  # the usual run: one dt, P from a cache
+            self._set_dt(dts[0])
+            trajectory = self._predictions.get((p, self._dt))
+            if trajectory is None:
+                if len(self._predictions) >= _SCHEDULE_CACHE:
+                    self._predictions.clear()
+                trajectory = self._predictions[(p, self._dt)] = [p]
+            while len(trajectory) <= min(len(dts), _TRAJECTORY_MAX):  # P after 0, 1, 2, ... predictions
+                trajectory.append(self._predict_p(dts[0], trajectory[-1]))
+            p = trajectory[min(len(dts), _TRAJECTORY_MAX)]
+            for dt in dts[_TRAJECTORY_MAX:]:  # a longer run goes on from the last cached P
                 p = self._predict_p(dt, p)
+        else:
+            for dt in dts:
+                if dt > 0:
+                    p = self._predict_p(dt, p)
         self._p = p
-        self._m = acc[-1].tolist()
+        self._m = acc[:, -1].tolist()
 
     def _predict_p(self, dt: float, p: tuple[float, float, float]) -> tuple[float, float, float]:
         """P = F P F' + Q for a tick interval dt > 0, per axis (p11, p12, p22), plain floats."""
@@ -235,6 +283,96 @@ class RateEstimator:
         p11, p12, p22 = p
         fp11, fp12 = p11 + f12 * p12, p12 + f12 * p22
         return fp11 + fp12 * f12 + q11, fp12 + q12, p22 + q22
+
+    def _recover(self, z_rows: np.ndarray, start: int, stop: int, out_m: list, out_v: list) -> int:
+        """``_step(dt, z, True)`` over valid ticks start..stop-1 at the current dt until P is at its fixed point.
+
+        P and the gains depend only on P before the run and dt, so they come from a cached schedule
+        (``_gain_schedule``); only m and dm/dt are computed here, on plain floats, with _step's
+        operations. Returns how many of the ticks it took (it stops where the filter becomes steady).
+        """
+        self._run_state = None
+        gains, covariances, steady_at = self._gain_schedule(self._p, self._dt)
+        count = min(stop - start, len(gains))
+        z = z_rows[:, start : start + count].T.tolist()
+        f = self._f12
+        m0, m1, m2 = self._m
+        v0, v1, v2 = self._v
+        for (k1, k2), (z0, z1, z2) in zip(gains, z):
+            m0, m1, m2 = m0 + f * v0, m1 + f * v1, m2 + f * v2
+            y0, y1, y2 = z0 - m0, z1 - m1, z2 - m2
+            m0, m1, m2 = m0 + k1 * y0, m1 + k1 * y1, m2 + k1 * y2
+            v0, v1, v2 = v0 + k2 * y0, v1 + k2 * y1, v2 + k2 * y2
+            out_m.append([m0, m1, m2])
+            out_v.append([v0, v1, v2])
+        self._m, self._v = [m0, m1, m2], [v0, v1, v2]
+        self._p = covariances[count - 1]
+        if steady_at is not None and count == steady_at + 1:
+            self._steady, self._p = self._fixed_point(self._p)
+        return count
+
+    def _update_p(self, p: tuple[float, float, float]) -> tuple[tuple[float, float], tuple[float, float, float]]:
+        """The update of a predicted P with a valid tick: gains (k1, k2) and P in Joseph form (plain floats).
+
+        P = (I - K H) P (I - K H)' + K R K', as filterpy's update(); per axis (p11, p12, p22).
+        """
+        r2 = self._r2
+        p11, p12, p22 = p
+        s = p11 + r2
+        k1, k2 = p11 / s, p12 / s
+        a11, a21 = 1.0 - k1, -k2
+        t11, t12 = a11 * p11, a11 * p12
+        t21, t22 = a21 * p11 + p12, a21 * p12 + p22
+        return (k1, k2), (t11 * a11 + k1 * r2 * k1, t11 * a21 + t12 + k1 * r2 * k2, t21 * a21 + t22 + k2 * r2 * k2)
+
+    def _fixed_point(self, p: tuple[float, float, float]) -> tuple[tuple[float, float], tuple[float, float, float]]:
+        """The steady gains and P at the current dt: valid ticks from a settled P until P repeats (cached per dt).
+
+        One P and one gain per dt, whatever tick the settling was found at: a steady run, and the
+        covariance after a later run of rejects, are then the same bits each time (the caches above
+        hit), and P is where filterpy's, which keeps iterating, converges to (to ~1e-15).
+        """
+        cached = self._fixed.get(self._dt)
+        if cached is not None:
+            return cached
+        k, after = self._update_p(self._predict_p(self._dt, p))
+        for _ in range(_FIXED_POINT_TICKS):
+            if after == p:
+                break
+            p = after
+            k, after = self._update_p(self._predict_p(self._dt, p))
+        if len(self._fixed) >= _SCHEDULE_CACHE:
+            self._fixed.clear()
+        self._fixed[self._dt] = (k, after)
+        return k, after
+
+    def _gain_schedule(
+        self, p: tuple[float, float, float], dt: float
+    ) -> tuple[list[tuple[float, float]], list[tuple[float, float, float]], int | None]:
+        """The gains and covariances of successive valid ticks at dt from P = p, up to the steady tick (cached).
+
+        _step's predict and Joseph-form update on P alone. Returns (gains, P after each tick, index
+        of the tick at which P is at its fixed point, or None if the schedule was cut at its length).
+        """
+        key = (p, dt)
+        cached = self._schedules.get(key)
+        if cached is not None:
+            return cached
+        gains: list[tuple[float, float]] = []
+        covariances: list[tuple[float, float, float]] = []
+        steady_at = None
+        for index in range(_SCHEDULE_MAX):
+            before = p
+            k, p = self._update_p(self._predict_p(dt, p))
+            gains.append(k)
+            covariances.append(p)
+            if _settled(before, p):
+                steady_at = index
+                break
+        if len(self._schedules) >= _SCHEDULE_CACHE:
+            self._schedules.clear()
+        self._schedules[key] = (gains, covariances, steady_at)
+        return gains, covariances, steady_at
 
     def _step(self, dt: float, z: list[float], valid: bool) -> None:
         """One tick of filterpy's predict() and update() on the per-axis 2-state filter (plain floats)."""
@@ -248,23 +386,14 @@ class RateEstimator:
             f12 = self._f12
             m = [m[0] + f12 * v[0], m[1] + f12 * v[1], m[2] + f12 * v[2]]
         if valid:
-            r2 = self._r2
-            s = p11 + r2
+            s = p11 + self._r2
             k1, k2 = p11 / s, p12 / s
             y = (z[0] - m[0], z[1] - m[1], z[2] - m[2])
             m = [m[0] + k1 * y[0], m[1] + k1 * y[1], m[2] + k1 * y[2]]
             v = [v[0] + k2 * y[0], v[1] + k2 * y[1], v[2] + k2 * y[2]]
-            # Joseph form: P = (I - K H) P (I - K H)' + K R K'
-            a11, a21 = 1.0 - k1, -k2
-            t11, t12 = a11 * p11, a11 * p12
-            t21, t22 = a21 * p11 + p12, a21 * p12 + p22
-            p11, p12, p22 = t11 * a11 + k1 * r2 * k1, t11 * a21 + t12 + k1 * r2 * k2, t21 * a21 + t22 + k2 * r2 * k2
-            self._p = (p11, p12, p22)
-            if predicted and self._steady is None:
-                b11, b12, b22 = before  # P at its fixed point: one tick moved it < _STEADY_RTOL
-                tol = _STEADY_RTOL * max(abs(p11), abs(p12), abs(p22))
-                if abs(p11 - b11) <= tol and abs(p12 - b12) <= tol and abs(p22 - b22) <= tol:
-                    self._steady = (k1, k2)
+            _, self._p = self._update_p((p11, p12, p22))
+            if predicted and self._steady is None and _settled(before, self._p):
+                self._steady, self._p = self._fixed_point(self._p)
         else:
             self._p = (p11, p12, p22)
             self._steady = None
@@ -304,33 +433,36 @@ class RateEstimator:
 
         Per axis, X(z) = adj(I - A z^-1) W(z) / det(I - A z^-1) with w_k = K z_k (plus A x_prev on the
         run's first tick): a 2-tap FIR on w, then the 2-pole recursion 1/det. Both carry their state
-        across blocks, so any split of a run gives bit-identical ticks.
+        across blocks, so any split of a run gives bit-identical ticks. ``z``, ``m_out``, ``v_out``
+        are (3, n) rows, so every operation runs along the ticks.
         """
         k1, k2 = self._steady
         dt = self._f12
         a11, a12, a21, a22 = 1.0 - k1, (1.0 - k1) * dt, -k2, 1.0 - k2 * dt
-        w = np.empty((z.shape[0], 6))
-        w[:, :3] = k1 * z
-        w[:, 3:] = k2 * z
+        n = z.shape[1]
+        w = np.empty((6, n))
+        np.multiply(k1, z, out=w[:3])
+        np.multiply(k2, z, out=w[3:])
         if self._run_state is None:  # the run starts: the state carried in enters as A x_prev
             m, v = np.asarray(self._m), np.asarray(self._v)
-            w[0, :3] += a11 * m + a12 * v
-            w[0, 3:] += a21 * m + a22 * v
+            w[:3, 0] += a11 * m + a12 * v
+            w[3:, 0] += a21 * m + a22 * v
             w_prev, zi = np.zeros(6), np.zeros((2, 6))
         else:
             w_prev, zi = self._run_state
-        prev = np.vstack([w_prev, w[:-1]])
-        u = np.empty((6, w.shape[0]))  # a row per state: lfilter runs along contiguous memory (same bits)
-        u[:3] = (w[:, :3] - a22 * prev[:, :3] + a12 * prev[:, 3:]).T
-        u[3:] = (w[:, 3:] + a21 * prev[:, :3] - a11 * prev[:, 3:]).T
-        den = [1.0, -(a11 + a22), a11 * a22 - a12 * a21]
-        yt, zf = kernels.lfilter(np.array([1.0]), np.array(den), u, -1, np.ascontiguousarray(zi.T))
-        y = yt.T
-        self._run_state = (w[-1].copy(), np.ascontiguousarray(zf.T))
-        m_out[:] = y[:, :3]
-        v_out[:] = y[:, 3:]
-        self._m = y[-1, :3].tolist()
-        self._v = y[-1, 3:].tolist()
+        prev = np.empty((6, n))
+        prev[:, 0] = w_prev
+        prev[:, 1:] = w[:, :-1]
+        u = np.empty((6, n))  # a row per state: lfilter runs along contiguous memory
+        u[:3] = w[:3] - a22 * prev[:3] + a12 * prev[3:]
+        u[3:] = w[3:] + a21 * prev[:3] - a11 * prev[3:]
+        den = np.array([1.0, -(a11 + a22), a11 * a22 - a12 * a21])
+        y, zf = kernels.lfilter(_ONE, den, u, -1, np.ascontiguousarray(zi.T))
+        self._run_state = (w[:, -1].copy(), np.ascontiguousarray(zf.T))
+        m_out[:] = y[:3]
+        v_out[:] = y[3:]
+        self._m = y[:3, -1].tolist()
+        self._v = y[3:, -1].tolist()
 
 
 class FilterpyRateEstimator:

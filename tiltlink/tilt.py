@@ -149,3 +149,29 @@ def perpendicular_rate(m_tilt: ArrayLike, dm_dt: ArrayLike) -> np.ndarray:
     dm = np.asarray(dm_dt, dtype=np.float64)
     n2 = np.sum(m * m, axis=-1, keepdims=True)
     return np.cross(dm, m) / np.where(n2 > 0, n2, 1.0)
+
+
+def tick_angles(m_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """seed_angles_deg, mav_roll_pitch_rad and zero_yaw_quaternion of the same m, in one pass (same bits).
+
+    ``m_rows`` is (3, K): the components mx, my, mz as contiguous rows (the pipeline's tick layout,
+    where numpy's loops run along K instead of along 3). SPEC §5's pitch is eq. 9's alpha2, so it is
+    computed once. Returns pitch_deg, roll_deg (eq. 11-12), mav_roll_rad, mav_pitch_rad (K,) and the
+    quaternion (K, 4); tests/test_tilt.py compares each with the separate functions bit for bit.
+    """
+    mx, my, mz = m_rows[0], m_rows[1], m_rows[2]
+    upside_down = ~(mz >= 0.0)  # s = -1 (NaN included, as _sign_of_z)
+    alpha2 = np.arctan2(mx, np.hypot(my, mz))
+    beta2 = np.arctan2(my, np.hypot(mx, mz))
+    alpha3 = np.where(upside_down, np.where(alpha2 >= 0, np.pi, -np.pi) - alpha2, alpha2)
+    beta3 = np.where(upside_down, np.where(beta2 >= 0, np.pi, -np.pi) - beta2, beta2)
+    roll = np.arctan2(my, mz)
+    roll[roll <= -np.pi] = np.pi
+    h_roll, h_pitch = roll / 2, alpha2 / 2
+    cr, sr, cp, sp = np.cos(h_roll), np.sin(h_roll), np.cos(h_pitch), np.sin(h_pitch)
+    quaternion = np.empty((mx.shape[0], 4))
+    np.multiply(cr, cp, out=quaternion[:, 0])
+    np.multiply(sr, cp, out=quaternion[:, 1])
+    np.multiply(cr, sp, out=quaternion[:, 2])
+    np.multiply(-sr, sp, out=quaternion[:, 3])
+    return np.degrees(alpha3), np.degrees(beta3), roll, alpha2, quaternion

@@ -150,22 +150,32 @@ def format_ticks(ticks: TickBatch) -> str:
     """Output-CSV rows (SPEC §7) for a batch of ticks."""
     if len(ticks) == 0:
         return ""
+    pitch = _numbers(ticks.pitch_deg)
     columns = [
         [f"{t / 1e9:.9f}" for t in ticks.t_mono_ns.tolist()],
-        _numbers(ticks.pitch_deg),
+        pitch,
         _numbers(ticks.roll_deg),
         _numbers(np.degrees(ticks.mav_roll_rad)),
-        _numbers(np.degrees(ticks.mav_pitch_rad)),
+        _numbers(np.degrees(ticks.mav_pitch_rad), ticks.pitch_deg, pitch),  # theta = alpha2 = alpha3 while mz >= 0
         _numbers(ticks.norm),
         ["1" if v else "0" for v in ticks.valid.tolist()],
         [str(r) for r in ticks.reason.tolist()],
         _numbers(np.degrees(ticks.rate_frd_rad_s[:, 0])),
         _numbers(np.degrees(ticks.rate_frd_rad_s[:, 1])),
     ]
-    return "".join(",".join(row) + "\n" for row in zip(*columns))
+    return "\n".join(map(",".join, zip(*columns))) + "\n"
 
 
-def _numbers(values: np.ndarray) -> list[str]:
-    # repr: the shortest text that reads back to the same float (repr(nan) is "nan"). It is most
-    # of the formatting cost; a fixed "%.6f" would halve it but loses that round trip.
-    return list(map(repr, values.tolist()))
+def _numbers(values: np.ndarray, known: np.ndarray | None = None, known_text: list[str] | None = None) -> list[str]:
+    """repr of each value: the shortest text that reads back to the same float (repr(nan) is "nan").
+
+    repr is most of the formatting cost (a fixed "%.6f" would halve it but loses that round trip),
+    so where a value has the same bits as ``known`` (whose text is ``known_text``) that text is taken.
+    """
+    if known is None or known_text is None:
+        return list(map(repr, values.tolist()))
+    text = list(known_text)
+    other = np.flatnonzero(values.view(np.int64) != known.view(np.int64))  # bits: 0.0 and -0.0 differ
+    for i, value in zip(other.tolist(), values[other].tolist()):
+        text[i] = repr(value)
+    return text

@@ -1,0 +1,63 @@
+"""The replay output rows (SPEC §7): repr of every float, whichever way format_ticks gets there."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tiltlink.replay import format_ticks
+from tiltlink.samples import TickBatch
+
+
+def _reference_rows(ticks: TickBatch) -> str:
+    """One row per tick, every float through repr, written out the plain way."""
+    rows = []
+    for i in range(len(ticks)):
+        values = [
+            ticks.pitch_deg[i],
+            ticks.roll_deg[i],
+            np.degrees(ticks.mav_roll_rad[i]),
+            np.degrees(ticks.mav_pitch_rad[i]),
+            ticks.norm[i],
+        ]
+        rates = np.degrees(ticks.rate_frd_rad_s[i, :2])
+        fields = [f"{int(ticks.t_mono_ns[i]) / 1e9:.9f}", *(repr(float(v)) for v in values)]
+        fields += ["1" if ticks.valid[i] else "0", str(ticks.reason[i]), *(repr(float(v)) for v in rates)]
+        rows.append(",".join(fields) + "\n")
+    return "".join(rows)
+
+
+def _ticks(rng: np.random.Generator, n: int) -> TickBatch:
+    mav_pitch_rad = rng.uniform(-np.pi / 2, np.pi / 2, n)
+    pitch_deg = np.degrees(mav_pitch_rad)  # the same bits as the mav_pitch_deg column (mz >= 0) ...
+    flipped = rng.random(n) < 0.4
+    pitch_deg[flipped] = 180.0 - pitch_deg[flipped]  # ... or not (mz < 0)
+    mav_pitch_rad[:4] = [0.0, -0.0, np.nan, np.inf]
+    pitch_deg[:4] = [-0.0, 0.0, np.nan, np.inf]  # 0.0 and -0.0 are equal but not the same text
+    valid = rng.random(n) < 0.8
+    return TickBatch(
+        t_mono_ns=np.cumsum(rng.integers(1, 10**8, n)),
+        m_tilt=rng.normal(size=(n, 3)),
+        pitch_deg=pitch_deg,
+        roll_deg=rng.uniform(-180, 180, n),
+        mav_roll_rad=rng.uniform(-np.pi, np.pi, n),
+        mav_pitch_rad=mav_pitch_rad,
+        quaternion=rng.normal(size=(n, 4)),
+        rate_frd_rad_s=np.concatenate([np.zeros((3, 3)), rng.normal(0, 1e-3, (n - 3, 3))]),
+        norm=rng.normal(1.0, 0.05, n),
+        valid=valid,
+        reason=np.array(["" if v else "norm_high" for v in valid], dtype=object),
+    )
+
+
+def test_rows_are_repr_of_every_float():
+    ticks = _ticks(np.random.default_rng(4), 3000)
+    text = format_ticks(ticks)
+    assert text == _reference_rows(ticks)
+    assert text.splitlines()[0].split(",")[1:5:3] == ["-0.0", "0.0"]
+    assert text.splitlines()[1].split(",")[1:5:3] == ["0.0", "-0.0"]
+
+
+def test_no_ticks_no_rows():
+    ticks = _ticks(np.random.default_rng(5), 10)
+    empty = TickBatch(**{name: value[:0] for name, value in vars(ticks).items()})
+    assert format_ticks(empty) == ""

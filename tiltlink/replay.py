@@ -174,6 +174,7 @@ def _numbers(values: np.ndarray, known: np.ndarray | None = None, known_text: li
     """
     if known is None or known_text is None:
         return list(map(repr, values.tolist()))
+    values, known = np.asarray(values, np.float64), np.asarray(known, np.float64)
     text = list(known_text)
     other = np.flatnonzero(values.view(np.int64) != known.view(np.int64))  # bits: 0.0 and -0.0 differ
     for i, value in zip(other.tolist(), values[other].tolist()):

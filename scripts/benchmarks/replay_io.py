@@ -11,7 +11,7 @@ once with this tree's drivers/csv_file.py and tiltlink/replay.py ("new") and onc
 files as they are at --base REV ("base"); everything else is this tree's code in both. The base
 replay runs through a small launcher that puts the base modules in place before the CLI is
 imported; "new" is timed both through the same launcher and as the installed console script.
-The parsed samples and the output files of base and new must be identical (checked, byte for byte).
+The parsed samples (bit for bit) and the output files (byte for byte) of base and new must be identical.
 
     python scripts/benchmarks/replay_io.py --runs 5
     python scripts/benchmarks/replay_io.py --base 236d298 --samples 200000
@@ -32,6 +32,8 @@ import types
 from pathlib import Path
 
 import numpy as np
+
+from tiltlink.samples import BlockResult, SampleBlock
 
 REPO = Path(__file__).resolve().parents[2]
 FILES = {"tiltlink.drivers.csv_file": "drivers/csv_file.py", "tiltlink.replay": "tiltlink/replay.py"}
@@ -90,7 +92,7 @@ class _Replayed:
     def __init__(self, results: list) -> None:
         self._results = iter(results)
 
-    def process(self, block):  # noqa: ANN001, ANN201 - the Pipeline's signature
+    def process(self, block: SampleBlock) -> BlockResult:
         return next(self._results)
 
 
@@ -100,6 +102,11 @@ def write(replay_module: types.ModuleType, results: list, out: Path) -> float:
     start = time.perf_counter()
     replay_module._write_csv(_Replayed(results), blocks, partial, out, 0, [])
     return time.perf_counter() - start
+
+
+def _same_block(a: SampleBlock, b: SampleBlock) -> bool:
+    bits = np.int64
+    return np.array_equal(a.t_mono_ns, b.t_mono_ns) and np.array_equal(a.accel_raw.view(bits), b.accel_raw.view(bits))
 
 
 def wall(argv: list[str]) -> float:
@@ -155,10 +162,9 @@ def main() -> int:
             for label, (csv_module, replay_module) in modules.items():
                 took, got, _ = parse(csv_module, csv_in)
                 times.setdefault(f"parse {label}", []).append(took)
-                assert len(got) == len(blocks) and all(
-                    np.array_equal(a.t_mono_ns, b.t_mono_ns) and np.array_equal(a.accel_raw, b.accel_raw)
-                    for a, b in zip(got, blocks)
-                ), f"{label}: parsed samples differ"
+                assert len(got) == len(blocks) and all(_same_block(a, b) for a, b in zip(got, blocks)), (
+                    f"{label}: parsed samples differ"
+                )
                 outputs[f"write {label}"] = work / f"write_{label}.csv"
                 times.setdefault(f"write {label}", []).append(write(replay_module, results, outputs[f"write {label}"]))
             for i, (label, argv) in enumerate(

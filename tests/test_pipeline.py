@@ -216,3 +216,31 @@ def test_lag_prediction_on_rows_is_predict_forward_bit_for_bit():
         expected = predict_forward(m, rates, tau, 3.0, deadband)
         got = _predict_rows(np.ascontiguousarray(m.T), rates, tau, 3.0, deadband).T
         np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{}, {"lag_compensation": False}, {"lag_deadband_deg_s": 0.0, "lag_rate_smoothing_hz": 0.0}],
+    ids=["defaults", "no-lag-compensation", "no-deadband-no-smoothing"],
+)
+def test_one_tick_blocks_give_the_bits_of_one_block(changes):
+    """Streaming reads a block per output tick: that path (plain floats) equals the block path bit for bit.
+
+    The default sim has pushes (rejected ticks, the rates' reject runs and recovery) and vibration.
+    """
+    config = replace(Config(), filter=changes)
+    sim = _sim(config)
+    whole = Pipeline(config, sim.sample_rate_hz).process(sim.read(60.0)).ticks
+    sim = _sim(config)
+    pipeline = Pipeline(config, sim.sample_rate_hz)
+    per_tick = round(sim.sample_rate_hz / config.output.rate_hz)
+    parts = [pipeline.process(sim.read(per_tick / sim.sample_rate_hz)).ticks for _ in range(len(whole))]
+    assert all(len(p) == 1 for p in parts)
+    assert (~whole.valid).sum() > 100  # rejects were exercised
+    for f in dataclasses.fields(whole):
+        got = np.concatenate([getattr(p, f.name) for p in parts])
+        expected = getattr(whole, f.name)
+        if got.dtype == object:
+            assert list(got) == list(expected), f.name
+        else:
+            np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)

@@ -7,7 +7,9 @@ blocks differently gives the same ticks (a test asserts it).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -32,6 +34,7 @@ from tiltlink.samples import (
 from tiltlink.vibration import VibeLevel, VibrationReport
 
 _NEVER = np.iinfo(np.int64).min // 2
+_NO_CONTEXT = contextlib.nullcontext()
 # Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
 _CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH = range(5)
 _REASON_OF_CODE = np.array([REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH], object)
@@ -142,21 +145,25 @@ class Pipeline:
         if tracked:
             self.group_delay_s = self._lowpass.delay_s
 
-        last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns")
-        inside = _inside_rails(block)
-        if not inside:
-            self._count_clips(block)
-        last_clip = self._running_last(t, None if inside else block.clipped(), "_last_clip_ns")
-
         tick_index = (t - self._grid_origin_ns) // self.tick_period_ns
         previous = np.concatenate([[self._last_tick_index], tick_index[:-1]])
         at = np.flatnonzero(tick_index > np.maximum.accumulate(previous))
         if at.size:
             self._last_tick_index = int(tick_index[at[-1]])
+        last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns", at)
+        inside = self._inside_rails(block)
+        if not inside:
+            self._count_clips(block)
+        last_clip = self._running_last(t, None if inside else block.clipped(), "_last_clip_ns", at)
         delay_s = delay_rows[at] if delay_rows is not None else np.full(at.shape, self.group_delay_s)
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
-        ticks = self._ticks(t[at], m_at, last_nonfinite[at], last_clip[at], delay_s)
+        ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _inside_rails(self, block: SampleBlock) -> bool:
+        """True when no sample is clipped: all finite and strictly inside every axis's rails (a sufficient test)."""
+        lo, hi = self._raw_min_max
+        return bool(lo > block.range_low.max() and hi < block.range_high.min())
 
     def _tilt_rows(self, block: SampleBlock) -> np.ndarray:
         """eq. 8 (or the full calibration model), then the mount: (3, N) C-contiguous, a row per tilt-frame axis.
@@ -165,6 +172,8 @@ class Pipeline:
         (eq. 8 on a 16384-sample block: ~4 ns a sample instead of ~16). The same arithmetic per element.
         """
         u = block.accel_raw
+        lo, hi = float(u.min()), float(u.max())
+        self._raw_min_max = (lo, hi)  # for _inside_rails
         if self._eq8 and (block.temp_c is None or not self._calibration.has_temperature):
             m_sensor = np.empty((3, u.shape[0]))
             np.subtract(u.T, self._offset_col, out=m_sensor)
@@ -175,7 +184,7 @@ class Pipeline:
         # block) in another order than a wide block, and any split of the stream must give the same bits.
         r = self._rotation
         out = np.empty_like(m_sensor)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore") if not (math.isfinite(lo) and math.isfinite(hi)) else _NO_CONTEXT:
             for i in range(3):
                 np.multiply(m_sensor[0], r[i, 0], out=out[i])
                 out[i] += m_sensor[1] * r[i, 1]
@@ -326,17 +335,17 @@ class Pipeline:
         self._hold = filled[-1].copy()
         return filled
 
-    def _running_last(self, t: np.ndarray, flag: np.ndarray | None, attr: str) -> np.ndarray:
-        """For each sample, the time of the latest flagged sample up to it (carried across blocks).
+    def _running_last(self, t: np.ndarray, flag: np.ndarray | None, attr: str, at: np.ndarray) -> np.ndarray:
+        """At the samples ``at``, the time of the latest flagged sample up to each (carried across blocks).
 
         ``flag`` None: no sample of the block is flagged.
         """
-        if flag is None:  # the same value for every sample (np.full: a tenth of broadcast_to's cost)
-            return np.full(t.shape, getattr(self, attr), dtype=np.int64)
+        if flag is None:  # the same value for every sample
+            return np.full(at.shape, getattr(self, attr), dtype=np.int64)
         last = np.maximum.accumulate(np.where(flag, t, _NEVER))
         last = np.maximum(last, getattr(self, attr))
         setattr(self, attr, int(last[-1]))
-        return last
+        return last[at]
 
     def _ticks(
         self, t: np.ndarray, m_rows: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray, delay_s: np.ndarray
@@ -345,6 +354,8 @@ class Pipeline:
         k = t.shape[0]
         if k == 0:
             return _empty_ticks()
+        if k == 1:
+            return self._one_tick(int(t[0]), m_rows[:, 0].tolist(), int(last_nonfinite[0]), int(last_clip[0]), delay_s)
         mx, my, mz = m_rows
         with np.errstate(invalid="ignore", over="ignore"):
             norm = np.sqrt(mx * mx + my * my + mz * mz)  # eq. 13 on the filtered sample, before any prediction
@@ -397,6 +408,107 @@ class Pipeline:
             reason=reason,
         )
 
+    def _one_tick(self, t: int, m: list[float], last_nonfinite: int, last_clip: int, delay_s: np.ndarray) -> TickBatch:
+        """_ticks for a block with one tick (streaming: a read per output tick), on plain floats; the same bits.
+
+        numpy costs about a microsecond a call whatever the length, and _ticks makes some sixty; here
+        the arithmetic is Python floats in _ticks' order of operations (IEEE: the same results), lfilter's
+        one-step recursions are written out as in its C loop, and the transcendental functions stay
+        numpy's, a call for several values at once (numpy's elementwise results do not depend on the
+        array's length). tests/test_pipeline.py compares one-tick blocks with one whole block bit for bit.
+        """
+        mx, my, mz = m
+        norm = math.sqrt(mx * mx + my * my + mz * mz)  # (a non-finite m: inf or nan, as np.sqrt)
+        if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
+            code = _CODE_NONFINITE
+        elif norm <= 1.0 - self._delta_u:
+            code = _CODE_NORM_LOW
+        elif norm >= 1.0 + self._delta_u:
+            code = _CODE_NORM_HIGH
+        else:
+            code = _CODE_VALID
+        first = self._last_tick_ns is None
+        previous_tick = t if first else self._last_tick_ns
+        window_start = t - 1 if first else previous_tick
+        if t - last_clip < self._clip_holdoff_ns and code != _CODE_NONFINITE:
+            code = _CODE_CLIPPED
+        if last_nonfinite > window_start:
+            code = _CODE_NONFINITE
+        valid = code == _CODE_VALID
+
+        rates = self._rates.update_one((t - previous_tick) / 1e9, m, valid)
+        f = self.config.filter
+        if f.lag_compensation:
+            tau = self._prediction_delay_one(float(delay_s[0])) * self._valid_long_enough_one(valid, t)
+            mx, my, mz = _predict_one(m, self._smoothed_rate_one(rates[0].tolist()), float(tau), f)
+        h_yz, h_xz = np.hypot([my, mx], [mz, mz]).tolist()
+        alpha2, beta2, roll = np.arctan2([mx, my, my], [h_yz, h_xz, mz]).tolist()
+        upside_down = not mz >= 0.0
+        alpha3 = ((math.pi if alpha2 >= 0 else -math.pi) - alpha2) if upside_down else alpha2
+        beta3 = ((math.pi if beta2 >= 0 else -math.pi) - beta2) if upside_down else beta2
+        if roll <= -math.pi:
+            roll = math.pi
+        halves = np.array([roll / 2, alpha2 / 2])
+        (cr, cp), (sr, sp) = np.cos(halves).tolist(), np.sin(halves).tolist()
+        pitch_deg, roll_deg = np.degrees(np.array([alpha3, beta3])).tolist()
+        self._last_tick_ns = t
+
+        c = self.counters
+        c.ticks += 1
+        if valid:
+            c.valid += 1
+            self.last_valid_tick = (pitch_deg, roll_deg)
+        else:
+            c.rejected[_REASON_OF_CODE[code]] += 1
+        reason = np.empty(1, dtype=object)
+        reason[0] = _REASON_OF_CODE[code]
+        return TickBatch(
+            t_mono_ns=np.array([t], dtype=np.int64),
+            m_tilt=np.array([[mx, my, mz]]),
+            pitch_deg=np.array([pitch_deg]),
+            roll_deg=np.array([roll_deg]),
+            mav_roll_rad=np.array([roll]),
+            mav_pitch_rad=np.array([alpha2]),
+            quaternion=np.array([[cr * cp, sr * cp, cr * sp, -sr * sp]]),
+            rate_frd_rad_s=rates,
+            norm=np.array([norm]),
+            valid=np.array([valid]),
+            reason=reason,
+        )
+
+    def _prediction_delay_one(self, delay_s: float) -> float:
+        """_prediction_delay_s for one tick: lfilter's step y = z + b0 x, z = x b1 - y a1 (b1 = 0)."""
+        dt = self.tick_period_ns / 1e9
+        alpha = dt / (dt + _PREDICTION_DELAY_TAU_S)
+        if self._delay_zi is None:
+            self._delay_zi = (1.0 - alpha) * np.array([[delay_s]])
+        y = float(self._delay_zi[0, 0]) + alpha * delay_s
+        self._delay_zi = np.array([[delay_s * 0.0 - y * (alpha - 1.0)]])
+        return y
+
+    def _valid_long_enough_one(self, valid: bool, t: int) -> float:
+        """_valid_long_enough for one tick."""
+        if self._last_invalid_tick_ns is None:
+            self._last_invalid_tick_ns = t
+        if not valid:
+            self._last_invalid_tick_ns = max(t, self._last_invalid_tick_ns)
+        return 1.0 if valid and t - self._last_invalid_tick_ns >= round(self.config.filter.lag_settle_s * 1e9) else 0.0
+
+    def _smoothed_rate_one(self, rate: list[float]) -> list[float]:
+        """_smoothed_rates for one tick: lfilter's step y = z + b0 x, z = x b1 - y a1 (b1 = 0) per axis."""
+        fc = self.config.filter.lag_rate_smoothing_hz
+        if fc <= 0:
+            return rate
+        dt = self.tick_period_ns / 1e9
+        alpha = dt / (dt + 1.0 / (2 * np.pi * fc))
+        a1 = alpha - 1.0
+        if self._rate_zi is None:
+            self._rate_zi = (1.0 - alpha) * np.array([rate])
+        z = self._rate_zi[0].tolist()
+        out = [z[j] + alpha * rate[j] for j in range(3)]
+        self._rate_zi = np.array([[rate[j] * 0.0 - out[j] * a1 for j in range(3)]])
+        return out
+
 
 def predict_forward(
     m_tilt: np.ndarray,
@@ -424,6 +536,30 @@ def predict_forward(
     theta = np.minimum(shrunk * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
     axis = omega / np.where(speed > 0, speed, 1.0)[..., None]
     return m_tilt * np.cos(theta)[..., None] + _cross(m_tilt, axis) * np.sin(theta)[..., None]
+
+
+def _predict_one(m: list[float], rate_frd: list[float], tau: float, f: FilterSettings) -> tuple[float, float, float]:
+    """_predict_rows for one tick on plain floats (cos and sin from numpy, as there): the same bits."""
+    wx, wy, wz = rate_frd[0], -rate_frd[1], -rate_frd[2]
+    speed = math.sqrt(wx * wx + wy * wy + wz * wz)
+    w0 = float(np.radians(f.lag_deadband_deg_s))
+    if w0 > 0:
+        shrunk = speed - w0 * w0 / speed if speed > w0 else 0.0
+    else:
+        shrunk = speed
+    theta = shrunk * tau
+    limit = float(np.radians(f.lag_limit_deg))
+    if theta > limit:
+        theta = limit
+    safe = speed if speed > 0 else 1.0
+    ax, ay, az = wx / safe, wy / safe, wz / safe
+    mx, my, mz = m
+    (cos,), (sin,) = np.cos([theta]).tolist(), np.sin([theta]).tolist()
+    return (
+        mx * cos + (my * az - mz * ay) * sin,
+        my * cos + (mz * ax - mx * az) * sin,
+        mz * cos + (mx * ay - my * ax) * sin,
+    )
 
 
 def _predict_rows(
@@ -482,12 +618,6 @@ def _longest_delay_s(config: Config, sample_rate_hz: float) -> float:
 def _filter_structure(f: FilterSettings) -> tuple:
     """The settings that shape the tracked filter's state (a change of any rebuilds it)."""
     return (f.notch, f.adaptive_cutoff, f.order, f.notch_peaks, f.notch_harmonics, f.fft_length)
-
-
-def _inside_rails(block: SampleBlock) -> bool:
-    """True when no sample is clipped: all finite and strictly inside every axis's rails (a sufficient test)."""
-    u = block.accel_raw
-    return bool(u.min() > block.range_low.max() and u.max() < block.range_high.min())
 
 
 def _empty_ticks() -> TickBatch:

@@ -111,6 +111,14 @@ def _settled(before: tuple[float, float, float], after: tuple[float, float, floa
     return abs(after[0] - before[0]) <= tol and abs(after[1] - before[1]) <= tol and abs(after[2] - before[2]) <= tol
 
 
+def _rate_one(m: list[float], dm: list[float]) -> np.ndarray:
+    """_rates_rows for one tick on plain floats, as a (1, 3) array: the same operations, the same bits."""
+    cross = (dm[1] * m[2] - dm[2] * m[1], dm[2] * m[0] - dm[0] * m[2], dm[0] * m[1] - dm[1] * m[0])
+    n2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
+    n2 = n2 if n2 > 0 else 1.0
+    return np.array([[cross[0] / n2, cross[1] / n2 * -1.0, cross[2] / n2 * -1.0]])
+
+
 class RateEstimator:
     """The CV Kalman filter on m over blocks of ticks; equal to FilterpyRateEstimator tick by tick."""
 
@@ -148,7 +156,7 @@ class RateEstimator:
         self._m = (a @ np.asarray(self._m)).tolist()
         self._v = (a @ np.asarray(self._v)).tolist()
         if self._run_state is not None:
-            w_prev, zi = self._run_state
+            w_prev, zi = (np.asarray(x, dtype=np.float64) for x in self._run_state)
             w = np.concatenate([a @ w_prev[:3], a @ w_prev[3:]])
             z = np.hstack([zi[:, :3] @ a.T, zi[:, 3:] @ a.T])
             self._run_state = (w, z)
@@ -404,29 +412,59 @@ class RateEstimator:
 
         The arithmetic of ``_steady_run`` on one row, operation for operation: w = K z, the 2-tap
         FIR on w, then lfilter's transposed direct form II step (y = z0 + u; z0 = z1 + 0 u - d1 y;
-        z1 = 0 u - d2 y), and ``_rates``. The same bits (a test compares both paths); ~5x cheaper.
+        z1 = 0 u - d2 y), and ``_rates``. The same bits (a test compares both paths). The run's state
+        stays plain lists between such ticks.
         """
         k1, k2 = self._steady
         dt = self._f12
         a11, a12, a21, a22 = 1.0 - k1, (1.0 - k1) * dt, -k2, 1.0 - k2 * dt
         d1, d2 = -(a11 + a22), a11 * a22 - a12 * a21
         w_prev, zi = self._run_state
-        p = w_prev.tolist()
-        s0, s1 = zi.tolist()
+        p = w_prev.tolist() if isinstance(w_prev, np.ndarray) else w_prev
+        s0, s1 = zi.tolist() if isinstance(zi, np.ndarray) else zi
         w = [k1 * z[0], k1 * z[1], k1 * z[2], k2 * z[0], k2 * z[1], k2 * z[2]]
         u = [w[j] - a22 * p[j] + a12 * p[j + 3] for j in range(3)]
         u += [w[j + 3] + a21 * p[j] - a11 * p[j + 3] for j in range(3)]
         y = [s0[j] + 1.0 * u[j] for j in range(6)]
         n0 = [s1[j] + u[j] * 0.0 - y[j] * d1 for j in range(6)]
         n1 = [u[j] * 0.0 - y[j] * d2 for j in range(6)]
-        self._run_state = (np.array(w), np.array([n0, n1]))
+        self._run_state = (w, [n0, n1])
         self.steady_ticks += 1
-        m, dm = y[:3], y[3:]
-        self._m, self._v = m, dm
-        cross = (dm[1] * m[2] - dm[2] * m[1], dm[2] * m[0] - dm[0] * m[2], dm[0] * m[1] - dm[1] * m[0])
-        n2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
-        n2 = n2 if n2 > 0 else 1.0
-        return np.array([[cross[0] / n2 * 1.0, cross[1] / n2 * -1.0, cross[2] / n2 * -1.0]])
+        self._m, self._v = y[:3], y[3:]
+        return _rate_one(y[:3], y[3:])
+
+    def update_one(self, dt: float, z: list[float], valid: bool) -> np.ndarray:
+        """``update`` for one tick (dt in s, z the filtered m, plain floats): (1, 3) rates, the same bits.
+
+        The streaming cases on plain floats: inside a steady run, a rejected tick (prediction only),
+        a valid tick while P settles (a cached gain schedule). The rest goes through ``update``.
+        """
+        if self._started and dt > 0:
+            if valid and self._steady is not None and self._run_state is not None:
+                if abs(dt - self._dt) < _DT_TOLERANCE_S:
+                    return self._steady_tick(z)
+            elif not valid:  # _predict_run on one tick
+                self._run_state = None
+                self._steady = None
+                m, v = self._m, self._v
+                self._m = [m[0] + dt * v[0], m[1] + dt * v[1], m[2] + dt * v[2]]
+                self._p = self._predict_p(dt, self._p)
+                return _rate_one(self._m, v)
+            elif self._steady is None:  # _recover on one tick
+                self._set_dt(dt)
+                self._run_state = None
+                gains, covariances, steady_at = self._gain_schedule(self._p, self._dt)
+                (k1, k2), f = gains[0], self._f12
+                m, v = self._m, self._v
+                m0, m1, m2 = m[0] + f * v[0], m[1] + f * v[1], m[2] + f * v[2]
+                y0, y1, y2 = z[0] - m0, z[1] - m1, z[2] - m2
+                self._m = [m0 + k1 * y0, m1 + k1 * y1, m2 + k1 * y2]
+                self._v = [v[0] + k2 * y0, v[1] + k2 * y1, v[2] + k2 * y2]
+                self._p = covariances[0]
+                if steady_at == 0:
+                    self._steady, self._p = self._fixed_point(self._p)
+                return _rate_one(self._m, self._v)
+        return self.update(np.array([dt]), np.array([z], dtype=np.float64), np.array([valid]))
 
     def _steady_run(self, z: np.ndarray, m_out: np.ndarray, v_out: np.ndarray) -> None:
         """x_k = A x_(k-1) + K z_k with A = (I - K H) F, over a run of valid ticks (one lfilter call).
@@ -449,7 +487,7 @@ class RateEstimator:
             w[3:, 0] += a21 * m + a22 * v
             w_prev, zi = np.zeros(6), np.zeros((2, 6))
         else:
-            w_prev, zi = self._run_state
+            w_prev, zi = (np.asarray(x, dtype=np.float64) for x in self._run_state)
         prev = np.empty((6, n))
         prev[:, 0] = w_prev
         prev[:, 1:] = w[:, :-1]

@@ -88,3 +88,22 @@ def test_pipeline_and_replay_start_without_scipy_signal_or_filterpy() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
     assert out.strip() == "[]"
+
+
+def test_without_the_extensions_the_public_scipy_signal_gives_the_same_ticks(monkeypatch) -> None:
+    """Should a scipy release move the compiled modules, the fallback (scipy.signal itself) gives the same bits."""
+    from tiltlink.drivers.sim import SimSensor
+
+    from tiltlink.config import Config
+    from tiltlink.pipeline import Pipeline
+
+    config = Config()
+    sim = SimSensor(config.sensor.sim, realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    block = sim.samples(0, 40_000)
+    direct = Pipeline(config, sim.sample_rate_hz).process(block).ticks
+    monkeypatch.setattr(kernels, "_sosfilt_loop", None)
+    monkeypatch.setattr(kernels, "_linear_filter", None)
+    fallback = Pipeline(config, sim.sample_rate_hz).process(block).ticks
+    for name in ("m_tilt", "rate_frd_rad_s", "quaternion", "valid"):
+        np.testing.assert_array_equal(getattr(fallback, name), getattr(direct, name), name)

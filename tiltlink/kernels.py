@@ -50,7 +50,7 @@ _sosfilt_loop = getattr(_sosfilt_module, "_sosfilt", None)
 _linear_filter = getattr(_sigtools_module, "_linear_filter", None)
 
 
-def _signal() -> ModuleType:  # pragma: no cover - only when the extensions could not be loaded
+def _signal() -> ModuleType:
     return importlib.import_module("scipy.signal")
 
 
@@ -63,9 +63,9 @@ def sosfilt_inplace(sos: np.ndarray, rows: np.ndarray, zi: np.ndarray) -> None:
     if _sosfilt_loop is not None:
         _sosfilt_loop(sos, rows, zi)
         return
-    y, zf = _signal().sosfilt(sos, rows, axis=-1, zi=zi.transpose(1, 0, 2))  # pragma: no cover
-    rows[:] = y  # pragma: no cover
-    zi[:] = zf.transpose(1, 0, 2)  # pragma: no cover
+    y, zf = _signal().sosfilt(sos, rows, axis=-1, zi=zi.transpose(1, 0, 2))
+    rows[:] = y
+    zi[:] = zf.transpose(1, 0, 2)
 
 
 def lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, axis: int, zi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -75,7 +75,7 @@ def lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, axis: int, zi: np.ndarr
     """
     if _linear_filter is not None:
         return _linear_filter(b, a, x, axis, zi)
-    return _signal().lfilter(b, a, x, axis=axis, zi=zi)  # pragma: no cover
+    return _signal().lfilter(b, a, x, axis=axis, zi=zi)
 
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:

@@ -223,7 +223,9 @@ class RateEstimator:
                 dt = dt_list[i]
                 if dt > 0:
                     self._set_dt(dt)
-                    end = self._steady_run_end(dt_s, i, stop)  # valid ticks at this dt: one gain schedule
+                    # valid ticks at this dt: one gain schedule (host-stamped ticks change dt at every tick)
+                    following = i + 1 < stop and dt_list[i + 1] > 0 and abs(dt_list[i + 1] - self._dt) < _DT_TOLERANCE_S
+                    end = self._steady_run_end(dt_s, i, stop) if following else i + 1
                     done = self._recover(z_rows, i, end, stepped_m, stepped_v)
                     stepped.extend(range(i, i + done))
                     i += done
@@ -255,6 +257,16 @@ class RateEstimator:
         self._run_state = None
         self._steady = None
         v = self._v
+        if len(dt_s) == 1:  # one rejected tick (scattered rejects): the same operations on plain floats
+            dt = float(dt_s[0])
+            step = dt if dt > 0 else 0.0
+            m = self._m
+            self._m = [m[0] + step * v[0], m[1] + step * v[1], m[2] + step * v[2]]
+            m_out[:, 0] = self._m
+            v_out[:, 0] = v
+            if dt > 0:
+                self._p = self._predict_p(dt, self._p)
+            return
         steps = np.where(dt_s > 0, dt_s, 0.0)
         acc = np.empty((3, len(dt_s) + 1))  # rows: m_out and v_out are (3, n)
         acc[:, 0] = self._m
@@ -300,7 +312,7 @@ class RateEstimator:
         operations. Returns how many of the ticks it took (it stops where the filter becomes steady).
         """
         self._run_state = None
-        gains, covariances, steady_at = self._gain_schedule(self._p, self._dt)
+        gains, covariances, steady_at = self._gain_schedule(self._p, self._dt, stop - start)
         count = min(stop - start, len(gains))
         z = z_rows[:, start : start + count].T.tolist()
         f = self._f12
@@ -355,31 +367,30 @@ class RateEstimator:
         return k, after
 
     def _gain_schedule(
-        self, p: tuple[float, float, float], dt: float
+        self, p: tuple[float, float, float], dt: float, ticks: int
     ) -> tuple[list[tuple[float, float]], list[tuple[float, float, float]], int | None]:
-        """The gains and covariances of successive valid ticks at dt from P = p, up to the steady tick (cached).
+        """The gains and covariances of successive valid ticks at dt from P = p, cached and extended on demand.
 
-        _step's predict and Joseph-form update on P alone. Returns (gains, P after each tick, index
-        of the tick at which P is at its fixed point, or None if the schedule was cut at its length).
+        _step's predict and Joseph-form update on P alone, for at least ``ticks`` ticks or up to the
+        tick at which P is at its fixed point, whichever comes first. Returns (gains, P after each
+        tick, index of the steady tick or None). Extended only as far as asked, so ticks whose dt
+        keeps changing (host-stamped samples) cost one step each, as _step does.
         """
         key = (p, dt)
-        cached = self._schedules.get(key)
-        if cached is not None:
-            return cached
-        gains: list[tuple[float, float]] = []
-        covariances: list[tuple[float, float, float]] = []
-        steady_at = None
-        for index in range(_SCHEDULE_MAX):
-            before = p
-            k, p = self._update_p(self._predict_p(dt, p))
+        entry = self._schedules.get(key)
+        if entry is None:
+            if len(self._schedules) >= _SCHEDULE_CACHE:
+                self._schedules.clear()
+            entry = self._schedules[key] = [[], [], None]
+        gains, covariances, steady_at = entry
+        last = covariances[-1] if covariances else p
+        while steady_at is None and len(gains) < min(ticks, _SCHEDULE_MAX):
+            k, after = self._update_p(self._predict_p(dt, last))
             gains.append(k)
-            covariances.append(p)
-            if _settled(before, p):
-                steady_at = index
-                break
-        if len(self._schedules) >= _SCHEDULE_CACHE:
-            self._schedules.clear()
-        self._schedules[key] = (gains, covariances, steady_at)
+            covariances.append(after)
+            if _settled(last, after):
+                steady_at = entry[2] = len(gains) - 1
+            last = after
         return gains, covariances, steady_at
 
     def _step(self, dt: float, z: list[float], valid: bool) -> None:
@@ -453,7 +464,7 @@ class RateEstimator:
             elif self._steady is None:  # _recover on one tick
                 self._set_dt(dt)
                 self._run_state = None
-                gains, covariances, steady_at = self._gain_schedule(self._p, self._dt)
+                gains, covariances, steady_at = self._gain_schedule(self._p, self._dt, 1)
                 (k1, k2), f = gains[0], self._f12
                 m, v = self._m, self._v
                 m0, m1, m2 = m[0] + f * v[0], m[1] + f * v[1], m[2] + f * v[2]

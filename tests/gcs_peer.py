@@ -53,17 +53,27 @@ class GcsPeer:
         )
 
     def pump(self) -> list[Any]:
-        """Reads what is waiting; returns the new messages (also kept in ``received``)."""
+        """Reads what is waiting; returns the new messages (also kept in ``received``).
+
+        The first read waits up to the socket timeout; after a datagram, only what has already
+        arrived is read, so that a steady stream (tiltlink at 50 Hz, a datagram every few ms)
+        cannot keep one pump going for as long as it lasts.
+        """
         new: list[Any] = []
-        while True:
-            try:
-                data, address = self.sock.recvfrom(65535)
-            except (TimeoutError, BlockingIOError):
-                break
-            self.peer = address
-            for msg in self.mav.parse_buffer(data) or []:
-                if msg.get_type() != "BAD_DATA":
-                    new.append(msg)
+        timeout_s = self.sock.gettimeout()
+        try:
+            while True:
+                try:
+                    data, address = self.sock.recvfrom(65535)
+                except (TimeoutError, BlockingIOError):
+                    break
+                self.sock.settimeout(0.0)
+                self.peer = address
+                for msg in self.mav.parse_buffer(data) or []:
+                    if msg.get_type() != "BAD_DATA":
+                        new.append(msg)
+        finally:
+            self.sock.settimeout(timeout_s)
         self.received.extend(new)
         return new
 

@@ -46,7 +46,8 @@ _MIN_ALIAS_HZ = 20.0
 _EXT_RAMP_S = 0.15  # raised-cosine onset/offset of an external-acceleration episode
 _EXT_HORIZONTAL = 0.25  # horizontal part of an episode, relative to its vertical part
 _MAX_READ_S = 1.0  # a paced read never returns more than this (catch-up after a stall)
-_READAHEAD_S = 0.25  # short reads are served from samples generated this far ahead in one call
+_READAHEAD_S = 1.0  # short reads are served from samples generated this far ahead in one call
+_READAHEAD_MAX = 16384  # ... but at most this many samples (a generation call must fit in a read's wait)
 _HOLD_FOREVER_S = 1e12  # end of the hold that move_to() appends
 
 # Canonical orientations visited first (roll, pitch, yaw in degrees, intrinsic ZYX), so that a
@@ -137,46 +138,54 @@ class SimSensor(Driver):
     def read(self, duration_s: float) -> SampleBlock:
         if self._start_ns is None:
             raise RuntimeError("SimSensor.read() before open()")
-        want = max(1, int(round(duration_s * self.sample_rate_hz)))
+        rate = self.sample_rate_hz
+        want = max(1, int(round(duration_s * rate)))
         if self.realtime:
-            due_at_ns = self._start_ns + self._time_ns(self._next_index + want - 1)
-            wait_s = (due_at_ns - self._clock_ns()) / 1e9
-            if wait_s > 0:
-                self._sleep(wait_s)
-            available = (self._clock_ns() - self._start_ns) * self.sample_rate_hz / 1e9
+            due_at_ns = self._start_ns + self._time_ns_of(self._next_index + want - 1)
+            if due_at_ns > self._clock_ns():
+                # The samples are not due yet: generate them now, in the time there is to wait anyway,
+                # so that the read returns as soon as they are due.
+                self._ensure_ahead(want)
+                wait_s = (due_at_ns - self._clock_ns()) / 1e9
+                if wait_s > 0:
+                    self._sleep(wait_s)
+            available = (self._clock_ns() - self._start_ns) * rate / 1e9
             count = int(available) + 1 - self._next_index
-            count = max(1, min(count, int(_MAX_READ_S * self.sample_rate_hz)))
+            count = max(1, min(count, int(_MAX_READ_S * rate)))
         else:
             count = want
         block = self._take(count)
         self._next_index += count
         return block
 
+    def _ensure_ahead(self, count: int) -> None:
+        """Samples next_index .. +count are in the read-ahead (generated _READAHEAD_S at a time, or count)."""
+        ahead = self._ahead
+        if ahead is not None and self._next_index + count <= self._ahead_first + len(ahead.t_mono_ns):
+            return
+        self._drop_readahead()
+        self._ahead_rng_state = self._noise_rng.bit_generator.state
+        chunk = max(count, min(int(_READAHEAD_S * self.sample_rate_hz), _READAHEAD_MAX))
+        self._ahead = self.samples(self._next_index, chunk)
+        self._ahead_first = self._next_index
+
     def _take(self, count: int) -> SampleBlock:
         """Samples next_index .. +count from the read-ahead, generated _READAHEAD_S at a time.
 
-        Generating costs mostly per call (~200 us for 10 samples, ~1 us per sample beyond), so
+        Generating costs mostly per call (~400 us for 20 samples, ~1.5 us per sample beyond), so
         short reads share one generation call. The samples are the same as generating each read
         on its own (split invariance); the noise stream is rewound if the read-ahead is dropped.
         """
         ahead = self._ahead
         if ahead is None or self._next_index + count > self._ahead_first + len(ahead.t_mono_ns):
-            self._drop_readahead()
-            chunk = max(count, int(_READAHEAD_S * self.sample_rate_hz))
-            if chunk == count:  # a large read: no read-ahead
+            if count >= min(int(_READAHEAD_S * self.sample_rate_hz), _READAHEAD_MAX):  # a large read: no read-ahead
+                self._drop_readahead()
                 return self.samples(self._next_index, count)
-            self._ahead_rng_state = self._noise_rng.bit_generator.state
-            ahead = self._ahead = self.samples(self._next_index, chunk)
-            self._ahead_first = self._next_index
+            self._ensure_ahead(count)
+            ahead = self._ahead
+            assert ahead is not None
         i = self._next_index - self._ahead_first
-        j = i + count
-        return SampleBlock(
-            t_mono_ns=ahead.t_mono_ns[i:j],
-            accel_raw=ahead.accel_raw[i:j],
-            temp_c=None if ahead.temp_c is None else ahead.temp_c[i:j],
-            range_low=self._rail_low,
-            range_high=self._rail_high,
-        )
+        return _rows(ahead, i, i + count)
 
     def _drop_readahead(self) -> None:
         """Forgets the samples generated ahead; the noise stream goes back to where the reads are."""
@@ -256,6 +265,10 @@ class SimSensor(Driver):
 
     def _time_ns(self, k: np.ndarray | int) -> np.ndarray | int:
         return np.round(np.asarray(k, dtype=np.float64) * (1e9 / self.sample_rate_hz)).astype(np.int64)
+
+    def _time_ns_of(self, k: int) -> int:
+        """``_time_ns`` of one sample index in Python numbers (the same double product, rounded half to even)."""
+        return round(float(k) * (1e9 / self.sample_rate_hz))
 
     def _quantise(self, u: np.ndarray) -> np.ndarray:
         s = self.settings
@@ -502,6 +515,22 @@ class SimSensor(Driver):
                 wave = amp * rel * np.abs(response) * np.sin(multiple * phase + np.angle(response))
                 out += wave[:, None] * direction
         return out
+
+
+def _rows(block: SampleBlock, start: int, stop: int) -> SampleBlock:
+    """Rows start:stop of a block, without SampleBlock's checks and conversions: views of arrays it has
+    checked already have the right dtypes and shapes (the checks cost ~10 us a block, more than the slicing)."""
+    rows = object.__new__(SampleBlock)
+    for name, value in (
+        ("t_mono_ns", block.t_mono_ns[start:stop]),
+        ("accel_raw", block.accel_raw[start:stop]),
+        ("temp_c", None if block.temp_c is None else block.temp_c[start:stop]),
+        ("range_low", block.range_low),
+        ("range_high", block.range_high),
+        ("gaps", ()),
+    ):
+        object.__setattr__(rows, name, value)
+    return rows
 
 
 def _random_unit_quaternion(rng: np.random.Generator) -> np.ndarray:

@@ -34,6 +34,7 @@ import errno
 import hashlib
 import hmac
 import logging
+import select
 import socket
 import struct
 import time
@@ -124,6 +125,12 @@ class _Link:
         self.lost = False  # the device or the TCP peer is gone: the output reconnects
         self._udp_destination = udp_destination
         self._serial_holdoff_until = 0.0
+        # UDP: a zero-timeout poll of the socket says whether to read at all; pymavlink's recv_msg
+        # pays a recvfrom and an EAGAIN exception for each empty look (poll() looks 50 times a second).
+        self._readable: select.poll | None = None
+        if kind in ("udp_client", "udp_server"):
+            self._readable = select.poll()
+            self._readable.register(conn.port.fileno(), select.POLLIN)
         if kind == "tcp_client":
             # pymavlink's mavtcp print()s on EOF/reset and, without autoreconnect, does nothing
             # else, so a closed peer would print on every poll. Record it once instead.
@@ -201,6 +208,8 @@ class _Link:
         """The next parsed message, or None when nothing is waiting. Raises OSError on a read failure."""
         if self.peer_closed:
             return None
+        if self._readable is not None and not self.conn.mav.buf_len() and not self._readable.poll(0):
+            return None  # no datagram waiting and no bytes left in the parser: what recv_msg would return
         return self.conn.recv_msg()
 
     def close(self) -> None:
@@ -263,8 +272,26 @@ def _boot_ms(t_mono_ns: int, epoch_ns: int) -> int:
 _ATTITUDE = mavlink2.MAVLink_attitude_message
 _ATTITUDE_QUATERNION = mavlink2.MAVLink_attitude_quaternion_message
 _NAMED_VALUE_FLOAT = mavlink2.MAVLink_named_value_float_message
+_ALL_TICK_MESSAGES = frozenset(TICK_MESSAGES)
 _V2_HEADER = struct.Struct("<BBBBBBBHB")  # MAVLink_header.pack for MAVLink 2
 _CRC = struct.Struct("<H")
+
+
+# Per tick message class: (payload packer, message id low 16 bits, high 8 bits, crc_extra as one byte).
+_WIRE = {
+    cls: (cls.unpacker.pack, cls.id & 0xFFFF, cls.id >> 16, bytes((cls.crc_extra,)))
+    for cls in (_ATTITUDE, _ATTITUDE_QUATERNION, _NAMED_VALUE_FLOAT)
+}
+_MCRF4XX = getattr(mavlink2, "mcrf4xx", None)  # the fastcrc function pymavlink's x25crc uses, when installed
+
+
+def _crc_x25(data: bytes, crc_extra: bytes) -> int:
+    """pymavlink's x25crc over data, then over crc_extra."""
+    if _MCRF4XX is not None:
+        return _MCRF4XX(crc_extra, _MCRF4XX(data, 0xFFFF))
+    crc = mavlink2.x25crc(data)
+    crc.accumulate(crc_extra)
+    return crc.crc
 
 
 class _TickMessage:
@@ -290,16 +317,13 @@ class _TickMessage:
         cls = self._cls
         if mav.signing.sign_outgoing:
             return cls(*self._args).pack(mav)
-        payload = cls.unpacker.pack(*self._wire)
+        pack_payload, id_low, id_high, crc_extra = _WIRE[cls]
+        payload = pack_payload(*self._wire)
         payload = payload.rstrip(b"\0") or payload[:1]
-        msg_id = cls.id
         buf = _V2_HEADER.pack(
-            mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-            msg_id & 0xFFFF, msg_id >> 16,
+            mavlink2.PROTOCOL_MARKER_V2, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, id_low, id_high
         ) + payload  # fmt: skip
-        crc = mavlink2.x25crc(buf[1:])
-        crc.accumulate(bytes((cls.crc_extra,)))
-        return buf + _CRC.pack(crc.crc)
+        return buf + _CRC.pack(_crc_x25(buf[1:], crc_extra))
 
 
 class _SigningMAVLink(mavlink2.MAVLink):
@@ -810,14 +834,19 @@ class MavlinkOutput:
         self._last_tick = (ticks, int(valid[-1]), epoch_ns)  # a batch's arrays are never changed later
         published = 0
         t_mono_ns = ticks.t_mono_ns
+        intervals = self.intervals
         for i in valid.tolist():
             t_ns = int(t_mono_ns[i])
-            due = {m for m in TICK_MESSAGES if self.intervals.due(m, t_ns)}
-            wrote = [self._send(msg) for msg in self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due)]
-            published += any(wrote)
+            due = _ALL_TICK_MESSAGES  # no interval set (the usual case): all due, and due() records nothing
+            if intervals.intervals_us:
+                due = {m for m in TICK_MESSAGES if intervals.due(m, t_ns)}
+            wrote = False
+            for msg in self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due):
+                wrote = self._send(msg) or wrote  # every message is sent, whatever the one before did
+            published += wrote
         return published
 
-    def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int]) -> list[Any]:
+    def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:
         """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""
         self._require_open()
         settings = self._settings

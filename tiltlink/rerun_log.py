@@ -68,6 +68,7 @@ from pathlib import Path
 from types import TracebackType
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -120,6 +121,32 @@ class _Vibration:
 
 def _one_line(text: object) -> str:
     return " ".join(str(text).split())
+
+
+class _ArrowBatch:
+    """An arrow array as a rerun ComponentBatchLike (what ``rr.ComponentColumn`` partitions)."""
+
+    __slots__ = ("_array",)
+
+    def __init__(self, array: pa.Array) -> None:
+        self._array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self._array
+
+
+def _scalar_column(values: np.ndarray | list[float]) -> rr.ComponentColumn:
+    """``rr.Scalars.columns(scalars=values)`` for (N,) or (N, K) values, without its per-call checks.
+
+    The same column (descriptor ``Scalars:scalars``, float64 values, N rows of K), built in ~10 us
+    where the archetype's own path takes ~50 us, ~16 times per batch.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    rows = values.shape[0]
+    width = values.size // rows if rows else 1
+    offsets = np.arange(0, rows * width + 1, width, dtype=np.int32)
+    array = pa.array(values.reshape(-1), type=pa.float64())
+    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), _ArrowBatch(array), offsets=offsets)
 
 
 def _utc_stamp() -> str:
@@ -847,17 +874,17 @@ class RerunLogger:
         t_mono = np.array([v.t_mono_ns for v in items], dtype=np.int64)
         indexes = self._indexes(t_mono, np.array([v.epoch_ns for v in items], dtype=np.int64))
         levels = np.stack([v.level_m_s2 for v in items])
-        rec.send_columns("vibration/level", indexes, rr.Scalars.columns(scalars=levels))
+        rec.send_columns("vibration/level", indexes, [_scalar_column(levels)])
         width = max(len(v.lines_hz) for v in items)
         if width:
             lines = np.full((len(items), width), np.nan)
             for i, v in enumerate(items):
                 lines[i, : len(v.lines_hz)] = v.lines_hz
-            rec.send_columns("vibration/lines_hz", indexes, rr.Scalars.columns(scalars=lines))
+            rec.send_columns("vibration/lines_hz", indexes, [_scalar_column(lines)])
         clipped = np.stack([v.clip_count for v in items])
-        rec.send_columns("vibration/clipped", indexes, rr.Scalars.columns(scalars=clipped))
-        rec.send_columns("vibration/cutoff_hz", indexes, rr.Scalars.columns(scalars=[v.cutoff_hz for v in items]))
-        rec.send_columns("vibration/delay_ms", indexes, rr.Scalars.columns(scalars=[v.delay_ms for v in items]))
+        rec.send_columns("vibration/clipped", indexes, [_scalar_column(clipped)])
+        rec.send_columns("vibration/cutoff_hz", indexes, [_scalar_column([v.cutoff_hz for v in items])])
+        rec.send_columns("vibration/delay_ms", indexes, [_scalar_column([v.delay_ms for v in items])])
 
     @staticmethod
     def _indexes(t_mono_ns: np.ndarray, epoch_ns: np.ndarray) -> list[rr.TimeColumn]:
@@ -872,11 +899,11 @@ class RerunLogger:
         epoch = np.concatenate([np.full(len(r.block), e, dtype=np.int64) for r, e in pending])
         indexes = self._indexes(t_mono, epoch)
         raw = np.concatenate([b.accel_raw for b in blocks]).astype(np.float64, copy=False)
-        rec.send_columns("sensor/raw", indexes, rr.Scalars.columns(scalars=raw))
+        rec.send_columns("sensor/raw", indexes, [_scalar_column(raw)])
         tilt = np.concatenate([np.asarray(r.accel_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
-        rec.send_columns("accel/tilt", indexes, rr.Scalars.columns(scalars=tilt))
+        rec.send_columns("accel/tilt", indexes, [_scalar_column(tilt)])
         filtered = np.concatenate([np.asarray(r.filtered_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
-        rec.send_columns("accel/filtered", indexes, rr.Scalars.columns(scalars=filtered))
+        rec.send_columns("accel/filtered", indexes, [_scalar_column(filtered)])
         with_temp = [(r.block, e) for r, e in pending if r.block.temp_c is not None and len(r.block)]
         if with_temp:
             t_temp = np.concatenate([b.t_mono_ns for b, _ in with_temp])
@@ -885,7 +912,7 @@ class RerunLogger:
             if "sensor/temp_c" not in self._styled:  # no entity at all when the driver has no thermometer
                 rec.log("sensor/temp_c", rr.SeriesLines(names="temperature"), static=True)
                 self._styled.add("sensor/temp_c")
-            rec.send_columns("sensor/temp_c", self._indexes(t_temp, e_temp), rr.Scalars.columns(scalars=temp))
+            rec.send_columns("sensor/temp_c", self._indexes(t_temp, e_temp), [_scalar_column(temp)])
 
     def _send_ticks(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
         ticks = [r.ticks for r, _ in pending]
@@ -902,20 +929,19 @@ class RerunLogger:
         valid = cat("valid").astype(bool)
         reason = cat("reason").astype(str)
 
-        def send(path: str, rows: np.ndarray, values: np.ndarray) -> None:
-            if np.any(rows):
-                rec.send_columns(path, self._indexes(t_mono[rows], epoch[rows]), rr.Scalars.columns(scalars=values))
-
-        every = np.ones(len(t_mono), dtype=bool)
-        send("health/norm", every, norm)
+        rec.send_columns("health/norm", self._indexes(t_mono, epoch), [_scalar_column(norm)])
         if np.any(valid):
-            send("angles/paper/pitch_deg", valid, cat("pitch_deg").astype(np.float64)[valid])
-            send("angles/paper/roll_deg", valid, cat("roll_deg").astype(np.float64)[valid])
-            send("angles/mav/roll_deg", valid, np.degrees(cat("mav_roll_rad").astype(np.float64)[valid]))
-            send("angles/mav/pitch_deg", valid, np.degrees(cat("mav_pitch_rad").astype(np.float64)[valid]))
+            at_valid = self._indexes(t_mono[valid], epoch[valid])  # one index for the six series of valid ticks
             rates = np.degrees(cat("rate_frd_rad_s", 3).astype(np.float64)[valid])
-            send("rates/roll_deg_s", valid, rates[:, 0])
-            send("rates/pitch_deg_s", valid, rates[:, 1])
+            for path, values in (
+                ("angles/paper/pitch_deg", cat("pitch_deg").astype(np.float64)[valid]),
+                ("angles/paper/roll_deg", cat("roll_deg").astype(np.float64)[valid]),
+                ("angles/mav/roll_deg", np.degrees(cat("mav_roll_rad").astype(np.float64)[valid])),
+                ("angles/mav/pitch_deg", np.degrees(cat("mav_pitch_rad").astype(np.float64)[valid])),
+                ("rates/roll_deg_s", rates[:, 0]),
+                ("rates/pitch_deg_s", rates[:, 1]),
+            ):
+                rec.send_columns(path, at_valid, [_scalar_column(values)])
         for name in sorted(set(reason[~valid].tolist())):
             rows = (~valid) & (reason == name)
             label = name or "unknown"
@@ -923,7 +949,7 @@ class RerunLogger:
             if path not in self._styled:  # points, named after the reason, so the legend says why
                 rec.log(path, rr.SeriesPoints(names=label, markers="cross", marker_sizes=4.0), static=True)
                 self._styled.add(path)
-            send(path, rows, norm[rows])
+            rec.send_columns(path, self._indexes(t_mono[rows], epoch[rows]), [_scalar_column(norm[rows])])
         self._send_orientation(rec, t_mono, epoch, valid, cat("quaternion", 4), cat("m_tilt", 3))
 
     def _send_orientation(

@@ -50,6 +50,10 @@ class StuckDetector:
         self._last: np.ndarray | None = None  # (3,) int64 bit patterns of the last sample
         self._run_start_ns = 0  # time of the first sample of the current run of equal samples
 
+    @property
+    def enabled(self) -> bool:
+        return self._stuck_ns > 0
+
     def update(self, t_mono_ns: np.ndarray, accel_raw: np.ndarray) -> np.ndarray:
         """(N,) bool: True where the sample repeats the one before it and the run has lasted > stuck_s."""
         n = t_mono_ns.shape[0]
@@ -58,11 +62,14 @@ class StuckDetector:
         bits = np.ascontiguousarray(accel_raw, dtype=np.float64).view(np.int64)  # NaN == NaN, -0.0 != 0.0
         previous = np.vstack([self._last if self._last is not None else ~bits[0], bits[:-1]])
         same = np.all(bits == previous, axis=1)
+        self._last = bits[-1].copy()
+        if not same.any():  # every sample differs from the one before it (the usual block): no run goes on
+            self._run_start_ns = int(t_mono_ns[-1])
+            return same
         # The run each sample belongs to starts at the latest sample that differed from its predecessor.
         index = np.arange(n)
         start_index = np.maximum.accumulate(np.where(same, -1, index))
         start_ns = np.where(start_index >= 0, t_mono_ns[np.maximum(start_index, 0)], self._run_start_ns)
-        self._last = bits[-1].copy()
         self._run_start_ns = int(start_ns[-1])
         return same & (t_mono_ns - start_ns > self._stuck_ns)
 
@@ -186,10 +193,12 @@ class SensorWatch:
             if verdict.event != "back":
                 self.rate_episodes += 1
             events.append(Event("warning" if verdict.event != "back" else "notice", self.rate.text(verdict)))
-        mask = self._stuck.update(block.t_mono_ns, block.accel_raw)
         resumed = False
         out = block
-        if mask.any():
+        held = 0
+        # Off (sim, csv, stuck_s = 0): no mask to build and look at, block after block.
+        mask = self._stuck.update(block.t_mono_ns, block.accel_raw) if self._stuck.enabled else None
+        if mask is not None and mask.any():
             first, last = int(np.argmax(mask)), len(mask) - 1 - int(np.argmax(mask[::-1]))
             if not self.stuck:
                 self.stuck = True
@@ -207,7 +216,8 @@ class SensorWatch:
         if resumed:
             self.stuck = False
             events.append(Event("notice", "sensor back"))
-        held = int(mask.sum())
+        if mask is not None:
+            held = int(mask.sum())
         if resumed and out is not block:
             held = len(block) - len(out)  # stuck samples, and good ones before them in the same block (rare)
         return WatchStep(out, tuple(events), resumed, self.stuck, self.down, held)

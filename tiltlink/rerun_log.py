@@ -1,10 +1,11 @@
 """Logs samples, ticks and events to Rerun (rerun-sdk 0.41), off the real-time path.
 
 The only module that imports rerun. The main loop calls ``log()`` once per block; that call only
-puts the block on a bounded queue (``put_nowait``) and counts the samples it had to drop when the
-queue is full. A worker thread gathers blocks until they cover ``batch_s`` of samples (or the oldest
-has waited that long), concatenates them and sends each entity as one ``send_columns`` call — never
-a per-sample ``rr.log`` (~50-100 us each, where a column costs ~150 us per call whatever its length).
+puts the block on a bounded queue (a put that never waits) and counts the samples it had to drop
+when the queue is full. A worker thread gathers blocks until they cover ``batch_s`` of samples (or
+the oldest has waited that long), concatenates them and sends each entity as one ``send_columns``
+call — never a per-sample ``rr.log`` (~50-100 us each, where a column costs ~100 us per call
+whatever its length).
 
 Timelines, on every time-indexed column:
   ``t``          duration, (t_mono_ns - epoch_ns), exact in nanoseconds
@@ -53,7 +54,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import queue
 import re
 import resource
 import shutil
@@ -121,6 +121,37 @@ class _Vibration:
 
 def _one_line(text: object) -> str:
     return " ".join(str(text).split())
+
+
+class _BoundedQueue:
+    """The queue from the main loop to the worker: ``put`` never blocks (False when full), ``take`` never waits.
+
+    A deque, with a lock around the producers' check-then-append so that the bound holds with more
+    than one; queue.Queue's conditions (~3 us for a put and a get) are for callers that block, and
+    none does here (the worker polls).
+    """
+
+    def __init__(self, maxsize: int) -> None:
+        self._items: deque[object] = deque()
+        self._maxsize = maxsize
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, item: object) -> bool:
+        with self._lock:
+            if len(self._items) >= self._maxsize:
+                return False
+            self._items.append(item)
+            return True
+
+    def take(self) -> object | None:
+        """The oldest item, or None when there is none (items are never None)."""
+        try:
+            return self._items.popleft()
+        except IndexError:
+            return None
 
 
 class _ArrowBatch:
@@ -197,10 +228,12 @@ class RerunLogger:
         self.settings = settings
         self.recording_name = recording_name
         self.path: Path | None = None
-        self._queue: queue.Queue[object] = queue.Queue(maxsize=max(1, settings.queue_blocks))
+        self._queue = _BoundedQueue(max(1, settings.queue_blocks))
         self._rec: rr.RecordingStream | None = None  # kept: a collected stream closes its sinks
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
+        self._wake = threading.Event()  # ends the worker's wait: close(), or a block logged while a batch is due
+        self._wake_on_block = False  # worker: a batch is due, log() should wake it (set back by log())
         self._opened = False
         self._closed = False
         self._failed = False  # nothing more is sent (the sink failed, or the disk is nearly full)
@@ -313,12 +346,13 @@ class RerunLogger:
             if self.settings.sink != "off":
                 self._dropped_main += len(result.block)
             return
-        try:
-            self._queue.put_nowait((result, int(epoch_ns)))
-        except queue.Full:
+        if not self._queue.put((result, int(epoch_ns))):
             self._dropped_main += len(result.block)
             self._overflowed = True  # reported by the worker once its sink has taken a batch (see _report_overflow)
-        self._queue_peak = max(self._queue_peak, self._queue.qsize())
+        self._queue_peak = max(self._queue_peak, len(self._queue))
+        if self._wake_on_block:  # a batch is due: the worker sends it now, in the pause after this block
+            self._wake_on_block = False
+            self._wake.set()
 
     def describe_sensor(self, sample_rate_hz: float, range_low: np.ndarray, range_high: np.ndarray) -> None:
         """Static ``sensor/info``: the nominal sample rate and the clipping limits (driver unit).
@@ -353,9 +387,7 @@ class RerunLogger:
             float(report.cutoff_hz),
             1e3 * float(report.delay_s),
         )
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        if not self._queue.put(item):
             self._dropped_events += 1
 
     def event(self, t_mono_ns: int, level: str, text: str) -> None:
@@ -364,9 +396,7 @@ class RerunLogger:
             raise ValueError(f"event level {level!r}: must be one of {', '.join(EVENT_LEVELS)}")
         if self._worker is None or self._closed:
             return
-        try:
-            self._queue.put_nowait(_Event(int(t_mono_ns), level, str(text)))
-        except queue.Full:
+        if not self._queue.put(_Event(int(t_mono_ns), level, str(text))):
             self._dropped_events += 1
 
     def discard(self) -> None:
@@ -387,6 +417,7 @@ class RerunLogger:
         if worker is None or self._rec is None:
             return
         self._stop.set()
+        self._wake.set()
         worker.join(timeout=_CLOSE_TIMEOUT_S)
         rec = self._rec
         if worker.is_alive():
@@ -701,8 +732,13 @@ class RerunLogger:
     def _run(self) -> None:
         """Worker loop: wake every poll interval (or at close), take what is queued, send batches.
 
-        Polling rather than a blocking get() keeps log() cheap: a put_nowait with no waiting
-        consumer does not have to wake a thread.
+        Polling rather than a blocking get() keeps log() cheap: a put with no waiting consumer
+        does not have to wake a thread. A batch that is due waits for the main loop's next block
+        (log() wakes the worker then, or poll_s passes): the main loop has just sent its MAVLink
+        and its next read is not due for a while, so the batch's Python work (~5 ms) does not hold
+        the GIL while a block is processed (the interpreter hands it over in 5 ms slices, which
+        added up to 5 ms to the latency of the ~1 % of blocks that overlapped a batch). A backlog
+        (a source faster than real time) is sent as it is taken, as it comes.
         """
         batch_ns = int(self.settings.batch_s * 1e9)
         poll_s = min(_POLL_S, self.settings.batch_s / 4)
@@ -711,12 +747,15 @@ class RerunLogger:
         first_wall = 0.0  # host time the oldest unsent item was taken
         first_t: int | None = None  # sample time of the oldest pending sample
         last_t = 0
+        held = False  # a batch was due at the last wake: send it at this one
         while True:
-            stopping = self._stop.wait(poll_s)
+            self._wake.wait(poll_s)
+            self._wake.clear()
+            stopping = self._stop.is_set()
+            send_now = stopping or held
             while True:
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
+                item = self._queue.take()
+                if item is None:
                     break
                 if not pending and not events:
                     first_wall = time.monotonic()
@@ -730,18 +769,26 @@ class RerunLogger:
                 if len(t):
                     first_t = int(t[0]) if first_t is None else first_t
                     last_t = int(t[-1])
-                if first_t is not None and last_t - first_t >= batch_ns:  # the batch covers batch_s
+                covered = first_t is not None and last_t - first_t >= batch_ns  # the batch covers batch_s
+                if covered and (send_now or len(self._queue)):
                     self._send_pending(pending, events)
                     pending, events, first_t = [], [], None
-            # Send on close, or when the oldest item has waited batch_s (slow data or an idle queue).
-            # Events wait for the run's epoch (carried by the first block) so that they land on the
-            # same "t" as the samples; at close they go out anyway.
-            if stopping or ((pending or events) and time.monotonic() - first_wall >= self.settings.batch_s):
+                    held = False
+            # Send on close, when the batch covers batch_s, or when the oldest item has waited batch_s
+            # (slow data or an idle queue). Events wait for the run's epoch (carried by the first
+            # block) so that they land on the same "t" as the samples; at close they go out anyway.
+            covered = first_t is not None and last_t - first_t >= batch_ns
+            due = covered or bool((pending or events) and time.monotonic() - first_wall >= self.settings.batch_s)
+            if stopping or (due and (send_now or not pending)):
                 send_events = stopping or self._epoch_ns is not None
                 self._send_pending(pending, events if send_events else [])
                 pending, first_t = [], None
                 if send_events:
                     events = []
+                held = False
+            elif due:
+                held = True
+                self._wake_on_block = True
             if stopping:
                 return
 
@@ -994,9 +1041,8 @@ class RerunLogger:
     def _count_leftovers(self) -> None:
         """After the worker has stopped: blocks queued after its last look count as dropped."""
         while True:
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
+            item = self._queue.take()
+            if item is None:
                 return
             if isinstance(item, tuple):
                 self._dropped_worker += len(item[0].block)

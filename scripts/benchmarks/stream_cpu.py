@@ -36,21 +36,22 @@ _TICKS = os.sysconf("SC_CLK_TCK")
 
 
 def _threads(pid: int) -> dict[int, tuple[str, float]]:
-    """tid -> (name, CPU seconds) of every thread of pid."""
+    """tid -> (name, CPU seconds) of every thread of pid (schedstat: nanoseconds, not 10 ms ticks)."""
     out = {}
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:
-            with open(f"/proc/{pid}/task/{tid}/stat") as f:
-                stat = f.read()
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                name = f.read().strip()
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                on_cpu_ns = int(f.read().split()[0])
         except OSError:
             continue
-        name = stat[stat.index("(") + 1 : stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2 :].split()
-        out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / _TICKS)
+        out[int(tid)] = (name, on_cpu_ns / 1e9)
     return out
 
 
 def _process_cpu_s(pid: int) -> float:
+    """CPU seconds of pid (user + system, 10 ms ticks: what tiltlink bench reads)."""
     with open(f"/proc/{pid}/stat") as f:
         stat = f.read()
     fields = stat[stat.rindex(")") + 2 :].split()
@@ -106,6 +107,7 @@ def run_once(
         reader.join()
         sock.close()
     wall = t1 - t0
+    threads_cpu = sum(cpu - th0.get(tid, ("", 0.0))[1] for tid, (_, cpu) in th1.items())
     per_name: dict[str, float] = {}
     python_tids = sorted(t for t, (name, _) in th1.items() if name in ("tiltlink", "python", "python3"))
     labels = {tid: label for tid, label in zip(python_tids, ("main", "py-2", "py-3", "py-4", "py-5"))}
@@ -117,6 +119,7 @@ def run_once(
     processing_ms = (rows[:, 1] - rows[:, 0]) / 1e6
     return {
         "cpu_pct": 100.0 * (cpu1 - cpu0) / wall,
+        "cpu_ns_pct": 100.0 * threads_cpu / wall,  # the threads' schedstat sum: finer than the 10 ms ticks
         "threads": per_name,
         "p50_ms": float(np.percentile(processing_ms, 50)),
         "p99_ms": float(np.percentile(processing_ms, 99)),
@@ -162,10 +165,17 @@ def main() -> int:
                     w.join()
                 for key, res in out.items():
                     results[key].append(res)
-                    print(f"{key}: {res['cpu_pct']:.2f} % p99 {res['p99_ms']:.3f} ms", file=sys.stderr, flush=True)
+                    print(
+                        f"{key}: {res['cpu_pct']:.2f} % (threads {res['cpu_ns_pct']:.2f} %) p99 {res['p99_ms']:.3f} ms",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     for key, runs in results.items():
         cpu = [r["cpu_pct"] for r in runs]
         print(f"\n{key}: CPU median {statistics.median(cpu):.2f} % (runs {', '.join(f'{c:.2f}' for c in cpu)})")
+        fine = [r["cpu_ns_pct"] for r in runs]
+        runs_text = ", ".join(f"{c:.2f}" for c in fine)
+        print(f"  threads' schedstat sum: median {statistics.median(fine):.2f} % (runs {runs_text})")
         p99 = [r["p99_ms"] for r in runs]
         p50 = [r["p50_ms"] for r in runs]
         print(f"  latency p50 median {statistics.median(p50):.3f} ms, p99 median {statistics.median(p99):.3f} ms")
@@ -175,11 +185,11 @@ def main() -> int:
             if v >= 0.01:
                 print(f"  {n:24s} {v:6.2f} %")
     if args.parallel and len(trees) > 1:
-        print("\nPaired runs (same time), CPU ratio to the first tree:")
+        print("\nPaired runs (same time), CPU ratio to the first tree (schedstat sums):")
         for _, _, rate, on in cases[:: len(trees)]:
             first = results[label(trees[0][0], rate, on)]
             for name, _ in trees[1:]:
-                ratios = [b["cpu_pct"] / a["cpu_pct"] for a, b in zip(first, results[label(name, rate, on)])]
+                ratios = [b["cpu_ns_pct"] / a["cpu_ns_pct"] for a, b in zip(first, results[label(name, rate, on)])]
                 print(
                     f"  {label(name, rate, on)}: median {statistics.median(ratios):.3f} "
                     f"(runs {', '.join(f'{r:.3f}' for r in ratios)})"

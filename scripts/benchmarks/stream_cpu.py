@@ -92,7 +92,9 @@ def run_once(
         env["PYTHONPATH"] = str(tree)
         cmd = [sys.executable, "-c", "import sys; from tiltlink.cli import main; sys.exit(main())"]
     cmd += ["run", "--config", str(config), "--duration", str(seconds), "--latency-out", str(latency)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    # cwd: `python -c` puts the working directory first on sys.path; run from the repository, it
+    # would import the repository's tiltlink whatever the tree.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=work)
     try:
         time.sleep(warmup_s)
         t0, cpu0, th0 = time.monotonic(), _process_cpu_s(proc.pid), _threads(proc.pid)

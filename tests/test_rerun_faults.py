@@ -544,7 +544,9 @@ def test_rotation_by_size_and_age_keeps_complete_segments_under_the_total_cap(tm
     for name, data in foreign.items():
         assert (logs / name).read_bytes() == data
     assert not old.exists()
-    segments = sorted(logs.glob("tiltlink-2*.rrd"))
+    # In writing order: two segments started within one second are tiltlink-<UTC>.rrd and tiltlink-<UTC>-2.rrd,
+    # whose names sort the other way round.
+    segments = sorted(logs.glob("tiltlink-2*.rrd"), key=lambda p: p.stat().st_mtime_ns)
     total = sum(p.stat().st_size for p in segments)
     deleted = re.findall(r"deleted \d+ oldest recording\(s\)[^:]*: (.*)", errs["size"])
     assert any("tiltlink-20200101T000000Z.rrd" in d for d in deleted), errs["size"]
@@ -553,7 +555,7 @@ def test_rotation_by_size_and_age_keeps_complete_segments_under_the_total_cap(tm
     for p in segments:
         assert _verify(p).returncode == 0, (p, _verify(p).stderr)
     rows, _ = _replay_rows(segments[-1], tmp_path / "last.csv")
-    assert rows > 20
+    assert rows > 0  # the last segment may hold only the final batch (a rotation just before the end)
     # Consecutive segments join without a lost sample: the next starts one sample period after the last.
     times = _segment_samples(segments)
     joins_s = [(b[0] - a[-1]) / 1e9 for a, b in zip(times, times[1:])]

@@ -77,7 +77,7 @@ def test_rate_model_q_is_filterpys_bit_for_bit() -> None:
         assert axis_q(settings, dt) == (q[0, 0], q[0, 1], q[1, 1])
 
 
-def test_pipeline_and_replay_start_without_scipy_signal_or_filterpy() -> None:
+def test_pipeline_and_replay_start_without_scipy_signal_or_filterpy(tmp_path) -> None:
     """The ~1 s imports stay out of start-up: the fixed low-pass path uses only the two compiled extensions."""
     code = (
         "import sys, tiltlink.replay, tiltlink.pipeline\n"
@@ -86,7 +86,9 @@ def test_pipeline_and_replay_start_without_scipy_signal_or_filterpy() -> None:
         "Pipeline(Config(), 400.0)\n"
         "print(sorted(m for m in sys.modules if m in ('scipy.signal', 'scipy.stats', 'filterpy')))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    # (Not from the repository: `python -c` puts its working directory first on sys.path, and the repository's
+    # tiltlink/ folder has no drivers/ in it; the installed package has.)
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path).stdout
     assert out.strip() == "[]"
 
 

@@ -12,6 +12,8 @@ tree's in both), runs interleaved, median of --runs:
   rates_scatter  the same at a uniform 20 ms with 10 % of ticks rejected at random: ms
 
     python scripts/benchmarks/core_cost.py --base dcf1278 --runs 5
+
+It needs the editable install (``pip install -e .``): tiltlink.drivers comes from its mapping.
 """
 
 from __future__ import annotations

@@ -64,8 +64,6 @@ class Pipeline:
         self.config = config
         self.sample_rate_hz = float(sample_rate_hz)
         cal, mount = config.calibration, config.mount
-        self._offset = np.asarray(cal.offset, dtype=np.float64)
-        self._gain = np.asarray(cal.gain, dtype=np.float64)
         # The full model (issue 3): cross-axis matrix, temperature terms when the block has temp_c.
         self._calibration = CalibrationModel.from_settings(cal)
         self._eq8 = bool(np.array_equal(self._calibration.misalignment, np.eye(3)))  # m = (U - a) / b
@@ -279,12 +277,16 @@ class Pipeline:
         fc = self.config.filter.lag_rate_smoothing_hz
         if fc <= 0 or len(rates) == 0:
             return rates
-        dt = self.tick_period_ns / 1e9
-        alpha = dt / (dt + 1.0 / (2 * np.pi * fc))
+        alpha = self._follower_alpha(1.0 / (2 * np.pi * fc))
         if self._rate_zi is None:
             self._rate_zi = (1.0 - alpha) * rates[:1]
         out, self._rate_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), rates, 0, self._rate_zi)
         return out
+
+    def _follower_alpha(self, tau_s: float) -> float:
+        """The first-order low-pass over ticks with time constant tau_s: alpha = dt / (dt + tau), dt a tick."""
+        dt = self.tick_period_ns / 1e9
+        return dt / (dt + tau_s)
 
     def _prediction_delay_s(self, delay_s: np.ndarray) -> np.ndarray:
         """The delay lag compensation predicts over: the filter's, through a first-order low-pass over ticks.
@@ -294,8 +296,7 @@ class Pipeline:
         it with a time constant of _PREDICTION_DELAY_TAU_S keeps the prediction, and so the output,
         free of a step (rate x change of delay).
         """
-        dt = self.tick_period_ns / 1e9
-        alpha = dt / (dt + _PREDICTION_DELAY_TAU_S)
+        alpha = self._follower_alpha(_PREDICTION_DELAY_TAU_S)
         d = np.asarray(delay_s, dtype=np.float64).reshape(-1, 1)
         if self._delay_zi is None:
             self._delay_zi = (1.0 - alpha) * d[:1]
@@ -478,8 +479,7 @@ class Pipeline:
 
     def _prediction_delay_one(self, delay_s: float) -> float:
         """_prediction_delay_s for one tick: lfilter's step y = z + b0 x, z = x b1 - y a1 (b1 = 0)."""
-        dt = self.tick_period_ns / 1e9
-        alpha = dt / (dt + _PREDICTION_DELAY_TAU_S)
+        alpha = self._follower_alpha(_PREDICTION_DELAY_TAU_S)
         if self._delay_zi is None:
             self._delay_zi = (1.0 - alpha) * np.array([[delay_s]])
         y = float(self._delay_zi[0, 0]) + alpha * delay_s
@@ -499,8 +499,7 @@ class Pipeline:
         fc = self.config.filter.lag_rate_smoothing_hz
         if fc <= 0:
             return rate
-        dt = self.tick_period_ns / 1e9
-        alpha = dt / (dt + 1.0 / (2 * np.pi * fc))
+        alpha = self._follower_alpha(1.0 / (2 * np.pi * fc))
         a1 = alpha - 1.0
         if self._rate_zi is None:
             self._rate_zi = (1.0 - alpha) * np.array([rate])
@@ -525,17 +524,11 @@ def predict_forward(
     Below ``deadband_deg_s`` w0 the rate is taken as noise: |omega| is shrunk to
     |omega| (1 - (w0 / |omega|)^2), zero at and below w0 (a soft threshold, ~4 % less at 5 w0).
     """
-    omega = tilt.tilt_to_frd(rate_frd_rad_s)  # FRD <-> FLU is its own inverse
-    speed = np.linalg.norm(omega, axis=-1)
-    w0 = np.radians(deadband_deg_s)
-    if w0 > 0:
-        above = speed > w0
-        shrunk = np.where(above, speed - w0 * w0 / np.where(above, speed, 1.0), 0.0)  # |w| (1 - (w0/|w|)^2)
-    else:
-        shrunk = speed
-    theta = np.minimum(shrunk * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
-    axis = omega / np.where(speed > 0, speed, 1.0)[..., None]
-    return m_tilt * np.cos(theta)[..., None] + _cross(m_tilt, axis) * np.sin(theta)[..., None]
+    m = np.asarray(m_tilt, dtype=np.float64)
+    rows = np.ascontiguousarray(np.atleast_2d(m).T)
+    rates = np.atleast_2d(np.asarray(rate_frd_rad_s, dtype=np.float64))
+    out = _predict_rows(rows, rates, np.atleast_1d(np.asarray(delay_s, dtype=np.float64)), limit_deg, deadband_deg_s)
+    return out.T.reshape(m.shape)
 
 
 def _predict_one(m: list[float], rate_frd: list[float], tau: float, f: FilterSettings) -> tuple[float, float, float]:
@@ -565,7 +558,7 @@ def _predict_one(m: list[float], rate_frd: list[float], tau: float, f: FilterSet
 def _predict_rows(
     m_rows: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float
 ) -> np.ndarray:
-    """predict_forward on (3, K) rows of m (the pipeline's tick layout): the same operations, so the same bits."""
+    """predict_forward's rotation on (3, K) rows of m (the pipeline's tick layout; rates (K, 3) FRD)."""
     wx, wy, wz = rate_frd_rad_s[:, 0], -rate_frd_rad_s[:, 1], -rate_frd_rad_s[:, 2]  # tilt_to_frd
     speed = np.sqrt(wx * wx + wy * wy + wz * wz)
     w0 = np.radians(deadband_deg_s)
@@ -583,15 +576,6 @@ def _predict_rows(
     np.add(mx * cos, (my * az - mz * ay) * sin, out=out[0])
     np.add(my * cos, (mz * ax - mx * az) * sin, out=out[1])
     np.add(mz * cos, (mx * ay - my * ax) * sin, out=out[2])
-    return out
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """np.cross of (..., 3) rows, the same products and differences (so the same bits) without its per-call overhead."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return out
 
 

@@ -74,18 +74,8 @@ def _new_filter(settings: RatesSettings) -> KalmanFilter:
 
 
 def _rates(m: np.ndarray, dm: np.ndarray) -> np.ndarray:
-    """tilt_to_frd(perpendicular_rate(m, dm)) for (K, 3) rows, without np.cross's per-call overhead.
-
-    The same products and differences as np.cross, so the same bits (a test checks it).
-    """
-    if m.ndim == 1:
-        return tilt_to_frd(perpendicular_rate(m, dm))
-    cross = np.empty_like(m)
-    cross[:, 0] = dm[:, 1] * m[:, 2] - dm[:, 2] * m[:, 1]
-    cross[:, 1] = dm[:, 2] * m[:, 0] - dm[:, 0] * m[:, 2]
-    cross[:, 2] = dm[:, 0] * m[:, 1] - dm[:, 1] * m[:, 0]
-    n2 = np.sum(m * m, axis=-1, keepdims=True)
-    return tilt_to_frd(cross / np.where(n2 > 0, n2, 1.0))
+    """FRD body rates perpendicular to gravity from m and dm/dt (one tick (3,) or (K, 3) rows)."""
+    return tilt_to_frd(perpendicular_rate(m, dm))
 
 
 def _rates_rows(m: np.ndarray, dm: np.ndarray, have: np.ndarray) -> np.ndarray:

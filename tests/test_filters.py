@@ -78,3 +78,27 @@ def test_group_delay_at_dc_is_right_at_high_order_and_low_cutoff(order, cutoff_h
 def test_float32_input_is_accepted():
     y = LowPass(FilterSettings(), 400.0).process(np.ones((10, 3), dtype=np.float32))
     assert y.dtype == np.float64
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 7])
+def test_plain_float_samples_give_the_bits_of_sosfilt(order):
+    """process_samples (the streaming path, floats) and process_rows (sosfilt) in any mix: the same bits."""
+    settings = FilterSettings(cutoff_hz=4.0, order=order)
+    x = np.random.default_rng(order).normal(size=(3000, 3)) + [0.1, -0.2, 1.0]
+    whole = LowPass(settings, 400.0).process(x)
+    mixed = LowPass(settings, 400.0)
+    out, i = [], 0
+    rng = np.random.default_rng(7)
+    while i < len(x):
+        n = int(rng.integers(1, 300))
+        part = x[i : i + n]
+        if n <= 40:
+            out.append(np.array(mixed.process_samples([tuple(r) for r in part.tolist()])))
+        else:
+            out.append(mixed.process(part))
+        if rng.random() < 0.1:  # the state's other users see the same state whichever path left it
+            np.testing.assert_array_equal(mixed.last_output, out[-1][-1])
+            mixed.transform_state(np.eye(3))
+        i += n
+    got = np.concatenate(out)
+    np.testing.assert_array_equal(got.view(np.uint64), whole.view(np.uint64))

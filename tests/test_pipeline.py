@@ -244,3 +244,61 @@ def test_one_tick_blocks_give_the_bits_of_one_block(changes):
             assert list(got) == list(expected), f.name
         else:
             np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
+
+
+@pytest.mark.parametrize("order", [2, 4])
+def test_streaming_size_blocks_give_the_bits_of_the_block_path(order):
+    """Blocks of up to _SMALL_BLOCK samples take plain floats (Pipeline._process_small); larger ones numpy.
+
+    Any mix of sizes gives the samples (accel_tilt_g, filtered_tilt_g) and ticks of whole blocks, bit
+    for bit, with a mount and trim, non-finite and clipped samples (which the small path hands to the
+    block path) and run-time changes of cutoff and trim between blocks.
+    """
+    from tiltlink.pipeline import _SMALL_BLOCK
+
+    config = replace(Config(), mount={"axes": "RFU", "trim_roll_deg": 2.0}, filter={"order": order})
+    sim = _sim(config)
+    src = sim.read(40.0)
+    u = src.accel_raw.copy()
+    u[5000:5003] = np.nan
+    u[9000, 1] = src.range_high[1]
+    u[12000, 0] = np.inf
+    n = len(u)
+    change_at = 8000
+    later = replace(config, mount={"axes": "RFU", "trim_roll_deg": -1.0}, filter={"order": order, "cutoff_hz": 7.0})
+
+    def block(i: int, j: int) -> SampleBlock:
+        return SampleBlock(src.t_mono_ns[i:j], u[i:j], range_low=src.range_low, range_high=src.range_high)
+
+    def run(bounds: list[int]) -> list:
+        pipeline = Pipeline(config, sim.sample_rate_hz)
+        results = []
+        for i, j in zip(bounds[:-1], bounds[1:]):
+            if i == change_at:
+                pipeline.reconfigure(later)
+            results.append(pipeline.process(block(i, j)))
+        return results
+
+    whole = run([0, change_at, n])
+    rng = np.random.default_rng(order)
+    bounds, i = [0], 0
+    while i < n:
+        i = min(n, i + int(rng.choice([1, 2, 7, 8, 20, _SMALL_BLOCK, _SMALL_BLOCK + 1, 64, 500])))
+        if bounds[-1] < change_at < i:
+            bounds.append(change_at)
+        bounds.append(i)
+    parts = run(bounds)
+    assert sum(1 for i, j in zip(bounds[:-1], bounds[1:]) if j - i <= _SMALL_BLOCK) > 50
+    for name in ("accel_tilt_g", "filtered_tilt_g"):
+        got = np.concatenate([getattr(r, name) for r in parts])
+        expected = np.concatenate([getattr(r, name) for r in whole])
+        np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64), name)
+    for f in dataclasses.fields(whole[0].ticks):
+        got = np.ascontiguousarray(np.concatenate([getattr(r.ticks, f.name) for r in parts]))
+        expected = np.ascontiguousarray(np.concatenate([getattr(r.ticks, f.name) for r in whole]))
+        if got.dtype == object:
+            assert list(got) == list(expected), f.name
+        else:
+            np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
+    reasons = set(np.concatenate([r.ticks.reason for r in whole]))
+    assert {"nonfinite", "clipped"} <= reasons

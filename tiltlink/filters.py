@@ -48,13 +48,29 @@ class LowPass:
         self.sample_rate_hz = float(sample_rate_hz)
         self.channels = channels
         self._sos = butterworth_sos(settings, sample_rate_hz)
+        self._sos_list = self._sos.tolist()
         self._zi_unit = kernels.sosfilt_zi(self._sos)  # (sections, 2): state of a settled unit step
-        self._zi: np.ndarray | None = None  # (sections, 2, channels) once started
-        self._last_y: np.ndarray | None = None  # (channels,) the last output, for retune()
+        # The state once started, (channels, sections, 2): an array (sosfilt's layout), or the same as
+        # nested lists of floats after process_samples (the streaming path), converted when needed.
+        self._state: np.ndarray | list | None = None
+        self._last_y: np.ndarray | list | None = None  # (channels,) the last output, for retune()
+
+    @property
+    def _zi(self) -> np.ndarray | None:
+        """The state as (sections, 2, channels), or None before the first sample."""
+        if self._state is None:
+            return None
+        if isinstance(self._state, list):
+            self._state = np.array(self._state, dtype=np.float64)
+        return self._state.transpose(1, 2, 0)
+
+    @_zi.setter
+    def _zi(self, zi: np.ndarray | None) -> None:
+        self._state = None if zi is None else np.ascontiguousarray(np.asarray(zi, dtype=np.float64).transpose(2, 0, 1))
 
     def reset(self) -> None:
         """Forget the state; the next sample starts the filter settled again."""
-        self._zi = None
+        self._state = None
 
     def process(self, block: ArrayLike) -> np.ndarray:
         """Filters a block (N, channels) and returns it filtered; the state carries to the next call."""
@@ -71,13 +87,47 @@ class LowPass:
         """
         if rows.shape[1] == 0:
             return rows
-        if self._zi is None:
+        if self._state is None:
             self._zi = self._zi_unit[:, :, None] * rows[:, 0][None, None, :]
-        zi = np.ascontiguousarray(self._zi.transpose(2, 0, 1))
-        kernels.sosfilt_inplace(self._sos, rows, zi)
-        self._zi = zi.transpose(1, 2, 0)
+        elif isinstance(self._state, list):
+            self._state = np.array(self._state, dtype=np.float64)
+        kernels.sosfilt_inplace(self._sos, rows, self._state)  # (channels, sections, 2), updated in place
         self._last_y = rows[:, -1].copy()
         return rows
+
+    def process_samples(self, samples: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        """process_rows on a few samples as plain floats, for three channels: the same bits.
+
+        sosfilt's loop written out (per section: y = b0 x + z0; z0 = b1 x - a1 y + z1;
+        z1 = b2 x - a2 y), with the state kept as floats between calls. numpy costs microseconds a
+        call, and more after the loop has slept (cold caches): at streaming block sizes (tens of
+        samples) this is several times cheaper than one sosfilt call with its conversions.
+        """
+        if not samples:
+            return []
+        if self._state is None:
+            first = samples[0]
+            unit = self._zi_unit.tolist()
+            self._state = [[[z0 * first[c], z1 * first[c]] for z0, z1 in unit] for c in range(3)]
+        elif not isinstance(self._state, list):
+            self._state = self._state.tolist()
+        columns = []
+        for c, state in enumerate(self._state):
+            x = [sample[c] for sample in samples]
+            for (b0, b1, b2, _, a1, a2), section in zip(self._sos_list, state):
+                z0, z1 = section
+                y = []
+                for v in x:
+                    out = b0 * v + z0
+                    z0 = b1 * v - a1 * out + z1
+                    z1 = b2 * v - a2 * out
+                    y.append(out)
+                section[0], section[1] = z0, z1
+                x = y
+            columns.append(x)
+        filtered = list(zip(*columns))
+        self._last_y = list(filtered[-1])
+        return filtered
 
     def retune(self, settings: FilterSettings) -> None:
         """New cutoff or order at run time, without a jump: the new filter starts settled on the last output.
@@ -87,14 +137,15 @@ class LowPass:
         """
         self.settings = settings
         self._sos = butterworth_sos(settings, self.sample_rate_hz)
+        self._sos_list = self._sos.tolist()
         self._zi_unit = kernels.sosfilt_zi(self._sos)
-        if self._zi is not None and self._last_y is not None:
-            self._zi = self._zi_unit[:, :, None] * self._last_y[None, None, :]
+        if self._state is not None and self._last_y is not None:
+            self._zi = self._zi_unit[:, :, None] * np.asarray(self._last_y, dtype=np.float64)[None, None, :]
 
     @property
     def last_output(self) -> np.ndarray | None:
         """The last output row (channels,), None before any sample."""
-        return None if self._last_y is None else self._last_y.copy()
+        return None if self._last_y is None else np.array(self._last_y, dtype=np.float64)
 
     def start_settled(self, value: ArrayLike) -> None:
         """Starts (or restarts) the filter settled on ``value``: as if it had seen that value forever."""

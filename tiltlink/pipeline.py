@@ -38,6 +38,20 @@ _NO_CONTEXT = contextlib.nullcontext()
 # Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
 _CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH = range(5)
 _REASON_OF_CODE = np.array([REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH], object)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
+
+
+# One-tick batches share these (read-only): valid, and reason by code
+_ONE_VALID = {flag: _read_only(np.array([flag])) for flag in (False, True)}
+_ONE_REASON = [_read_only(_REASON_OF_CODE[code : code + 1].copy()) for code in range(len(_REASON_OF_CODE))]
+_SMALL_BLOCK = 48  # blocks up to this many samples take the plain-float path (Pipeline._process_small; measured
+# after a 20 ms sleep: 354 vs 472 us at 20 samples, equal at 64, numpy ahead beyond)
+_RAD_PER_DEG = math.pi / 180.0  # np.radians(x) is x * this, np.degrees(x) x * _DEG_PER_RAD (the same bits)
+_DEG_PER_RAD = 180.0 / math.pi
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
 
 
@@ -80,8 +94,10 @@ class Pipeline:
         self._vibe: VibeLevel | None = VibeLevel(sample_rate_hz) if config.filter.adaptive else None
         self.clip_count = np.zeros(3, dtype=np.int64)  # samples at/over the rails, per sensor axis
         self.clip_total = 0  # samples with any axis at/over the rails
-        self._rate_zi: np.ndarray | None = None  # lag compensation's rate smoother (1, 3)
-        self._delay_zi: np.ndarray | None = None  # ... and its delay follower (1, 1)
+        # lag compensation's rate smoother (1, 3) and delay follower (1, 1): arrays, or nested lists of
+        # floats after one-tick blocks (_one_tick), the same values
+        self._rate_zi: np.ndarray | list[list[float]] | None = None
+        self._delay_zi: np.ndarray | list[list[float]] | None = None
         self._last_invalid_tick_ns: int | None = None  # ... and its settling (the first tick counts as a reject)
         # After a clipped sample the filter output is wrong for about its settling time.
         self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, sample_rate_hz))
@@ -91,7 +107,7 @@ class Pipeline:
         self.last_valid_tick: tuple[float, float] | None = None  # (pitch_deg, roll_deg), for status
         self._last_tick_index = -1
         self._last_tick_ns: int | None = None
-        self._hold: np.ndarray | None = None  # last finite tilt-frame sample
+        self._hold: np.ndarray | list[float] | None = None  # last finite tilt-frame sample
         self._last_nonfinite_ns = _NEVER
         self._last_clip_ns = _NEVER
 
@@ -105,6 +121,10 @@ class Pipeline:
         if self.epoch_ns is None:
             self.epoch_ns = int(t[0])
             self._grid_origin_ns = self.epoch_ns
+        if n <= _SMALL_BLOCK and self._plain(block):
+            small = self._process_small(block)
+            if small is not None:
+                return small
 
         rows = self._tilt_rows(block)  # (3, N): normalised and mounted, a contiguous row per axis
         tracked = isinstance(self._lowpass, TrackedFilter)
@@ -157,6 +177,78 @@ class Pipeline:
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
         ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _plain(self, block: SampleBlock) -> bool:
+        """eq. 8 and the fixed low-pass with nothing else per sample: what _process_small covers."""
+        return (
+            self._vibe is None
+            and self._eq8
+            and isinstance(self._lowpass, LowPass)
+            and (block.temp_c is None or not self._calibration.has_temperature)
+        )
+
+    def _process_small(self, block: SampleBlock) -> BlockResult | None:
+        """``process`` for a streaming-size block of finite samples inside the rails, on plain floats; the same bits.
+
+        A read per output tick is tens of samples, where numpy's cost per call is all there is, and
+        after the loop has slept 20 ms each call costs several times more (cold caches, ~3-4 us a
+        call here): the forty-odd calls of eq. 8, the mount, the filter and the tick grid. Here they
+        are Python floats in the block path's order of operations (_tilt_rows, sosfilt's loop), which
+        cost less cold; a whole process() of 20 samples after a 20 ms sleep went 472 -> 354 us
+        (medians, this machine), equal at 64 samples, hence _SMALL_BLOCK. None, with nothing changed,
+        for a block the block path must take (a non-finite or clipped sample: hold, clip counts).
+        """
+        u = block.accel_raw.tolist()
+        # min() passes over a NaN that is not first; the mount's check below catches it (nan * r is nan).
+        lo = min(min(row) for row in u)
+        hi = max(max(row) for row in u)
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            return None
+        if not (lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())):  # tolist: cheaper cold
+            return None  # a sample at a rail: the block path counts clips
+        (o0,), (o1,), (o2,) = self._offset_col.tolist()
+        (g0,), (g1,), (g2,) = self._gain_col.tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._rotation.tolist()
+        mounted = []
+        check = 0.0  # stays 0.0 unless a value is inf or nan (x - x)
+        for ux, uy, uz in u:
+            x, y, z = (ux - o0) / g0, (uy - o1) / g1, (uz - o2) / g2
+            a, b, c = x * r00 + y * r01 + z * r02, x * r10 + y * r11 + z * r12, x * r20 + y * r21 + z * r22
+            check += (a - a) + (b - b) + (c - c)
+            mounted.append((a, b, c))
+        if check != 0.0:
+            return None  # an overflow to inf: the block path holds it
+        self._raw_min_max = (lo, hi)
+        self._hold = list(mounted[-1])
+        filtered = self._lowpass.process_samples(mounted)
+
+        origin, period, last = self._grid_origin_ns, self.tick_period_ns, self._last_tick_index
+        times = block.t_mono_ns.tolist()
+        at = []
+        for j, tj in enumerate(times):
+            index = (tj - origin) // period
+            if index > last:
+                at.append(j)
+                last = index
+        self._last_tick_index = last
+        if len(at) == 1:
+            j = at[0]
+            ticks = self._one_tick(
+                times[j], list(filtered[j]), self._last_nonfinite_ns, self._last_clip_ns, (self.group_delay_s,)
+            )
+        elif at:
+            k = len(at)
+            ticks = self._ticks(
+                np.array([times[j] for j in at], dtype=np.int64),
+                np.array([filtered[j] for j in at], dtype=np.float64).T.copy(),
+                np.full(k, self._last_nonfinite_ns, dtype=np.int64),
+                np.full(k, self._last_clip_ns, dtype=np.int64),
+                np.full(k, self.group_delay_s),
+            )
+        else:
+            ticks = _empty_ticks()
+        m_tilt = np.array(mounted, dtype=np.float64)
+        return BlockResult(block, m_tilt, np.array(filtered, dtype=np.float64), ticks)
 
     def _inside_rails(self, block: SampleBlock) -> bool:
         """True when no sample is clipped: all finite and strictly inside every axis's rails (a sufficient test)."""
@@ -219,7 +311,7 @@ class Pipeline:
             self._rates.transform_state(change)
             if self._rate_zi is not None:  # FRD rates: the same rotation seen through FRD = diag(1, -1, -1) FLU
                 frd = np.diag([1.0, -1.0, -1.0])
-                self._rate_zi = self._rate_zi @ (frd @ change @ frd).T
+                self._rate_zi = np.asarray(self._rate_zi, dtype=np.float64) @ (frd @ change @ frd).T
             if self._hold is not None:
                 self._hold = change @ self._hold
             self._rotation = rotation
@@ -278,9 +370,8 @@ class Pipeline:
         if fc <= 0 or len(rates) == 0:
             return rates
         alpha = self._follower_alpha(1.0 / (2 * np.pi * fc))
-        if self._rate_zi is None:
-            self._rate_zi = (1.0 - alpha) * rates[:1]
-        out, self._rate_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), rates, 0, self._rate_zi)
+        zi = (1.0 - alpha) * rates[:1] if self._rate_zi is None else np.asarray(self._rate_zi, dtype=np.float64)
+        out, self._rate_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), rates, 0, zi)
         return out
 
     def _follower_alpha(self, tau_s: float) -> float:
@@ -298,9 +389,8 @@ class Pipeline:
         """
         alpha = self._follower_alpha(_PREDICTION_DELAY_TAU_S)
         d = np.asarray(delay_s, dtype=np.float64).reshape(-1, 1)
-        if self._delay_zi is None:
-            self._delay_zi = (1.0 - alpha) * d[:1]
-        out, self._delay_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), d, 0, self._delay_zi)
+        zi = (1.0 - alpha) * d[:1] if self._delay_zi is None else np.asarray(self._delay_zi, dtype=np.float64)
+        out, self._delay_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), d, 0, zi)
         return out[:, 0]
 
     def _valid_long_enough(self, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -441,7 +531,7 @@ class Pipeline:
         f = self.config.filter
         if f.lag_compensation:
             tau = self._prediction_delay_one(float(delay_s[0])) * self._valid_long_enough_one(valid, t)
-            mx, my, mz = _predict_one(m, self._smoothed_rate_one(rates[0].tolist()), float(tau), f)
+            mx, my, mz = _predict_one(m, self._smoothed_rate_one(rates), float(tau), f)
         h_yz, h_xz = np.hypot([my, mx], [mz, mz]).tolist()
         alpha2, beta2, roll = np.arctan2([mx, my, my], [h_yz, h_xz, mz]).tolist()
         upside_down = not mz >= 0.0
@@ -449,9 +539,9 @@ class Pipeline:
         beta3 = ((math.pi if beta2 >= 0 else -math.pi) - beta2) if upside_down else beta2
         if roll <= -math.pi:
             roll = math.pi
-        halves = np.array([roll / 2, alpha2 / 2])
+        halves = [roll / 2, alpha2 / 2]
         (cr, cp), (sr, sp) = np.cos(halves).tolist(), np.sin(halves).tolist()
-        pitch_deg, roll_deg = np.degrees(np.array([alpha3, beta3])).tolist()
+        pitch_deg, roll_deg = alpha3 * _DEG_PER_RAD, beta3 * _DEG_PER_RAD
         self._last_tick_ns = t
 
         c = self.counters
@@ -461,29 +551,29 @@ class Pipeline:
             self.last_valid_tick = (pitch_deg, roll_deg)
         else:
             c.rejected[_REASON_OF_CODE[code]] += 1
-        reason = np.empty(1, dtype=object)
-        reason[0] = _REASON_OF_CODE[code]
+        # The float fields are views of one (1, 15) array: two numpy calls for the batch instead of twelve.
+        qw, qx, qy, qz = cr * cp, sr * cp, cr * sp, -sr * sp
+        v = np.array([[mx, my, mz, pitch_deg, roll_deg, roll, alpha2, qw, qx, qy, qz, *rates, norm]])
         return TickBatch(
             t_mono_ns=np.array([t], dtype=np.int64),
-            m_tilt=np.array([[mx, my, mz]]),
-            pitch_deg=np.array([pitch_deg]),
-            roll_deg=np.array([roll_deg]),
-            mav_roll_rad=np.array([roll]),
-            mav_pitch_rad=np.array([alpha2]),
-            quaternion=np.array([[cr * cp, sr * cp, cr * sp, -sr * sp]]),
-            rate_frd_rad_s=rates,
-            norm=np.array([norm]),
-            valid=np.array([valid]),
-            reason=reason,
+            m_tilt=v[:, 0:3],
+            pitch_deg=v[0, 3:4],
+            roll_deg=v[0, 4:5],
+            mav_roll_rad=v[0, 5:6],
+            mav_pitch_rad=v[0, 6:7],
+            quaternion=v[:, 7:11],
+            rate_frd_rad_s=v[:, 11:14],
+            norm=v[0, 14:15],
+            valid=_ONE_VALID[valid],
+            reason=_ONE_REASON[code],
         )
 
     def _prediction_delay_one(self, delay_s: float) -> float:
         """_prediction_delay_s for one tick: lfilter's step y = z + b0 x, z = x b1 - y a1 (b1 = 0)."""
         alpha = self._follower_alpha(_PREDICTION_DELAY_TAU_S)
-        if self._delay_zi is None:
-            self._delay_zi = (1.0 - alpha) * np.array([[delay_s]])
-        y = float(self._delay_zi[0, 0]) + alpha * delay_s
-        self._delay_zi = np.array([[delay_s * 0.0 - y * (alpha - 1.0)]])
+        z = (1.0 - alpha) * delay_s if self._delay_zi is None else float(self._delay_zi[0][0])
+        y = z + alpha * delay_s
+        self._delay_zi = [[delay_s * 0.0 - y * (alpha - 1.0)]]
         return y
 
     def _valid_long_enough_one(self, valid: bool, t: int) -> float:
@@ -502,10 +592,11 @@ class Pipeline:
         alpha = self._follower_alpha(1.0 / (2 * np.pi * fc))
         a1 = alpha - 1.0
         if self._rate_zi is None:
-            self._rate_zi = (1.0 - alpha) * np.array([rate])
-        z = self._rate_zi[0].tolist()
+            z = [(1.0 - alpha) * rate[j] for j in range(3)]
+        else:
+            z = [float(v) for v in self._rate_zi[0]]
         out = [z[j] + alpha * rate[j] for j in range(3)]
-        self._rate_zi = np.array([[rate[j] * 0.0 - out[j] * a1 for j in range(3)]])
+        self._rate_zi = [[rate[j] * 0.0 - out[j] * a1 for j in range(3)]]
         return out
 
 
@@ -535,13 +626,13 @@ def _predict_one(m: list[float], rate_frd: list[float], tau: float, f: FilterSet
     """_predict_rows for one tick on plain floats (cos and sin from numpy, as there): the same bits."""
     wx, wy, wz = rate_frd[0], -rate_frd[1], -rate_frd[2]
     speed = math.sqrt(wx * wx + wy * wy + wz * wz)
-    w0 = float(np.radians(f.lag_deadband_deg_s))
+    w0 = f.lag_deadband_deg_s * _RAD_PER_DEG  # np.radians' product
     if w0 > 0:
         shrunk = speed - w0 * w0 / speed if speed > w0 else 0.0
     else:
         shrunk = speed
     theta = shrunk * tau
-    limit = float(np.radians(f.lag_limit_deg))
+    limit = f.lag_limit_deg * _RAD_PER_DEG
     if theta > limit:
         theta = limit
     safe = speed if speed > 0 else 1.0

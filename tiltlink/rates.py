@@ -101,12 +101,12 @@ def _settled(before: tuple[float, float, float], after: tuple[float, float, floa
     return abs(after[0] - before[0]) <= tol and abs(after[1] - before[1]) <= tol and abs(after[2] - before[2]) <= tol
 
 
-def _rate_one(m: list[float], dm: list[float]) -> np.ndarray:
-    """_rates_rows for one tick on plain floats, as a (1, 3) array: the same operations, the same bits."""
+def _rate_one(m: list[float], dm: list[float]) -> list[float]:
+    """_rates_rows for one tick on plain floats, as [x, y, z]: the same operations, the same bits."""
     cross = (dm[1] * m[2] - dm[2] * m[1], dm[2] * m[0] - dm[0] * m[2], dm[0] * m[1] - dm[1] * m[0])
     n2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2]
     n2 = n2 if n2 > 0 else 1.0
-    return np.array([[cross[0] / n2, cross[1] / n2 * -1.0, cross[2] / n2 * -1.0]])
+    return [cross[0] / n2, cross[1] / n2 * -1.0, cross[2] / n2 * -1.0]
 
 
 class RateEstimator:
@@ -171,7 +171,7 @@ class RateEstimator:
         if k == 1 and self._run_state is not None and self._steady is not None and valid[0]:
             dt = float(dt_s[0])
             if dt > 0 and abs(dt - self._dt) < _DT_TOLERANCE_S:  # what _steady_run_end accepts
-                return self._steady_tick(m_tilt[0].tolist())
+                return np.array([self._steady_tick(m_tilt[0].tolist())])
         z_rows = np.ascontiguousarray(m_tilt.T)  # (3, K): numpy's loops along the ticks, not along 3 columns
         m_out = np.zeros((3, k))
         v_out = np.zeros((3, k))
@@ -408,7 +408,7 @@ class RateEstimator:
             self._steady = None
         self._m, self._v = m, v
 
-    def _steady_tick(self, z: list[float]) -> np.ndarray:
+    def _steady_tick(self, z: list[float]) -> list[float]:
         """One valid tick inside a steady run (the streaming case: a tick per block), as plain floats.
 
         The arithmetic of ``_steady_run`` on one row, operation for operation: w = K z, the 2-tap
@@ -434,8 +434,8 @@ class RateEstimator:
         self._m, self._v = y[:3], y[3:]
         return _rate_one(y[:3], y[3:])
 
-    def update_one(self, dt: float, z: list[float], valid: bool) -> np.ndarray:
-        """``update`` for one tick (dt in s, z the filtered m, plain floats): (1, 3) rates, the same bits.
+    def update_one(self, dt: float, z: list[float], valid: bool) -> list[float]:
+        """``update`` for one tick (dt in s, z the filtered m, plain floats): the rates [x, y, z], the same bits.
 
         The streaming cases on plain floats: inside a steady run, a rejected tick (prediction only),
         a valid tick while P settles (a cached gain schedule). The rest goes through ``update``.
@@ -465,7 +465,7 @@ class RateEstimator:
                 if steady_at == 0:
                     self._steady, self._p = self._fixed_point(self._p)
                 return _rate_one(self._m, self._v)
-        return self.update(np.array([dt]), np.array([z], dtype=np.float64), np.array([valid]))
+        return self.update(np.array([dt]), np.array([z], dtype=np.float64), np.array([valid]))[0].tolist()
 
     def _steady_run(self, z: np.ndarray, m_out: np.ndarray, v_out: np.ndarray) -> None:
         """x_k = A x_(k-1) + K z_k with A = (I - K H) F, over a run of valid ticks (one lfilter call).

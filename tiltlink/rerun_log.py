@@ -91,7 +91,7 @@ _FULL_BYTES = 2**20  # less free than this on the file's disk while a flush wait
 _CLOSE_TIMEOUT_S = 30.0  # close() gives the worker, then rerun's disconnect, this long each
 _BROKEN_CLOSE_TIMEOUT_S = 2.0  # ... and a sink that has failed only this long (it may never return)
 _MIN_FREE_BYTES = 64 * 2**20  # the file sink stops, with a complete file, below this much free disk
-_POLL_S = 0.05  # the worker looks at the queue this often (at most batch_s / 4)
+_POLL_S = 0.125  # the worker looks at the queue this often, at most batch_s / 4 (0.05: +0.3 % of a core at 50 Hz)
 _MB = 1_000_000  # [rerun] rotate_mb, max_total_mb, live_memory_mb: decimal megabytes, as SD cards are sold
 # The names tiltlink gives its recordings in [rerun] dir: the only files the total-size cap may delete.
 _SEGMENT_NAME = re.compile(r"tiltlink-\d{8}T\d{6}Z(-\d+)?\.rrd")

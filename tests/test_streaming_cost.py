@@ -105,3 +105,45 @@ def test_reads_are_block_s_when_not_aligned_or_before_the_first_sample() -> None
     assert _read_s(config.sensor, pipeline, None, 1000.0) == config.sensor.block_s
     off = SensorSettings(align_reads=False)
     assert _read_s(off, pipeline, 123, 1000.0) == off.block_s
+
+
+def test_the_run_keeps_its_start_up_objects_out_of_full_collections() -> None:
+    """A full collection of everything loaded (pymavlink's dialect, rerun, pyarrow) held the loop ~50 ms.
+
+    run() freezes what exists once it has started (gc.freeze: collections skip it) and unfreezes at
+    the end; the samples go on flowing meanwhile (MAVLink to a real local socket).
+    """
+    import gc
+    import socket
+    import threading
+    import time
+
+    from tiltlink.runner import run
+
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    listener.settimeout(5.0)
+    config = config_from_dict(
+        {"mavlink": {"connect": f"udpout:127.0.0.1:{listener.getsockname()[1]}"}, "rerun": {"sink": "off"}}
+    )
+    before = gc.get_freeze_count()
+    stop = threading.Event()
+    summary = []
+    worker = threading.Thread(target=lambda: summary.append(run(config, stop=stop)), daemon=True)
+    worker.start()
+    try:
+        listener.recv(1024)  # running: heartbeats flow
+        deadline = time.monotonic() + 10.0
+        frozen = gc.get_freeze_count()
+        while frozen <= before and time.monotonic() < deadline:
+            time.sleep(0.01)
+            frozen = gc.get_freeze_count()
+        assert frozen - before > 10_000  # the loaded modules' objects, not a handful
+        gc.collect()  # a full collection now skips them, and the run goes on
+        listener.recv(1024)
+    finally:
+        stop.set()
+        worker.join(10.0)
+        listener.close()
+    assert not worker.is_alive() and summary and summary[0].heartbeats >= 1
+    assert gc.get_freeze_count() == before

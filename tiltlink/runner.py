@@ -11,12 +11,14 @@ time_boot epoch.
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import math
 import re
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
@@ -88,7 +90,7 @@ def run(
     pipeline: Pipeline | None = None
     finished: list[PipelineCounters] = []  # the pipelines of earlier sensor connections
     notifier = SystemdNotifier.from_environment()  # under systemd: READY=1, WATCHDOG=1 from this loop
-    with mav, rerun, sensor:
+    with mav, rerun, sensor, _frozen_heap():
         summary.rrd_path = rerun.path
         health = Health(config.mavlink, start_ns)
         services: _Services | None = None
@@ -279,6 +281,24 @@ def run(
             mc.signature_rejected,
         )
     return summary
+
+
+@contextlib.contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """Keeps what exists once the run has started (modules, MAVLink and Rerun set up) out of the collector's way.
+
+    A full (generation 2) collection visits every tracked object: with pymavlink's dialect, rerun
+    and pyarrow loaded, one took 48 ms about 55 s into a run and held the loop for that long (the
+    one 50-60 ms latency of a 60 s streaming run). ``gc.freeze()`` moves what exists now to a
+    generation the collector never visits; what the run itself allocates is collected as before.
+    Undone at the end, for callers that run more than once in a process.
+    """
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 _DOWN_POLL_S = 0.02  # while the sensor is down, the loop wakes this often (MAVLink poll, heartbeats)

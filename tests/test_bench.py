@@ -86,6 +86,9 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
 
     throughput = by_header[("what", "M samples/s")]
     assert all(_number(r[1]) > 0 for r in throughput)
+    by_rate = next(rows for header, rows in by_header.items() if header[:2] == ("sensor Hz", "samples per tick"))
+    assert [r[0] for r in by_rate] == ["400", "1000", "3200"] and [r[1] for r in by_rate] == ["8", "20", "64"]
+    assert all(_number(c) > 0 for r in by_rate for c in r[2:])
     replay = by_header[("samples", "ticks", "median wall s", "runs s", "start-up s")]
     assert _number(replay[0][0]) == 100_000 and _number(replay[0][1]) > 0
     streaming = next(

@@ -486,59 +486,92 @@ class Throughput:
     ahrs_quaternion: float  # median samples/s, ahrs.filters.Tilt default (quaternion) output
     ahrs_angles: float  # ... representation="angles"
     runs: dict[str, list[float]]
+    # sensor rate Hz -> median samples/s of (tiltlink in blocks of 16384, ahrs quaternion, ahrs angles): the
+    # same default settings at other sensor rates (more samples per 50 Hz tick), informational
+    by_rate: dict[float, tuple[float, ...]] = field(default_factory=dict)
 
 
-def measure_throughput(plan: Plan, block_sizes: tuple[int, ...] = (4096, 16384)) -> Throughput:
-    """Samples/s of Pipeline.process over ``plan.throughput_samples`` samples, and of ahrs Tilt on them."""
-    from ahrs.filters import Tilt
+class _ThroughputCase:
+    """The default settings on the default sim's samples at one sensor rate, and ahrs Tilt on the same samples."""
 
-    from tiltlink.drivers.sim import SimSensor
+    def __init__(self, plan: Plan, rate_hz: float | None = None) -> None:
+        from tiltlink.drivers.sim import SimSensor
 
-    config = Config()
-    base = min(plan.throughput_samples, 1_000_000)
-    sim = SimSensor(config.sensor.sim, realtime=False, clock_ns=lambda: 0)
-    sim.open()
-    block = sim.samples(0, base)
-    fs = sim.sample_rate_hz
-    repeats = plan.throughput_samples // base
-    period_ns = int(round(base * 1e9 / fs))
-    rotation = tilt.mount_rotation(mount_matrix(config.mount.axes))
-    m_tilt = tilt.to_tilt_frame(
-        tilt.normalise(block.accel_raw, config.calibration.offset, config.calibration.gain), rotation
-    )
+        self.config = Config()
+        settings = self.config.sensor.sim
+        if rate_hz is not None:
+            settings = dataclasses.replace(settings, rate_hz=rate_hz)
+        self.base = min(plan.throughput_samples, 1_000_000)
+        sim = SimSensor(settings, realtime=False, clock_ns=lambda: 0)
+        sim.open()
+        self.block = sim.samples(0, self.base)
+        self.fs = sim.sample_rate_hz
+        self.repeats = plan.throughput_samples // self.base
+        rotation = tilt.mount_rotation(mount_matrix(self.config.mount.axes))
+        cal = self.config.calibration
+        self.m_tilt = tilt.to_tilt_frame(tilt.normalise(self.block.accel_raw, cal.offset, cal.gain), rotation)
 
-    def pipeline_run(bsize: int) -> float:
-        pipeline = Pipeline(config, fs)
+    def pipeline(self, bsize: int) -> float:
+        pipeline = Pipeline(self.config, self.fs)
+        block, base = self.block, self.base
         u, t0 = block.accel_raw, block.t_mono_ns
         low, high = block.range_low, block.range_high
+        period_ns = int(round(base * 1e9 / self.fs))
         start = time.perf_counter()
-        for r in range(repeats):
+        for r in range(self.repeats):
             t = t0 + r * period_ns
             for i in range(0, base, bsize):
                 pipeline.process(SampleBlock(t[i : i + bsize], u[i : i + bsize], range_low=low, range_high=high))
-        return repeats * base / (time.perf_counter() - start)
+        return self.repeats * base / (time.perf_counter() - start)
 
-    def ahrs_run(representation: str) -> float:
+    def ahrs(self, representation: str) -> float:
+        from ahrs.filters import Tilt
+
         start = time.perf_counter()
-        for _ in range(repeats):
-            Tilt(acc=m_tilt, representation=representation)
-        return repeats * base / (time.perf_counter() - start)
+        for _ in range(self.repeats):
+            Tilt(acc=self.m_tilt, representation=representation)
+        return self.repeats * self.base / (time.perf_counter() - start)
 
+
+THROUGHPUT_RATES_HZ = (1000.0, 3200.0)  # other sensor rates in the throughput section (the default sim's is first)
+
+
+def measure_throughput(plan: Plan, block_sizes: tuple[int, ...] = (4096, 16384)) -> Throughput:
+    """Samples/s of Pipeline.process over ``plan.throughput_samples`` samples, and of ahrs Tilt on them.
+
+    The default sim (400 Hz) in blocks of each size; then, in blocks of 16384, the same settings at
+    THROUGHPUT_RATES_HZ (more samples per output tick, so less tick work per sample).
+    """
+    cases = {None: _ThroughputCase(plan), **{rate: _ThroughputCase(plan, rate) for rate in THROUGHPUT_RATES_HZ}}
+    default = cases[None]
     runs: dict[str, list[float]] = {f"tiltlink/{b}": [] for b in block_sizes}
     runs["ahrs quaternion"] = []
     runs["ahrs angles"] = []
+    for rate in THROUGHPUT_RATES_HZ:
+        runs.update({f"{rate:g} Hz tiltlink": [], f"{rate:g} Hz ahrs quaternion": [], f"{rate:g} Hz ahrs angles": []})
     for _ in range(plan.throughput_repeats):  # interleaved, so load changes hit all alike
         for b in block_sizes:
-            runs[f"tiltlink/{b}"].append(pipeline_run(b))
-        runs["ahrs quaternion"].append(ahrs_run("quaternion"))
-        runs["ahrs angles"].append(ahrs_run("angles"))
+            runs[f"tiltlink/{b}"].append(default.pipeline(b))
+        runs["ahrs quaternion"].append(default.ahrs("quaternion"))
+        runs["ahrs angles"].append(default.ahrs("angles"))
+        for rate in THROUGHPUT_RATES_HZ:
+            case = cases[rate]
+            runs[f"{rate:g} Hz tiltlink"].append(case.pipeline(16384))
+            runs[f"{rate:g} Hz ahrs quaternion"].append(case.ahrs("quaternion"))
+            runs[f"{rate:g} Hz ahrs angles"].append(case.ahrs("angles"))
     med = {k: statistics.median(v) for k, v in runs.items()}
+    by_rate: dict[float, tuple[float, ...]] = {}
+    if 16384 in block_sizes:
+        by_rate[default.fs] = (med["tiltlink/16384"], med["ahrs quaternion"], med["ahrs angles"])
+    for rate in THROUGHPUT_RATES_HZ:
+        by_rate[rate] = tuple(med[f"{rate:g} Hz {what}"] for what in ("tiltlink", "ahrs quaternion", "ahrs angles"))
     return Throughput(
-        samples=repeats * base,
+        samples=default.repeats * default.base,
         block_samples={b: med[f"tiltlink/{b}"] for b in block_sizes},
         ahrs_quaternion=med["ahrs quaternion"],
         ahrs_angles=med["ahrs angles"],
         runs=runs,
+        by_rate=by_rate,
     )
 
 
@@ -1131,7 +1164,29 @@ def _md_throughput(t: Throughput) -> str:
     text = (
         f"## Throughput\n\n{t.samples:,} samples in memory, one core; medians of {len(t.runs['ahrs angles'])} runs.\n\n"
     )
-    return text + _table(["what", "M samples/s"], rows) + "\n"
+    text += _table(["what", "M samples/s"], rows) + "\n"
+    if t.by_rate:
+        text += (
+            "The same default settings at other sensor rates (blocks of 16384; ahrs on the same samples). The "
+            "output rate stays the same, so a faster sensor has more samples per tick and less tick work per sample; "
+            "the targets are judged at the default sim's rate, the first row.\n\n"
+        )
+        tick_hz = Config().output.rate_hz
+        rate_rows = [
+            [
+                f"{rate:g}",
+                f"{rate / tick_hz:g}",
+                f"{tl / 1e6:.2f}",
+                f"{q / 1e6:.2f}",
+                f"{tl / q:.2f}",
+                f"{a / 1e6:.2f}",
+                f"{tl / a:.2f}",
+            ]
+            for rate, (tl, q, a) in t.by_rate.items()
+        ]
+        header = ["sensor Hz", "samples per tick", "tiltlink M/s", "ahrs quaternion M/s", "×", "ahrs angles M/s", "×"]
+        text += _table(header, rate_rows) + "\n"
+    return text
 
 
 def _md_replay(r: ReplayCost) -> str:

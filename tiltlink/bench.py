@@ -920,12 +920,16 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
     started = time.perf_counter()
     say(f"tiltlink bench{' --quick' if quick else ''}: {machine_line()}\n")
 
+    from tiltlink.runner import frozen_heap  # (pymavlink and rerun: only now, not for `import tiltlink.bench`)
+
     scenario_list, notes = scenarios(plan)
     accuracy = [run_scenario(s) for s in scenario_list]
-    config_throughput = measure_configuration_throughput(plan)
+    with frozen_heap():  # the accuracy runs' objects out of the collector's way while timing
+        config_throughput = measure_configuration_throughput(plan)
     say(_md_accuracy(accuracy, notes) + _md_configurations(accuracy, config_throughput))
 
-    throughput = measure_throughput(plan)
+    with frozen_heap():  # the accuracy runs' objects out of the collector's way while timing
+        throughput = measure_throughput(plan)
     say(_md_throughput(throughput))
 
     with tempfile.TemporaryDirectory(prefix="tiltlink-bench-") as tmp:

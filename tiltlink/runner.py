@@ -90,7 +90,7 @@ def run(
     pipeline: Pipeline | None = None
     finished: list[PipelineCounters] = []  # the pipelines of earlier sensor connections
     notifier = SystemdNotifier.from_environment()  # under systemd: READY=1, WATCHDOG=1 from this loop
-    with mav, rerun, sensor, _frozen_heap():
+    with mav, rerun, sensor, frozen_heap():
         summary.rrd_path = rerun.path
         health = Health(config.mavlink, start_ns)
         services: _Services | None = None
@@ -284,14 +284,16 @@ def run(
 
 
 @contextlib.contextmanager
-def _frozen_heap() -> Iterator[None]:
+def frozen_heap() -> Iterator[None]:
     """Keeps what exists once the run has started (modules, MAVLink and Rerun set up) out of the collector's way.
 
     A full (generation 2) collection visits every tracked object: with pymavlink's dialect, rerun
     and pyarrow loaded, one took 48 ms about 55 s into a run and held the loop for that long (the
     one 50-60 ms latency of a 60 s streaming run). ``gc.freeze()`` moves what exists now to a
     generation the collector never visits; what the run itself allocates is collected as before.
-    Undone at the end, for callers that run more than once in a process.
+    Undone at the end, for callers that run more than once in a process. ``tiltlink bench`` times
+    its in-memory throughput inside it too: collections would otherwise walk the accuracy runs'
+    results, a cost of the bench process and not of the code timed (tiltlink and ahrs alike).
     """
     gc.collect()
     gc.freeze()

@@ -29,6 +29,7 @@ matplotlib (Agg) and ahrs are imported here only, lazily: they are the ``bench``
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import os
@@ -40,7 +41,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -680,10 +681,51 @@ def _default_loop(s: StreamCost) -> bool:
     return s.block_s == sensor.block_s and s.aligned == sensor.align_reads
 
 
-def _proc_cpu_s(pid: int) -> float:
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, the OS's clock ticks) of a running process, from /proc/<pid>/stat."""
     with open(f"/proc/{pid}/stat", encoding="ascii") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
+@contextlib.contextmanager
+def udp_reader() -> Iterator[tuple[int, list[int]]]:
+    """A UDP socket on 127.0.0.1 read by a thread until the block ends: (its port, [bytes received so far])."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+    received = [0]
+    done = threading.Event()
+
+    def drain() -> None:
+        while not done.is_set():
+            try:
+                received[0] += len(sock.recv(65536))
+            except TimeoutError:
+                continue
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+    try:
+        yield sock.getsockname()[1], received
+    finally:
+        done.set()
+        reader.join()
+        sock.close()
+
+
+def write_stream_config(
+    work: Path, tag: str, rate_hz: float, rerun: bool, port: int, block_s: float, aligned: bool
+) -> Path:
+    """The streaming run's config: the sim at rate_hz, MAVLink to the local port, Rerun to a file in work or off."""
+    path = work / f"stream_{tag}.toml"
+    path.write_text(
+        f"[sensor]\nblock_s = {block_s!r}\nalign_reads = {str(aligned).lower()}\n[sensor.sim]\nrate_hz = {rate_hz!r}\n"
+        f'[mavlink]\nconnect = "udpout:127.0.0.1:{port}"\n'
+        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{(work / f"stream_{tag}.rrd").as_posix()}"\n',
+        encoding="utf-8",
+    )
+    return path
 
 
 def _proc_hwm_mb(pid: int) -> float:
@@ -703,52 +745,28 @@ def measure_stream(
 
     block_s, aligned: [sensor] block_s and align_reads (None: the defaults).
     """
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.settimeout(0.2)
-    port = sock.getsockname()[1]
-    received = [0]
-    done = threading.Event()
-
-    def drain() -> None:
-        while not done.is_set():
-            try:
-                received[0] += len(sock.recv(65536))
-            except TimeoutError:
-                continue
-
-    reader = threading.Thread(target=drain, daemon=True)
-    reader.start()
     block_s = Config().sensor.block_s if block_s is None else block_s
     aligned = Config().sensor.align_reads if aligned is None else aligned
     tag = f"{int(rate_hz)}_{'rerun' if rerun else 'norerun'}_{block_s:g}{'' if aligned else '_unaligned'}"
-    config_path = work / f"stream_{tag}.toml"
-    config_path.write_text(
-        f"[sensor]\nblock_s = {block_s!r}\nalign_reads = {str(aligned).lower()}\n[sensor.sim]\nrate_hz = {rate_hz!r}\n"
-        f'[mavlink]\nconnect = "udpout:127.0.0.1:{port}"\n'
-        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{(work / f"stream_{tag}.rrd").as_posix()}"\n',
-        encoding="utf-8",
-    )
-    latency_path = work / f"latency_{tag}.npy"
-    cmd = [_tiltlink_exe(), "run", "--config", str(config_path), "--duration", str(plan.stream_s)]
-    cmd += ["--latency-out", str(latency_path)]
-    start = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        time.sleep(plan.stream_warmup_s)
-        cpu0, wall0 = _proc_cpu_s(proc.pid), time.monotonic()
-        time.sleep(max(0.5, plan.stream_s - plan.stream_warmup_s - 0.5))
-        cpu1, wall1 = _proc_cpu_s(proc.pid), time.monotonic()
-        hwm_mb = _proc_hwm_mb(proc.pid)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-    finally:
-        if proc.returncode is None:
-            proc.kill()
-            proc.wait()
-        done.set()
-        reader.join()
-        sock.close()
+    with udp_reader() as (port, received):
+        config_path = write_stream_config(work, tag, rate_hz, rerun, port, block_s, aligned)
+        latency_path = work / f"latency_{tag}.npy"
+        cmd = [_tiltlink_exe(), "run", "--config", str(config_path), "--duration", str(plan.stream_s)]
+        cmd += ["--latency-out", str(latency_path)]
+        start = time.monotonic()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            time.sleep(plan.stream_warmup_s)
+            cpu0, wall0 = process_cpu_s(proc.pid), time.monotonic()
+            time.sleep(max(0.5, plan.stream_s - plan.stream_warmup_s - 0.5))
+            cpu1, wall1 = process_cpu_s(proc.pid), time.monotonic()
+            hwm_mb = _proc_hwm_mb(proc.pid)
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                proc.wait()
     wall = time.monotonic() - start
     if proc.returncode != 0:
         raise RuntimeError(f"tiltlink run exited with {proc.returncode}: {' '.join(cmd)}")

@@ -55,14 +55,16 @@ class LowPass:
         self._state: np.ndarray | list | None = None
         self._last_y: np.ndarray | list | None = None  # (channels,) the last output, for retune()
 
+    def _state_array(self) -> np.ndarray:
+        """The started state as the (channels, sections, 2) array sosfilt updates (from the floats if those hold it)."""
+        if isinstance(self._state, list):
+            self._state = np.array(self._state, dtype=np.float64)
+        return self._state
+
     @property
     def _zi(self) -> np.ndarray | None:
         """The state as (sections, 2, channels), or None before the first sample."""
-        if self._state is None:
-            return None
-        if isinstance(self._state, list):
-            self._state = np.array(self._state, dtype=np.float64)
-        return self._state.transpose(1, 2, 0)
+        return None if self._state is None else self._state_array().transpose(1, 2, 0)
 
     @_zi.setter
     def _zi(self, zi: np.ndarray | None) -> None:
@@ -89,9 +91,7 @@ class LowPass:
             return rows
         if self._state is None:
             self._zi = self._zi_unit[:, :, None] * rows[:, 0][None, None, :]
-        elif isinstance(self._state, list):
-            self._state = np.array(self._state, dtype=np.float64)
-        kernels.sosfilt_inplace(self._sos, rows, self._state)  # (channels, sections, 2), updated in place
+        kernels.sosfilt_inplace(self._sos, rows, self._state_array())  # updated in place
         self._last_y = rows[:, -1].copy()
         return rows
 

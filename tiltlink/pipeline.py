@@ -85,6 +85,7 @@ class Pipeline:
         self._gain_col = self._calibration.gain.reshape(3, 1).astype(np.float64)
         self._delta_u = cal.delta_u
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
+        self._plain_constants = self._float_constants()  # eq. 8 and the mount as floats, for _process_small
         self._lowpass: LowPass | TrackedFilter = _make_filter(config, sample_rate_hz)
         self._rates = RateEstimator(config.rates)
         self.tick_period_ns = round(1e9 / config.output.rate_hz)
@@ -187,6 +188,10 @@ class Pipeline:
             and (block.temp_c is None or not self._calibration.has_temperature)
         )
 
+    def _float_constants(self) -> tuple[list[float], list[float], list[list[float]]]:
+        """eq. 8's offset and gain and the mount rotation as Python floats (the same values)."""
+        return self._offset_col[:, 0].tolist(), self._gain_col[:, 0].tolist(), self._rotation.tolist()
+
     def _process_small(self, block: SampleBlock) -> BlockResult | None:
         """``process`` for a streaming-size block of finite samples inside the rails, on plain floats; the same bits.
 
@@ -206,9 +211,7 @@ class Pipeline:
             return None
         if not (lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())):  # tolist: cheaper cold
             return None  # a sample at a rail: the block path counts clips
-        (o0,), (o1,), (o2,) = self._offset_col.tolist()
-        (g0,), (g1,), (g2,) = self._gain_col.tolist()
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._rotation.tolist()
+        (o0, o1, o2), (g0, g1, g2), ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)) = self._plain_constants
         mounted = []
         check = 0.0  # stays 0.0 unless a value is inf or nan (x - x)
         for ux, uy, uz in u:
@@ -315,6 +318,7 @@ class Pipeline:
             if self._hold is not None:
                 self._hold = change @ self._hold
             self._rotation = rotation
+            self._plain_constants = self._float_constants()
         if config.filter != old.filter:
             if not config.filter.adaptive and isinstance(self._lowpass, LowPass):
                 self._lowpass.retune(config.filter)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -32,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-_TICKS = os.sysconf("SC_CLK_TCK")
+from tiltlink.bench import process_cpu_s, udp_reader, write_stream_config
 
 
 def _threads(pid: int) -> dict[int, tuple[str, float]]:
@@ -50,64 +49,33 @@ def _threads(pid: int) -> dict[int, tuple[str, float]]:
     return out
 
 
-def _process_cpu_s(pid: int) -> float:
-    """CPU seconds of pid (user + system, 10 ms ticks: what tiltlink bench reads)."""
-    with open(f"/proc/{pid}/stat") as f:
-        stat = f.read()
-    fields = stat[stat.rindex(")") + 2 :].split()
-    return (int(fields[11]) + int(fields[12])) / _TICKS
-
-
 def run_once(
     work: Path, rate_hz: float, rerun: bool, seconds: float, warmup_s: float, tree: Path | None = None, name: str = ""
 ) -> dict:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.settimeout(0.2)
-    port = sock.getsockname()[1]
-    done = threading.Event()
-
-    def drain() -> None:
-        while not done.is_set():
-            try:
-                sock.recv(65536)
-            except TimeoutError:
-                continue
-
-    reader = threading.Thread(target=drain, daemon=True)
-    reader.start()
     tag = f"{name}{int(rate_hz)}_{'rerun' if rerun else 'norerun'}"
-    config = work / f"stream_{tag}.toml"
-    config.write_text(
-        f"[sensor]\nblock_s = 0.02\nalign_reads = true\n[sensor.sim]\nrate_hz = {rate_hz!r}\n"
-        f'[mavlink]\nconnect = "udpout:127.0.0.1:{port}"\n'
-        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{(work / f"stream_{tag}.rrd").as_posix()}"\n',
-        encoding="utf-8",
-    )
-    latency = work / f"latency_{tag}.npy"
-    env = dict(os.environ)
-    if tree is None:
-        cmd = [str(Path(sys.executable).with_name("tiltlink"))]
-    else:  # the tree's tiltlink first on the path, ahead of the editable install's finder
-        env["PYTHONPATH"] = str(tree)
-        cmd = [sys.executable, "-c", "import sys; from tiltlink.cli import main; sys.exit(main())"]
-    cmd += ["run", "--config", str(config), "--duration", str(seconds), "--latency-out", str(latency)]
-    # cwd: `python -c` puts the working directory first on sys.path; run from the repository, it
-    # would import the repository's tiltlink whatever the tree.
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=work)
-    try:
-        time.sleep(warmup_s)
-        t0, cpu0, th0 = time.monotonic(), _process_cpu_s(proc.pid), _threads(proc.pid)
-        time.sleep(max(0.5, seconds - warmup_s - 0.5))
-        t1, cpu1, th1 = time.monotonic(), _process_cpu_s(proc.pid), _threads(proc.pid)
-        proc.wait()
-    finally:
-        if proc.returncode is None:
-            proc.kill()
+    with udp_reader() as (port, _):
+        config = write_stream_config(work, tag, rate_hz, rerun, port, block_s=0.02, aligned=True)
+        latency = work / f"latency_{tag}.npy"
+        env = dict(os.environ)
+        if tree is None:
+            cmd = [str(Path(sys.executable).with_name("tiltlink"))]
+        else:  # the tree's tiltlink first on the path, ahead of the editable install's finder
+            env["PYTHONPATH"] = str(tree)
+            cmd = [sys.executable, "-c", "import sys; from tiltlink.cli import main; sys.exit(main())"]
+        cmd += ["run", "--config", str(config), "--duration", str(seconds), "--latency-out", str(latency)]
+        # cwd: `python -c` puts the working directory first on sys.path; run from the repository, it
+        # would import the repository's tiltlink whatever the tree.
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=work)
+        try:
+            time.sleep(warmup_s)
+            t0, cpu0, th0 = time.monotonic(), process_cpu_s(proc.pid), _threads(proc.pid)
+            time.sleep(max(0.5, seconds - warmup_s - 0.5))
+            t1, cpu1, th1 = time.monotonic(), process_cpu_s(proc.pid), _threads(proc.pid)
             proc.wait()
-        done.set()
-        reader.join()
-        sock.close()
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                proc.wait()
     wall = t1 - t0
     threads_cpu = sum(cpu - th0.get(tid, ("", 0.0))[1] for tid, (_, cpu) in th1.items())
     per_name: dict[str, float] = {}

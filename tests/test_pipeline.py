@@ -246,14 +246,18 @@ def test_one_tick_blocks_give_the_bits_of_one_block(changes):
             np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
 
 
+@pytest.mark.parametrize("vibe", [False, True], ids=["no-vibe", "vibe"])
 @pytest.mark.parametrize("order", [2, 4])
-def test_streaming_size_blocks_give_the_bits_of_the_block_path(order):
+def test_streaming_size_blocks_give_the_bits_of_the_block_path(order, vibe, monkeypatch):
     """Blocks of up to _SMALL_BLOCK samples take plain floats (Pipeline._process_small); larger ones numpy.
 
     Any mix of sizes gives the samples (accel_tilt_g, filtered_tilt_g) and ticks of whole blocks, bit
     for bit, with a mount and trim, non-finite and clipped samples (which the small path hands to the
-    block path) and run-time changes of cutoff and trim between blocks.
+    block path) and run-time changes of cutoff and trim between blocks; with the vibration report on
+    (as `tiltlink run` has it while logging to Rerun), its VIBE level too: after every block against the
+    same blocks all on the numpy path, and at the change and the end against whole blocks.
     """
+    from tiltlink import pipeline as pipeline_module
     from tiltlink.pipeline import _SMALL_BLOCK
 
     config = replace(Config(), mount={"axes": "RFU", "trim_roll_deg": 2.0}, filter={"order": order})
@@ -270,16 +274,25 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(order):
     def block(i: int, j: int) -> SampleBlock:
         return SampleBlock(src.t_mono_ns[i:j], u[i:j], range_low=src.range_low, range_high=src.range_high)
 
-    def run(bounds: list[int]) -> list:
+    levels: dict[str, list[np.ndarray]] = {"whole": [], "parts": [], "numpy parts": []}
+    every: dict[str, list[np.ndarray]] = {"parts": [], "numpy parts": []}
+
+    def run(bounds: list[int], name: str) -> list:
         pipeline = Pipeline(config, sim.sample_rate_hz)
+        if vibe:
+            pipeline.enable_vibration_report()
         results = []
         for i, j in zip(bounds[:-1], bounds[1:]):
             if i == change_at:
+                levels[name].append(pipeline.vibration_report().level_m_s2)
                 pipeline.reconfigure(later)
             results.append(pipeline.process(block(i, j)))
+            if name in every:
+                every[name].append(pipeline.vibration_report().level_m_s2)
+        levels[name].append(pipeline.vibration_report().level_m_s2)
         return results
 
-    whole = run([0, change_at, n])
+    whole = run([0, change_at, n], "whole")
     rng = np.random.default_rng(order)
     bounds, i = [0], 0
     while i < n:
@@ -287,8 +300,14 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(order):
         if bounds[-1] < change_at < i:
             bounds.append(change_at)
         bounds.append(i)
-    parts = run(bounds)
+    parts = run(bounds, "parts")
     assert sum(1 for i, j in zip(bounds[:-1], bounds[1:]) if j - i <= _SMALL_BLOCK) > 50
+    with monkeypatch.context() as m:
+        m.setattr(pipeline_module, "_SMALL_BLOCK", 0)  # every block on the numpy path
+        run(bounds, "numpy parts")
+    for got, expected in [*zip(every["parts"], every["numpy parts"]), *zip(levels["parts"], levels["whole"])]:
+        np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64), "VIBE")
+    assert np.isfinite(np.concatenate(every["parts"])).all() == vibe
     for name in ("accel_tilt_g", "filtered_tilt_g"):
         got = np.concatenate([getattr(r, name) for r in parts])
         expected = np.concatenate([getattr(r, name) for r in whole])

@@ -110,6 +110,35 @@ def test_vibe_level_is_ardupilots_recursion() -> None:
     np.testing.assert_allclose(got, np.array(expected), rtol=1e-9, atol=1e-12)
 
 
+def test_plain_float_samples_give_the_bits_of_process() -> None:
+    """process_samples (streaming-size blocks as plain floats) and process (numpy) in any mix: the same bits.
+
+    Compared after every block with a level that only ever took process(), across a trim's state transform.
+    """
+    x = _lines(4000, [(60.0, 0.3), (140.0, 0.1)], noise_g=0.01) + np.array([0.1, -0.2, 0.97])
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.1), -np.sin(0.1)], [0.0, np.sin(0.1), np.cos(0.1)]])
+    rng = np.random.default_rng(3)
+    mixed, reference = VibeLevel(FS), VibeLevel(FS)
+    i, plain_blocks, turned = 0, 0, False
+    while i < len(x):
+        j = min(len(x), i + int(rng.choice([1, 3, 20, 48, 200])))
+        if i >= 2000 and not turned:  # once, near the middle: a new trim rotates the floor's state
+            mixed.transform_state(turn)
+            reference.transform_state(turn)
+            turned = True
+        block = x[i:j]
+        reference.process(block)
+        if rng.random() < 0.7:
+            mixed.process_samples([tuple(row) for row in block.tolist()])
+            plain_blocks += 1
+        else:
+            mixed.process(block)
+        np.testing.assert_array_equal(mixed.level_m_s2.view(np.uint64), reference.level_m_s2.view(np.uint64))
+        i = j
+    assert plain_blocks > 20
+    assert reference.level_m_s2.min() > 0.5  # the lines are there (m/s^2)
+
+
 def test_vibe_level_of_a_sine_is_its_rms_in_m_s2() -> None:
     t = np.arange(20000) / FS
     x = np.column_stack([np.zeros_like(t), 0.5 * np.sin(2 * np.pi * 80.0 * t), np.ones_like(t)])
@@ -261,3 +290,37 @@ def test_watch_shows_tiltlinks_vibration_only() -> None:
     w.on_message("VIBRATION", 1, 191, {"vibration_x": 1.5, "vibration_y": 2.25, "vibration_z": 12.0, "clipping_0": 3})
     text = render(w.snapshot(), 100.5, "test")
     assert "VIBRATION (VIBE, m/s²)   x   1.50  y   2.25  z  12.00  clipped samples 3  (0.5 s ago)" in text
+
+
+@pytest.mark.parametrize("adaptive", [False, True], ids=["fixed-low-pass", "tracked-filter"])
+def test_a_new_trim_leaves_the_vibe_level_without_a_spike(adaptive: bool) -> None:
+    """A trim change rotates the tilt-frame samples; the VIBE floor rotates with them, so no step reaches VIBE.
+
+    Without it, a 10-degree trim would read as a 0.17 g step, about 1.7 m/s^2 of VIBE decaying over a second.
+    """
+    config = config_from_dict(
+        {
+            "sensor": {
+                "sim": {
+                    "rate_hz": FS,
+                    "vibration_rms_g": 0.0,
+                    "ext_accel": False,
+                    "profile": "static",
+                    "hold_s": [60.0, 60.0],
+                }
+            },
+            "filter": {"adaptive_cutoff": adaptive},
+        }
+    )
+    sim = _sim(config)
+    pipeline = Pipeline(config, FS)
+    pipeline.enable_vibration_report()
+    pipeline.process(sim.read(5.0))
+    before = pipeline.vibration_report().level_m_s2
+    pipeline.reconfigure(dataclasses.replace(config, mount=dataclasses.replace(config.mount, trim_roll_deg=10.0)))
+    after = []
+    for _ in range(50):
+        pipeline.process(sim.read(0.02))
+        after.append(pipeline.vibration_report().level_m_s2)
+    assert before.max() < 0.1  # sensor noise only
+    assert np.max(after) < 2 * before.max() + 0.01

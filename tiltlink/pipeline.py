@@ -180,10 +180,9 @@ class Pipeline:
         return BlockResult(block, m_tilt, filtered, ticks)
 
     def _plain(self, block: SampleBlock) -> bool:
-        """eq. 8 and the fixed low-pass with nothing else per sample: what _process_small covers."""
+        """eq. 8 and the fixed low-pass (with or without the VIBE level): what _process_small covers."""
         return (
-            self._vibe is None
-            and self._eq8
+            self._eq8
             and isinstance(self._lowpass, LowPass)
             and (block.temp_c is None or not self._calibration.has_temperature)
         )
@@ -224,6 +223,8 @@ class Pipeline:
         self._raw_min_max = (lo, hi)
         self._hold = list(mounted[-1])
         filtered = self._lowpass.process_samples(mounted)
+        if self._vibe is not None:
+            self._vibe.process_samples(mounted)
 
         origin, period, last = self._grid_origin_ns, self.tick_period_ns, self._last_tick_index
         times = block.t_mono_ns.tolist()
@@ -312,6 +313,8 @@ class Pipeline:
             change = rotation @ self._rotation.T
             self._lowpass.transform_state(change)
             self._rates.transform_state(change)
+            if self._vibe is not None:  # the VIBE floor follows the rotated samples, as the low-pass does
+                self._vibe.transform_state(change)
             if self._rate_zi is not None:  # FRD rates: the same rotation seen through FRD = diag(1, -1, -1) FLU
                 frd = np.diag([1.0, -1.0, -1.0])
                 self._rate_zi = np.asarray(self._rate_zi, dtype=np.float64) @ (frd @ change @ frd).T

@@ -321,3 +321,39 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(order, vibe, monk
             np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
     reasons = set(np.concatenate([r.ticks.reason for r in whole]))
     assert {"nonfinite", "clipped"} <= reasons
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ticks_fall_on_the_first_sample_of_each_new_period_whatever_the_timestamps(seed):
+    """The tick grid against its definition, sample by sample, on timestamps that jitter, repeat, go back and jump.
+
+    A sample is a tick when its period index (t - epoch) // period is past every earlier sample's; blocks
+    in time order take the bisection path, the others (time going back, a gap of many periods) the
+    per-sample one. Any split gives the definition's ticks.
+    """
+    rng = np.random.default_rng(seed)
+    n = 6000
+    step = rng.normal(2.5e6, 0.3e6, n).clip(0, None).round()
+    step[rng.random(n) < 0.02] = 0  # repeated timestamps
+    step[rng.random(n) < 0.003] = -rng.uniform(1e6, 80e6)  # time going back up to 80 ms
+    step[rng.random(n) < 0.002] = rng.uniform(0.5e9, 3e9)  # gaps of 0.5-3 s (25-150 periods)
+    step[:1000] = 2.5e6  # a stretch exactly on the sample grid: every 8th sample starts a period exactly
+    t = (1_000_000_000 + np.cumsum(step)).astype(np.int64)
+    period = round(1e9 / OutputSettings().rate_hz)
+    expected, last = [], -1
+    for tj in t.tolist():
+        index = (tj - int(t[0])) // period
+        if index > last:
+            expected.append(tj)
+            last = index
+    u = np.tile([[0.0, 0.0, 1.0]], (n, 1)) * 0.3 + 1.5
+    config = replace(Config(), calibration={"offset": [1.5, 1.5, 1.5], "gain": [0.3, 0.3, 0.3]})
+    for sizes in ([n], [1, 2, 7, 20, 48, 64, 500, 3000]):
+        pipeline = Pipeline(config, 400.0)
+        got, i = [], 0
+        while i < n:
+            j = min(n, i + int(rng.choice(sizes)))
+            got.append(pipeline.process(SampleBlock(t[i:j], u[i:j], range_low=-10.0, range_high=10.0)).ticks.t_mono_ns)
+            i = j
+        assert np.concatenate(got).tolist() == expected
+    assert len(expected) > 300 and np.any(np.diff(t) < 0)

@@ -164,11 +164,7 @@ class Pipeline:
         if tracked:
             self.group_delay_s = self._lowpass.delay_s
 
-        tick_index = (t - self._grid_origin_ns) // self.tick_period_ns
-        previous = np.concatenate([[self._last_tick_index], tick_index[:-1]])
-        at = np.flatnonzero(tick_index > np.maximum.accumulate(previous))
-        if at.size:
-            self._last_tick_index = int(tick_index[at[-1]])
+        at = self._tick_samples(t)
         last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns", at)
         inside = self._inside_rails(block)
         if not inside:
@@ -178,6 +174,28 @@ class Pipeline:
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
         ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _tick_samples(self, t: np.ndarray) -> np.ndarray:
+        """Indexes of the samples that become ticks: each the first whose tick period is past every earlier one's.
+
+        Samples in time order (the usual case) and fewer new periods than samples: the first sample at
+        or after each new period's start, by bisection (t >= origin + j period is period index >= j).
+        Otherwise (time going back, a gap of many periods) every sample's period index. The same ticks.
+        """
+        origin, period, n = self._grid_origin_ns, self.tick_period_ns, t.shape[0]
+        first, last = self._last_tick_index + 1, (int(t[-1]) - origin) // period
+        if last - first < n and (n == 1 or bool((t[1:] >= t[:-1]).all())):
+            if last < first:
+                return np.zeros(0, dtype=np.intp)
+            at = np.searchsorted(t, origin + np.arange(first, last + 1, dtype=np.int64) * period)
+            self._last_tick_index = last
+            return at[np.concatenate(([True], at[1:] != at[:-1]))]
+        tick_index = (t - origin) // period
+        previous = np.concatenate([[self._last_tick_index], tick_index[:-1]])
+        at = np.flatnonzero(tick_index > np.maximum.accumulate(previous))
+        if at.size:
+            self._last_tick_index = int(tick_index[at[-1]])
+        return at
 
     def _plain(self, block: SampleBlock) -> bool:
         """eq. 8 and the fixed low-pass (with or without the VIBE level): what _process_small covers."""

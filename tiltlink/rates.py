@@ -23,6 +23,7 @@ patterns and block splits.
 
 from __future__ import annotations
 
+import bisect
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -176,7 +177,7 @@ class RateEstimator:
         m_out = np.zeros((3, k))
         v_out = np.zeros((3, k))
         have = np.ones(k, dtype=bool)
-        dt_list = dt_s.tolist()  # plain floats: cheap to index tick by tick
+        run_ends: dict[float, tuple[int, list[int]]] = {}  # _steady_run_end's ticks off each dt, per block
         stepped: list[int] = []
         stepped_m: list[list[float]] = []
         stepped_v: list[list[float]] = []
@@ -185,6 +186,7 @@ class RateEstimator:
         for start, stop in zip(bounds[:-1], bounds[1:]):  # runs of all-valid or all-invalid ticks
             is_valid = bool(valid[start])
             i = start
+            dts: list[float] | None = None  # this run's dt as plain floats, when ticks are stepped one by one
             if not self._started:
                 if not is_valid:
                     have[start:stop] = False
@@ -202,7 +204,7 @@ class RateEstimator:
                 continue
             while i < stop:
                 if self._steady is not None:
-                    end = self._steady_run_end(dt_s, i, stop)
+                    end = self._steady_run_end(dt_s, i, stop, run_ends)
                     if end > i:
                         self._steady_run(z_rows[:, i:end], m_out[:, i:end], v_out[:, i:end])
                         self.steady_ticks += end - i
@@ -210,12 +212,16 @@ class RateEstimator:
                             self._run_state = None  # the run ends inside this block
                         i = end
                         continue
-                dt = dt_list[i]
+                if dts is None:
+                    dts = dt_s[start:stop].tolist()
+                dt = dts[i - start]
                 if dt > 0:
                     self._set_dt(dt)
                     # valid ticks at this dt: one gain schedule (host-stamped ticks change dt at every tick)
-                    following = i + 1 < stop and dt_list[i + 1] > 0 and abs(dt_list[i + 1] - self._dt) < _DT_TOLERANCE_S
-                    end = self._steady_run_end(dt_s, i, stop) if following else i + 1
+                    following = (
+                        i + 1 < stop and dts[i + 1 - start] > 0 and abs(dts[i + 1 - start] - self._dt) < _DT_TOLERANCE_S
+                    )
+                    end = self._steady_run_end(dt_s, i, stop, run_ends) if following else i + 1
                     done = self._recover(z_rows, i, end, stepped_m, stepped_v)
                     stepped.extend(range(i, i + done))
                     i += done
@@ -232,11 +238,20 @@ class RateEstimator:
 
     # ------------------------------------------------------------------ the two paths
 
-    def _steady_run_end(self, dt_s: np.ndarray, i: int, stop: int) -> int:
-        """End of the run of (valid) ticks i..stop-1 at the current dt (P stays at its fixed point)."""
-        dt = dt_s[i:stop]
-        bad = np.flatnonzero(~((dt > 0) & (np.abs(dt - self._dt) < _DT_TOLERANCE_S)))
-        return i + int(bad[0]) if bad.size else stop
+    def _steady_run_end(self, dt_s: np.ndarray, i: int, stop: int, cache: dict[float, tuple[int, list[int]]]) -> int:
+        """End of the run of (valid) ticks i..stop-1 at the current dt (P stays at its fixed point).
+
+        ``cache``: for each dt, from which tick on and at which ticks the block's dt is off it (one
+        pass over the block per dt, then a bisection per run instead of a pass per run).
+        """
+        found = cache.get(self._dt)
+        if found is None or found[0] > i:
+            tail = dt_s[i:]
+            off = np.flatnonzero(~((tail > 0) & (np.abs(tail - self._dt) < _DT_TOLERANCE_S)))
+            found = cache[self._dt] = (i, (off + i).tolist())
+        off = found[1]
+        j = bisect.bisect_left(off, i)
+        return min(stop, off[j]) if j < len(off) else stop
 
     def _predict_run(self, dt_s: np.ndarray, m_out: np.ndarray, v_out: np.ndarray) -> None:
         """``_step(dt, z, False)`` over a run of invalid ticks, the same bits: m_k = m_(k-1) + dt_k v, v fixed.

@@ -81,13 +81,34 @@ def recv_datagrams(sock: socket.socket, count: int, timeout_s: float = WAIT_S) -
     return out
 
 
+def split_packets(datagram: bytes) -> list[bytes]:
+    """The MAVLink 2 packets of a datagram, which must hold whole packets only (from their length fields)."""
+    packets, i = [], 0
+    while i < len(datagram):
+        assert datagram[i] == 0xFD, f"not MAVLink 2 at byte {i}: 0x{datagram[i]:02X}"
+        assert i + 10 <= len(datagram), "a header cut short"
+        size = 10 + datagram[i + 1] + 2 + (13 if datagram[i + 2] & 0x01 else 0)  # header, payload, CRC, signature
+        assert i + size <= len(datagram), "a packet cut short"
+        packets.append(datagram[i : i + size])
+        i += size
+    return packets
+
+
+def recv_packets(sock: socket.socket, count: int, timeout_s: float = WAIT_S) -> list[bytes]:
+    """Datagrams until they hold at least count MAVLink packets (or the deadline), as a list of packets."""
+    packets: list[bytes] = []
+    deadline = time.monotonic() + timeout_s
+    while len(packets) < count and time.monotonic() < deadline:
+        packets += [p for d in recv_datagrams(sock, 1, deadline - time.monotonic()) for p in split_packets(d)]
+    return packets
+
+
 def decode_datagrams(datagrams: list[bytes]) -> list[mavlink2.MAVLink_message]:
-    """Each datagram must be exactly one MAVLink 2 packet; decoded with pymavlink's v2 parser."""
+    """Each datagram must hold whole MAVLink 2 packets, each one message for pymavlink's v2 parser."""
     parser = mavlink2.MAVLink(None)
     messages = []
-    for data in datagrams:
-        assert data[0] == 0xFD, f"not MAVLink 2: first byte 0x{data[0]:02X}"
-        decoded = parser.parse_buffer(data)
+    for packet in (p for data in datagrams for p in split_packets(data)):
+        decoded = parser.parse_buffer(packet)
         assert decoded is not None and len(decoded) == 1
         messages.append(decoded[0])
     return messages
@@ -212,8 +233,10 @@ def test_udpout_heartbeat_and_ticks_on_the_wire() -> None:
         out.send_heartbeat(critical=True)
         published = out.send_ticks(ticks, EPOCH_NS)
         assert published == 4
-        datagrams = recv_datagrams(listener, 2 + 4 * 4)
+        datagrams = recv_datagrams(listener, 2 + 4)
         assert len(recv_datagrams(listener, 1, timeout_s=0.2)) == 0  # nothing for the invalid ticks
+        # a datagram per heartbeat, and one per valid tick holding its four messages
+        assert [len(split_packets(d)) for d in datagrams] == [1, 1, 4, 4, 4, 4]
         assert out.counters.sent == {"HEARTBEAT": 2, "ATTITUDE": 4, "ATTITUDE_QUATERNION": 4, "NAMED_VALUE_FLOAT": 8}
         assert out.counters.write_errors == 0 and out.counters.unsent == 0
 
@@ -283,7 +306,7 @@ def test_tick_messages_are_byte_identical_to_pymavlink_pack() -> None:
         for part in (slice(0, count // 2), slice(count // 2, count)):  # two halves: the receive buffer holds ~250
             batch = TickBatch(**{f.name: getattr(ticks, f.name)[part] for f in dataclasses.fields(ticks)})
             assert out.send_ticks(batch, EPOCH_NS) == count // 2
-            datagrams += recv_datagrams(listener, 4 * (count // 2))
+            datagrams += recv_datagrams(listener, count // 2)  # a datagram per tick
     reference = mavlink2.MAVLink(None, srcSystem=1, srcComponent=42)
     expected = []
     for i in range(count):
@@ -299,8 +322,10 @@ def test_tick_messages_are_byte_identical_to_pymavlink_pack() -> None:
         ):
             expected.append(msg.pack(reference))
             reference.seq = (reference.seq + 1) % 256
-    assert len(datagrams) == len(expected)
-    for n, (got, want) in enumerate(zip(datagrams, expected, strict=True)):
+    assert [len(split_packets(d)) for d in datagrams] == [4] * count
+    packets = [p for d in datagrams for p in split_packets(d)]
+    assert len(packets) == len(expected)
+    for n, (got, want) in enumerate(zip(packets, expected, strict=True)):
         assert got == want, f"message {n}: {got.hex()} != {want.hex()}"
     decoded = decode_datagrams(datagrams)  # and pymavlink's parser takes every one (CRC, lengths)
     assert [m.get_type() for m in decoded[:4]] == ["ATTITUDE", "ATTITUDE_QUATERNION"] + ["NAMED_VALUE_FLOAT"] * 2
@@ -320,7 +345,7 @@ def test_each_message_kind_can_be_switched_off(switches: dict[str, bool], expect
         with MavlinkOutput(settings(f"udpout:127.0.0.1:{listener.getsockname()[1]}", **switches)) as out:
             assert out.send_ticks(valid_batch(3), EPOCH_NS) == 3
             assert out.counters.sent == expected
-        types = [m.get_type() for m in decode_datagrams(recv_datagrams(listener, sum(expected.values())))]
+        types = [m.get_type() for m in decode_datagrams(recv_packets(listener, sum(expected.values())))]
         assert {t: types.count(t) for t in set(types)} == expected
 
 
@@ -489,7 +514,7 @@ def test_udpout_with_nobody_listening_never_fails_and_a_late_peer_gets_what_foll
             peer.settimeout(0.05)
             out.send_heartbeat(critical=False)
             out.send_ticks(make_ticks([True], [20_000_000 * 200]), EPOCH_NS)
-            messages = decode_datagrams(recv_datagrams(peer, 4))
+            messages = decode_datagrams(recv_packets(peer, 5))
             assert [m.get_type() for m in messages][:2] == ["HEARTBEAT", "ATTITUDE"]
             assert messages[1].time_boot_ms == 4000
         assert out.counters.write_errors == 0
@@ -554,7 +579,7 @@ def test_serial_pty_messages_arrive_and_a_full_link_never_blocks() -> None:
 
 
 def statustexts(listener: socket.socket, count: int) -> list[mavlink2.MAVLink_statustext_message]:
-    return [m for m in decode_datagrams(recv_datagrams(listener, count)) if m.get_type() == "STATUSTEXT"]
+    return [m for m in decode_datagrams(recv_packets(listener, count)) if m.get_type() == "STATUSTEXT"]
 
 
 def raw_text(message: mavlink2.MAVLink_statustext_message) -> bytes:

@@ -8,6 +8,7 @@ from the same seed, and against `tiltlink replay` of the same samples.
 from __future__ import annotations
 
 import dataclasses
+import re
 import shutil
 import signal
 import socket
@@ -208,14 +209,18 @@ def _rerun_cli() -> str:
 def test_recording_verifies_and_holds_the_samples(runs):
     import rerun as rr
 
-    _, rrd, *_ = runs["default"]
+    _, rrd, _, _, stderr = runs["default"]
     verify = subprocess.run([_rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=60)
     assert verify.returncode == 0, verify.stderr
     rows = 0
     for chunk in rr.chunk.RrdReader(str(rrd)).stream():
-        if getattr(chunk, "entity_path", None) == "/sensor/raw":
+        if getattr(chunk, "entity_path", None) == "/sensor/raw" and not chunk.is_static:  # not the series style
             rows += chunk.num_rows
-    assert rows >= 0.95 * RUN_S * 400
+    # every sample the run read, by its own accounting line (the count itself depends on start-up time under load)
+    accounting = re.search(r"read (\d+) samples = Rerun logged (\d+) \+ dropped 0", stderr)
+    assert accounting is not None, stderr
+    assert rows == int(accounting[1]) == int(accounting[2])
+    assert rows >= 0.8 * RUN_S * 400
 
 
 def test_replay_gives_the_same_angles_as_the_live_run(runs, tmp_path):

@@ -749,26 +749,42 @@ class MavlinkOutput:
     # ------------------------------------------------------------------ sending
 
     def _send(self, msg: Any) -> bool:
+        return self._send_together((msg,))
+
+    def _send_together(self, messages: tuple | list) -> bool:
+        """Packs the messages and writes them in one piece: one UDP datagram, one write to a stream or port.
+
+        MAVLink on UDP, TCP and serial carries any number of whole packets per datagram or write
+        (parsers read them as a byte stream; pymavlink's and MAVSDK's are tested), and a tick's four
+        messages then cost one system call instead of four. The counters count messages, as they did
+        one by one.
+        """
         link, mav = self._require_open()
         if link is None:
-            self.counters.link_down += 1
+            self.counters.link_down += len(messages)
             return False
         if self._signing_key is not None:  # monotonic (pack adds 1 per message) and never behind wall time
             mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp_now())
-        buf = msg.pack(mav)  # what MAVLink.send() does, keeping the write's outcome
-        mav.seq = (mav.seq + 1) % 256
-        outcome = link.write(buf)
+        packets = []
+        for msg in messages:
+            packets.append(msg.pack(mav))  # what MAVLink.send() does, keeping the write's outcome
+            mav.seq = (mav.seq + 1) % 256
+        outcome = link.write(packets[0] if len(packets) == 1 else b"".join(packets))
+        n = len(messages)
         if outcome == _SENT:
-            name = msg.get_type()
-            self.counters.sent[name] = self.counters.sent.get(name, 0) + 1
+            sent = self.counters.sent
+            for msg in messages:
+                name = msg.get_type()
+                sent[name] = sent.get(name, 0) + 1
             return True
         if outcome == _NO_PEER:
-            self.counters.unsent += 1
+            self.counters.unsent += n
         elif outcome == _SKIPPED:
-            self.counters.skipped += 1
-            self._errors_since_log += 1
+            self.counters.skipped += n
+            self._errors_since_log += n
         else:
-            self.counters.write_errors += 1
+            self.counters.write_errors += n
+            self._errors_since_log += n - 1  # _log_error counts one
             self._log_error("write", link.last_error)
             if link.lost:
                 self._link_lost(link.last_error)
@@ -825,7 +841,8 @@ class MavlinkOutput:
         """ATTITUDE, ATTITUDE_QUATERNION and NAMED_VALUE_FLOAT TILT_PITCH/TILT_ROLL (deg) per valid tick.
 
         time_boot_ms = (t_mono_ns - epoch_ns) // 1 ms, clamped to uint32. Invalid ticks send nothing.
-        Returns the number of ticks for which at least one message was written.
+        A tick's messages go out together, in this order, in one datagram or write (_send_together).
+        Returns the number of ticks whose messages were written.
         """
         self._require_open()
         valid = np.flatnonzero(np.asarray(ticks.valid, dtype=bool))
@@ -840,10 +857,9 @@ class MavlinkOutput:
             due = _ALL_TICK_MESSAGES  # no interval set (the usual case): all due, and due() records nothing
             if intervals.intervals_us:
                 due = {m for m in TICK_MESSAGES if intervals.due(m, t_ns)}
-            wrote = False
-            for msg in self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due):
-                wrote = self._send(msg) or wrote  # every message is sent, whatever the one before did
-            published += wrote
+            messages = self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due)
+            if messages:
+                published += self._send_together(messages)  # the tick's messages in one datagram or write
         return published
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:

@@ -532,7 +532,7 @@ def read_master(master: int, timeout_s: float = 0.05) -> bytes:
     return data
 
 
-def test_serial_pty_messages_arrive_and_a_full_link_never_blocks() -> None:
+def test_serial_pty_messages_arrive_and_a_full_link_never_blocks(caplog) -> None:
     master, slave = os.openpty()
     try:
         device = os.ttyname(slave)
@@ -551,13 +551,22 @@ def test_serial_pty_messages_arrive_and_a_full_link_never_blocks() -> None:
 
             # Nobody reads the master: the pty buffer fills, a write times out, and every call still returns.
             big = valid_batch(50)
+            calls = 0
             for _ in range(100):
                 out.send_ticks(big, EPOCH_NS)
+                calls += 1
                 if out.counters.write_errors:
                     break
-            assert out.counters.write_errors >= 1
-            out.send_ticks(big, EPOCH_NS)  # in the holdoff: skipped without waiting
-            assert out.counters.skipped >= 1
+            c = out.counters
+            # a tick's four messages are one write: the one that timed out counts all four
+            assert c.write_errors == 4
+            assert "(4 failed or skipped since the last report)" in caplog.text
+            skipped_before = c.skipped
+            assert out.send_ticks(big, EPOCH_NS) == 0  # in the holdoff: skipped without waiting
+            calls += 1
+            assert c.skipped == skipped_before + 50 * 4
+            # every message is accounted for: written, failed or skipped
+            assert sum(c.sent.values()) + c.write_errors + c.skipped == 1 + 2 * 4 + calls * 50 * 4
 
             # Once the master is read again, messages get through again.
             read_master(master)
@@ -703,4 +712,6 @@ def test_a_missing_serial_port_or_tcp_peer_starts_the_link_down_and_retries(conn
             out.poll()
             time.sleep(0.01)
         assert not out.link_up and out.counters.link_down == 1 and out.counters.sent == {}
+        assert out.send_ticks(valid_batch(2), EPOCH_NS) == 0
+        assert out.counters.link_down == 1 + 2 * 4  # each message of each tick counted
     assert "link down" in caplog.text and "reconnecting" in caplog.text

@@ -103,8 +103,8 @@ class MavlinkCounters:
 
     sent: dict[str, int] = field(default_factory=dict)  # messages written to the link, by type name
     unsent: int = 0  # messages not written: no peer yet (udpin, tcpin before a client connects)
-    write_errors: int = 0  # writes that failed, timed out or were partial
-    skipped: int = 0  # serial writes not attempted during the holdoff after a timeout
+    write_errors: int = 0  # messages in writes that failed, timed out or were partial (a tick's are one write)
+    skipped: int = 0  # messages not written to serial during the holdoff after a timeout
     statustext_dropped: int = 0  # pending STATUSTEXTs dropped (oldest first) because the queue was full
     received: int = 0  # messages parsed from the link
     read_errors: int = 0  # reads that raised (device gone, connection reset)
@@ -143,7 +143,7 @@ class _Link:
         self.last_error = "the TCP peer closed the connection"
 
     def write(self, buf: bytes) -> str:
-        """Writes one packet; returns _SENT, _NO_PEER, _SKIPPED or _FAILED (reason in last_error)."""
+        """Writes whole packets (one or more); returns _SENT, _NO_PEER, _SKIPPED or _FAILED (reason in last_error)."""
         if self.kind == "serial":
             return self._write_serial(buf)
         conn = self.conn
@@ -763,7 +763,8 @@ class MavlinkOutput:
         if link is None:
             self.counters.link_down += len(messages)
             return False
-        if self._signing_key is not None:  # monotonic (pack adds 1 per message) and never behind wall time
+        if self._signing_key is not None:  # monotonic (pack adds 1 per message), never behind wall time at
+            # the write's first message (the others follow it by one 10 us unit each)
             mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp_now())
         packets = []
         for msg in messages:

@@ -770,7 +770,7 @@ class MavlinkOutput:
         for msg in messages:
             packets.append(msg.pack(mav))  # what MAVLink.send() does, keeping the write's outcome
             mav.seq = (mav.seq + 1) % 256
-        outcome = link.write(packets[0] if len(packets) == 1 else b"".join(packets))
+        outcome = link.write(b"".join(packets))
         n = len(messages)
         if outcome == _SENT:
             sent = self.counters.sent

@@ -93,8 +93,8 @@ class VibeLevel:
         bs, as_ = self._smooth_floats
         if self._z_floor is None:
             self._z_floor = [[(1.0 - bf) * v for v in samples[0]]]
-        z_floor = self._z_floor[0].tolist() if isinstance(self._z_floor, np.ndarray) else list(self._z_floor[0])
-        z_smooth = self._z_smooth[0].tolist() if isinstance(self._z_smooth, np.ndarray) else list(self._z_smooth[0])
+        z_floor = self._z_floor[0] if isinstance(self._z_floor, list) else self._z_floor[0].tolist()  # updated in place
+        z_smooth = self._z_smooth[0] if isinstance(self._z_smooth, list) else self._z_smooth[0].tolist()
         g = STANDARD_GRAVITY_M_S2
         level = []
         for c in range(self.channels):

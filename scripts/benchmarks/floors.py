@@ -16,31 +16,18 @@ Three floors, each measured in this process beside the figure it bounds:
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import resource
 import socket
 import statistics
-import threading
 import time
 
 import numpy as np
-from ahrs.filters import Tilt
-from tiltlink.drivers.sim import SimSensor
 
-from tiltlink import kernels, tilt
-from tiltlink.config import Config, mount_matrix
+from tiltlink import kernels
+from tiltlink.bench import Plan, _ThroughputCase, udp_reader
 
 BLOCK = 16384
-
-
-def _samples(n: int = 1_000_000) -> tuple[np.ndarray, float]:
-    config = Config()
-    sim = SimSensor(config.sensor.sim, realtime=False, clock_ns=lambda: 0)
-    sim.open()
-    block = sim.samples(0, n)
-    cal = config.calibration
-    rotation = tilt.mount_rotation(mount_matrix(config.mount.axes))
-    return tilt.to_tilt_frame(tilt.normalise(block.accel_raw, cal.offset, cal.gain), rotation), sim.sample_rate_hz
 
 
 def kernels_only(m: np.ndarray, fs: float, output_hz: float = 50.0) -> float:
@@ -65,12 +52,6 @@ def kernels_only(m: np.ndarray, fs: float, output_hz: float = 50.0) -> float:
     return m.shape[0] / (time.perf_counter() - start)
 
 
-def ahrs(m: np.ndarray, representation: str) -> float:
-    start = time.perf_counter()
-    Tilt(acc=m, representation=representation)
-    return m.shape[0] / (time.perf_counter() - start)
-
-
 def _thread_cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_THREAD)
     return usage.ru_utime + usage.ru_stime
@@ -78,31 +59,14 @@ def _thread_cpu_s() -> float:
 
 def wake_loop(seconds: float, send: bool) -> float:
     """CPU % of one core of this thread over a 50 Hz sleep-and-wake loop (optionally one datagram per wake)."""
-    reader = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    reader.bind(("127.0.0.1", 0))
-    reader.settimeout(0.5)
-    stop = threading.Event()
-
-    def drain() -> None:
-        while not stop.is_set():
-            with contextlib.suppress(TimeoutError):
-                reader.recv(65536)
-
-    drainer = threading.Thread(target=drain, daemon=True)
-    drainer.start()
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    address, payload = reader.getsockname(), bytes(160)
-    cpu0, t0 = _thread_cpu_s(), time.monotonic()
-    while time.monotonic() - t0 < seconds:
-        time.sleep(0.02)
-        if send:
-            sender.sendto(payload, address)
-    used = (_thread_cpu_s() - cpu0) / (time.monotonic() - t0)
-    stop.set()
-    drainer.join()
-    reader.close()
-    sender.close()
-    return 100.0 * used
+    with udp_reader() as (port, _), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        address, payload = ("127.0.0.1", port), bytes(160)
+        cpu0, t0 = _thread_cpu_s(), time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            time.sleep(0.02)
+            if send:
+                sender.sendto(payload, address)
+        return 100.0 * (_thread_cpu_s() - cpu0) / (time.monotonic() - t0)
 
 
 def cold_call_us(gap_s: float = 0.02, n: int = 100) -> tuple[float, float]:
@@ -121,12 +85,14 @@ def cold_call_us(gap_s: float = 0.02, n: int = 100) -> tuple[float, float]:
 
 
 def main() -> None:
-    m, fs = _samples()
+    # the bench's throughput case: the default sim's first 1 M samples, and ahrs Tilt timed on them
+    case = _ThroughputCase(dataclasses.replace(Plan.make(quick=False), throughput_samples=1_000_000))
+    m, fs = case.m_tilt, case.fs
     runs: dict[str, list[float]] = {"kernels": [], "ahrs quaternion": [], "ahrs angles": []}
     for _ in range(5):  # interleaved, so load changes hit all alike
         runs["kernels"].append(kernels_only(m, fs))
-        runs["ahrs quaternion"].append(ahrs(m, "quaternion"))
-        runs["ahrs angles"].append(ahrs(m, "angles"))
+        runs["ahrs quaternion"].append(case.ahrs("quaternion"))
+        runs["ahrs angles"].append(case.ahrs("angles"))
     med = {k: statistics.median(v) for k, v in runs.items()}
     print(f"kernels only, {fs:g} Hz sensor, blocks of {BLOCK}, median of 5:")
     print(f"  the unavoidable compiled calls  {med['kernels'] / 1e6:6.2f} M samples/s")

@@ -9,7 +9,12 @@ Three floors, each measured in this process beside the figure it bounds:
             samples. The pipeline cannot beat this ratio; the issue's target is 2.5.
   wake      CPU % of one core of a loop that sleeps 20 ms and wakes (50 times a second, as
             `tiltlink run` does), doing nothing / sending one 160-byte UDP datagram to a local reader.
-  cold      the first numpy call after a 20 ms sleep against the same call warm, microseconds.
+  cold      the first numpy call after a 20 ms sleep against the same call warm, microseconds; and
+            the work of a streaming read, Pipeline.process on the sim's 20 samples (1 kHz) and 64
+            samples (3.2 kHz) with the VIBE level on (as with Rerun on), and a pure-Python loop of
+            the same kind (the plain-float low-pass on 20 samples), in thread CPU microseconds after
+            sleeps of 0, 1, 5 and 20 ms, interleaved: how much slower this machine runs the same
+            code after the loop's 20 ms sleep.
 
     python scripts/benchmarks/floors.py
 """
@@ -26,6 +31,10 @@ import numpy as np
 
 from tiltlink import kernels
 from tiltlink.bench import Plan, _ThroughputCase, udp_reader
+from tiltlink.config import Config
+from tiltlink.filters import LowPass
+from tiltlink.pipeline import Pipeline
+from tiltlink.samples import SampleBlock
 
 BLOCK = 16384
 
@@ -84,6 +93,47 @@ def cold_call_us(gap_s: float = 0.02, n: int = 100) -> tuple[float, float]:
     return statistics.median(cold) / 1e3, (time.perf_counter_ns() - a) / n / 1e3
 
 
+GAPS_S = (0.0, 0.001, 0.005, 0.02)
+
+
+def cold_work_us(rate_hz: float, reads: int = 1600) -> dict[str, dict[float, float]]:
+    """Median thread-CPU us of a streaming read's Pipeline.process and of a pure-Python loop, per sleep before it."""
+    from tiltlink.drivers.sim import SimSensor
+
+    config = Config()
+    sim = SimSensor(dataclasses.replace(config.sensor.sim, rate_hz=rate_hz), realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    size = round(rate_hz / config.output.rate_hz)  # a read per output tick, as `tiltlink run` reads
+    whole = sim.samples(0, size * (reads + 100))
+    low, high = whole.range_low, whole.range_high
+    blocks = [
+        SampleBlock(whole.t_mono_ns[i : i + size], whole.accel_raw[i : i + size], range_low=low, range_high=high)
+        for i in range(0, size * (reads + 100), size)
+    ]
+    pipeline = Pipeline(config, sim.sample_rate_hz)
+    pipeline.enable_vibration_report()
+    lowpass = LowPass(config.filter, sim.sample_rate_hz)
+    plain = [tuple(row) for row in whole.accel_raw[:20].tolist()]
+    for block in blocks[:100]:
+        pipeline.process(block)
+        lowpass.process_samples(plain)
+    got: dict[str, dict[float, list[int]]] = {"process": {g: [] for g in GAPS_S}, "python": {g: [] for g in GAPS_S}}
+    work = {"process": lambda block: pipeline.process(block), "python": lambda block: lowpass.process_samples(plain)}
+    rest = iter(blocks[100:])
+    for _ in range(reads // (len(GAPS_S) * 2 * 10)):  # rounds of 10 calls per gap and kind, so load hits all alike
+        for gap in GAPS_S:
+            for what, call in work.items():
+                for k in range(10):
+                    block = next(rest)
+                    if gap:
+                        time.sleep(gap)
+                    a = time.thread_time_ns()
+                    call(block)
+                    if k >= 2:  # the first two settle from the previous gap
+                        got[what][gap].append(time.thread_time_ns() - a)
+    return {what: {g: statistics.median(v) / 1e3 for g, v in by_gap.items()} for what, by_gap in got.items()}
+
+
 def main() -> None:
     # the bench's throughput case: the default sim's first 1 M samples, and ahrs Tilt timed on them
     case = _ThroughputCase(dataclasses.replace(Plan.make(quick=False), throughput_samples=1_000_000))
@@ -105,6 +155,16 @@ def main() -> None:
         print(f"  {name:30s}  {statistics.median(values):.2f} %  ({', '.join(f'{v:.2f}' for v in values)})")
     cold, warm = cold_call_us()
     print(f"cold: np.arctan2 on 3 values after a 20 ms sleep {cold:.1f} us, back to back {warm:.2f} us")
+    print("cold: thread CPU us after a sleep of " + ", ".join(f"{g * 1e3:g}" for g in GAPS_S) + " ms (median):")
+    rows = []
+    for rate in (1000.0, 3200.0):
+        work = cold_work_us(rate)
+        rows.append((f"Pipeline.process, {round(rate / 50)} samples ({rate:g} Hz)", work["process"]))
+        if rate == 1000.0:
+            rows.append(("plain-float low-pass, 20 samples", work["python"]))
+    for name, us in rows:
+        line = "  ".join(f"{us[g]:7.1f}" for g in GAPS_S)
+        print(f"  {name:38s} {line}   20 ms / back to back = {us[0.02] / us[0.0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ Three floors, each measured in this process beside the figure it bounds:
             the angles' and quaternion's hypot/arctan2/cos/sin and the Kalman rates' lfilter over
             six states), with nothing else: samples/s, and its ratio to ahrs.filters.Tilt on the same
             samples. The pipeline cannot beat this ratio; the issue's target is 2.5.
+  parts     the default pipeline beside itself with `[filter] lag_compensation = false`, and with the
+            rate estimator's update replaced by zeros as well (a measurement device, not a setting):
+            what the Kalman rates and the lag prediction cost, as samples/s and ratios to ahrs.
   wake      CPU % of one core of a loop that sleeps 20 ms and wakes (50 times a second, as
             `tiltlink run` does), doing nothing / sending one 160-byte UDP datagram to a local reader.
   cold      the first numpy call after a 20 ms sleep against the same call warm, microseconds; and
@@ -29,7 +32,7 @@ import time
 
 import numpy as np
 
-from tiltlink import kernels
+from tiltlink import kernels, rates
 from tiltlink.bench import Plan, _ThroughputCase, udp_reader
 from tiltlink.config import Config
 from tiltlink.filters import LowPass
@@ -59,6 +62,27 @@ def kernels_only(m: np.ndarray, fs: float, output_hz: float = 50.0) -> float:
         roll = np.arctan2(my, mz)
         np.cos(roll / 2), np.sin(roll / 2), np.cos(alpha2 / 2), np.sin(alpha2 / 2)  # the quaternion
     return m.shape[0] / (time.perf_counter() - start)
+
+
+def parts(case: _ThroughputCase, repeats: int = 5) -> dict[str, float]:
+    """Median samples/s of the default pipeline, without lag prediction, and without the rates too (interleaved)."""
+    update = rates.RateEstimator.update
+    default = case.config
+    no_lag = dataclasses.replace(default, filter=dataclasses.replace(default.filter, lag_compensation=False))
+    got: dict[str, list[float]] = {"default": [], "no lag prediction": [], "no lag prediction, rates zero": []}
+    try:
+        for _ in range(repeats):
+            case.config = default
+            got["default"].append(case.pipeline(BLOCK))
+            case.config = no_lag
+            got["no lag prediction"].append(case.pipeline(BLOCK))
+            rates.RateEstimator.update = lambda self, dt_s, m_tilt, valid: np.zeros((len(valid), 3))
+            got["no lag prediction, rates zero"].append(case.pipeline(BLOCK))
+            rates.RateEstimator.update = update
+    finally:
+        rates.RateEstimator.update = update
+        case.config = default
+    return {k: statistics.median(v) for k, v in got.items()}
 
 
 def _thread_cpu_s() -> float:
@@ -148,6 +172,10 @@ def main() -> None:
     print(f"  the unavoidable compiled calls  {med['kernels'] / 1e6:6.2f} M samples/s")
     for name in ("ahrs quaternion", "ahrs angles"):
         print(f"  {name:30s}  {med[name] / 1e6:6.2f} M samples/s   kernels / it = {med['kernels'] / med[name]:.2f}")
+    print(f"parts: the pipeline, {fs:g} Hz sensor, blocks of {BLOCK}, median of 5:")
+    for name, rate in parts(case).items():
+        q, a = med["ahrs quaternion"], med["ahrs angles"]
+        print(f"  {name:30s}  {rate / 1e6:6.2f} M samples/s   x ahrs quaternion {rate / q:.2f}, angles {rate / a:.2f}")
     idle = [wake_loop(8.0, send=False) for _ in range(2)]
     sending = [wake_loop(8.0, send=True) for _ in range(2)]
     print("wake: a loop that sleeps 20 ms and wakes, CPU % of one core (2 runs each):")

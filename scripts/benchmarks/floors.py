@@ -1,6 +1,6 @@
 """What the chosen dependencies' compiled code and this machine allow, whatever tiltlink's Python does.
 
-Three floors, each measured in this process beside the figure it bounds:
+Each part is measured in this process beside the figure it bounds:
 
   kernels   the compiled calls the default pipeline cannot do without, on the default sim's samples
             in blocks of 16384 (scipy's biquad over three axes at the sensor rate; at each 50 Hz tick
@@ -16,8 +16,8 @@ Three floors, each measured in this process beside the figure it bounds:
             the work of a streaming read, Pipeline.process on the sim's 20 samples (1 kHz) and 64
             samples (3.2 kHz) with the VIBE level on (as with Rerun on), and a pure-Python loop of
             the same kind (the plain-float low-pass on 20 samples), in thread CPU microseconds after
-            sleeps of 0, 1, 5 and 20 ms, interleaved: how much slower this machine runs the same
-            code after the loop's 20 ms sleep.
+            sleeps of 0, 1, 5 and 20 ms, in rounds of 10 calls per sleep: how much slower this
+            machine runs the same code after the loop's 20 ms sleep.
 
     python scripts/benchmarks/floors.py
 """

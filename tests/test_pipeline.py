@@ -248,21 +248,25 @@ def test_one_tick_blocks_give_the_bits_of_one_block(changes):
 
 @pytest.mark.parametrize("vibe", [False, True], ids=["no-vibe", "vibe"])
 @pytest.mark.parametrize("order", [2, 4])
-def test_streaming_size_blocks_give_the_bits_of_the_block_path(order, vibe, monkeypatch):
-    """Blocks of up to _SMALL_BLOCK samples take plain floats (Pipeline._process_small); larger ones numpy.
+@pytest.mark.parametrize("rate_hz", [400.0, 3200.0])
+def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, vibe, monkeypatch):
+    """Blocks of up to _SMALL_BLOCK samples take plain floats (Pipeline._process_small); larger ones numpy,
+    and those of up to _SMALL_TAIL samples with one tick or none take that tick on plain values.
 
     Any mix of sizes gives the samples (accel_tilt_g, filtered_tilt_g) and ticks of whole blocks, bit
     for bit, with a mount and trim, non-finite and clipped samples (which the small path hands to the
-    block path) and run-time changes of cutoff and trim between blocks; with the vibration report on
-    (as `tiltlink run` has it while logging to Rerun), its VIBE level too: after every block against the
-    same blocks all on the numpy path, and at the change and the end against whole blocks.
+    block path) and run-time changes of cutoff and trim between blocks; so do the same blocks all on
+    the numpy path. At 3.2 kHz a tick is 64 samples, so blocks of 49 and 64 samples are numpy-path
+    blocks of one tick. With the vibration report on (as `tiltlink run` has it while logging to
+    Rerun), its VIBE level too: after every block against the same blocks all on the numpy path, and
+    at the change and the end against whole blocks.
     """
     from tiltlink import pipeline as pipeline_module
-    from tiltlink.pipeline import _SMALL_BLOCK
+    from tiltlink.pipeline import _SMALL_BLOCK, _SMALL_TAIL
 
     config = replace(Config(), mount={"axes": "RFU", "trim_roll_deg": 2.0}, filter={"order": order})
-    sim = _sim(config)
-    src = sim.read(40.0)
+    sim = _sim(config, rate_hz=rate_hz)
+    src = sim.read(16000 / rate_hz)
     u = src.accel_raw.copy()
     u[5000:5003] = np.nan
     u[9000, 1] = src.range_high[1]
@@ -304,23 +308,69 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(order, vibe, monk
     assert sum(1 for i, j in zip(bounds[:-1], bounds[1:]) if j - i <= _SMALL_BLOCK) > 50
     with monkeypatch.context() as m:
         m.setattr(pipeline_module, "_SMALL_BLOCK", 0)  # every block on the numpy path
-        run(bounds, "numpy parts")
+        numpy_parts = run(bounds, "numpy parts")
+    # numpy-path blocks with one tick or none (at 400 Hz a tick is 8 samples: such blocks have several)
+    few = [r for r in numpy_parts if _SMALL_BLOCK < len(r.accel_tilt_g) <= _SMALL_TAIL and len(r.ticks.valid) <= 1]
+    assert len(few) > 20 or rate_hz < 1000
     for got, expected in [*zip(every["parts"], every["numpy parts"]), *zip(levels["parts"], levels["whole"])]:
         np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64), "VIBE")
     assert np.isfinite(np.concatenate(every["parts"])).all() == vibe
+    for results in (parts, numpy_parts):
+        for name in ("accel_tilt_g", "filtered_tilt_g"):
+            got = np.concatenate([getattr(r, name) for r in results])
+            expected = np.concatenate([getattr(r, name) for r in whole])
+            np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64), name)
+        for f in dataclasses.fields(whole[0].ticks):
+            got = np.ascontiguousarray(np.concatenate([getattr(r.ticks, f.name) for r in results]))
+            expected = np.ascontiguousarray(np.concatenate([getattr(r.ticks, f.name) for r in whole]))
+            if got.dtype == object:
+                assert list(got) == list(expected), f.name
+            else:
+                np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
+    reasons = set(np.concatenate([r.ticks.reason for r in whole]))
+    assert {"nonfinite", "clipped"} <= reasons
+
+
+def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block():
+    """`tiltlink run` at 3.2 kHz reads a tick's 64 samples at a time (numpy path, _few_ticks_tail for the tick).
+
+    Reads of 56-64 samples (one tick or none), across a clipped sample and non-finite ones, give the
+    samples and ticks of one whole block bit for bit: the clip holdoff and the non-finite window
+    reach the reads after them, and their ticks are rejected as the whole block's are.
+    """
+    config = Config()
+    sim = _sim(config, rate_hz=3200.0)
+    src = sim.read(4.0)
+    u = src.accel_raw.copy()
+    u[3000, 2] = src.range_low[2]
+    u[6000:6002] = np.nan
+    u[9000, 0] = np.inf
+    n = len(u)
+
+    def block(i: int, j: int) -> SampleBlock:
+        return SampleBlock(src.t_mono_ns[i:j], u[i:j], range_low=src.range_low, range_high=src.range_high)
+
+    whole = Pipeline(config, sim.sample_rate_hz).process(block(0, n))
+    pipeline = Pipeline(config, sim.sample_rate_hz)
+    rng = np.random.default_rng(3)
+    bounds = [0]
+    while bounds[-1] < n:
+        bounds.append(min(n, bounds[-1] + int(rng.integers(56, 65))))
+    parts = [pipeline.process(block(i, j)) for i, j in zip(bounds[:-1], bounds[1:])]
+    assert max(len(r.ticks.valid) for r in parts) == 1
     for name in ("accel_tilt_g", "filtered_tilt_g"):
         got = np.concatenate([getattr(r, name) for r in parts])
-        expected = np.concatenate([getattr(r, name) for r in whole])
-        np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64), name)
-    for f in dataclasses.fields(whole[0].ticks):
+        np.testing.assert_array_equal(got.view(np.uint64), getattr(whole, name).view(np.uint64), name)
+    for f in dataclasses.fields(whole.ticks):
         got = np.ascontiguousarray(np.concatenate([getattr(r.ticks, f.name) for r in parts]))
-        expected = np.ascontiguousarray(np.concatenate([getattr(r.ticks, f.name) for r in whole]))
+        expected = np.ascontiguousarray(getattr(whole.ticks, f.name))
         if got.dtype == object:
             assert list(got) == list(expected), f.name
         else:
             np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
-    reasons = set(np.concatenate([r.ticks.reason for r in whole]))
-    assert {"nonfinite", "clipped"} <= reasons
+    reasons = list(whole.ticks.reason)
+    assert {"clipped", "nonfinite"} <= set(reasons)
+    assert reasons.count("clipped") >= 3  # the holdoff reaches the reads after the clipped one
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

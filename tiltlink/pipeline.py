@@ -50,6 +50,7 @@ _ONE_VALID = {flag: _read_only(np.array([flag])) for flag in (False, True)}
 _ONE_REASON = [_read_only(_REASON_OF_CODE[code : code + 1].copy()) for code in range(len(_REASON_OF_CODE))]
 _SMALL_BLOCK = 48  # blocks up to this many samples take the plain-float path (Pipeline._process_small; measured
 # after a 20 ms sleep: 354 vs 472 us at 20 samples, equal at 64, numpy ahead beyond)
+_SMALL_TAIL = 256  # larger blocks on the numpy path, with one tick or none, take their tick on plain values too
 _RAD_PER_DEG = math.pi / 180.0  # np.radians(x) is x * this, np.degrees(x) x * _DEG_PER_RAD (the same bits)
 _DEG_PER_RAD = 180.0 / math.pi
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
@@ -164,6 +165,10 @@ class Pipeline:
         if tracked:
             self.group_delay_s = self._lowpass.delay_s
 
+        if n <= _SMALL_TAIL and all_finite and not tracked:
+            ticks = self._few_ticks_tail(block, filtered_rows)
+            if ticks is not None:
+                return BlockResult(block, m_tilt, filtered, ticks)
         at = self._tick_samples(t)
         last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns", at)
         inside = self._inside_rails(block)
@@ -174,6 +179,46 @@ class Pipeline:
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
         ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _few_ticks_tail(self, block: SampleBlock, filtered_rows: np.ndarray) -> TickBatch | None:
+        """The rest of ``process`` for a streaming-size block of finite samples inside the rails, fixed low-pass.
+
+        The tick grid on plain ints and a single tick straight to _one_tick, as _process_small does:
+        the numpy tick grid, running-last, delay and gather calls it saves each cost ~10-20 us after
+        the loop has slept. The same ticks and bits (tests/test_pipeline.py). None, with nothing
+        changed, for a block with a clipped sample or more than one tick: the general path follows.
+        """
+        lo, hi = self._raw_min_max
+        if not (lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())):
+            return None  # a sample at a rail: the general path counts clips
+        times = block.t_mono_ns.tolist()
+        at = self._plain_tick_samples(times, most=1)
+        if at is None:
+            return None  # a second tick: the general path
+        if not at:
+            return _empty_ticks()
+        j = at[0]
+        return self._one_tick(
+            times[j],
+            filtered_rows[:, j].tolist(),
+            self._last_nonfinite_ns,
+            self._last_clip_ns,
+            (self.group_delay_s,),
+        )
+
+    def _plain_tick_samples(self, times: list[int], most: int | None = None) -> list[int] | None:
+        """_tick_samples on plain ints, for streaming-size blocks; None, with nothing changed, past ``most`` ticks."""
+        origin, period, last = self._grid_origin_ns, self.tick_period_ns, self._last_tick_index
+        at: list[int] = []
+        for j, tj in enumerate(times):
+            index = (tj - origin) // period
+            if index > last:
+                if most is not None and len(at) == most:
+                    return None
+                at.append(j)
+                last = index
+        self._last_tick_index = last
+        return at
 
     def _tick_samples(self, t: np.ndarray) -> np.ndarray:
         """Indexes of the samples that become ticks: each the first whose tick period is past every earlier one's.
@@ -244,15 +289,8 @@ class Pipeline:
         if self._vibe is not None:
             self._vibe.process_samples(mounted)
 
-        origin, period, last = self._grid_origin_ns, self.tick_period_ns, self._last_tick_index
         times = block.t_mono_ns.tolist()
-        at = []
-        for j, tj in enumerate(times):
-            index = (tj - origin) // period
-            if index > last:
-                at.append(j)
-                last = index
-        self._last_tick_index = last
+        at = self._plain_tick_samples(times)
         if len(at) == 1:
             j = at[0]
             ticks = self._one_tick(

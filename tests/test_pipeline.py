@@ -256,10 +256,11 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, v
     Any mix of sizes gives the samples (accel_tilt_g, filtered_tilt_g) and ticks of whole blocks, bit
     for bit, with a mount and trim, non-finite and clipped samples (which the small path hands to the
     block path) and run-time changes of cutoff and trim between blocks; so do the same blocks all on
-    the numpy path. At 3.2 kHz a tick is 64 samples, so blocks of 49 and 64 samples are numpy-path
-    blocks of one tick. With the vibration report on (as `tiltlink run` has it while logging to
-    Rerun), its VIBE level too: after every block against the same blocks all on the numpy path, and
-    at the change and the end against whole blocks.
+    the numpy path (its one-tick tail included; "whole" never takes the tail). At 3.2 kHz a tick is
+    64 samples, so blocks of 49 and 64 samples are numpy-path blocks of one tick. With the vibration
+    report on (as `tiltlink run` has it while logging to Rerun), its VIBE level too: after every
+    block against the same blocks all on the numpy path, and at the change and the end against
+    whole blocks.
     """
     from tiltlink import pipeline as pipeline_module
     from tiltlink.pipeline import _SMALL_BLOCK, _SMALL_TAIL
@@ -331,21 +332,33 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, v
     assert {"nonfinite", "clipped"} <= reasons
 
 
-def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block():
+def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block(monkeypatch):
     """`tiltlink run` at 3.2 kHz reads a tick's 64 samples at a time (numpy path, _few_ticks_tail for the tick).
 
-    Reads of 56-64 samples (one tick or none), across a clipped sample and non-finite ones, give the
-    samples and ticks of one whole block bit for bit: the clip holdoff and the non-finite window
-    reach the reads after them, and their ticks are rejected as the whole block's are.
+    Reads of 56-64 samples (one tick or none), across samples exactly at the highest low rail and the
+    lowest high rail (the tail's bounds are strict) and non-finite ones, give the samples and ticks of
+    one whole block bit for bit: the clip holdoff and the non-finite window reach the reads after
+    them, and their ticks are rejected as the whole block's are. Most reads do take the tail.
     """
     config = Config()
     sim = _sim(config, rate_hz=3200.0)
     src = sim.read(4.0)
     u = src.accel_raw.copy()
-    u[3000, 2] = src.range_low[2]
+    low_axis, high_axis = int(np.argmax(src.range_low)), int(np.argmin(src.range_high))
+    u[3000, low_axis] = src.range_low[low_axis]
+    u[4500, high_axis] = src.range_high[high_axis]
     u[6000:6002] = np.nan
     u[9000, 0] = np.inf
     n = len(u)
+    taken = []
+    tail = Pipeline._few_ticks_tail
+
+    def spy(self, block, filtered_rows):
+        ticks = tail(self, block, filtered_rows)
+        taken.append(ticks is not None)
+        return ticks
+
+    monkeypatch.setattr(Pipeline, "_few_ticks_tail", spy)
 
     def block(i: int, j: int) -> SampleBlock:
         return SampleBlock(src.t_mono_ns[i:j], u[i:j], range_low=src.range_low, range_high=src.range_high)
@@ -370,7 +383,9 @@ def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block():
             np.testing.assert_array_equal(got.view(np.uint8), expected.view(np.uint8), f.name)
     reasons = list(whole.ticks.reason)
     assert {"clipped", "nonfinite"} <= set(reasons)
-    assert reasons.count("clipped") >= 3  # the holdoff reaches the reads after the clipped one
+    assert reasons.count("clipped") >= 6  # the holdoff reaches the reads after each clipped one
+    assert pipeline.clip_total == 2
+    assert sum(taken) > 0.9 * len(parts)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

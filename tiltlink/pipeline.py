@@ -171,7 +171,7 @@ class Pipeline:
                 return BlockResult(block, m_tilt, filtered, ticks)
         at = self._tick_samples(t)
         last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns", at)
-        inside = self._inside_rails(block)
+        inside = self._inside_rails(block, *self._raw_min_max)
         if not inside:
             self._count_clips(block)
         last_clip = self._running_last(t, None if inside else block.clipped(), "_last_clip_ns", at)
@@ -188,8 +188,7 @@ class Pipeline:
         the loop has slept. The same ticks and bits (tests/test_pipeline.py). None, with nothing
         changed, for a block with a clipped sample or more than one tick: the general path follows.
         """
-        lo, hi = self._raw_min_max
-        if not (lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())):
+        if not self._inside_rails(block, *self._raw_min_max):
             return None  # a sample at a rail: the general path counts clips
         times = block.t_mono_ns.tolist()
         at = self._plain_tick_samples(times, most=1)
@@ -271,7 +270,7 @@ class Pipeline:
         hi = max(max(row) for row in u)
         if not (math.isfinite(lo) and math.isfinite(hi)):
             return None
-        if not (lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())):  # tolist: cheaper cold
+        if not self._inside_rails(block, lo, hi):
             return None  # a sample at a rail: the block path counts clips
         (o0, o1, o2), (g0, g1, g2), ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)) = self._plain_constants
         mounted = []
@@ -310,10 +309,14 @@ class Pipeline:
         m_tilt = np.array(mounted, dtype=np.float64)
         return BlockResult(block, m_tilt, np.array(filtered, dtype=np.float64), ticks)
 
-    def _inside_rails(self, block: SampleBlock) -> bool:
-        """True when no sample is clipped: all finite and strictly inside every axis's rails (a sufficient test)."""
-        lo, hi = self._raw_min_max
-        return bool(lo > block.range_low.max() and hi < block.range_high.min())
+    @staticmethod
+    def _inside_rails(block: SampleBlock, lo: float, hi: float) -> bool:
+        """True when no sample is clipped: all finite and strictly inside every axis's rails (a sufficient test).
+
+        ``lo``, ``hi``: the block's smallest and largest raw value. The rails as plain floats: cheaper
+        than numpy's max and min after the loop has slept.
+        """
+        return lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())
 
     def _tilt_rows(self, block: SampleBlock) -> np.ndarray:
         """eq. 8 (or the full calibration model), then the mount: (3, N) C-contiguous, a row per tilt-frame axis.

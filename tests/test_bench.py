@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink import bench, tilt
+from tiltlink import tilt
+from tiltlink.bench import filter_table, scenarios
 from tiltlink.config import Config, FilterSettings
 from tiltlink.filters import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
@@ -58,7 +59,7 @@ def test_quick_report_has_every_section_and_plot(quick_report: Path) -> None:
     assert headings == list(SECTIONS)
     assert "machine:" in text and "`tiltlink bench --quick`" in text
     images = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text)
-    keys = [s.key for s in bench.scenarios(bench.Plan.make(True))[0]]
+    keys = [s.key for s in scenarios.scenarios(scenarios.Plan.make(True))[0]]
     assert set(images) == {f"accuracy_{k}.png" for k in keys} | {"cpu_vs_rate.png", "filter_delay_attenuation.png"}
     for name in images:
         data = (quick_report / name).read_bytes()
@@ -75,8 +76,8 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     assert len(targets) >= 10 and {row[2] for row in targets} <= {"met", "**not met**"}
 
     accuracy = by_header[("scenario", "estimator", "RMS °", "p95 °", "available %", "false accepts %")]
-    keys = [s.key for s in bench.scenarios(bench.Plan.make(True))[0]]
-    assert [row[0] for row in accuracy] == [k for k in keys for _ in bench.ESTIMATORS]
+    keys = [s.key for s in scenarios.scenarios(scenarios.Plan.make(True))[0]]
+    assert [row[0] for row in accuracy] == [k for k in keys for _ in scenarios.ESTIMATORS]
     for row in accuracy:
         rms, p95, available, false_accepts = (_number(c) for c in row[2:])
         assert rms >= 0 and p95 >= 0 and 0 <= available <= 100 and 0 <= false_accepts <= 100
@@ -107,14 +108,14 @@ def test_ahrs_baseline_convention_on_known_attitudes() -> None:
     roll = np.radians([0.0, 10.0, 120.0, -30.0, 179.0, -90.0])
     pitch = np.radians([0.0, 20.0, -40.0, 60.0, 5.0, 10.0])
     m = tilt.gravity_from_roll_pitch(roll, pitch)
-    np.testing.assert_allclose(bench._ahrs_gravity(m * 1.3), m, atol=1e-12)  # scale does not matter
+    np.testing.assert_allclose(scenarios.ahrs_gravity(m * 1.3), m, atol=1e-12)  # scale does not matter
 
 
 def test_script_baseline_gate_and_angles() -> None:
     fs = 400.0
     m = np.tile(tilt.gravity_from_roll_pitch(np.radians(30.0), np.radians(-20.0)), (4000, 1))
     m[2000:] *= 1.06  # outside the ±5 % gate
-    g, published = bench._script_baseline(m, fs, np.array([1999, 3999]))
+    g, published = scenarios.script_baseline(m, fs, np.array([1999, 3999]))
     np.testing.assert_allclose(g[0], m[0], atol=1e-9)
     assert published.tolist() == [True, False]
 
@@ -122,7 +123,7 @@ def test_script_baseline_gate_and_angles() -> None:
 def test_angle_between_directions() -> None:
     a = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
     b = np.array([[0.0, 0.0, 2.0], [0.0, np.sin(0.01), np.cos(0.01)], [-1.0, 0.0, 0.0]])
-    np.testing.assert_allclose(bench._angle_deg(a, b), [0.0, np.degrees(0.01), 180.0], atol=1e-12)
+    np.testing.assert_allclose(scenarios.angle_deg(a, b), [0.0, np.degrees(0.01), 180.0], atol=1e-12)
 
 
 def test_filter_table_delay_matches_the_pipelines_for_low_orders() -> None:
@@ -130,9 +131,9 @@ def test_filter_table_delay_matches_the_pipelines_for_low_orders() -> None:
         settings = FilterSettings(cutoff_hz=5.0, order=order)
         sos = butterworth_sos(settings, 400.0)
         assert group_delay_dc_sos_s(sos, 400.0) == pytest.approx(group_delay_dc_s(settings, 400.0), rel=1e-6)
-    rows = bench.filter_table(400.0)
+    rows = filter_table.filter_table(400.0)
     assert {(r.order, r.cutoff_hz) for r in rows} == {
-        (o, c) for o in bench.FILTER_ORDERS for c in bench.FILTER_CUTOFFS_HZ
+        (o, c) for o in filter_table.FILTER_ORDERS for c in filter_table.FILTER_CUTOFFS_HZ
     }
     row = next(r for r in rows if (r.order, r.cutoff_hz) == (2, 5.0))
     assert row.delay_ms == pytest.approx(45.0, abs=0.1) and row.lag_deg[30.0] == pytest.approx(30 * row.delay_ms / 1e3)
@@ -179,7 +180,7 @@ def test_sim_push_directions() -> None:
 
 def test_bench_dependencies_load_only_when_benchmarking() -> None:
     code = (
-        "import sys, tiltlink.cli, tiltlink.runner, tiltlink.bench; "
+        "import sys, tiltlink.app.cli, tiltlink.app.run, tiltlink.bench; "
         "assert not {'matplotlib', 'ahrs'} & set(sys.modules), sorted({'matplotlib', 'ahrs'} & set(sys.modules))"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(sys.executable).parent)

@@ -21,9 +21,9 @@ from calibration_data import (
     write_csv,
 )
 
-from tiltlink import calibration as cal
-from tiltlink.calibrate import plan
-from tiltlink.cli import main
+from tiltlink.app.calibrate import plan
+from tiltlink.app.cli import main
+from tiltlink.calibration import model as cal
 from tiltlink.config import Config, load_config
 from tiltlink.errors import InputError
 
@@ -358,7 +358,7 @@ def _live(tmp_path, config_file, method, answers, script, count=6, out=None, ext
 
     from tiltlink.drivers.sim import SimSensor
 
-    from tiltlink.calibrate import add_arguments, command
+    from tiltlink.app.calibrate import add_arguments, command
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -419,7 +419,7 @@ def test_live_plans_follow_the_mount():
 
 
 def test_live_sweep_takes_the_typed_reference_angle(tmp_path, config_file):
-    from tiltlink.calibrate import read_input
+    from tiltlink.app.calibrate import read_input
 
     # 7 pitch steps and 7 roll steps of 30 deg; at the second prompt the person types the angle read.
     answers = "\n-61.5\n" + "\n" * 12

@@ -11,7 +11,7 @@ from calibration_data import make_sim, random_truth, with_
 from scipy.spatial.transform import Rotation
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink.calibration import CalibrationModel
+from tiltlink.calibration.model import CalibrationModel
 from tiltlink.config import CalibrationSettings, Config, SimSettings
 from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock

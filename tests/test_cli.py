@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink.cli import main
+from tiltlink.app.cli import main
 from tiltlink.config import SimSettings
 
 

@@ -8,11 +8,11 @@ import pytest
 from gcs_peer import GcsPeer
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink import commands as cmd
 from tiltlink import tilt
-from tiltlink.commands import Commands, MessageIntervals
 from tiltlink.config import Config, MavlinkSettings, replace
-from tiltlink.mavlink_out import MavlinkOutput
+from tiltlink.mavlink import commands as cmd
+from tiltlink.mavlink.commands import Commands, MessageIntervals
+from tiltlink.mavlink.output import MavlinkOutput
 from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock, TickBatch
 
@@ -269,7 +269,7 @@ def test_commands_and_parameters_on_a_running_tiltlink(tmp_path) -> None:
 
     import tomlkit
 
-    from tiltlink.params import PARAMS
+    from tiltlink.mavlink.params import PARAMS
 
     roll_deg, pitch_deg = 3.0, -2.0
     csv, config = tmp_path / "tilted.csv", tmp_path / "tiltlink.toml"  # 60 s: outlasts a slow test body

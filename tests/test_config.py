@@ -113,7 +113,7 @@ def test_errors_name_the_file(tmp_path):
     ids=["json", "yaml", "binary", "directory"],
 )
 def test_a_config_file_that_is_not_toml_is_one_line_naming_it_and_exit_2(tmp_path, capsys, content, message):
-    from tiltlink.cli import main
+    from tiltlink.app.cli import main
 
     path = tmp_path / "tiltlink.toml"
     if content is None:
@@ -129,7 +129,7 @@ def test_a_config_file_that_is_not_toml_is_one_line_naming_it_and_exit_2(tmp_pat
 
 
 def test_a_calibration_that_divides_by_zero_names_the_file_the_key_and_the_range_and_exits_2(tmp_path, capsys):
-    from tiltlink.cli import main
+    from tiltlink.app.cli import main
 
     path = tmp_path / "cal.toml"
     cases = {

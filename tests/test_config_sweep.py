@@ -18,7 +18,7 @@ import pytest
 from tiltlink.drivers import create_driver
 
 from tiltlink.config import Config, ConfigError, load_config
-from tiltlink.mavlink_out import MavlinkOutput
+from tiltlink.mavlink.output import MavlinkOutput
 from tiltlink.pipeline import Pipeline
 
 

@@ -800,7 +800,7 @@ def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite
     from pymavlink.dialects.v20 import common as mavlink2
 
     from tiltlink.config import MavlinkSettings
-    from tiltlink.mavlink_out import MavlinkOutput
+    from tiltlink.mavlink.output import MavlinkOutput
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
         gcs.bind(("127.0.0.1", 0))

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from tiltlink.app.health import Health
 from tiltlink.config import MavlinkSettings
-from tiltlink.health import Health
 from tiltlink.pipeline import _empty_ticks
 from tiltlink.samples import TickBatch
 

@@ -80,7 +80,7 @@ def test_rate_model_q_is_filterpys_bit_for_bit() -> None:
 def test_pipeline_and_replay_start_without_scipy_signal_or_filterpy(tmp_path) -> None:
     """The ~1 s imports stay out of start-up: the fixed low-pass path uses only the two compiled extensions."""
     code = (
-        "import sys, tiltlink.replay, tiltlink.pipeline\n"
+        "import sys, tiltlink.app.replay, tiltlink.pipeline\n"
         "from tiltlink.config import Config\n"
         "from tiltlink.pipeline import Pipeline\n"
         "Pipeline(Config(), 400.0)\n"

@@ -1,4 +1,4 @@
-"""tiltlink.mavlink_out over real links: UDP and TCP sockets on 127.0.0.1, a pseudo-terminal, MAVSDK.
+"""tiltlink.mavlink.output over real links: UDP and TCP sockets on 127.0.0.1, a pseudo-terminal, MAVSDK.
 
 No mocks. Every wait is bounded by a deadline (so no test can hang) and no test asserts a duration.
 """
@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltlink.config import MavlinkSettings
 from tiltlink.errors import OutputError
-from tiltlink.mavlink_out import MavlinkCounters, MavlinkOutput, statustext_bytes, time_boot_ms
+from tiltlink.mavlink.output import MavlinkCounters, MavlinkOutput, statustext_bytes, time_boot_ms
 from tiltlink.samples import TickBatch
 
 WAIT_S = 3.0  # upper bound for any single wait in these tests

@@ -48,7 +48,7 @@ def test_wheel_declares_the_dependencies_and_entry_point(wheel):
         assert f"Requires-Dist: {dep}" in text
     assert "Requires-Python: >=3.10" in text
     (entry,) = [n for n in wheel.namelist() if n.endswith(".dist-info/entry_points.txt")]
-    assert "tiltlink = tiltlink.cli:main" in wheel.read(entry).decode()
+    assert "tiltlink = tiltlink.app.cli:main" in wheel.read(entry).decode()
 
 
 def test_installed_package_has_its_drivers():

@@ -277,7 +277,7 @@ def test_a_sensor_missing_at_start_is_waited_for_and_a_config_error_still_exits_
 
 
 def test_gap_bursts_are_counted_and_warned_once_per_burst():
-    from tiltlink.runner import _GapLog, _lost_text
+    from tiltlink.app.run import _GapLog, _lost_text
     from tiltlink.samples import GAP_DEVICE_RESTART, GAP_LOST_FRAMES, Gap
 
     log = _GapLog(burst_s=1.0)
@@ -440,7 +440,7 @@ def _assert_recorded_throughout(rrd: Path, err: str) -> None:
     """The Rerun log went on while the MAVLink link was away: every sample read is in it, without a hole."""
     import re
 
-    from tiltlink.rrd_input import read_rrd
+    from tiltlink.rerun.reader import read_rrd
 
     found = re.search(r"read (\d+) samples = Rerun logged (\d+) \+ dropped (\d+)", err)
     assert found, err[-2000:]
@@ -573,7 +573,7 @@ def test_under_systemd_tiltlink_says_ready_and_pets_the_watchdog_at_half_the_int
 
 
 def test_notifier_from_the_environment_and_the_abstract_namespace():
-    from tiltlink.sdnotify import SystemdNotifier
+    from tiltlink.app.sdnotify import SystemdNotifier
 
     assert SystemdNotifier.from_environment({}) is None
     assert SystemdNotifier.from_environment({"NOTIFY_SOCKET": "relative"}) is None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tiltlink.replay import format_ticks
+from tiltlink.app.replay import format_ticks
 from tiltlink.samples import TickBatch
 
 

@@ -157,7 +157,9 @@ def _tiltlink_lines(stderr: str, level: str) -> list[str]:
 def _logger_problems(stderr: str) -> list[str]:
     """The Rerun logger's WARNING and ERROR lines (each problem must be one line, not one per sample)."""
     return [
-        line for line in stderr.splitlines() if " tiltlink.rerun_log:" in line and re.search(r" (ERROR|WARNING) ", line)
+        line
+        for line in stderr.splitlines()
+        if " tiltlink.rerun.logger:" in line and re.search(r" (ERROR|WARNING) ", line)
     ]
 
 
@@ -452,7 +454,7 @@ def test_a_slow_disk_leaves_mavlink_at_its_rate_with_a_bounded_queue(sink_faults
     # What the slow disk took is a complete recording, holding exactly the samples counted as logged.
     copy = run["copy"]
     assert _verify(copy).returncode == 0, _verify(copy).stderr
-    from tiltlink.rrd_input import read_rrd
+    from tiltlink.rerun.reader import read_rrd
 
     assert len(read_rrd(copy).t_mono_ns) == counts["logged"]
 
@@ -469,7 +471,7 @@ def test_a_live_viewer_that_never_connects_costs_no_mavlink_and_bounded_memory(s
     counts = _accounting(err)
     assert counts["dropped"] == 0 and counts["logged"] == counts["read"]
     # The viewer that connected at the end got only what the server kept (live_memory_mb = 0.1).
-    from tiltlink.rrd_input import read_rrd
+    from tiltlink.rerun.reader import read_rrd
 
     late = read_rrd(run["late_rrd"])
     kept_s = (late.t_mono_ns[-1] - late.t_mono_ns[0]) / 1e9
@@ -498,7 +500,7 @@ def test_a_live_viewer_that_never_connects_costs_no_mavlink_and_bounded_memory(s
 
 
 def _segment_samples(paths: list[Path]) -> list[np.ndarray]:
-    from tiltlink.rrd_input import read_rrd
+    from tiltlink.rerun.reader import read_rrd
 
     return [read_rrd(p).t_mono_ns for p in paths]
 

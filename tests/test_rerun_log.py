@@ -20,10 +20,10 @@ import pyarrow as pa
 import pytest
 import rerun as rr
 
-from tiltlink import rerun_log
 from tiltlink.config import RerunSettings
 from tiltlink.errors import OutputError
-from tiltlink.rerun_log import RerunLogger
+from tiltlink.rerun import logger as rerun_log
+from tiltlink.rerun.logger import RerunLogger
 from tiltlink.samples import REASON_CLIPPED, REASON_NORM_HIGH, REASON_NORM_LOW, BlockResult, SampleBlock, TickBatch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -403,12 +403,12 @@ def test_disk_full_during_the_run_is_reported_once(tmp_path: Path) -> None:
         faulthandler.dump_traceback_later(40, exit=True)
         sys.path.insert(0, {str(REPO)!r}); sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_rerun_log import EPOCH_NS, make_results
-        from tiltlink import rerun_log
+        from tiltlink.rerun import logger as rerun_log
         from tiltlink.config import RerunSettings
 
         records = []
         handler = logging.Handler(); handler.emit = records.append
-        logging.getLogger("tiltlink.rerun_log").addHandler(handler)
+        logging.getLogger("tiltlink.rerun.logger").addHandler(handler)
         rerun_log._FLUSH_TIMEOUT_S = 1.0
         rerun_log._BROKEN_CLOSE_TIMEOUT_S = 1.0
         results = make_results(seed=7, blocks={blocks}, n={block_samples})
@@ -438,7 +438,7 @@ def test_close_returns_when_rerun_cannot_disconnect(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     """The wedged-sink path, made deterministic: flush fails, then disconnect never returns."""
-    caplog.set_level("INFO", logger="tiltlink.rerun_log")
+    caplog.set_level("INFO", logger="tiltlink.rerun.logger")
     logger = RerunLogger(RerunSettings(sink="file", path=str(tmp_path / "wedged.rrd"), batch_s=0.05))
     logger.open()
     rec = logger._rec
@@ -461,7 +461,7 @@ def test_close_returns_when_rerun_cannot_disconnect(
     never.set()
     monkeypatch.undo()
     rec.disconnect()
-    messages = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "tiltlink.rerun_log"]
+    messages = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == "tiltlink.rerun.logger"]
     # One failure, one ERROR; that the wedged sink was then abandoned is a detail of it.
     assert [level for level, _ in messages] == ["ERROR", "INFO"], messages
     assert "Flush timed out" in messages[0][1] and "did not close" in messages[1][1]
@@ -486,7 +486,7 @@ def test_nearly_full_disk_stops_logging_with_a_complete_file(
         logger.log(result, EPOCH_NS)
         time.sleep(0.002)
     logger.close()
-    errors = [r for r in caplog.records if r.levelno >= 40 and r.name == "tiltlink.rerun_log"]
+    errors = [r for r in caplog.records if r.levelno >= 40 and r.name == "tiltlink.rerun.logger"]
     assert len(errors) == 1 and "10 MiB free" in errors[0].getMessage() and "low.rrd" in errors[0].getMessage()
     assert checks[0] == tmp_path
     assert 0 < logger.logged_samples < 20 * 40
@@ -517,7 +517,7 @@ def test_an_unclosed_recording_is_read_up_to_its_last_complete_message(
 ) -> None:
     """What SIGKILL or a full disk leaves: no footer, and maybe half a message at the end."""
     from tiltlink.errors import InputError
-    from tiltlink.rrd_input import complete_prefix_bytes, read_rrd
+    from tiltlink.rerun.reader import complete_prefix_bytes, read_rrd
 
     _, path, results = recording
     t_all = np.concatenate([r.block.t_mono_ns for r in results])
@@ -566,7 +566,7 @@ def test_an_unclosed_recording_is_read_up_to_its_last_complete_message(
 
 def test_rotation_with_an_explicit_path_deletes_only_this_runs_oldest_segments(tmp_path: Path) -> None:
     """[rerun] path: segments NAME.rrd, NAME-2.rrd, ...; the cap deletes only those, oldest first."""
-    from tiltlink.rrd_input import read_rrd
+    from tiltlink.rerun.reader import read_rrd
 
     bystander = tmp_path / "run-0.rrd"  # looks like a segment name, but this run did not write it
     bystander.write_bytes(b"x" * 300_000)
@@ -633,7 +633,7 @@ def test_not_required_a_sink_that_cannot_start_is_one_warning_and_a_counter(
             logger.event(EPOCH_NS, "info", "nobody records this")
             logger.close()
             assert (logger.logged_samples, logger.dropped_samples) == (0, 3 * 40)
-            warnings = [r.getMessage() for r in caplog.records if r.name == "tiltlink.rerun_log"]
+            warnings = [r.getMessage() for r in caplog.records if r.name == "tiltlink.rerun.logger"]
             assert len(warnings) == 1 and "required = false" in warnings[0], warnings
             where = f"127.0.0.1:{port}" if settings.sink == "live" else "[rerun] dir"
             assert where in warnings[0], warnings

@@ -1,6 +1,6 @@
 """Issue 5: a stuck sensor, a sample rate far from the configured one, clock jumps in device timestamps.
 
-Unit tests of tiltlink/sensor_checks.py, the default sim checked never to look stuck over a long
+Unit tests of tiltlink/app/stream_checks.py, the default sim checked never to look stuck over a long
 run, and `tiltlink run` (the installed console script) reading a serial bridge played into a real
 pseudo-terminal (tests/serial_bridge_play.py), heard on a raw UDP socket by pymavlink.
 """
@@ -22,9 +22,9 @@ from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
 from test_reliability import ThreadedListener
 from tiltlink.drivers.sim import SimSensor
 
+from tiltlink.app.stream_checks import RateMonitor, SensorWatch, StuckDetector
 from tiltlink.config import SensorSettings, SimSettings
 from tiltlink.samples import SampleBlock
-from tiltlink.sensor_checks import RateMonitor, SensorWatch, StuckDetector
 from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 
 MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 4, 5

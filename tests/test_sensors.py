@@ -10,8 +10,8 @@ from pathlib import Path
 from chipmodels import Adxl345Model, I2cBusModel, Mpu6050Model, ReplayClock
 from test_driver_iio import make_device
 
+from tiltlink.app.sensors import discover, format_report
 from tiltlink.config import config_from_dict
-from tiltlink.sensors import discover, format_report
 
 if sys.version_info >= (3, 11):
     import tomllib

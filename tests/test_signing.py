@@ -23,14 +23,14 @@ import pytest
 from gcs_peer import GcsPeer
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink import commands as cmd
 from tiltlink import tilt
-from tiltlink.commands import Commands
 from tiltlink.config import Config, ConfigError, MavlinkSettings, config_from_dict
-from tiltlink.mavlink_out import MavlinkOutput
-from tiltlink.params import ParamTable
+from tiltlink.mavlink import commands as cmd
+from tiltlink.mavlink.commands import Commands
+from tiltlink.mavlink.output import MavlinkOutput
+from tiltlink.mavlink.params import ParamTable
+from tiltlink.mavlink.signing import load_signing_key, signing_timestamp, signing_timestamp_now
 from tiltlink.samples import TickBatch
-from tiltlink.signing import load_signing_key, signing_timestamp, signing_timestamp_now
 
 PASSPHRASE = "correct horse battery staple"
 KEY = hashlib.sha256(PASSPHRASE.encode()).digest()  # what MAVProxy's `signing setup PASSPHRASE` uses

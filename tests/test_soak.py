@@ -43,7 +43,7 @@ def _report(tmp_path: Path, rss_kib: list[float], accounting: str, returncode: i
     args = soak.parse_args(["--minutes", "10", "--out", str(tmp_path)])
     (tmp_path / "logs").mkdir(exist_ok=True)
     samples = [{"t_s": 5.0 * i, "VmRSS": v, "Threads": 13, "fds": 11} for i, v in enumerate(rss_kib)]
-    log = f"2026-01-01 00:00:00,000 INFO tiltlink.runner: {accounting}\n"
+    log = f"2026-01-01 00:00:00,000 INFO tiltlink.app.run: {accounting}\n"
     return soak.evaluate(args, samples, log, returncode, 600.0, {"ATTITUDE": 30_000}, tmp_path)
 
 

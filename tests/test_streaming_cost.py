@@ -14,9 +14,9 @@ import pytest
 from tiltlink.drivers import sim as sim_module
 from tiltlink.drivers.sim import SimSensor
 
+from tiltlink.app.run import _read_s
 from tiltlink.config import Config, SensorSettings, SimSettings, config_from_dict
 from tiltlink.pipeline import Pipeline
-from tiltlink.runner import _read_s
 
 
 class _Clock:
@@ -118,7 +118,7 @@ def test_the_run_keeps_its_start_up_objects_out_of_full_collections() -> None:
     import threading
     import time
 
-    from tiltlink.runner import run
+    from tiltlink.app.run import run
 
     listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     listener.bind(("127.0.0.1", 0))

@@ -17,8 +17,8 @@ from gcs_peer import free_udp_port
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltlink import tilt
+from tiltlink.app.watch import Watch, attitude_indicator, mavsdk_url, render
 from tiltlink.errors import InputError
-from tiltlink.watch import Watch, attitude_indicator, mavsdk_url, render
 
 TILTLINK = Path(sys.executable).with_name("tiltlink")
 TILTLINK_ROLL_DEG = -20.0
@@ -179,8 +179,8 @@ def test_rerun_stream_logs_what_a_tiltlink_component_sends(tmp_path: Path) -> No
     import pyarrow as pa
     import rerun as rr
 
+    from tiltlink.app.watch import _RerunStream
     from tiltlink.config import RerunSettings
-    from tiltlink.watch import _RerunStream
 
     path = tmp_path / "watch.rrd"
     w = Watch()

@@ -523,12 +523,12 @@ class MavlinkSettings:
     reconnect_max_s: float = 2.0  # ... up to this wait between attempts
     persist_params: bool = False  # write accepted MAVLink parameter sets (TILT_*) back to the --config file
     accept_commands_from_any_system: bool = False  # false: PARAM_SET/COMMAND_LONG only from our system or a GCS
-    # MAVLink 2 signing (tiltlink/signing.py): 64 hex digits; never shown in repr, logs or errors.
+    # MAVLink 2 signing (tiltlink/mavlink/signing.py): 64 hex digits; never shown in repr, logs or errors.
     signing_key: str = field(default="", repr=False)  # "": no signing (unless signing_key_file)
     signing_key_file: str = ""  # file holding the 64 hex digits, mode 0600/0400 ("": none)
 
     def validate(self, key: str) -> None:
-        from tiltlink.signing import check_key_settings
+        from tiltlink.mavlink.signing import check_key_settings
 
         check_key_settings(key, self.signing_key, self.signing_key_file)
         _check(bool(self.connect), f"{key}.connect", self.connect, "must be a pymavlink connection string")

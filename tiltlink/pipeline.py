@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tiltlink import kernels, tilt
-from tiltlink.calibration import CalibrationModel
+from tiltlink.calibration.model import CalibrationModel
 from tiltlink.config import Config, FilterSettings, mount_matrix
 from tiltlink.filters import LowPass, group_delay_dc_s
 from tiltlink.notch import TrackedFilter

@@ -33,7 +33,8 @@ import time
 import numpy as np
 
 from tiltlink import kernels, rates
-from tiltlink.bench import Plan, _ThroughputCase, udp_reader
+from tiltlink.bench.cost import ThroughputCase, udp_reader
+from tiltlink.bench.scenarios import Plan
 from tiltlink.config import Config
 from tiltlink.filters import LowPass
 from tiltlink.pipeline import Pipeline
@@ -64,7 +65,7 @@ def kernels_only(m: np.ndarray, fs: float, output_hz: float = 50.0) -> float:
     return m.shape[0] / (time.perf_counter() - start)
 
 
-def parts(case: _ThroughputCase, repeats: int = 5) -> dict[str, float]:
+def parts(case: ThroughputCase, repeats: int = 5) -> dict[str, float]:
     """Median samples/s of the default pipeline, without lag prediction, and without the rates too (interleaved)."""
     update = rates.RateEstimator.update
     default = case.config
@@ -160,7 +161,7 @@ def cold_work_us(rate_hz: float, reads: int = 1600) -> dict[str, dict[float, flo
 
 def main() -> None:
     # the bench's throughput case: the default sim's first 1 M samples, and ahrs Tilt timed on them
-    case = _ThroughputCase(dataclasses.replace(Plan.make(quick=False), throughput_samples=1_000_000))
+    case = ThroughputCase(dataclasses.replace(Plan.make(quick=False), throughput_samples=1_000_000))
     m, fs = case.m_tilt, case.fs
     runs: dict[str, list[float]] = {"kernels": [], "ahrs quaternion": [], "ahrs angles": []}
     for _ in range(5):  # interleaved, so load changes hit all alike

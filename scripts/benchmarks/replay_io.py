@@ -7,7 +7,7 @@ generator, same "%.6f" text) and times, runs interleaved, median of --runs:
   write   replay's output writing (_write_csv) of that file's ticks, the pipeline's work done beforehand
   replay  `tiltlink replay IN --out OUT` as a child process, start-up included
 
-once with this tree's drivers/csv_file.py and tiltlink/replay.py ("new") and once with the two
+once with this tree's drivers/csv_file.py and tiltlink/app/replay.py ("new") and once with the two
 files as they are at --base REV ("base"); everything else is this tree's code in both. The base
 replay runs through a small launcher that puts the base modules in place before the CLI is
 imported; "new" is timed both through the same launcher and as the installed console script.
@@ -36,7 +36,7 @@ import numpy as np
 from tiltlink.samples import BlockResult, SampleBlock
 
 REPO = Path(__file__).resolve().parents[2]
-FILES = {"tiltlink.drivers.csv_file": "drivers/csv_file.py", "tiltlink.replay": "tiltlink/replay.py"}
+FILES = {"tiltlink.drivers.csv_file": "drivers/csv_file.py", "tiltlink.app.replay": "tiltlink/app/replay.py"}
 
 LAUNCHER = """\
 import importlib.util, sys
@@ -45,7 +45,7 @@ for name, path in {modules!r}.items():
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
     spec.loader.exec_module(module)
-from tiltlink.cli import main
+from tiltlink.app.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tiltlink.bench import process_cpu_s, udp_reader, write_stream_config
+from tiltlink.bench.cost import process_cpu_s, udp_reader, write_stream_config
 
 
 def _threads(pid: int) -> dict[int, tuple[str, float]]:
@@ -61,7 +61,7 @@ def run_once(
             cmd = [str(Path(sys.executable).with_name("tiltlink"))]
         else:  # the tree's tiltlink first on the path, ahead of the editable install's finder
             env["PYTHONPATH"] = str(tree)
-            cmd = [sys.executable, "-c", "import sys; from tiltlink.cli import main; sys.exit(main())"]
+            cmd = [sys.executable, "-c", "import sys; from tiltlink.app.cli import main; sys.exit(main())"]
         cmd += ["run", "--config", str(config), "--duration", str(seconds), "--latency-out", str(latency)]
         # cwd: `python -c` puts the working directory first on sys.path; run from the repository, it
         # would import the repository's tiltlink whatever the tree.

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tiltlink.app.health import Event
 from tiltlink.config import SensorSettings
-from tiltlink.health import Event
 from tiltlink.samples import SampleBlock
 
 

@@ -354,7 +354,7 @@ class _RerunStream:
     """--rerun: what the first tiltlink component sends, as ticks on tiltlink's own entity paths (live)."""
 
     def __init__(self, settings: RerunSettings | None = None) -> None:
-        from tiltlink.rerun_log import RerunLogger
+        from tiltlink.rerun.logger import RerunLogger
 
         self._logger = RerunLogger(settings or RerunSettings(sink="live"), recording_name="tiltlink-watch")
         self._logger.open()

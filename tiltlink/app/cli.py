@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--timeout", metavar="S", type=_positive_seconds, default=5.0, help="--once waits at most S s")
     watch.add_argument("--rerun", action="store_true", help="also serve what is received to a Rerun viewer (live)")
 
-    from tiltlink.calibrate import add_arguments as add_calibrate_arguments
+    from tiltlink.app.calibrate import add_arguments as add_calibrate_arguments
 
     calibrate = sub.add_parser(
         "calibrate", help="fit the calibration (sweep, three, poses, level, temperature) from a CSV or --live"
@@ -90,13 +90,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "watch":
             return _watch(args)
         if args.command == "calibrate":
-            from tiltlink.calibrate import command as calibrate_command
+            from tiltlink.app.calibrate import command as calibrate_command
 
             return calibrate_command(args)
         if args.command == "bench":
             return _bench(args)
         if args.command == "sensors":
-            from tiltlink.sensors import discover, format_report
+            from tiltlink.app.sensors import discover, format_report
 
             sys.stdout.write(format_report(discover(args.root, probe_i2c=not args.no_probe)))
             return EXIT_OK
@@ -136,7 +136,7 @@ def _error(message: str) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from tiltlink.runner import run
+    from tiltlink.app.run import run
 
     config = load_config(args.config)
     if args.connect is not None:
@@ -180,7 +180,7 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from tiltlink.bench import bench, missing_extra
+    from tiltlink.bench.report import bench, missing_extra
 
     missing = missing_extra()
     if missing:
@@ -191,7 +191,7 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _watch(args: argparse.Namespace) -> int:
-    from tiltlink.watch import watch
+    from tiltlink.app.watch import watch
 
     stop = threading.Event()
     with _stop_on_signals(stop):
@@ -199,7 +199,7 @@ def _watch(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from tiltlink.replay import replay
+    from tiltlink.app.replay import replay
 
     config = load_config(args.config)
     counters = replay(config, args.input, args.out, rrd_out=args.rrd)

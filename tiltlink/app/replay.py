@@ -17,7 +17,7 @@ from tiltlink.pipeline import Pipeline, PipelineCounters
 from tiltlink.samples import SampleBlock, TickBatch
 
 if TYPE_CHECKING:
-    from tiltlink.rrd_input import RrdRecording
+    from tiltlink.rerun.reader import RrdRecording
 
 OUTPUT_COLUMNS = (
     "time_s",
@@ -49,7 +49,7 @@ def replay(
     partial = out_path.with_name(out_path.name + ".partial")
     all_ticks: list[TickBatch] = []
     if input_path.suffix.lower() == ".rrd":
-        from tiltlink.rrd_input import read_rrd
+        from tiltlink.rerun.reader import read_rrd
 
         recording = read_rrd(input_path)
         pipeline = Pipeline(config, recording.sample_rate_hz)
@@ -74,7 +74,7 @@ def replay(
         if rrd_out is not None:
             recording = _recording_of(input_path, samples, driver.sample_rate_hz)
     if rrd_out is not None:
-        from tiltlink.rrd_input import write_comparison
+        from tiltlink.rerun.reader import write_comparison
 
         write_comparison(rrd_out, recording, _concat_ticks(all_ticks))
     return pipeline.counters
@@ -121,7 +121,7 @@ def _rrd_blocks(recording: RrdRecording) -> Iterator[SampleBlock]:
 
 
 def _recording_of(path: Path, blocks: list[SampleBlock], sample_rate_hz: float) -> RrdRecording:
-    from tiltlink.rrd_input import RrdRecording
+    from tiltlink.rerun.reader import RrdRecording
 
     blocks = [b for b in blocks if len(b)]
     if not blocks:

@@ -21,7 +21,7 @@ and this module owns everything after that:
   after ``[mavlink] reconnect_min_s``, doubling to ``reconnect_max_s`` (a TCP connect waits at
   most ``_TCP_CONNECT_TIMEOUT_S``).
 * **MAVLink 2 signing** when ``[mavlink] signing_key`` or ``signing_key_file`` is set
-  (tiltlink/signing.py reads it): every message sent is signed (link id 0, timestamp never behind
+  (tiltlink/mavlink/signing.py reads it): every message sent is signed (link id 0, timestamp never behind
   the wall clock, +1 per message), and a message received counts only when signed with that key,
   newer than its stream's last one (``_SigningMAVLink``); the others are counted in
   ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
@@ -47,7 +47,9 @@ import numpy as np
 import serial
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink.commands import (
+from tiltlink.config import MavlinkSettings
+from tiltlink.errors import OutputError
+from tiltlink.mavlink.commands import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
     MAV_RESULT_TEMPORARILY_REJECTED,
@@ -60,11 +62,9 @@ from tiltlink.commands import (
     Commands,
     MessageIntervals,
 )
-from tiltlink.config import MavlinkSettings
-from tiltlink.errors import OutputError
-from tiltlink.params import ParamTable
+from tiltlink.mavlink.params import ParamTable
+from tiltlink.mavlink.signing import load_signing_key, signing_timestamp_now
 from tiltlink.samples import TickBatch
-from tiltlink.signing import load_signing_key, signing_timestamp_now
 from tiltlink.vibration import VibrationReport
 
 logger = logging.getLogger(__name__)

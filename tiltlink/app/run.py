@@ -25,19 +25,19 @@ from typing import TextIO
 
 import numpy as np
 
-from tiltlink import commands as cmd
-from tiltlink.commands import Commands
+from tiltlink.app.health import Event, Health
+from tiltlink.app.sdnotify import SystemdNotifier
+from tiltlink.app.stream_checks import SensorWatch
 from tiltlink.config import Config, SensorSettings
 from tiltlink.drivers import Driver, DriverError, create_driver
 from tiltlink.errors import ConfigError, InputError, OutputError
-from tiltlink.health import Event, Health
-from tiltlink.mavlink_out import MavlinkOutput
-from tiltlink.params import ParamSpec, ParamTable, config_change, persist_settings
+from tiltlink.mavlink import commands as cmd
+from tiltlink.mavlink.commands import Commands
+from tiltlink.mavlink.output import MavlinkOutput
+from tiltlink.mavlink.params import ParamSpec, ParamTable, config_change, persist_settings
 from tiltlink.pipeline import Pipeline, PipelineCounters
-from tiltlink.rerun_log import RerunLogger
+from tiltlink.rerun.logger import RerunLogger
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
-from tiltlink.sdnotify import SystemdNotifier
-from tiltlink.sensor_checks import SensorWatch
 
 log = logging.getLogger(__name__)
 
@@ -639,7 +639,7 @@ class _Services:
 
     def _level(self) -> int:
         """MAV_CMD_PREFLIGHT_CALIBRATION, board level: the trim that makes the vehicle read level now."""
-        from tiltlink.calibration import level_trim_deg  # issue 3's level step (SPEC §1 trim)
+        from tiltlink.calibration.model import level_trim_deg  # issue 3's level step (SPEC §1 trim)
 
         if self._recent_samples < self._window // 2:
             log.warning("level calibration: not enough samples yet")

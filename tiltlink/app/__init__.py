@@ -1,0 +1,1 @@
+"""The applications: run, replay, calibrate, watch, sensors and the command line. Wiring only."""

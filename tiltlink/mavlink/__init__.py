@@ -1,0 +1,1 @@
+"""The MAVLink side: the link, the wire format and signing, parameters and commands, the output."""

@@ -1,0 +1,1 @@
+"""The Rerun side: the logger (off the real-time path) and reading recordings back."""

@@ -7,17 +7,7 @@ the oldest has waited that long), concatenates them and sends each entity as one
 call — never a per-sample ``rr.log`` (~50-100 us each, where a column costs ~100 us per call
 whatever its length).
 
-Timelines, on every time-indexed column:
-  ``t``          duration, (t_mono_ns - epoch_ns), exact in nanoseconds
-  ``t_mono_ns``  sequence, the int64 host monotonic clock of the sample, so that a replay can
-                 recover the samples and their times exactly
-
-Entity paths (fixed: the replay-from-rrd reader relies on them):
-  sensor/raw (x, y, z in the driver unit, float64), sensor/temp_c, accel/tilt, accel/filtered
-  sensor/info (static: sample_rate_hz, range_low, range_high; see describe_sensor)
-  health/norm, health/rejected/<reason> (value |m|), angles/paper/{pitch,roll}_deg,
-  angles/mav/{roll,pitch}_deg, rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
-  world/sensor/gravity (Arrows3D), events (TextLog)
+What goes where (timelines, entity paths, styles, the blueprint): ``tiltlink.rerun.schema``.
 
 Files ([rerun] sink = "file"): the folder is created when missing; one that cannot be created or
 written is an OutputError naming it and the setting (exit 1), or with ``required = false`` one
@@ -53,8 +43,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
-import re
 import resource
 import shutil
 import socket
@@ -62,28 +50,21 @@ import threading
 import time
 import uuid
 from collections import deque
-from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from types import TracebackType
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
 from tiltlink.config import RerunSettings
 from tiltlink.errors import OutputError
+from tiltlink.rerun.files import MB, first_path, prune, segment_path
+from tiltlink.rerun.schema import EVENT_LEVELS, EntityWriter, Event, Vibration, default_blueprint, log_static
 from tiltlink.samples import BlockResult
 from tiltlink.vibration import VibrationReport
 
 _log = logging.getLogger(__name__)
-
-TIMELINE_T = "t"
-TIMELINE_MONO = "t_mono_ns"
-
-# Event levels accepted by RerunLogger.event(), and the rerun TextLog level each becomes.
-EVENT_LEVELS = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}
 
 _FLUSH_TIMEOUT_S = 10.0  # a sink that cannot take one batch in this long is treated as failed
 _FLUSH_SLICE_S = 0.5  # ... checked this often for a file that cannot grow (see _flush)
@@ -92,31 +73,6 @@ _CLOSE_TIMEOUT_S = 30.0  # close() gives the worker, then rerun's disconnect, th
 _BROKEN_CLOSE_TIMEOUT_S = 2.0  # ... and a sink that has failed only this long (it may never return)
 _MIN_FREE_BYTES = 64 * 2**20  # the file sink stops, with a complete file, below this much free disk
 _POLL_S = 0.125  # the worker looks at the queue this often, at most batch_s / 4 (0.05: +0.3 % of a core at 50 Hz)
-_MB = 1_000_000  # [rerun] rotate_mb, max_total_mb, live_memory_mb: decimal megabytes, as SD cards are sold
-# The names tiltlink gives its recordings in [rerun] dir: the only files the total-size cap may delete.
-_SEGMENT_NAME = re.compile(r"tiltlink-\d{8}T\d{6}Z(-\d+)?\.rrd")
-
-_RGB = [[230, 60, 60], [60, 180, 75], [60, 110, 230]]
-
-
-@dataclass(frozen=True)
-class _Event:
-    t_mono_ns: int
-    level: str
-    text: str
-
-
-@dataclass(frozen=True)
-class _Vibration:
-    """A vibration report (issue 8) queued for the worker, at the time of the block's last sample."""
-
-    t_mono_ns: int
-    epoch_ns: int
-    level_m_s2: np.ndarray  # (3,)
-    lines_hz: np.ndarray  # (K,) NaN: no line in that slot
-    clip_count: np.ndarray  # (3,)
-    cutoff_hz: float
-    delay_ms: float
 
 
 def _one_line(text: object) -> str:
@@ -154,66 +110,8 @@ class _BoundedQueue:
             return None
 
 
-class _ArrowBatch:
-    """An arrow array as a rerun ComponentBatchLike (what ``rr.ComponentColumn`` partitions)."""
-
-    __slots__ = ("_array",)
-
-    def __init__(self, array: pa.Array) -> None:
-        self._array = array
-
-    def as_arrow_array(self) -> pa.Array:
-        return self._array
-
-
-def _scalar_column(values: np.ndarray | list[float]) -> rr.ComponentColumn:
-    """``rr.Scalars.columns(scalars=values)`` for (N,) or (N, K) values, without its per-call checks.
-
-    The same column (descriptor ``Scalars:scalars``, float64 values, N rows of K), built in ~10 us
-    where the archetype's own path takes ~50 us, ~16 times per batch.
-    """
-    values = np.asarray(values, dtype=np.float64)
-    rows = values.shape[0]
-    width = values.size // rows if rows else 1
-    offsets = np.arange(0, rows * width + 1, width, dtype=np.int32)
-    array = pa.array(values.reshape(-1), type=pa.float64())
-    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), _ArrowBatch(array), offsets=offsets)
-
-
-def _utc_stamp() -> str:
-    """Wall-clock UTC time for a file name, e.g. 20261213T121500Z (a name, not an interval)."""
-    return datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-
-
 def _free_bytes(folder: Path) -> int:
     return shutil.disk_usage(folder).free
-
-
-def default_blueprint() -> rrb.Blueprint:
-    """The layout stored in every recording, so that ``rerun FILE.rrd`` opens something useful."""
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin="sensor/raw", name="raw (driver unit)"),
-                    rrb.TimeSeriesView(origin="sensor/temp_c", name="temperature, °C"),
-                ),
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin="accel/filtered", name="filtered, tilt frame, g"),
-                    rrb.TimeSeriesView(origin="accel/tilt", name="before the low-pass, g"),
-                ),
-                rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3) vs MAVLink, deg"),
-                rrb.TimeSeriesView(origin="health", name="|m| and rejected ticks"),
-                rrb.TimeSeriesView(origin="rates", name="rates, deg/s"),
-            ),
-            rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="orientation (FRD, zero yaw)"),
-                rrb.TextLogView(origin="events", name="events"),
-                row_shares=[2, 1],
-            ),
-            column_shares=[3, 2],
-        ),
-    )
 
 
 class RerunLogger:
@@ -245,9 +143,7 @@ class RerunLogger:
         self._dropped_events = 0
         self._queue_peak = 0  # main thread: most blocks/events waiting in the queue at once
         # Worker state.
-        self._epoch_ns: int | None = None
-        self._orientation_bucket = -1
-        self._styled: set[str] = set()  # entities whose static style is logged on their first data
+        self._writer = EntityWriter(settings.orientation_hz)
         # Rotation: every segment is a complete recording of its own (static data, blueprint, footer),
         # all with one recording id so that a viewer opening several merges them into one timeline.
         self._recording_id = str(uuid.uuid4())
@@ -316,7 +212,7 @@ class RerunLogger:
             raise OutputError(f"[rerun].sink = {sink!r}: must be one of file, live, off")
         try:
             if sink == "file":
-                path = self._prepare_file()
+                path = first_path(self.settings)
                 rec = self._start_file(path)
                 self.path = path
                 self._segments.append(path)
@@ -378,7 +274,7 @@ class RerunLogger:
         """Queues a vibration report (entities under ``vibration/``); never blocks, dropped when the queue is full."""
         if self._worker is None or self._closed:
             return
-        item = _Vibration(
+        item = Vibration(
             int(t_mono_ns),
             int(epoch_ns),
             np.asarray(report.level_m_s2, np.float64).copy(),
@@ -396,7 +292,7 @@ class RerunLogger:
             raise ValueError(f"event level {level!r}: must be one of {', '.join(EVENT_LEVELS)}")
         if self._worker is None or self._closed:
             return
-        if not self._queue.put(_Event(int(t_mono_ns), level, str(text))):
+        if not self._queue.put(Event(int(t_mono_ns), level, str(text))):
             self._dropped_events += 1
 
     def discard(self) -> None:
@@ -476,20 +372,6 @@ class RerunLogger:
 
     # ------------------------------------------------------------------ open helpers
 
-    def _prepare_file(self) -> Path:
-        """The first file's path; a missing folder is created. OutputError names the folder and the setting."""
-        key = "[rerun] path" if self.settings.path else "[rerun] dir"
-        folder = Path(self.settings.path).parent if self.settings.path else Path(self.settings.dir)
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputError(f"{folder}: cannot create the Rerun log folder ({key}): {exc.strerror or exc}") from exc
-        if not folder.is_dir():
-            raise OutputError(f"{folder}: the Rerun log folder ({key}) is not a directory")
-        if not os.access(folder, os.W_OK | os.X_OK):
-            raise OutputError(f"{folder}: the Rerun log folder ({key}) is not writable")
-        return Path(self.settings.path) if self.settings.path else self._unique_name(folder)
-
     def _new_stream(self) -> rr.RecordingStream:
         return rr.RecordingStream(self.recording_name, recording_id=self._recording_id)
 
@@ -514,7 +396,7 @@ class RerunLogger:
                 ) from exc
             rec.send_recording_name(path.stem)
             rec.send_recording_start_time_nanos(time.time_ns())
-            self._log_static(rec)
+            log_static(rec)
             if self._sensor_info is not None:
                 rec.log("sensor/info", self._sensor_info, static=True)
         except BaseException:
@@ -552,22 +434,6 @@ class RerunLogger:
             path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=True
         )
 
-    def _segment_path(self) -> Path:
-        """The next segment: a fresh timestamped name in [rerun] dir, or <stem>-<n>.rrd beside [rerun] path."""
-        if self.settings.path:
-            first = Path(self.settings.path)
-            return first.with_name(f"{first.stem}-{self._segments_started + 1}{first.suffix or '.rrd'}")
-        return self._unique_name(Path(self.settings.dir))
-
-    @staticmethod
-    def _unique_name(folder: Path) -> Path:
-        path = folder / f"tiltlink-{_utc_stamp()}.rrd"
-        n = 1
-        while path.exists():  # two recordings within a second: do not overwrite the first
-            n += 1
-            path = folder / f"tiltlink-{_utc_stamp()}-{n}.rrd"
-        return path
-
     def _rotation_due(self) -> bool:
         if self.path is None or self._failed:
             return False
@@ -576,7 +442,7 @@ class RerunLogger:
             return True
         if s.rotate_mb > 0:
             try:
-                return self.path.stat().st_size >= s.rotate_mb * _MB
+                return self.path.stat().st_size >= s.rotate_mb * MB
             except OSError:
                 return False
         return False
@@ -585,7 +451,7 @@ class RerunLogger:
         """Worker: closes the current segment (footer) and goes on in a new file; then applies the size cap."""
         rec = self._rec
         assert rec is not None
-        path = self._segment_path()
+        path = segment_path(self.settings, self._segments_started)
         try:
             with self._rec_lock:
                 self._start_file(path, rec)
@@ -599,62 +465,16 @@ class RerunLogger:
         self._segments.append(path)
         self._segments_started += 1
         self._segment_started = time.monotonic()
-        self._styled.clear()  # per-entity styles are static data of each segment
+        self._writer.new_segment()
         self._prune()
 
     def _prune(self) -> None:
-        """Deletes the oldest recordings while the folder's total exceeds [rerun] max_total_mb.
-
-        Only files tiltlink names (tiltlink-<UTC>.rrd in [rerun] dir; with [rerun] path, the segments
-        of this run), never the current one.
-        """
-        cap = self.settings.max_total_mb * _MB
-        if cap <= 0 or self.path is None:
+        """Deletes the oldest recordings while the folder's total exceeds [rerun] max_total_mb (``files.prune``)."""
+        if self.path is None:
             return
-        folder = self.path.parent
-        if self.settings.path:
-            candidates = [p for p in self._segments if p != self.path]
-        else:
-            try:
-                candidates = [p for p in folder.iterdir() if _SEGMENT_NAME.fullmatch(p.name) and p != self.path]
-            except OSError as exc:
-                _log.warning("Rerun log: cannot list %s to keep it under [rerun] max_total_mb: %s", folder, exc)
-                return
-        sized = []
-        for p in candidates:
-            try:
-                st = p.stat()
-            except OSError:
-                continue
-            sized.append((st.st_mtime_ns, p.name, p, st.st_size))
-        sized.sort()
-        try:
-            current = self.path.stat().st_size
-        except OSError:
-            return
-        # Room is kept for the current segment to grow as big as the others (rotate_mb, plus the layout,
-        # static data and footer every segment carries, ~0.1 MB), so the total stays under the cap.
-        budget = cap - max(current, self.settings.rotate_mb * _MB, self._largest_segment)
-        total = sum(size for *_, size in sized)
-        deleted = []
-        for _mtime, _name, p, size in sized:
-            if total <= budget:
-                break
-            try:
-                p.unlink()
-            except OSError as exc:
-                _log.warning("Rerun log: cannot delete %s (over [rerun] max_total_mb): %s", p, exc)
-                continue
-            total -= size
-            deleted.append(p.name)
+        deleted = prune(self.settings, self.path, self._segments, self._largest_segment)
         if deleted:
             self._segments = [p for p in self._segments if p.name not in deleted]
-            _log.info(
-                "Rerun log: deleted %d oldest recording(s) to stay under [rerun] max_total_mb = %g: %s",
-                len(deleted),
-                self.settings.max_total_mb,
-                ", ".join(deleted),
-            )
 
     def _start_live(self) -> rr.RecordingStream:
         rec = self._new_stream()
@@ -662,7 +482,7 @@ class RerunLogger:
             self._serve(rec, default_blueprint())
             rec.send_recording_name(self.recording_name)
             rec.send_recording_start_time_nanos(time.time_ns())
-            self._log_static(rec)
+            log_static(rec)
         except BaseException:
             rec.disconnect()
             raise
@@ -684,48 +504,12 @@ class RerunLogger:
             server = rr.GrpcServerSink(
                 bind_ip=self.settings.bind,
                 port=self.settings.port,
-                server_memory_limit=f"{round(self.settings.live_memory_mb * _MB)}B",
+                server_memory_limit=f"{round(self.settings.live_memory_mb * MB)}B",
             )
             rec.set_sinks(server, default_blueprint=blueprint)
         except (RuntimeError, ValueError) as exc:
             raise OutputError(f"{address}: cannot serve Rerun: {_one_line(exc)}") from exc
         _log.info("Rerun live at %s", server.uri)
-
-    @staticmethod
-    def _log_static(rec: rr.RecordingStream) -> None:
-        xyz = rr.SeriesLines(names=["x", "y", "z"], colors=_RGB)
-        for path in ("sensor/raw", "accel/tilt", "accel/filtered"):
-            rec.log(path, xyz, static=True)
-        styles = {
-            "health/norm": "|m|",
-            "angles/paper/pitch_deg": "paper pitch (α3)",
-            "angles/paper/roll_deg": "paper roll (β3)",
-            "angles/mav/pitch_deg": "MAVLink pitch",
-            "angles/mav/roll_deg": "MAVLink roll",
-            "rates/roll_deg_s": "roll rate",
-            "rates/pitch_deg_s": "pitch rate",
-        }
-        for path, name in styles.items():
-            rec.log(path, rr.SeriesLines(names=name), static=True)
-        # 3D: world is the level frame, NED-like (x north/forward at zero yaw, z down); world/sensor
-        # is the body (FRD), rotated by the tick quaternion.
-        rec.log("world", rr.ViewCoordinates.FRD, static=True)
-        rec.log(
-            "world/level",
-            rr.Arrows3D(vectors=np.eye(3) * 1.2, colors=[[120, 120, 120]] * 3, labels=["N", "E", "D"]),
-            static=True,
-        )
-        rec.log(
-            "world/sensor/board",
-            rr.Boxes3D(half_sizes=[[0.5, 0.35, 0.04]], colors=[[40, 120, 60]], fill_mode="solid"),
-            static=True,
-        )
-        rec.log(
-            "world/sensor/axes",
-            rr.Arrows3D(vectors=np.eye(3) * 0.8, colors=_RGB, labels=["F", "R", "D"]),
-            static=True,
-        )
-        rec.log("world/sensor/gravity", rr.Arrows3D.from_fields(colors=[[240, 200, 0]], labels=["g"]), static=True)
 
     # ------------------------------------------------------------------ worker
 
@@ -743,7 +527,7 @@ class RerunLogger:
         batch_ns = int(self.settings.batch_s * 1e9)
         poll_s = min(_POLL_S, self.settings.batch_s / 4)
         pending: list[tuple[BlockResult, int]] = []
-        events: list[_Event] = []
+        events: list[Event] = []
         first_wall = 0.0  # host time the oldest unsent item was taken
         first_t: int | None = None  # sample time of the oldest pending sample
         last_t = 0
@@ -759,12 +543,12 @@ class RerunLogger:
                     break
                 if not pending and not events:
                     first_wall = time.monotonic()
-                if isinstance(item, (_Event, _Vibration)):
+                if isinstance(item, (Event, Vibration)):
                     events.append(item)  # type: ignore[arg-type]
                     continue
                 result, epoch_ns = item  # type: ignore[misc]
                 pending.append((result, epoch_ns))
-                self._epoch_ns = epoch_ns
+                self._writer.epoch_ns = epoch_ns
                 t = result.block.t_mono_ns
                 if len(t):
                     first_t = int(t[0]) if first_t is None else first_t
@@ -780,7 +564,7 @@ class RerunLogger:
             covered = first_t is not None and last_t - first_t >= batch_ns
             due = covered or bool((pending or events) and time.monotonic() - first_wall >= self.settings.batch_s)
             if stopping or (due and (send_now or not pending)):
-                send_events = stopping or self._epoch_ns is not None
+                send_events = stopping or self._writer.epoch_ns is not None
                 self._send_pending(pending, events if send_events else [])
                 pending, first_t = [], None
                 if send_events:
@@ -792,7 +576,7 @@ class RerunLogger:
             if stopping:
                 return
 
-    def _send_pending(self, pending: list[tuple[BlockResult, int]], events: list[_Event]) -> None:
+    def _send_pending(self, pending: list[tuple[BlockResult, int]], events: list[Event]) -> None:
         if not pending and not events:
             return
         samples = sum(len(result.block) for result, _ in pending)
@@ -878,19 +662,19 @@ class RerunLogger:
         )
         self._notices.append(("error", "Rerun log stopped: write failed"))
 
-    def _send_batch(self, pending: list[tuple[BlockResult, int]], events: list[_Event]) -> None:
+    def _send_batch(self, pending: list[tuple[BlockResult, int]], events: list[Event]) -> None:
         """Sends one batch as columns, then flushes: a flush error is how a dead sink shows up."""
         rec = self._rec
         assert rec is not None
         if pending:
-            self._send_samples(rec, pending)
-            self._send_ticks(rec, pending)
-        vibrations = [e for e in events if isinstance(e, _Vibration)]
-        events = [e for e in events if not isinstance(e, _Vibration)]
+            self._writer.samples(rec, pending)
+            self._writer.ticks(rec, pending)
+        vibrations = [e for e in events if isinstance(e, Vibration)]
+        events = [e for e in events if not isinstance(e, Vibration)]
         if events:
-            self._send_events(rec, events)
+            self._writer.events(rec, events)
         if vibrations:
-            self._send_vibrations(rec, vibrations)
+            self._writer.vibrations(rec, vibrations)
         self._flush(rec)
 
     def _flush(self, rec: rr.RecordingStream) -> None:
@@ -914,129 +698,6 @@ class RerunLogger:
                 if full is not None:
                     raise RuntimeError(f"{_one_line(exc)}: {full}") from exc
                 time.sleep(max(0.0, started + slice_s - time.monotonic()))  # never a busy loop
-
-    def _send_vibrations(self, rec: rr.RecordingStream, items: list[_Vibration]) -> None:
-        """vibration/level (VIBE x, y, z, m/s^2), vibration/lines_hz (tracked lines), vibration/clipped
-        (samples at the rails per sensor axis, since start), vibration/cutoff_hz and vibration/delay_ms."""
-        t_mono = np.array([v.t_mono_ns for v in items], dtype=np.int64)
-        indexes = self._indexes(t_mono, np.array([v.epoch_ns for v in items], dtype=np.int64))
-        levels = np.stack([v.level_m_s2 for v in items])
-        rec.send_columns("vibration/level", indexes, [_scalar_column(levels)])
-        width = max(len(v.lines_hz) for v in items)
-        if width:
-            lines = np.full((len(items), width), np.nan)
-            for i, v in enumerate(items):
-                lines[i, : len(v.lines_hz)] = v.lines_hz
-            rec.send_columns("vibration/lines_hz", indexes, [_scalar_column(lines)])
-        clipped = np.stack([v.clip_count for v in items])
-        rec.send_columns("vibration/clipped", indexes, [_scalar_column(clipped)])
-        rec.send_columns("vibration/cutoff_hz", indexes, [_scalar_column([v.cutoff_hz for v in items])])
-        rec.send_columns("vibration/delay_ms", indexes, [_scalar_column([v.delay_ms for v in items])])
-
-    @staticmethod
-    def _indexes(t_mono_ns: np.ndarray, epoch_ns: np.ndarray) -> list[rr.TimeColumn]:
-        t_ns = (t_mono_ns - epoch_ns).astype("timedelta64[ns]")
-        return [rr.TimeColumn(TIMELINE_T, duration=t_ns), rr.TimeColumn(TIMELINE_MONO, sequence=t_mono_ns)]
-
-    def _send_samples(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
-        blocks = [result.block for result, _ in pending]
-        t_mono = np.concatenate([b.t_mono_ns for b in blocks])
-        if not len(t_mono):
-            return
-        epoch = np.concatenate([np.full(len(r.block), e, dtype=np.int64) for r, e in pending])
-        indexes = self._indexes(t_mono, epoch)
-        raw = np.concatenate([b.accel_raw for b in blocks]).astype(np.float64, copy=False)
-        rec.send_columns("sensor/raw", indexes, [_scalar_column(raw)])
-        tilt = np.concatenate([np.asarray(r.accel_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
-        rec.send_columns("accel/tilt", indexes, [_scalar_column(tilt)])
-        filtered = np.concatenate([np.asarray(r.filtered_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
-        rec.send_columns("accel/filtered", indexes, [_scalar_column(filtered)])
-        with_temp = [(r.block, e) for r, e in pending if r.block.temp_c is not None and len(r.block)]
-        if with_temp:
-            t_temp = np.concatenate([b.t_mono_ns for b, _ in with_temp])
-            e_temp = np.concatenate([np.full(len(b), e, dtype=np.int64) for b, e in with_temp])
-            temp = np.concatenate([b.temp_c for b, _ in with_temp])
-            if "sensor/temp_c" not in self._styled:  # no entity at all when the driver has no thermometer
-                rec.log("sensor/temp_c", rr.SeriesLines(names="temperature"), static=True)
-                self._styled.add("sensor/temp_c")
-            rec.send_columns("sensor/temp_c", self._indexes(t_temp, e_temp), [_scalar_column(temp)])
-
-    def _send_ticks(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
-        ticks = [r.ticks for r, _ in pending]
-        t_mono = np.concatenate([np.asarray(k.t_mono_ns, np.int64).reshape(-1) for k in ticks])
-        if not len(t_mono):
-            return
-        epoch = np.concatenate([np.full(len(r.ticks), e, dtype=np.int64) for r, e in pending])
-
-        def cat(name: str, width: int = 0) -> np.ndarray:
-            shape = (-1, width) if width else (-1,)
-            return np.concatenate([np.asarray(getattr(k, name)).reshape(shape) for k in ticks])
-
-        norm = cat("norm").astype(np.float64)
-        valid = cat("valid").astype(bool)
-        reason = cat("reason").astype(str)
-
-        rec.send_columns("health/norm", self._indexes(t_mono, epoch), [_scalar_column(norm)])
-        if np.any(valid):
-            at_valid = self._indexes(t_mono[valid], epoch[valid])  # one index for the six series of valid ticks
-            rates = np.degrees(cat("rate_frd_rad_s", 3).astype(np.float64)[valid])
-            for path, values in (
-                ("angles/paper/pitch_deg", cat("pitch_deg").astype(np.float64)[valid]),
-                ("angles/paper/roll_deg", cat("roll_deg").astype(np.float64)[valid]),
-                ("angles/mav/roll_deg", np.degrees(cat("mav_roll_rad").astype(np.float64)[valid])),
-                ("angles/mav/pitch_deg", np.degrees(cat("mav_pitch_rad").astype(np.float64)[valid])),
-                ("rates/roll_deg_s", rates[:, 0]),
-                ("rates/pitch_deg_s", rates[:, 1]),
-            ):
-                rec.send_columns(path, at_valid, [_scalar_column(values)])
-        for name in sorted(set(reason[~valid].tolist())):
-            rows = (~valid) & (reason == name)
-            label = name or "unknown"
-            path = f"health/rejected/{label}"
-            if path not in self._styled:  # points, named after the reason, so the legend says why
-                rec.log(path, rr.SeriesPoints(names=label, markers="cross", marker_sizes=4.0), static=True)
-                self._styled.add(path)
-            rec.send_columns(path, self._indexes(t_mono[rows], epoch[rows]), [_scalar_column(norm[rows])])
-        self._send_orientation(rec, t_mono, epoch, valid, cat("quaternion", 4), cat("m_tilt", 3))
-
-    def _send_orientation(
-        self,
-        rec: rr.RecordingStream,
-        t_mono: np.ndarray,
-        epoch: np.ndarray,
-        valid: np.ndarray,
-        quaternion_wxyz: np.ndarray,
-        m_tilt: np.ndarray,
-    ) -> None:
-        """world/sensor and its gravity arrow, from valid ticks, at most one per 1/orientation_hz slot."""
-        period_ns = int(1e9 / self.settings.orientation_hz)
-        rows = np.flatnonzero(valid)
-        if not len(rows):
-            return
-        bucket = t_mono[rows] // period_ns
-        if bucket[0] < self._orientation_bucket:  # the clock went back (a new source): start over
-            self._orientation_bucket = -1
-        first_in_bucket = np.r_[True, bucket[1:] != bucket[:-1]] & (bucket > self._orientation_bucket)
-        rows = rows[first_in_bucket]
-        if not len(rows):
-            return
-        self._orientation_bucket = int(bucket[first_in_bucket][-1])
-        indexes = self._indexes(t_mono[rows], epoch[rows])
-        q = np.asarray(quaternion_wxyz[rows], dtype=np.float64)
-        xyzw = q[:, [1, 2, 3, 0]]  # ours is (w, x, y, z); rerun wants (x, y, z, w)
-        rec.send_columns("world/sensor", indexes, rr.Transform3D.columns(quaternion=xyzw))
-        # m_tilt is the specific force in FLU; gravity in the body FRD frame is -(mx, -my, -mz).
-        m = np.asarray(m_tilt[rows], dtype=np.float64)
-        gravity_frd = np.column_stack([-m[:, 0], m[:, 1], m[:, 2]])
-        rec.send_columns("world/sensor/gravity", indexes, rr.Arrows3D.columns(vectors=gravity_frd))
-
-    def _send_events(self, rec: rr.RecordingStream, events: list[_Event]) -> None:
-        t_mono = np.array([e.t_mono_ns for e in events], dtype=np.int64)
-        # Events carry no epoch; use the run's (the last block's), or the first event's before any block.
-        epoch_ns = self._epoch_ns if self._epoch_ns is not None else int(t_mono.min())
-        indexes = self._indexes(t_mono, np.full(len(events), epoch_ns, dtype=np.int64))
-        levels = [str(EVENT_LEVELS[e.level]) for e in events]
-        rec.send_columns("events", indexes, rr.TextLog.columns(text=[e.text for e in events], level=levels))
 
     def _count_leftovers(self) -> None:
         """After the worker has stopped: blocks queued after its last look count as dropped."""

@@ -1,0 +1,300 @@
+"""What tiltlink writes to Rerun, and where: timelines, entity paths, styles, the blueprint.
+
+Timelines, on every time-indexed column:
+  ``t``          duration, (t_mono_ns - epoch_ns), exact in nanoseconds
+  ``t_mono_ns``  sequence, the int64 host monotonic clock of the sample, so that a replay can
+                 recover the samples and their times exactly
+
+Entity paths (fixed: the replay-from-rrd reader relies on them):
+  sensor/raw (x, y, z in the driver unit, float64), sensor/temp_c, accel/tilt, accel/filtered
+  sensor/info (static: sample_rate_hz, range_low, range_high; see describe_sensor)
+  health/norm, health/rejected/<reason> (value |m|), angles/paper/{pitch,roll}_deg,
+  angles/mav/{roll,pitch}_deg, rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
+  world/sensor/gravity (Arrows3D), events (TextLog)
+
+All of it is sent as columns (``send_columns``), one call per entity per batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+
+from tiltlink.samples import BlockResult
+
+TIMELINE_T = "t"
+TIMELINE_MONO = "t_mono_ns"
+
+# Event levels accepted by RerunLogger.event(), and the rerun TextLog level each becomes.
+EVENT_LEVELS = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}
+
+RGB = [[230, 60, 60], [60, 180, 75], [60, 110, 230]]
+
+
+@dataclass(frozen=True)
+class Event:
+    """A text event queued for the worker."""
+
+    t_mono_ns: int
+    level: str
+    text: str
+
+
+@dataclass(frozen=True)
+class Vibration:
+    """A vibration report (issue 8) queued for the worker, at the time of the block's last sample."""
+
+    t_mono_ns: int
+    epoch_ns: int
+    level_m_s2: np.ndarray  # (3,)
+    lines_hz: np.ndarray  # (K,) NaN: no line in that slot
+    clip_count: np.ndarray  # (3,)
+    cutoff_hz: float
+    delay_ms: float
+
+
+class ArrowBatch:
+    """An arrow array as a rerun ComponentBatchLike (what ``rr.ComponentColumn`` partitions)."""
+
+    __slots__ = ("_array",)
+
+    def __init__(self, array: pa.Array) -> None:
+        self._array = array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self._array
+
+
+def scalar_column(values: np.ndarray | list[float]) -> rr.ComponentColumn:
+    """``rr.Scalars.columns(scalars=values)`` for (N,) or (N, K) values, without its per-call checks.
+
+    The same column (descriptor ``Scalars:scalars``, float64 values, N rows of K), built in ~10 us
+    where the archetype's own path takes ~50 us, ~16 times per batch.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    rows = values.shape[0]
+    width = values.size // rows if rows else 1
+    offsets = np.arange(0, rows * width + 1, width, dtype=np.int32)
+    array = pa.array(values.reshape(-1), type=pa.float64())
+    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), ArrowBatch(array), offsets=offsets)
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """The layout stored in every recording, so that ``rerun FILE.rrd`` opens something useful."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="sensor/raw", name="raw (driver unit)"),
+                    rrb.TimeSeriesView(origin="sensor/temp_c", name="temperature, °C"),
+                ),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="accel/filtered", name="filtered, tilt frame, g"),
+                    rrb.TimeSeriesView(origin="accel/tilt", name="before the low-pass, g"),
+                ),
+                rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3) vs MAVLink, deg"),
+                rrb.TimeSeriesView(origin="health", name="|m| and rejected ticks"),
+                rrb.TimeSeriesView(origin="rates", name="rates, deg/s"),
+            ),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="orientation (FRD, zero yaw)"),
+                rrb.TextLogView(origin="events", name="events"),
+                row_shares=[2, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+    )
+
+
+def log_static(rec: rr.RecordingStream) -> None:
+    """The static entities every recording (and every segment) starts with: series styles, the 3D scene."""
+    xyz = rr.SeriesLines(names=["x", "y", "z"], colors=RGB)
+    for path in ("sensor/raw", "accel/tilt", "accel/filtered"):
+        rec.log(path, xyz, static=True)
+    styles = {
+        "health/norm": "|m|",
+        "angles/paper/pitch_deg": "paper pitch (α3)",
+        "angles/paper/roll_deg": "paper roll (β3)",
+        "angles/mav/pitch_deg": "MAVLink pitch",
+        "angles/mav/roll_deg": "MAVLink roll",
+        "rates/roll_deg_s": "roll rate",
+        "rates/pitch_deg_s": "pitch rate",
+    }
+    for path, name in styles.items():
+        rec.log(path, rr.SeriesLines(names=name), static=True)
+    # 3D: world is the level frame, NED-like (x north/forward at zero yaw, z down); world/sensor
+    # is the body (FRD), rotated by the tick quaternion.
+    rec.log("world", rr.ViewCoordinates.FRD, static=True)
+    rec.log(
+        "world/level",
+        rr.Arrows3D(vectors=np.eye(3) * 1.2, colors=[[120, 120, 120]] * 3, labels=["N", "E", "D"]),
+        static=True,
+    )
+    rec.log(
+        "world/sensor/board",
+        rr.Boxes3D(half_sizes=[[0.5, 0.35, 0.04]], colors=[[40, 120, 60]], fill_mode="solid"),
+        static=True,
+    )
+    rec.log(
+        "world/sensor/axes",
+        rr.Arrows3D(vectors=np.eye(3) * 0.8, colors=RGB, labels=["F", "R", "D"]),
+        static=True,
+    )
+    rec.log("world/sensor/gravity", rr.Arrows3D.from_fields(colors=[[240, 200, 0]], labels=["g"]), static=True)
+
+
+def time_indexes(t_mono_ns: np.ndarray, epoch_ns: np.ndarray) -> list[rr.TimeColumn]:
+    """The two timelines of every time-indexed column: ``t`` (since the epoch) and ``t_mono_ns``."""
+    t_ns = (t_mono_ns - epoch_ns).astype("timedelta64[ns]")
+    return [rr.TimeColumn(TIMELINE_T, duration=t_ns), rr.TimeColumn(TIMELINE_MONO, sequence=t_mono_ns)]
+
+
+class EntityWriter:
+    """Sends batches to a recording as columns, entity by entity; remembers what each segment has styled."""
+
+    def __init__(self, orientation_hz: float) -> None:
+        self.orientation_hz = orientation_hz
+        self.epoch_ns: int | None = None  # the run's epoch (the last block's), for events
+        self._orientation_bucket = -1
+        self._styled: set[str] = set()  # entities whose static style is logged on their first data
+
+    def new_segment(self) -> None:
+        """Per-entity styles are static data of each segment: log them again in the next one."""
+        self._styled.clear()
+
+    def vibrations(self, rec: rr.RecordingStream, items: list[Vibration]) -> None:
+        """vibration/level (VIBE x, y, z, m/s^2), vibration/lines_hz (tracked lines), vibration/clipped
+        (samples at the rails per sensor axis, since start), vibration/cutoff_hz and vibration/delay_ms."""
+        t_mono = np.array([v.t_mono_ns for v in items], dtype=np.int64)
+        indexes = time_indexes(t_mono, np.array([v.epoch_ns for v in items], dtype=np.int64))
+        levels = np.stack([v.level_m_s2 for v in items])
+        rec.send_columns("vibration/level", indexes, [scalar_column(levels)])
+        width = max(len(v.lines_hz) for v in items)
+        if width:
+            lines = np.full((len(items), width), np.nan)
+            for i, v in enumerate(items):
+                lines[i, : len(v.lines_hz)] = v.lines_hz
+            rec.send_columns("vibration/lines_hz", indexes, [scalar_column(lines)])
+        clipped = np.stack([v.clip_count for v in items])
+        rec.send_columns("vibration/clipped", indexes, [scalar_column(clipped)])
+        rec.send_columns("vibration/cutoff_hz", indexes, [scalar_column([v.cutoff_hz for v in items])])
+        rec.send_columns("vibration/delay_ms", indexes, [scalar_column([v.delay_ms for v in items])])
+
+    def samples(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
+        blocks = [result.block for result, _ in pending]
+        t_mono = np.concatenate([b.t_mono_ns for b in blocks])
+        if not len(t_mono):
+            return
+        epoch = np.concatenate([np.full(len(r.block), e, dtype=np.int64) for r, e in pending])
+        indexes = time_indexes(t_mono, epoch)
+        raw = np.concatenate([b.accel_raw for b in blocks]).astype(np.float64, copy=False)
+        rec.send_columns("sensor/raw", indexes, [scalar_column(raw)])
+        tilt = np.concatenate([np.asarray(r.accel_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
+        rec.send_columns("accel/tilt", indexes, [scalar_column(tilt)])
+        filtered = np.concatenate([np.asarray(r.filtered_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
+        rec.send_columns("accel/filtered", indexes, [scalar_column(filtered)])
+        with_temp = [(r.block, e) for r, e in pending if r.block.temp_c is not None and len(r.block)]
+        if with_temp:
+            t_temp = np.concatenate([b.t_mono_ns for b, _ in with_temp])
+            e_temp = np.concatenate([np.full(len(b), e, dtype=np.int64) for b, e in with_temp])
+            temp = np.concatenate([b.temp_c for b, _ in with_temp])
+            if "sensor/temp_c" not in self._styled:  # no entity at all when the driver has no thermometer
+                rec.log("sensor/temp_c", rr.SeriesLines(names="temperature"), static=True)
+                self._styled.add("sensor/temp_c")
+            rec.send_columns("sensor/temp_c", time_indexes(t_temp, e_temp), [scalar_column(temp)])
+
+    def ticks(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
+        ticks = [r.ticks for r, _ in pending]
+        t_mono = np.concatenate([np.asarray(k.t_mono_ns, np.int64).reshape(-1) for k in ticks])
+        if not len(t_mono):
+            return
+        epoch = np.concatenate([np.full(len(r.ticks), e, dtype=np.int64) for r, e in pending])
+
+        def cat(name: str, width: int = 0) -> np.ndarray:
+            shape = (-1, width) if width else (-1,)
+            return np.concatenate([np.asarray(getattr(k, name)).reshape(shape) for k in ticks])
+
+        norm = cat("norm").astype(np.float64)
+        valid = cat("valid").astype(bool)
+        reason = cat("reason").astype(str)
+
+        rec.send_columns("health/norm", time_indexes(t_mono, epoch), [scalar_column(norm)])
+        if np.any(valid):
+            at_valid = time_indexes(t_mono[valid], epoch[valid])  # one index for the six series of valid ticks
+            rates = np.degrees(cat("rate_frd_rad_s", 3).astype(np.float64)[valid])
+            for path, values in (
+                ("angles/paper/pitch_deg", cat("pitch_deg").astype(np.float64)[valid]),
+                ("angles/paper/roll_deg", cat("roll_deg").astype(np.float64)[valid]),
+                ("angles/mav/roll_deg", np.degrees(cat("mav_roll_rad").astype(np.float64)[valid])),
+                ("angles/mav/pitch_deg", np.degrees(cat("mav_pitch_rad").astype(np.float64)[valid])),
+                ("rates/roll_deg_s", rates[:, 0]),
+                ("rates/pitch_deg_s", rates[:, 1]),
+            ):
+                rec.send_columns(path, at_valid, [scalar_column(values)])
+        for name in sorted(set(reason[~valid].tolist())):
+            rows = (~valid) & (reason == name)
+            label = name or "unknown"
+            path = f"health/rejected/{label}"
+            if path not in self._styled:  # points, named after the reason, so the legend says why
+                rec.log(path, rr.SeriesPoints(names=label, markers="cross", marker_sizes=4.0), static=True)
+                self._styled.add(path)
+            rec.send_columns(path, time_indexes(t_mono[rows], epoch[rows]), [scalar_column(norm[rows])])
+        self._orientation(rec, t_mono, epoch, valid, cat("quaternion", 4), cat("m_tilt", 3))
+
+    def _orientation(
+        self,
+        rec: rr.RecordingStream,
+        t_mono: np.ndarray,
+        epoch: np.ndarray,
+        valid: np.ndarray,
+        quaternion_wxyz: np.ndarray,
+        m_tilt: np.ndarray,
+    ) -> None:
+        """world/sensor and its gravity arrow, from valid ticks, at most one per 1/orientation_hz slot."""
+        period_ns = int(1e9 / self.orientation_hz)
+        rows = np.flatnonzero(valid)
+        if not len(rows):
+            return
+        bucket = t_mono[rows] // period_ns
+        if bucket[0] < self._orientation_bucket:  # the clock went back (a new source): start over
+            self._orientation_bucket = -1
+        first_in_bucket = np.r_[True, bucket[1:] != bucket[:-1]] & (bucket > self._orientation_bucket)
+        rows = rows[first_in_bucket]
+        if not len(rows):
+            return
+        self._orientation_bucket = int(bucket[first_in_bucket][-1])
+        indexes = time_indexes(t_mono[rows], epoch[rows])
+        q = np.asarray(quaternion_wxyz[rows], dtype=np.float64)
+        xyzw = q[:, [1, 2, 3, 0]]  # ours is (w, x, y, z); rerun wants (x, y, z, w)
+        rec.send_columns("world/sensor", indexes, rr.Transform3D.columns(quaternion=xyzw))
+        # m_tilt is the specific force in FLU; gravity in the body FRD frame is -(mx, -my, -mz).
+        m = np.asarray(m_tilt[rows], dtype=np.float64)
+        gravity_frd = np.column_stack([-m[:, 0], m[:, 1], m[:, 2]])
+        rec.send_columns("world/sensor/gravity", indexes, rr.Arrows3D.columns(vectors=gravity_frd))
+
+    def events(self, rec: rr.RecordingStream, events: list[Event]) -> None:
+        t_mono = np.array([e.t_mono_ns for e in events], dtype=np.int64)
+        # Events carry no epoch; use the run's (the last block's), or the first event's before any block.
+        epoch_ns = self.epoch_ns if self.epoch_ns is not None else int(t_mono.min())
+        indexes = time_indexes(t_mono, np.full(len(events), epoch_ns, dtype=np.int64))
+        levels = [str(EVENT_LEVELS[e.level]) for e in events]
+        rec.send_columns("events", indexes, rr.TextLog.columns(text=[e.text for e in events], level=levels))
+
+
+__all__ = [
+    "EVENT_LEVELS",
+    "RGB",
+    "TIMELINE_MONO",
+    "TIMELINE_T",
+    "EntityWriter",
+    "Event",
+    "Vibration",
+    "default_blueprint",
+    "log_static",
+    "scalar_column",
+    "time_indexes",
+]

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink.calibration.model import Pose
+from tiltlink.calibration import Pose
 from tiltlink.config import SimSettings
 
 # ArduPilot's six, then tilted poses that load two or three axes (roll, pitch) in degrees.

@@ -21,9 +21,9 @@ from calibration_data import (
     write_csv,
 )
 
+import tiltlink.calibration as cal
 from tiltlink.app.calibrate import plan
 from tiltlink.app.cli import main
-from tiltlink.calibration import model as cal
 from tiltlink.config import Config, load_config
 from tiltlink.errors import InputError
 

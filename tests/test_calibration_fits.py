@@ -21,8 +21,8 @@ from calibration_data import (
     with_,
 )
 
-from tiltlink.calibration import model as cal
-from tiltlink.calibration.model import CalibrationModel, Pose
+import tiltlink.calibration as cal
+from tiltlink.calibration import CalibrationModel, Pose
 from tiltlink.config import CalibrationSettings, Config
 from tiltlink.pipeline import Pipeline
 from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad

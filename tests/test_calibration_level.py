@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tiltlink.calibration.model import CalibrationError, level_trim_deg
+from tiltlink.calibration import CalibrationError, level_trim_deg
 from tiltlink.config import mount_matrix
 from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, mount_rotation, to_tilt_frame
 

@@ -1,6 +1,6 @@
 """``tiltlink calibrate METHOD`` (issue 3): fit the calibration from a file or live, guided; report; write.
 
-Methods (``tiltlink.calibration.model`` holds the pure fits):
+Methods (``tiltlink.calibration`` holds the pure fits):
 
 * ``sweep``  the paper's regression: rows with known ``alpha_deg,beta_deg`` (tilt table, inclinometer)
 * ``three``  the paper's quick method: rows labelled ``pose`` = level, pitch90, roll90
@@ -36,8 +36,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from tiltlink.calibration import model as cal
-from tiltlink.calibration.model import CalibrationError, CalibrationModel, FitLimits, FitResult, Pose
+import tiltlink.calibration as cal
+from tiltlink.calibration import CalibrationError, CalibrationModel, FitLimits, FitResult, Pose
 from tiltlink.config import Config, config_from_dict, load_config, mount_matrix, updated_toml, write_text_atomically
 from tiltlink.errors import ConfigError, InputError
 from tiltlink.tilt import mav_roll_pitch_rad, mount_rotation

@@ -11,7 +11,7 @@ and tests/test_commands.py checks each against pymavlink's):
   ATTITUDE_QUATERNION, NAMED_VALUE_FLOAT from the last valid tick, HEARTBEAT, MESSAGE_INTERVAL
   for param2's message). TEMPORARILY_REJECTED before the first valid tick; other ids DENIED.
 * MAV_CMD_PREFLIGHT_CALIBRATION (241) with param5 = 2 (board level): the level trim of
-  ``tiltlink.calibration.model.level_trim_deg`` over the last second of filtered samples, stored as the
+  ``tiltlink.calibration.level_trim_deg`` over the last second of filtered samples, stored as the
   TILT_TRIM_* parameters (applied at once, persisted like any parameter set). FAILED when the
   vehicle is not level enough or no data has arrived; any other calibration -> UNSUPPORTED.
 * Any other command: UNSUPPORTED (never ignored: a GCS would otherwise retry until it times out).

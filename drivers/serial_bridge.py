@@ -284,6 +284,12 @@ class SerialSensor(Driver):
         self._last_seq: int | None = None
         self._last_t_us: int | None = None
         self._index = 0  # samples since open (incl. lost ones): the device clock without t_us
+        # ascii: the next bytes may start inside a line (after open, after dropping garbage): skip to a line end
+        self._resync = True
+        # The rate probe's device clock: sample periods (incl. lost samples) over device microseconds
+        self._probing = False
+        self._probe_periods = 0
+        self._probe_span_us = 0
         self._pending: list[SampleBlock] = []
         self._last_data_ns = 0
         scale = settings.scale
@@ -296,6 +302,7 @@ class SerialSensor(Driver):
         self.bad_lines = 0
         self.restarts = 0
         self.clock_jumps = 0  # t_us jumped (back with the sequence counter going on, or forward): resynced
+        self.resync_bytes = 0  # ascii: bytes skipped up to a line end after open or a resync (a cut line)
         self._last_read_ns: int | None = None  # host time of the previous read with device times
 
     # ------------------------------------------------------------------ lifecycle
@@ -314,6 +321,7 @@ class SerialSensor(Driver):
 
                 self._serial = serial.Serial(s.port, s.baud, timeout=0)
             self._serial.reset_input_buffer()  # bytes from before we listened are stale
+            self._buffer, self._resync = b"", True  # and the first bytes after it may start inside a line
         except (OSError, ValueError) as exc:  # serial.SerialException is an OSError
             raise DriverError(f"serial port {s.port}: cannot open: {_reason(exc)}") from exc
         if s.columns:
@@ -330,26 +338,47 @@ class SerialSensor(Driver):
         start_ns = self._clock_ns()
         self._last_data_ns = start_ns
         blocks = []
-        while True:
-            blocks.append(self._read_block(s.probe_s, allow_empty=True))
-            got = sum(len(b) for b in blocks)
-            waited_s = (self._clock_ns() - start_ns) / 1e9
-            if got >= 2 and waited_s >= s.probe_s:
-                break
-            if waited_s >= s.timeout_s:
-                raise DriverError(
-                    f"serial port {s.port}: no valid {s.format} samples in {waited_s:.1f} s "
-                    f"(check the baud rate ({s.baud}), [sensor.serial] format and the bridge's power)"
-                )
+        measure = s.rate_hz <= 0
+        self._probing = True
+        try:
+            while True:
+                blocks.append(self._read_block(s.probe_s, allow_empty=True))
+                got = sum(len(b) for b in blocks)
+                waited_s = (self._clock_ns() - start_ns) / 1e9
+                # Measuring from t_us: listen on until it has advanced over a few sample periods.
+                timed = not (measure and self._device_time) or (self._probe_span_us > 0 and self._probe_periods >= 2)
+                if got >= 2 and waited_s >= s.probe_s and timed:
+                    break
+                if waited_s >= s.timeout_s:
+                    if got >= 2:
+                        raise DriverError(
+                            f"serial port {s.port}: t_us did not advance over {got} samples in {waited_s:.1f} s: "
+                            "no sample rate (send the sample time in microseconds, drivers/PROTOCOL.md, "
+                            "or set [sensor.serial] rate_hz)"
+                        )
+                    raise DriverError(
+                        f"serial port {s.port}: no valid {s.format} samples in {waited_s:.1f} s "
+                        f"(check the baud rate ({s.baud}), [sensor.serial] format and the bridge's power)"
+                    )
+        finally:
+            self._probing = False
         self._pending = [b for b in blocks if len(b)]
+        listened_s = (self._clock_ns() - start_ns) / 1e9
+        arrival_hz = (got + sum(g.lost for b in blocks for g in b.gaps)) / listened_s
         if s.rate_hz > 0:
             self.sample_rate_hz = float(s.rate_hz)
-        else:
-            t = np.concatenate([b.t_mono_ns for b in self._pending])
-            if self._device_time:  # the device's sample interval (the median ignores lost frames)
-                self.sample_rate_hz = float(1e9 / np.median(np.diff(t)))
-            else:  # host arrival: samples over the time listened
-                self.sample_rate_hz = float(len(t) / ((self._clock_ns() - start_ns) / 1e9))
+        elif self._device_time:
+            # Sample periods (the counter's, incl. lost frames) per device second: a repeated or
+            # jittery t_us cannot make it absurd, as the median interval could (1 ns: "1e9 Hz").
+            self.sample_rate_hz = self._probe_periods / (self._probe_span_us / 1e6)
+            if not 0.5 < self.sample_rate_hz / arrival_hz < 2.0:
+                raise DriverError(
+                    f"serial port {s.port}: t_us gives {self.sample_rate_hz:.6g} Hz but samples arrive at "
+                    f"{arrival_hz:.6g} Hz (t_us must be the sample time in microseconds, drivers/PROTOCOL.md; "
+                    "or set [sensor.serial] rate_hz)"
+                )
+        else:  # host arrival: samples over the time listened
+            self.sample_rate_hz = float(got / listened_s)
         log.info(
             "serial %s: %s, %.1f Hz",
             s.port,
@@ -424,6 +453,10 @@ class SerialSensor(Driver):
             self.bad_crc += decoded.bad_crc
             self.noise_bytes += decoded.noise_bytes
         else:
+            if self._resync:
+                data = self._skip_to_line_end(data)
+                if self._resync:
+                    return _empty(self._range)
             if not self._columns:
                 self._columns = _auto_columns(data)
                 if not self._columns:
@@ -436,22 +469,13 @@ class SerialSensor(Driver):
         self._buffer = data[decoded.consumed :]
         if len(self._buffer) > 1 << 16:  # no line end / frame in 64 KiB: garbage, drop it
             self._buffer = b""
+            self._resync = s.format == "ascii"  # and the line it ends inside
         n = decoded.raw.shape[0]
         gaps: list[Gap] = []
         if n == 0:
-            if not decoded.bad_lines:
-                return _empty(self._range)
-            # Only damaged lines: samples lost, and the index clock moves on by as many.
-            self._index += decoded.bad_lines
-            self.lost_frames += decoded.bad_lines
-            gap = Gap(int(host_ns), decoded.bad_lines, GAP_LOST_FRAMES)
-            return SampleBlock(
-                np.zeros(0, np.int64),
-                np.zeros((0, 3)),
-                range_low=self._range[0],
-                range_high=self._range[1],
-                gaps=(gap,),
-            )
+            # A damaged line is not a lost sample period: without t_us nothing tells whether it
+            # replaced a sample or came on top; with t_us the next sample's step tells.
+            return _empty(self._range)
         raw, temp, t_us = decoded.raw, decoded.temp_c, decoded.t_us
         if decoded.seq is None and t_us is not None:  # ascii: a line repeated (same t_us) is dropped
             previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0] - 1], t_us[:-1]])
@@ -477,16 +501,17 @@ class SerialSensor(Driver):
             n = raw.shape[0]
             if n == 0:
                 return _empty(self._range)
-        elif decoded.bad_lines:
-            lost_before = np.zeros(n, np.int64)
-            lost_before[0] = decoded.bad_lines  # a damaged line is a lost sample, somewhere in this buffer
+        elif t_us is not None:  # ascii with t_us: a lost line shows as a longer step of t_us
+            lost_before = self._lost_from_t_us(t_us)
             index_offset = np.cumsum(lost_before)
             restart_at = np.zeros(n, bool)
-        else:
+        else:  # ascii without t_us: the index clock counts the samples received, bad lines are not periods
             lost_before = np.zeros(n, np.int64)
             restart_at = np.zeros(n, bool)
         t_ns, restart_at, jump_at = self._times(t_us, index_offset, restart_at, host_ns)
         lost_before = np.where(restart_at, 0, lost_before)  # a restarted counter says nothing of losses
+        if decoded.seq is None:  # ascii: a t_us that restarted or jumped says nothing of losses either
+            lost_before = np.where(jump_at, 0, lost_before)
         for i in np.flatnonzero(lost_before):
             gaps.append(Gap(int(t_ns[i]), int(lost_before[i]), GAP_LOST_FRAMES))
         for i in np.flatnonzero(restart_at):
@@ -504,6 +529,35 @@ class SerialSensor(Driver):
             range_high=self._range[1],
             gaps=tuple(gaps),
         )
+
+    def _skip_to_line_end(self, data: bytes) -> bytes:
+        """ascii after open or a resync: drops the bytes up to and including the first line end.
+
+        They may be the tail of a line whose start was never received (``52,0,999`` from
+        ``-52,0,999``), which would parse as a sample. No line end yet: all of it is dropped.
+        """
+        cut = data.find(b"\n") + 1
+        if cut == 0:
+            self.resync_bytes += len(data)
+            return b""
+        self.resync_bytes += cut
+        self._resync = False
+        return data[cut:]
+
+    def _lost_from_t_us(self, t_us: np.ndarray) -> np.ndarray:
+        """ascii with t_us: the samples missing before each (a step of k sample periods: k - 1 lost)."""
+        previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0]], t_us[:-1]])
+        step_us = (t_us - previous) % _T_US_MODULUS
+        forward = (step_us > 0) & (step_us < _T_US_MODULUS // 2)
+        rate = self.sample_rate_hz or self.settings.rate_hz
+        if rate > 0:
+            period_us = 1e6 / rate
+        elif np.count_nonzero(forward) >= 2:  # probing: the block's typical step
+            period_us = float(np.median(step_us[forward]))
+        else:
+            return np.zeros(t_us.shape[0], np.int64)
+        lost = np.rint(step_us / period_us).astype(np.int64) - 1
+        return np.where(forward, np.maximum(lost, 0), 0)
 
     @property
     def _device_time(self) -> bool | None:
@@ -539,7 +593,8 @@ class SerialSensor(Driver):
             rate = self.sample_rate_hz or self.settings.rate_hz or 1000.0
             device_s = index / rate
             self._clock.observe(float(device_s[-1]), host_ns)
-            return self._clock.to_host_ns(device_s), restart, jump
+            # The index clock is only as good as the rate: never let it run ahead of the reads.
+            return self._clock.to_host_ns(device_s, not_after_ns=host_ns), restart, jump
         # A step back of more than half the counter's range is a restart or a jump, not a wrap.
         previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0]], t_us[:-1]])
         step_us = (t_us - previous) % _T_US_MODULUS
@@ -562,6 +617,13 @@ class SerialSensor(Driver):
                 self._clock = _continue_clock(self._clock)
                 self._last_t_us = None
             unwrapped = unwrap_counter(t_us[first:last], self._last_t_us, _T_US_MODULUS)
+            if self._probing:  # sample periods (the lost ones too) and device time, for the rate
+                offsets = index_offset[first:last]
+                self._probe_periods += last - first - 1 + int(offsets[-1] - offsets[0])
+                self._probe_span_us += int(unwrapped[-1] - unwrapped[0])
+                if self._last_t_us is not None:  # the step from the previous read's last sample
+                    self._probe_periods += 1 + int(offsets[0])
+                    self._probe_span_us += int(unwrapped[0]) - self._last_t_us
             self._last_t_us = int(unwrapped[-1])
             device_s = unwrapped / 1e6
             self._clock.observe(float(device_s[-1]), host_ns)

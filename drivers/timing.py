@@ -91,12 +91,15 @@ class ClockMap:
     def ready(self) -> bool:
         return self._host0_ns is not None
 
-    def to_host_ns(self, device_s: np.ndarray) -> np.ndarray:
+    def to_host_ns(self, device_s: np.ndarray, not_after_ns: int | None = None) -> np.ndarray:
         """(N,) device seconds -> (N,) int64 host monotonic ns, strictly increasing across calls.
 
         When a new fit moves the mapping, the times already handed out are not contradicted:
         the new block continues from the last one and closes the difference at ``slew`` (5 %)
         of elapsed time, so sample spacing never jumps and never goes backwards.
+        ``not_after_ns``: the host time the samples were read by; a block that would end later is
+        moved back to end there (a sample cannot be taken after it arrived; the spacing is kept
+        but for the first sample's, which is never less than 1 ns), and the next continues from there.
         """
         if self._host0_ns is None:
             raise RuntimeError("ClockMap.to_host_ns before any observe()")  # a driver bug, not a user's
@@ -109,13 +112,16 @@ class ClockMap:
             carry_s = self._last_emitted_s + elapsed_s[0] - pure_s[0]
             decay_s = np.maximum(np.abs(carry_s) - self.slew * elapsed_s, 0.0)
             pure_s = pure_s + np.sign(carry_s) * decay_s
-        self._last_device_s = float(d[-1])
         self._last_emitted_s = float(pure_s[-1])
         t = self._host0_ns + np.round(pure_s * 1e9).astype(np.int64)
         steps = np.arange(t.size, dtype=np.int64)
+        if not_after_ns is not None and t[-1] > not_after_ns:  # the block moved back: its last sample at the read
+            t = t - (int(t[-1]) - int(not_after_ns))
+            self._last_emitted_s = (int(t[-1]) - self._host0_ns) / 1e9  # the next block slews on from there
         if self._last_ns is not None:
             t = np.maximum(t, self._last_ns + 1 + steps)
         t = np.maximum.accumulate(t - steps) + steps  # strictly increasing within the block too
+        self._last_device_s = float(d[-1])
         self._last_ns = int(t[-1])
         return t
 

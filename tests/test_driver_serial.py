@@ -222,9 +222,15 @@ def test_ascii_over_a_pty(pty_pair, columns, setting):
         blocks = _collect(driver, player)
     samples = np.concatenate([b.accel_raw for b in blocks])
     counts = np.array([player.sent[s][1] for s in sorted(player.sent)], dtype=np.float64)
-    np.testing.assert_array_equal(samples, counts / COUNTS_PER_G)
-    assert player.corrupted and driver.bad_lines == len(player.corrupted) == driver.lost_frames
-    assert sum(g.lost for b in blocks for g in b.gaps) == len(player.corrupted)
+    # The first line after open is dropped (it may be a cut line's tail): a sample, unless junk or a comment.
+    assert len(counts) - len(samples) in (0, 1)
+    np.testing.assert_array_equal(samples, counts[len(counts) - len(samples) :] / COUNTS_PER_G)
+    assert player.corrupted and driver.bad_lines == len(player.corrupted) - (0 in player.corrupted)
+    # A damaged line is a lost sample only where t_us shows one missing (a longer step); without t_us it is not.
+    last_sent = max(player.sent)
+    lost = len([c for c in player.corrupted if 0 < c < last_sent]) if "t_us" in columns else 0
+    assert driver.lost_frames == lost
+    assert sum(g.lost for b in blocks for g in b.gaps) == lost
     assert driver.sample_rate_hz == pytest.approx(1000, rel=0.05 if columns.startswith("x") else 1e-3)
     has_temp = "temp_c" in columns
     assert all((b.temp_c is not None) == has_temp for b in blocks if len(b))
@@ -420,3 +426,114 @@ def test_tiltlink_run_publishes_the_bridges_tilt(serial_runs, name):
     if name == "binary":
         assert abs(beta3) > 90  # the paper's full-range roll, beyond what ATTITUDE can say
         assert re.search(rf"serial {port}: [1-9]\d* lost frames", err), err[-2000:]
+
+
+# ----------------------------------------------------------------------------- stream starts and the clock (issue 16)
+
+
+def _play_bytes(master: int, opened: threading.Event, pieces: list[bytes], pause_s: float = 0.01) -> threading.Thread:
+    """A thread writing ``pieces`` into the pty once the driver listens, one write per piece."""
+
+    def play():
+        opened.wait(10)
+        for piece in pieces:
+            try:
+                os.write(master, piece)
+            except OSError:  # the test closed the pty
+                return
+            time.sleep(pause_s)
+
+    thread = threading.Thread(target=play, daemon=True)
+    thread.start()
+    return thread
+
+
+def _signalling_driver(settings: SerialSettings) -> SerialSensor:
+    _SignallingSerial.opened = threading.Event()
+    return SerialSensor(settings, serial_factory=lambda port, baud: _SignallingSerial(port, baud, timeout=0))
+
+
+def test_ascii_the_tail_of_a_line_cut_at_open_is_never_a_sample(pty_pair):
+    """Issue 16 defect 3: the port opens inside `-52,0,999`; its tail `52,0,999` parses as a sample."""
+    line = b"-52,0,999\n"
+    driver = _signalling_driver(SerialSettings(port=pty_pair.path, format="ascii", probe_s=0.1))
+    pieces = [line[1:]] + [line] * 300  # the first write is the tail of a line the driver did not see begin
+    player = _play_bytes(
+        pty_pair.master, _SignallingSerial.opened, [b"".join(pieces[i : i + 10]) for i in range(0, 301, 10)]
+    )
+    with driver:
+        blocks = []
+        while player.is_alive():
+            blocks.append(driver.read(0.02))
+        blocks += [driver.read(0.05) for _ in range(3)]
+    raw = np.concatenate([b.accel_raw for b in blocks])
+    assert len(raw) == 300 and np.all(raw == [-52, 0, 999])
+    assert driver.bad_lines == 0 and driver.lost_frames == 0
+
+
+def test_ascii_after_a_resync_the_rest_of_the_cut_line_is_dropped(pty_pair):
+    """64 KiB without a line end is dropped as garbage; the line it ends inside is not a sample either."""
+    line = b"-52,0,999\n"
+    garbage = b"7" * 70_000  # no line end: the driver drops it and resynchronises on the next one
+    pieces = [line * 20, garbage, b"5,0,999\n" + line * 20]
+    driver = _signalling_driver(SerialSettings(port=pty_pair.path, format="ascii", columns="x,y,z", probe_s=0.1))
+    player = _play_bytes(pty_pair.master, _SignallingSerial.opened, pieces, pause_s=0.05)
+    with driver:
+        blocks = []
+        while player.is_alive():
+            blocks.append(driver.read(0.02))
+        blocks += [driver.read(0.05) for _ in range(3)]
+    raw = np.concatenate([b.accel_raw for b in blocks])
+    assert np.all(raw == [-52, 0, 999]) and len(raw) >= 39  # the first line after open is dropped too
+
+
+def test_ascii_without_t_us_junk_lines_do_not_move_the_clock_or_count_as_lost(pty_pair):
+    """Issue 16 defect 4: one junk line per valid line at 1 kHz; the clock is the samples', losses none."""
+    n = 1500
+    lines = [b"%d,0,4096\nzz,%d\n" % (i % 7, i) for i in range(n)]  # a junk line after every sample
+    pieces = [b"".join(lines[i : i + 10]) for i in range(0, n, 10)]
+    driver = _signalling_driver(SerialSettings(port=pty_pair.path, format="ascii", probe_s=0.2))
+    player = _play_bytes(pty_pair.master, _SignallingSerial.opened, pieces)
+    reads = []
+    with driver:
+        while player.is_alive():
+            block = driver.read(0.02)
+            reads.append((time.monotonic_ns(), block))
+        assert driver.sample_rate_hz == pytest.approx(100 * 10 / 1.0, rel=0.5)  # ~10 samples / 10 ms
+    blocks = [b for _, b in reads]
+    t = np.concatenate([b.t_mono_ns for b in blocks])
+    assert driver.lost_frames == 0 and not [g for b in blocks for g in b.gaps]
+    assert driver.bad_lines >= n - 2
+    assert np.all(np.diff(t) > 0)
+    # Sample spacing is the sample period (the index clock counts samples, not lines): no 2x steps.
+    spacing = np.diff(t)
+    assert np.percentile(spacing, 99) < 1.5e9 / driver.sample_rate_hz
+    # A sample is never stamped after the read that returned it.
+    for read_ns, block in reads:
+        if len(block):
+            assert block.t_mono_ns[-1] <= read_ns
+
+
+def test_binary_rate_probe_with_repeated_t_us_measures_samples_per_device_second(pty_pair):
+    """Issue 16 defect 8: a bridge stamping two samples with each t_us (2 kHz on a 1 ms clock) is a 2 kHz sensor."""
+    frames = [encode_frame(seq, 5_000_000 + (seq // 2) * 1000, (0, 0, 4096)) for seq in range(2000)]
+    pieces = [b"".join(frames[i : i + 20]) for i in range(0, 2000, 20)]
+    driver = _signalling_driver(SerialSettings(port=pty_pair.path, format="binary", probe_s=0.2))
+    player = _play_bytes(pty_pair.master, _SignallingSerial.opened, pieces)
+    with driver:
+        assert driver.sample_rate_hz == pytest.approx(2000, rel=0.01)
+        while player.is_alive():
+            driver.read(0.02)
+
+
+def test_binary_rate_probe_refuses_a_t_us_that_does_not_advance(pty_pair):
+    """A t_us stuck at one value gives no rate: a clear error, not a 1e9 Hz sensor."""
+    frames = [encode_frame(seq, 777, (0, 0, 4096)) for seq in range(1000)]
+    pieces = [b"".join(frames[i : i + 10]) for i in range(0, 1000, 10)]
+    driver = _signalling_driver(SerialSettings(port=pty_pair.path, format="binary", probe_s=0.1, timeout_s=0.5))
+    _play_bytes(pty_pair.master, _SignallingSerial.opened, pieces)
+    with pytest.raises(DriverError) as exc:
+        driver.open()
+    message = str(exc.value)
+    assert message.startswith(f"serial port {pty_pair.path}: ") and "t_us" in message and "rate_hz" in message
+    assert "\n" not in message

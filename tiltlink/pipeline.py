@@ -54,6 +54,9 @@ _SMALL_TAIL = 256  # larger blocks on the numpy path, with one tick or none, tak
 _RAD_PER_DEG = math.pi / 180.0  # np.radians(x) is x * this, np.degrees(x) x * _DEG_PER_RAD (the same bits)
 _DEG_PER_RAD = 180.0 / math.pi
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
+# Start-up (issue 16): a fresh pipeline's filter starts settled on the per-axis median of its first
+# _START_SAMPLES finite samples, not on the first one alone (a cut line's tail read at open, a glitch).
+_START_SAMPLES = 5
 
 
 @dataclass
@@ -112,6 +115,7 @@ class Pipeline:
         self._hold: np.ndarray | list[float] | None = None  # last finite tilt-frame sample
         self._last_nonfinite_ns = _NEVER
         self._last_clip_ns = _NEVER
+        self._start_run: list[np.ndarray] | None = []  # the first finite tilt samples; None once the filter started
 
     def process(self, block: SampleBlock) -> BlockResult:
         n = len(block)
@@ -123,7 +127,8 @@ class Pipeline:
         if self.epoch_ns is None:
             self.epoch_ns = int(t[0])
             self._grid_origin_ns = self.epoch_ns
-        if n <= _SMALL_BLOCK and self._plain(block):
+        starting = self._start_run is not None  # the start-up takes the general path (_start_filter)
+        if n <= _SMALL_BLOCK and not starting and self._plain(block):
             small = self._process_small(block)
             if small is not None:
                 return small
@@ -138,7 +143,7 @@ class Pipeline:
         all_finite = bool(np.isfinite(rows.min()) and np.isfinite(rows.max()))
         delay_rows: np.ndarray | None = None  # per-sample filter delay (the tracked filter's changes)
         filtered_rows: np.ndarray | None = None  # (3, N) when the fixed low-pass filtered the whole block
-        if all_finite:  # what _hold_nonfinite does for an all-finite block
+        if all_finite and not starting:  # what _hold_nonfinite does for an all-finite block
             self._hold = rows[:, -1].copy()
             if tracked:
                 filtered = self._lowpass.process(m_tilt)
@@ -153,6 +158,8 @@ class Pipeline:
             finite = np.all(np.isfinite(m_tilt), axis=1)
             filled = self._hold_nonfinite(m_tilt, finite)
             started = ~np.isnan(filled[:, 0])
+            if starting:
+                started &= self._start_filter(m_tilt, finite)
             filtered = np.full_like(filled, np.nan)
             if tracked:
                 delay_rows = np.full(n, self._lowpass.delay_s)
@@ -165,7 +172,7 @@ class Pipeline:
         if tracked:
             self.group_delay_s = self._lowpass.delay_s
 
-        if n <= _SMALL_TAIL and all_finite and not tracked:
+        if n <= _SMALL_TAIL and filtered_rows is not None:  # all finite, the fixed low-pass, started
             ticks = self._few_ticks_tail(block, filtered_rows)
             if ticks is not None:
                 return BlockResult(block, m_tilt, filtered, ticks)
@@ -179,6 +186,26 @@ class Pipeline:
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
         ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _start_filter(self, m_tilt: np.ndarray, finite: np.ndarray) -> np.ndarray:
+        """Start-up: which rows of the block the filter takes (from the _START_SAMPLES-th finite sample on).
+
+        The filter starts settled on the per-axis median of the first _START_SAMPLES finite tilt
+        samples (carried across blocks) and filters from the last of them on; the samples before
+        it have no filtered value (NaN), so their ticks are rejected as nonfinite. One wrong
+        sample among them cannot move the start; at 1 kHz and 50 Hz output the first tick is
+        rejected, the second is the first that can be valid.
+        """
+        run = self._start_run
+        assert run is not None
+        index = np.flatnonzero(finite)
+        need = _START_SAMPLES - len(run)
+        run.extend(m_tilt[index[:need]])
+        if index.size < need:
+            return np.zeros(finite.shape[0], dtype=bool)
+        self._lowpass.start_settled(np.median(np.array(run), axis=0))
+        self._start_run = None
+        return np.arange(finite.shape[0]) >= index[need - 1]
 
     def _few_ticks_tail(self, block: SampleBlock, filtered_rows: np.ndarray) -> TickBatch | None:
         """The rest of ``process`` for a streaming-size block of finite samples inside the rails, fixed low-pass.
@@ -379,6 +406,8 @@ class Pipeline:
                 self._rate_zi = np.asarray(self._rate_zi, dtype=np.float64) @ (frd @ change @ frd).T
             if self._hold is not None:
                 self._hold = change @ self._hold
+            if self._start_run is not None:
+                self._start_run = [change @ v for v in self._start_run]
             self._rotation = rotation
             self._plain_constants = self._float_constants()
         if config.filter != old.filter:

@@ -150,3 +150,87 @@ class BridgePlayer(threading.Thread):
             self.stop.set()
             return
         self.dropped_bytes += len(data) - written
+
+
+class ReplugPlayer(threading.Thread):
+    """An ascii ``x,y,z`` bridge (no t_us) at ``rate_hz`` behind a stable link, unplugged and plugged back.
+
+    Every write is a random piece of the stream (cut anywhere, inside lines too), so tiltlink opens
+    the port in the middle of a line as often as not. Every ``session_s`` the pty is closed (the
+    port hangs up) and a new one is made and linked at ``link`` (as udev does for a USB bridge);
+    the bridge streams on into it at once. ``replugs`` counts the replugs done.
+    """
+
+    def __init__(
+        self,
+        link: str,
+        m_sensor: np.ndarray,
+        *,
+        replugs: int,
+        session_s: float = 0.7,
+        rate_hz: float = 1000.0,
+        noise_g: float = 0.001,
+        seed: int = 16,
+    ) -> None:
+        super().__init__(daemon=True)
+        self.link = link
+        self.m_sensor = np.asarray(m_sensor, dtype=np.float64)
+        self.target = replugs
+        self.session_s = session_s
+        self.rate_hz = rate_hz
+        self.noise_g = noise_g
+        self.rng = np.random.default_rng(seed)
+        self.stop = threading.Event()
+        self.replugs = 0
+        self.pieces = 0  # writes
+        self.cut_pieces = 0  # writes that did not end at a line end
+        self.pty = self._plug()
+
+    def _plug(self) -> Pty:
+        pty = Pty()
+        tmp = self.link + ".new"
+        os.symlink(pty.path, tmp)
+        os.replace(tmp, self.link)  # atomic: the link always names a live pty or the last one
+        return pty
+
+    def _line(self) -> bytes:
+        c = np.round((self.m_sensor + self.rng.normal(0.0, self.noise_g, 3)) * COUNTS_PER_G).astype(np.int64)
+        return b"%d,%d,%d\n" % (c[0], c[1], c[2])
+
+    def run(self) -> None:
+        period = 1.0 / self.rate_hz
+        t0 = time.monotonic()
+        session_end = t0 + self.session_s
+        pending = b""
+        seq = 0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now >= session_end:
+                if self.replugs >= self.target:
+                    break
+                old = self.pty
+                self.pty = self._plug()
+                old.close()  # the cable comes out: the open port hangs up
+                self.replugs += 1
+                session_end = now + self.session_s
+            due = int((now - t0) * self.rate_hz) + 1
+            while seq < due:
+                pending += self._line()
+                seq += 1
+            cut = int(self.rng.integers(1, len(pending) + 1)) if pending else 0  # a random split
+            piece, pending = pending[:cut], pending[cut:]
+            if piece:
+                written = self._write(piece)
+                pending = piece[written:] + pending  # a full buffer: the rest goes with the next write
+                self.pieces += written > 0
+                self.cut_pieces += written > 0 and not piece[:written].endswith(b"\n")
+            time.sleep(max(0.0, min(0.004, t0 + seq * period - time.monotonic())) + 0.001)
+        self.pty.close()
+
+    def _write(self, data: bytes) -> int:
+        try:
+            flags = fcntl.fcntl(self.pty.master, fcntl.F_GETFL)
+            fcntl.fcntl(self.pty.master, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+            return os.write(self.pty.master, data)
+        except BlockingIOError:
+            return 0

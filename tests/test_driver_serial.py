@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import serial
 from installed import tiltlink_argv as _tiltlink
-from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
+from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty, ReplugPlayer
 from test_run_e2e import Listener
 from tiltlink.drivers import create_driver
 from tiltlink.drivers.serial_bridge import (
@@ -537,3 +537,77 @@ def test_binary_rate_probe_refuses_a_t_us_that_does_not_advance(pty_pair):
     message = str(exc.value)
     assert message.startswith(f"serial port {pty_pair.path}: ") and "t_us" in message and "rate_hz" in message
     assert "\n" not in message
+
+
+def _replug_run(tmp_path: Path, replugs: int) -> dict:
+    """`tiltlink run` on an ascii bridge (x,y,z, no t_us) written in random splits and replugged ``replugs`` times."""
+    roll_deg, pitch_deg = 1.5, -3.0  # a small x: the tail of a cut line is a plausible sample (|m| ~ 1)
+    m_tilt = gravity_from_roll_pitch(np.radians(roll_deg), np.radians(pitch_deg))
+    link = str(tmp_path / "ttyBRIDGE")
+    player = ReplugPlayer(link, m_tilt, replugs=replugs)
+    cfg = tmp_path / "replug.toml"
+    cfg.write_text(
+        '[sensor]\ndriver = "serial"\nreconnect_min_s = 0.05\nreconnect_max_s = 0.2\n'
+        f'[sensor.serial]\nport = "{link}"\nformat = "ascii"\nscale = {1 / COUNTS_PER_G!r}\n'
+        "rate_hz = 1000\nprobe_s = 0.1\ntimeout_s = 0.5\n"
+        "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
+        '[rerun]\nsink = "off"\n'
+    )
+    listener = Listener()
+    player.start()
+    duration_s = replugs * player.session_s + 3.0
+    proc = subprocess.Popen(
+        _tiltlink(
+            "run", "--config", str(cfg), "--duration", str(duration_s), "--connect", f"udpout:127.0.0.1:{listener.port}"
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=tmp_path,
+        text=True,
+    )
+    deadline = time.monotonic() + duration_s + 60
+    while proc.poll() is None and time.monotonic() < deadline:
+        listener.pump()
+    if proc.poll() is None:
+        proc.kill()
+    _, err = proc.communicate(timeout=10)
+    for _ in range(5):
+        listener.pump()
+    player.stop.set()
+    player.join(5)
+    listener.close()
+    att = listener.messages["ATTITUDE"]
+    roll_rad, pitch_rad = mav_roll_pitch_rad(m_tilt)
+    error_deg = np.degrees(np.array([max(abs(a.roll - roll_rad), abs(a.pitch - pitch_rad)) for a in att]))
+    t_ms = np.array([a.time_boot_ms for a in att], dtype=np.int64)
+    return dict(player=player, code=proc.returncode, err=err, error_deg=error_deg, t_ms=t_ms, att=att)
+
+
+def _check_replug_run(run: dict, replugs: int) -> None:
+    player, err = run["player"], run["err"]
+    assert run["code"] == 0, err[-2000:]
+    assert "Traceback" not in err
+    assert player.replugs == replugs and player.cut_pieces > player.pieces // 2  # most writes end inside a line
+    assert len(re.findall(r"sensor back", err)) >= replugs - 1, err[-3000:]
+    error_deg, t_ms = run["error_deg"], run["t_ms"]
+    assert len(t_ms) >= replugs * 10  # ATTITUDE from every session
+    assert np.max(error_deg) < 0.5  # no ATTITUDE from a cut line's tail (or from one sample at a start)
+    step_ms = np.diff(t_ms)
+    assert np.all(step_ms > 0)  # time_boot_ms never goes back, across replugs too
+    # On the 50 Hz grid: 20 ms apart in a session (a tick's sample can be 1 ms late); a longer step only
+    # where the sensor was down (one per replug, a rare UDP drop aside) - never a clock running ahead.
+    assert np.all(t_ms % 20 <= 2)
+    assert np.sum(step_ms > 21) <= replugs + 2
+
+
+@pytest.mark.slow
+@pytest.mark.flaky(reruns=2)
+def test_tiltlink_run_across_replugs_of_an_ascii_bridge_written_in_random_splits(tmp_path):
+    """Issue 16: 10 replugs of a bridge written in random pieces (most writes end inside a line)."""
+    _check_replug_run(_replug_run(tmp_path, 10), 10)
+
+
+@pytest.mark.long
+def test_tiltlink_run_across_100_replugs_of_an_ascii_bridge_written_in_random_splits(tmp_path):
+    run = _replug_run(tmp_path, 100)
+    _check_replug_run(run, 100)

@@ -1,0 +1,1 @@
+"""Numpy reference implementations: what the compiled kernel must reproduce (docs/design.md §3)."""

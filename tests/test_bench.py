@@ -18,7 +18,7 @@ from tiltlink.config import Config, FilterSettings
 from tiltlink.filters import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-SECTIONS = ("Targets", "Accuracy", "Throughput", "Replay", "Streaming", "Filter design")
+SECTIONS = ("Targets", "Accuracy", "Throughput", "Replay", "Streaming", "Streaming on the serial path", "Filter design")
 
 
 def _tables(markdown: str) -> list[list[list[str]]]:
@@ -99,6 +99,11 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     for row in streaming:
         assert row[3] in ("yes", "no")
         assert all(_number(c) >= 0 for c in [row[2], *row[4:]])
+    serial = by_header[
+        ("format", "rate Hz", "tiltlink %", "tiltlink + Rerun %", "paced script %", "ratio", "ratio, Rerun on")
+    ]
+    assert [(r[0], r[1]) for r in serial] == [("ascii", "1000")]  # --quick: one stream
+    assert all(_number(c) > 0 for r in serial for c in r[2:])  # each process ran and used the CPU
     filters = [t[1:] for t in tables if tuple(t[0][:3]) == ("order", "cutoff Hz", "delay ms")]
     assert len(filters) == 2
     assert all(_number(r[2]) > 0 for t in filters for r in t)  # group delay is positive for every design

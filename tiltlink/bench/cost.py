@@ -32,6 +32,7 @@ class Throughput:
     block_samples: dict[int, float]  # block size -> median samples/s of the pipeline
     ahrs_quaternion: float  # median samples/s, ahrs.filters.Tilt default (quaternion) output
     ahrs_angles: float  # ... representation="angles"
+    numpy_script: float  # median samples/s of the obvious numpy script (sosfilt, atan2, gate) on the same samples
     runs: dict[str, list[float]]
     # sensor rate Hz -> median samples/s of (tiltlink in blocks of 16384, ahrs quaternion, ahrs angles): the
     # same default settings at other sensor rates (more samples per 50 Hz tick), informational
@@ -71,6 +72,25 @@ class ThroughputCase:
                 pipeline.process(SampleBlock(t[i : i + bsize], u[i : i + bsize], range_low=low, range_high=high))
         return self.repeats * base / (time.perf_counter() - start)
 
+    def numpy_script(self) -> float:
+        """The obvious numpy script on the same samples, in one call: eq. 8, sosfilt, a tick every
+        period, atan2 roll and pitch, a ±5 % |m| gate. Its best case (one block, no state carried)."""
+        from scipy import signal
+
+        cal = self.config.calibration
+        sos = signal.butter(2, 5.0, fs=self.fs, output="sos")
+        step = max(1, round(self.fs / self.config.output.rate_hz))
+        offset, gain = np.asarray(cal.offset), np.asarray(cal.gain)
+        start = time.perf_counter()
+        for _ in range(self.repeats):
+            m = (self.block.accel_raw - offset) / gain
+            f = signal.sosfilt(sos, m, axis=0)[step - 1 :: step]
+            norm = np.sqrt(np.einsum("ij,ij->i", f, f))
+            keep = np.abs(norm - 1.0) < 0.05
+            np.arctan2(f[keep, 1], f[keep, 2])
+            np.arctan2(f[keep, 0], np.hypot(f[keep, 1], f[keep, 2]))
+        return self.repeats * self.base / (time.perf_counter() - start)
+
     def ahrs(self, representation: str) -> float:
         from ahrs.filters import Tilt
 
@@ -94,6 +114,7 @@ def measure_throughput(plan: Plan, block_sizes: tuple[int, ...] = (4096, 16384))
     runs: dict[str, list[float]] = {f"tiltlink/{b}": [] for b in block_sizes}
     runs["ahrs quaternion"] = []
     runs["ahrs angles"] = []
+    runs["numpy script"] = []
     for rate in THROUGHPUT_RATES_HZ:
         runs.update({f"{rate:g} Hz tiltlink": [], f"{rate:g} Hz ahrs quaternion": [], f"{rate:g} Hz ahrs angles": []})
     for _ in range(plan.throughput_repeats):  # interleaved, so load changes hit all alike
@@ -101,6 +122,7 @@ def measure_throughput(plan: Plan, block_sizes: tuple[int, ...] = (4096, 16384))
             runs[f"tiltlink/{b}"].append(default.pipeline(b))
         runs["ahrs quaternion"].append(default.ahrs("quaternion"))
         runs["ahrs angles"].append(default.ahrs("angles"))
+        runs["numpy script"].append(default.numpy_script())
         for rate in THROUGHPUT_RATES_HZ:
             case = cases[rate]
             runs[f"{rate:g} Hz tiltlink"].append(case.pipeline(16384))
@@ -117,6 +139,7 @@ def measure_throughput(plan: Plan, block_sizes: tuple[int, ...] = (4096, 16384))
         block_samples={b: med[f"tiltlink/{b}"] for b in block_sizes},
         ahrs_quaternion=med["ahrs quaternion"],
         ahrs_angles=med["ahrs angles"],
+        numpy_script=med["numpy script"],
         runs=runs,
         by_rate=by_rate,
     )

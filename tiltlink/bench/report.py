@@ -41,6 +41,14 @@ from tiltlink.bench.scenarios import (
     run_scenario,
     scenarios,
 )
+from tiltlink.bench.serial_stream import (
+    SCRIPT,
+    TILTLINK,
+    TILTLINK_RERUN,
+    SerialStreamCase,
+    SerialStreamCost,
+    measure_serial_stream,
+)
 from tiltlink.config import Config, FilterSettings
 
 # ----------------------------------------------------------------------------- report
@@ -58,6 +66,7 @@ class BenchReport:
     stages: list[StageCost]
     filters: dict[float, list[FilterRow]]
     targets: list[tuple[str, str, bool]]  # (target, measured, met)
+    serial: list[SerialStreamCost] = field(default_factory=list)
     elapsed_s: float = 0.0
     config_throughput: dict[str, float] = field(default_factory=dict)  # configuration -> samples/s
 
@@ -124,12 +133,20 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
             streams.append(measure_stream(plan, work, rate, True, block_s, aligned))
         stages = [measure_stages(rate) for rate in plan.stream_rates_hz]
         say(_md_streams(streams, plan) + _md_stages(stages))
+        serial = [
+            measure_serial_stream(
+                SerialStreamCase(fmt, rate), work / "serial", seconds=plan.serial_s, rounds=plan.serial_rounds
+            )
+            for fmt, rate in plan.serial_cases
+        ]
+        say(_md_serial(serial, plan))
 
     filters = {fs: filter_table(fs) for fs in (400.0, 1000.0)}
     say(_md_filters(filters))
 
     report = BenchReport(plan, machine_line(), accuracy, notes, throughput, replay, streams, stages, filters, [])
     report.config_throughput = config_throughput
+    report.serial = serial
     report.targets = _targets(report)
     say(_md_targets(report.targets))
     report.elapsed_s = time.perf_counter() - started
@@ -152,30 +169,29 @@ class _Printer:
 def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
     out = []
     best_block, best = max(r.throughput.block_samples.items(), key=lambda kv: kv[1])
-    out.append(("pipeline ≥ 5 M samples/s", f"{best / 1e6:.2f} M/s (blocks of {best_block})", best >= 5e6))
-    ratio_q = best / r.throughput.ahrs_quaternion
     ratio_a = best / r.throughput.ahrs_angles
-    out.append(("≥ 2.5 × ahrs Tilt (quaternion output, its default)", f"{ratio_q:.2f} ×", ratio_q >= 2.5))
-    out.append(('≥ 2.5 × ahrs Tilt (representation="angles")', f"{ratio_a:.2f} ×", ratio_a >= 2.5))
-    replay_target = 3.0 * r.replay.samples / 1_000_000
+    ratio_s = best / r.throughput.numpy_script
+    out.append(('pipeline ≥ 2.5 × ahrs Tilt (representation="angles")', f"{ratio_a:.2f} ×", ratio_a >= 2.5))
+    out.append(("pipeline ≥ 2 × the numpy script (sosfilt, atan2, gate)", f"{ratio_s:.2f} ×", ratio_s >= 2.0))
+    replay_target = 1.0 * r.replay.samples / 1_000_000
     out.append(
         (
-            f"replay of {r.replay.samples:,} samples ≤ {replay_target:g} s",
+            f"replay of {r.replay.samples:,} samples ≤ {replay_target:g} s, start-up included",
             f"{r.replay.median_s:.2f} s ({r.replay.startup_s:.2f} s of it process start-up)",
             r.replay.median_s <= replay_target,
         )
     )
+    for s in r.serial:
+        where = f"serial {s.case.fmt} {s.case.rate_hz:g} Hz"
+        a, b = s.ratio(TILTLINK), s.ratio(TILTLINK_RERUN)
+        out.append((f"{where}: CPU ≤ 1.0 × the paced script, Rerun off", f"{a:.2f} ×", a <= 1.0))
+        out.append((f"{where}: CPU ≤ 1.5 × the paced script, Rerun on", f"{b:.2f} ×", b <= 1.5))
     defaults = [s for s in r.streams if default_loop(s)]
-    for s in defaults:
-        if not s.rerun:
-            continue
-        limit = {1000.0: 3.0, 3200.0: 6.0}.get(s.rate_hz)
-        if limit is not None:
-            out.append((f"CPU ≤ {limit:g} % at {s.rate_hz:g} Hz, Rerun on", f"{s.cpu_pct:.1f} %", s.cpu_pct <= limit))
-    rss = max(s.peak_rss_mb for s in r.streams)
-    out.append(("RSS ≤ 250 MB", f"{rss:.0f} MB (largest run)", rss <= 250))
+    off = [s for s in r.streams if not s.rerun] or r.streams
+    rss = max(s.peak_rss_mb for s in off)
+    out.append(("RSS ≤ 150 MB, Rerun off", f"{rss:.0f} MB (largest run)", rss <= 150))
     p99 = max(s.latency_ms["p99"] for s in defaults or r.streams)
-    out.append(("p99 processing latency ≤ 2 ms", f"{p99:.2f} ms (worst run, default loop)", p99 <= 2.0))
+    out.append(("p99 processing latency ≤ 1 ms", f"{p99:.2f} ms (worst run, default loop)", p99 <= 1.0))
     by_key = {a.scenario.key: a for a in r.accuracy}
     if "vibration_3g" in by_key:
         sc = by_key["vibration_3g"].scored
@@ -345,6 +361,7 @@ def _md_throughput(t: Throughput) -> str:
     rows = [[f"tiltlink Pipeline, blocks of {b}", f"{v / 1e6:.2f}"] for b, v in t.block_samples.items()]
     rows.append(["ahrs.filters.Tilt, quaternion (default)", f"{t.ahrs_quaternion / 1e6:.2f}"])
     rows.append(['ahrs.filters.Tilt, representation="angles"', f"{t.ahrs_angles / 1e6:.2f}"])
+    rows.append(["the numpy script: eq. 8, sosfilt, atan2, ±5 % gate, one call", f"{t.numpy_script / 1e6:.2f}"])
     text = (
         f"## Throughput\n\n{t.samples:,} samples in memory, one core; medians of {len(t.runs['ahrs angles'])} runs.\n\n"
     )
@@ -422,6 +439,31 @@ def _md_streams(streams: list[StreamCost], plan: Plan) -> str:
     )
     header = ["rate Hz", "Rerun", "block s", "aligned", "CPU %", "CPU % incl. start", "peak RSS MB"]
     header += ["latency p50 ms", "latency p99 ms", "latency max ms", "tick age p50 ms", "tick age p99 ms"]
+    return text + _table(header, rows) + "\n"
+
+
+def _md_serial(serial: list[SerialStreamCost], plan: Plan) -> str:
+    text = (
+        "## Streaming on the serial path\n\n`tiltlink run` on a serial bridge, against the paced script a user "
+        "would write instead (`tiltlink.bench.paced_script`: sleep to each 50 Hz tick, read what is waiting, "
+        "parse, sosfilt with state, atan2, ±3 % gate, pymavlink ATTITUDE). Each reads a pseudo-terminal that a "
+        "feed process of its own writes in 2 ms bursts, as USB CDC delivers a bridge's data; MAVLink goes to a "
+        f"local UDP reader. CPU % of one core over {plan.serial_s:g} s after start-up and a warm-up; medians of "
+        f"{plan.serial_rounds} rounds, the three run in turn in each round.\n\n"
+    )
+    header = ["format", "rate Hz", f"{TILTLINK} %", f"{TILTLINK_RERUN} %", f"{SCRIPT} %", "ratio", "ratio, Rerun on"]
+    rows = [
+        [
+            s.case.fmt,
+            f"{s.case.rate_hz:g}",
+            f"{s.cpu_pct[TILTLINK]:.2f}",
+            f"{s.cpu_pct[TILTLINK_RERUN]:.2f}",
+            f"{s.cpu_pct[SCRIPT]:.2f}",
+            f"{s.ratio(TILTLINK):.2f}",
+            f"{s.ratio(TILTLINK_RERUN):.2f}",
+        ]
+        for s in serial
+    ]
     return text + _table(header, rows) + "\n"
 
 
@@ -571,6 +613,7 @@ def render(r: BenchReport) -> str:
     w(_md_replay(r.replay))
     w(_md_streams(r.streams, r.plan))
     w(_md_stages(r.stages))
+    w(_md_serial(r.serial, r.plan))
     w("![CPU vs sample rate](cpu_vs_rate.png)\n\n")
     w(_md_filters(r.filters))
     w("![filter delay vs attenuation](filter_delay_attenuation.png)\n")

@@ -42,13 +42,18 @@ class Plan:
     stream_warmup_s: float
     stream_rates_hz: tuple[float, ...]
     stream_block_variants: tuple[tuple[float, float, bool], ...]  # (rate Hz, [sensor] block_s, align_reads), Rerun on
+    serial_cases: tuple[tuple[str, float], ...] = ()  # (bridge format, rate Hz) on a pty, against the paced script
+    serial_s: float = 15.0  # each serial run's measured window, after start-up and warm-up
+    serial_rounds: int = 3  # tiltlink, tiltlink + Rerun and the paced script in turn, this many times
 
     @classmethod
     def make(cls, quick: bool) -> Plan:
         if quick:
-            return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0, 3200.0), ())
+            serial_quick = (("ascii", 1000.0),)
+            return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0, 3200.0), (), serial_quick, 2.0, 1)
         variants = ((1000.0, 0.01, False), (3200.0, 0.01, False))  # the loop before aligned reads: 100 wake-ups/s
-        return cls(False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants)
+        serial = tuple((fmt, rate) for fmt in ("ascii", "binary") for rate in (1000.0, 3200.0))
+        return cls(False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants, serial)
 
 
 # ----------------------------------------------------------------------------- accuracy

@@ -1,0 +1,84 @@
+"""A serial bridge played into a pseudo-terminal by its own process, as a USB CDC bridge delivers it.
+
+``python -m tiltlink.bench.pty_feed --fd N --rate-hz R --format ascii|binary --seconds S`` writes
+int16 counts (4096 per g) of a slowly rocking sensor into the pty master ``N`` (inherited), in
+bursts of ``--burst-ms`` as a USB CDC device hands them to the host, paced on the host clock.
+Every byte is made before the first write, so the feed's own CPU is a write per burst. The bench
+runs it once per measured process, so tiltlink and the paced script read the same stream.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from collections.abc import Sequence
+
+from tiltlink.drivers.serial_bridge import encode_frame
+
+COUNTS_PER_G = 4096  # int16 counts, 4096 per g (a +-8 g part)
+ROCK_DEG = 20.0  # the sensor rocks in pitch and roll by this much ...
+ROCK_HZ = 0.2  # ... this often
+
+
+def counts_at(t_s: float) -> tuple[int, int, int]:
+    """The sensor's counts at time ``t_s``: a pitch and roll rocking, no noise (the stream is the same every run)."""
+    pitch = math.radians(ROCK_DEG) * math.sin(2 * math.pi * ROCK_HZ * t_s)
+    roll = math.radians(ROCK_DEG) * math.cos(2 * math.pi * ROCK_HZ * 0.7 * t_s)
+    g = (math.sin(pitch), math.sin(roll) * math.cos(pitch), math.cos(roll) * math.cos(pitch))
+    return tuple(round(v * COUNTS_PER_G) for v in g)  # type: ignore[return-value]
+
+
+def stream_bytes(fmt: str, rate_hz: float, seconds: float, burst_s: float) -> list[bytes]:
+    """The whole run, one bytes object per burst."""
+    per_burst = max(1, round(rate_hz * burst_s))
+    total = int(rate_hz * seconds)
+    bursts = []
+    for start in range(0, total, per_burst):
+        parts = []
+        for seq in range(start, min(total, start + per_burst)):
+            t_us = round(seq * 1e6 / rate_hz)
+            xyz = counts_at(seq / rate_hz)
+            if fmt == "binary":
+                parts.append(encode_frame(seq, t_us, xyz))
+            else:
+                parts.append(f"{t_us},{xyz[0]},{xyz[1]},{xyz[2]}\n".encode())
+        bursts.append(b"".join(parts))
+    return bursts
+
+
+def feed(fd: int, bursts: Sequence[bytes], burst_s: float) -> int:
+    """Writes each burst at its time; a burst the pty cannot take is dropped, as a UART drops it. Bytes dropped."""
+    os.set_blocking(fd, False)
+    dropped = 0
+    t0 = time.monotonic()
+    for i, data in enumerate(bursts):
+        wait = t0 + i * burst_s - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        try:
+            dropped += len(data) - os.write(fd, data)
+        except BlockingIOError:
+            dropped += len(data)
+        except OSError:  # the reader closed the port
+            break
+    return dropped
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tiltlink.bench.pty_feed")
+    parser.add_argument("--fd", type=int, required=True, help="the pty master, inherited")
+    parser.add_argument("--rate-hz", type=float, default=1000.0)
+    parser.add_argument("--format", choices=("ascii", "binary"), default="ascii")
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--burst-ms", type=float, default=2.0)
+    args = parser.parse_args(argv)
+    burst_s = args.burst_ms / 1e3
+    bursts = stream_bytes(args.format, args.rate_hz, args.seconds, burst_s)
+    feed(args.fd, bursts, burst_s)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,4 +1,4 @@
-"""tiltlink.broad: reading BROAD's HDF5 as published and scoring ticks against its optical truth."""
+"""tiltlink.bench.broad: reading BROAD's HDF5 as published and scoring ticks against its optical truth."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tiltlink import broad
+from tiltlink.bench import broad
 from tiltlink.errors import InputError
 
 DATA = Path(__file__).parent / "data" / "broad"
@@ -44,10 +44,10 @@ def test_pipeline_and_script_on_the_slices_give_the_same_figures_every_run():
     assert len(run.sample_index) == 500  # 10 s of 50 Hz ticks
     assert run.filtered.shape == (2857, 3)
     moving, rest = broad.score(rotation, run).phase(True), broad.score(rotation, run).phase(False)
-    assert (moving.ticks, moving.valid, rest.ticks, rest.valid) == (296, 172, 204, 204)
+    assert (moving.ticks, moving.valid, rest.ticks, rest.valid) == (296, 172, 203, 203)  # the first: start-up
     assert moving.rmse_deg == pytest.approx(3.0367, abs=1e-4)
     assert moving.far_off_share == pytest.approx(12 / 172)
-    assert rest.rmse_deg == pytest.approx(0.2180, abs=1e-4)
+    assert rest.rmse_deg == pytest.approx(0.2152, abs=1e-4)
     script = broad.score(rotation, broad.run_script(rotation, run.sample_index))
     assert (script.phase(True).valid, script.phase(False).valid) == (204, 204)
     assert script.phase(True).rmse_deg == pytest.approx(3.1900, abs=1e-4)

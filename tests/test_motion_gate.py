@@ -9,7 +9,7 @@ import pytest
 from reference.motion_gate import MotionGate, MotionGateSettings
 from scipy.spatial.transform import Rotation
 
-from tiltlink import broad
+from tiltlink.bench import broad
 
 FS = 200.0
 SLICE = Path(__file__).parent / "data" / "broad" / "16_undisturbed_fast_translation_B_31-39s.hdf5"

@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/research/motion_gate.py ../shared/data/broad [--csv curve.csv]
 
-Every trial goes once through the real Pipeline (tiltlink.broad.run_pipeline) and the script; the
+Every trial goes once through the real Pipeline (tiltlink.bench.broad.run_pipeline) and the script; the
 gate (tests/reference/motion_gate.py) runs on the pipeline's own low-passed samples and closes
 ticks the pipeline called valid. Thresholds are chosen on half A and checked on half B; the pooled
 eight are the issue's Done-when. The availability-vs-RMSE data (moving ticks, pooled) is printed
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 
 from reference.motion_gate import MotionGate, MotionGateSettings  # noqa: E402
 
-from tiltlink import broad  # noqa: E402
+from tiltlink.bench import broad  # noqa: E402
 
 HALF_A = ("02", "16", "25", "33")  # choose here: one rotation, one translation, one disturbed, one magnet
 HALF_B = ("07", "11", "27", "30")  # check here

@@ -51,7 +51,7 @@ from scipy import signal
 
 from tiltlink import tilt
 from tiltlink.config import Config, FilterSettings, config_from_dict, mount_matrix
-from tiltlink.filters import butterworth_sos, group_delay_dc_sos_s
+from tiltlink.core.design import butterworth_sos, group_delay_dc_sos_s
 from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 

@@ -1,43 +1,34 @@
-"""SPEC §6: driver samples -> eq. 8 -> mount + trim -> low-pass -> decimate -> eq. 13 -> angles.
+"""docs/design.md §6: driver samples -> eq. 8 -> mount + trim -> low-pass -> ticks -> eq. 13 -> angles.
 
-``Pipeline.process(block)`` takes a SampleBlock (any length, any split of the stream) and
-returns a BlockResult with the output ticks that fell in it. No I/O. Splitting a stream into
-blocks differently gives the same ticks (a test asserts it).
+``Pipeline.process(block)`` takes a SampleBlock (any length, any split of the stream) and returns
+a BlockResult with the output ticks that fell in it. No I/O. The work per sample and per tick is
+the compiled kernel's (tiltlink/core/kernel.c), called once per block (and once more after each
+analysis of the tracked filter); this class designs the coefficients and owns the kernel's state.
+Splitting a stream into blocks differently gives the same ticks, bit for bit.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import math
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiltlink import kernels, tilt
+from tiltlink import tilt
 from tiltlink.calibration import CalibrationModel
-from tiltlink.config import Config, FilterSettings, mount_matrix
-from tiltlink.filters import LowPass, group_delay_dc_s
-from tiltlink.notch import TrackedFilter
-from tiltlink.rates import RateEstimator
-from tiltlink.samples import (
-    REASON_CLIPPED,
-    REASON_NONFINITE,
-    REASON_NORM_HIGH,
-    REASON_NORM_LOW,
-    REASON_VALID,
-    BlockResult,
-    SampleBlock,
-    TickBatch,
-)
-from tiltlink.vibration import VibeLevel, VibrationReport
+from tiltlink.config import Config, mount_matrix
+from tiltlink.core._kernel import ffi, lib
+from tiltlink.core.design import butterworth_sos, first_order_alpha, group_delay_dc_s, longest_delay_s, sosfilt_zi
+from tiltlink.core.tracking import FilterTracking, filter_structure
+from tiltlink.samples import REASON_VALID, REASONS, BlockResult, SampleBlock, TickBatch
+from tiltlink.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
 
-_NEVER = np.iinfo(np.int64).min // 2
-_NO_CONTEXT = contextlib.nullcontext()
-# Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
-_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH = range(5)
-_REASON_OF_CODE = np.array([REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH], object)
+# The kernel's reason codes (kernel.h TL_VALID, TL_NONFINITE, ...) are indexes of this array.
+_REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)
+_PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
+_MAX_TEMP_TERMS = 4  # kernel.h tl_calibration.offset_temp's columns
+_MAX_SECTIONS = 40  # kernel.h tl_cascade_settings.sos's rows
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -45,15 +36,10 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
-# One-tick batches share these (read-only): valid, and reason by code
+# One-tick batches (a read per output tick) share these
 _ONE_VALID = {flag: _read_only(np.array([flag])) for flag in (False, True)}
 _ONE_REASON = [_read_only(_REASON_OF_CODE[code : code + 1].copy()) for code in range(len(_REASON_OF_CODE))]
-_SMALL_BLOCK = 48  # blocks up to this many samples take the plain-float path (Pipeline._process_small; measured
-# after a 20 ms sleep: 354 vs 472 us at 20 samples, equal at 64, numpy ahead beyond)
-_SMALL_TAIL = 256  # larger blocks on the numpy path, with one tick or none, take their tick on plain values too
-_RAD_PER_DEG = math.pi / 180.0  # np.radians(x) is x * this, np.degrees(x) x * _DEG_PER_RAD (the same bits)
-_DEG_PER_RAD = 180.0 / math.pi
-_PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
+assert len(_REASON_OF_CODE) == lib.TL_REASONS
 
 
 @dataclass
@@ -77,272 +63,150 @@ class Pipeline:
         """``epoch_ns``: continue an earlier pipeline's time_boot epoch and tick grid (a reconnected sensor)."""
         config.check_sample_rate(sample_rate_hz)
         self.config = config
-        self.sample_rate_hz = float(sample_rate_hz)
-        cal, mount = config.calibration, config.mount
-        # The full model (issue 3): cross-axis matrix, temperature terms when the block has temp_c.
-        self._calibration = CalibrationModel.from_settings(cal)
-        self._eq8 = bool(np.array_equal(self._calibration.misalignment, np.eye(3)))  # m = (U - a) / b
-        self._offset_col = self._calibration.offset.reshape(3, 1).astype(np.float64)
-        self._gain_col = self._calibration.gain.reshape(3, 1).astype(np.float64)
-        self._delta_u = cal.delta_u
+        self.sample_rate_hz = fs = float(sample_rate_hz)
+        self._state = s = ffi.new("tl_pipeline *")
+        self._out = ffi.new("tl_output *")
+        self._block = ffi.new("tl_block *")
+        lib.tl_pipeline_reset(s)
+        _set_calibration(s.calibration, CalibrationModel.from_settings(config.calibration))
+        mount = config.mount
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
-        self._plain_constants = self._float_constants()  # eq. 8 and the mount as floats, for _process_small
-        self._lowpass: LowPass | TrackedFilter = _make_filter(config, sample_rate_hz)
-        self._rates = RateEstimator(config.rates)
-        self.tick_period_ns = round(1e9 / config.output.rate_hz)
-        self.group_delay_s = _filter_delay_s(self._lowpass)
-        # Vibration report (issue 8): VIBE of the unfiltered samples and clip counts; with the tracked filter only
-        # (the fixed low-pass path keeps its cost), or on request (``enable_vibration_report``).
-        self._vibe: VibeLevel | None = VibeLevel(sample_rate_hz) if config.filter.adaptive else None
-        self.clip_count = np.zeros(3, dtype=np.int64)  # samples at/over the rails, per sensor axis
-        self.clip_total = 0  # samples with any axis at/over the rails
-        # lag compensation's rate smoother (1, 3) and delay follower (1, 1): arrays, or nested lists of
-        # floats after one-tick blocks (_one_tick), the same values
-        self._rate_zi: np.ndarray | list[list[float]] | None = None
-        self._delay_zi: np.ndarray | list[list[float]] | None = None
-        self._last_invalid_tick_ns: int | None = None  # ... and its settling (the first tick counts as a reject)
-        # After a clipped sample the filter output is wrong for about its settling time.
-        self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, sample_rate_hz))
+        _set_matrix(s.mount, self._rotation)
+        s.rates.settings.process_var = config.rates.process_noise**2
+        s.rates.settings.measurement_var = config.rates.measurement_noise**2
+        for vibe in (s.vibe, s.notched_vibe):
+            vibe.settings.floor_alpha = first_order_alpha(VIBE_FLOOR_HZ, fs)
+            vibe.settings.smooth_alpha = first_order_alpha(VIBE_SMOOTH_HZ, fs)
+        self._tracking: FilterTracking | None = None
+        self._new_filter(config)
+        # Vibration report (issue 8): VIBE of the unfiltered samples; with the tracked filter, or on request.
+        s.vibe.enabled = bool(config.filter.adaptive)
         self.counters = PipelineCounters()
         self.epoch_ns: int | None = epoch_ns  # time of the first sample: tick grid origin, time_boot 0
-        self._grid_origin_ns = epoch_ns or 0  # the tick grid: epoch_ns, or the last tick before an output-rate change
-        self.last_valid_tick: tuple[float, float] | None = None  # (pitch_deg, roll_deg), for status
-        self._last_tick_index = -1
-        self._last_tick_ns: int | None = None
-        self._hold: np.ndarray | list[float] | None = None  # last finite tilt-frame sample
-        self._last_nonfinite_ns = _NEVER
-        self._last_clip_ns = _NEVER
+        s.ticks.origin_ns = epoch_ns or 0  # the tick grid: epoch_ns, or the last tick before an output-rate change
+        s.ticks.period_ns = round(1e9 / config.output.rate_hz)
+        self._set_tick_settings(config)
+
+    # ------------------------------------------------------------------ streaming
 
     def process(self, block: SampleBlock) -> BlockResult:
         n = len(block)
-        t = block.t_mono_ns
         self.counters.samples += n
         if n == 0:
             empty = np.zeros((0, 3))
             return BlockResult(block, empty, empty, _empty_ticks())
+        s, b, out = self._state, self._block, self._out
+        t = block.t_mono_ns
         if self.epoch_ns is None:
             self.epoch_ns = int(t[0])
-            self._grid_origin_ns = self.epoch_ns
-        if n <= _SMALL_BLOCK and self._plain(block):
-            small = self._process_small(block)
-            if small is not None:
-                return small
-
-        rows = self._tilt_rows(block)  # (3, N): normalised and mounted, a contiguous row per axis
-        tracked = isinstance(self._lowpass, TrackedFilter)
-        # (N, 3) for the paths that work on samples as rows: C-contiguous for those that filter, since
-        # numpy's reductions add in another order along a strided axis, and a block split must not matter.
-        m_tilt = np.ascontiguousarray(rows.T) if tracked or self._vibe is not None else rows.T
-        # Fast paths (same results): a block with no non-finite and no clipped sample, the usual case,
-        # is checked with whole-block min/max instead of per-row tests.
-        all_finite = bool(np.isfinite(rows.min()) and np.isfinite(rows.max()))
-        delay_rows: np.ndarray | None = None  # per-sample filter delay (the tracked filter's changes)
-        filtered_rows: np.ndarray | None = None  # (3, N) when the fixed low-pass filtered the whole block
-        if all_finite:  # what _hold_nonfinite does for an all-finite block
-            self._hold = rows[:, -1].copy()
-            if tracked:
-                filtered = self._lowpass.process(m_tilt)
-                delay_rows = self._lowpass.delay_s_rows()
-            else:
-                filtered_rows = self._lowpass.process_rows(rows.copy())
-                filtered = filtered_rows.T
-            if self._vibe is not None:
-                self._vibe.process(m_tilt)
-        else:
-            m_tilt = np.ascontiguousarray(m_tilt)
-            finite = np.all(np.isfinite(m_tilt), axis=1)
-            filled = self._hold_nonfinite(m_tilt, finite)
-            started = ~np.isnan(filled[:, 0])
-            filtered = np.full_like(filled, np.nan)
-            if tracked:
-                delay_rows = np.full(n, self._lowpass.delay_s)
-            if started.any():
-                filtered[started] = self._lowpass.process(filled[started])
-                if tracked:
-                    delay_rows[started] = self._lowpass.delay_s_rows()
-                if self._vibe is not None:
-                    self._vibe.process(filled[started])
-        if tracked:
-            self.group_delay_s = self._lowpass.delay_s
-
-        if n <= _SMALL_TAIL and all_finite and not tracked:
-            ticks = self._few_ticks_tail(block, filtered_rows)
-            if ticks is not None:
-                return BlockResult(block, m_tilt, filtered, ticks)
-        at = self._tick_samples(t)
-        last_nonfinite = self._running_last(t, None if all_finite else ~finite, "_last_nonfinite_ns", at)
-        inside = self._inside_rails(block, *self._raw_min_max)
-        if not inside:
-            self._count_clips(block)
-        last_clip = self._running_last(t, None if inside else block.clipped(), "_last_clip_ns", at)
-        delay_s = delay_rows[at] if delay_rows is not None else np.full(at.shape, self.group_delay_s)
-        m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
-        ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
+            s.ticks.origin_ns = self.epoch_ns
+        t_c = ffi.from_buffer("int64_t[]", t)
+        u = np.ascontiguousarray(block.accel_raw)
+        temp = None if block.temp_c is None else np.ascontiguousarray(block.temp_c)
+        k_max = lib.tl_pipeline_tick_bound(s, t_c, n)
+        m_tilt, filtered = np.empty((n, 3)), np.empty((n, 3))
+        tick_t, tick_code, tick_float = np.empty(k_max, np.int64), np.empty(k_max, np.int8), np.empty((k_max, 15))
+        b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
+        b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
+        b.range_low, b.range_high = block.range_low.tolist(), block.range_high.tolist()
+        tracker = self._tracking.tracker if self._tracking is not None else None
+        filter_input = np.empty((n, 3)) if tracker is not None else None
+        out.m_tilt, out.filtered = ffi.from_buffer("double[]", m_tilt), ffi.from_buffer("double[]", filtered)
+        out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
+        out.tick_t_ns, out.tick_reason = ffi.from_buffer("int64_t[]", tick_t), ffi.from_buffer("int8_t[]", tick_code)
+        out.tick_float, out.max_ticks = ffi.from_buffer("double[]", tick_float), k_max
+        out.ticks = out.filter_inputs = 0
+        out.reason_count = [0] * lib.TL_REASONS
+        fed = 0
+        lib.tl_pipeline_process(s, b, 0, out)
+        while out.analysis_due:
+            if filter_input is not None:
+                fed = self._feed_tracker(filter_input, fed)
+            self._analyse_level()
+            lib.tl_pipeline_process(s, b, out.consumed, out)
+        if filter_input is not None:
+            self._feed_tracker(filter_input, fed)
+        ticks = self._tick_batch(tick_t, tick_code, tick_float)
         return BlockResult(block, m_tilt, filtered, ticks)
 
-    def _few_ticks_tail(self, block: SampleBlock, filtered_rows: np.ndarray) -> TickBatch | None:
-        """The rest of ``process`` for a streaming-size block of finite samples inside the rails, fixed low-pass.
-
-        The tick grid on plain ints and a single tick straight to _one_tick, as _process_small does:
-        the numpy tick grid, running-last, delay and gather calls it saves each cost ~10-20 us after
-        the loop has slept. The same ticks and bits (tests/test_pipeline.py). None, with nothing
-        changed, for a block with a clipped sample or more than one tick: the general path follows.
-        """
-        if not self._inside_rails(block, *self._raw_min_max):
-            return None  # a sample at a rail: the general path counts clips
-        times = block.t_mono_ns.tolist()
-        at = self._plain_tick_samples(times, most=1)
-        if at is None:
-            return None  # a second tick: the general path
-        if not at:
+    def _tick_batch(self, tick_t: np.ndarray, tick_code: np.ndarray, tick_float: np.ndarray) -> TickBatch:
+        out, c = self._out, self.counters
+        k = out.ticks
+        if k == 0:
             return _empty_ticks()
-        j = at[0]
-        return self._one_tick(
-            times[j],
-            filtered_rows[:, j].tolist(),
-            self._last_nonfinite_ns,
-            self._last_clip_ns,
-            (self.group_delay_s,),
+        counts = out.reason_count
+        c.ticks += k
+        c.valid += counts[0]
+        for code in range(1, lib.TL_REASONS):
+            if counts[code]:
+                c.rejected[_REASON_OF_CODE[code]] += counts[code]
+        if k == 1:
+            code = int(tick_code[0])
+            valid, reason = _ONE_VALID[code == lib.TL_VALID], _ONE_REASON[code]
+        else:
+            codes = tick_code[:k]
+            valid, reason = codes == lib.TL_VALID, _REASON_OF_CODE[codes]
+        v = tick_float[:k]
+        return TickBatch(
+            t_mono_ns=tick_t[:k],
+            m_tilt=v[:, 0:3],
+            pitch_deg=v[:, 3],
+            roll_deg=v[:, 4],
+            mav_roll_rad=v[:, 5],
+            mav_pitch_rad=v[:, 6],
+            quaternion=v[:, 7:11],
+            rate_frd_rad_s=v[:, 11:14],
+            norm=v[:, 14],
+            valid=valid,
+            reason=reason,
         )
 
-    def _plain_tick_samples(self, times: list[int], most: int | None = None) -> list[int] | None:
-        """_tick_samples on plain ints, for streaming-size blocks; None, with nothing changed, past ``most`` ticks."""
-        origin, period, last = self._grid_origin_ns, self.tick_period_ns, self._last_tick_index
-        at: list[int] = []
-        for j, tj in enumerate(times):
-            index = (tj - origin) // period
-            if index > last:
-                if most is not None and len(at) == most:
-                    return None
-                at.append(j)
-                last = index
-        self._last_tick_index = last
-        return at
+    def _feed_tracker(self, filter_input: np.ndarray, fed: int) -> int:
+        """The filter input since ``fed`` to the peak tracker; new notches go to the kernel."""
+        end = self._out.filter_inputs
+        if end > fed:
+            sos = self._tracking.feed(filter_input[fed:end])
+            if sos is not None:
+                lib.tl_cascade_change(ffi.addressof(self._state.notch), _cascade_settings(sos))
+                self._tracking.changed()
+                self._state.delay_s = self._tracking.delay_s
+        return end
 
-    def _tick_samples(self, t: np.ndarray) -> np.ndarray:
-        """Indexes of the samples that become ticks: each the first whose tick period is past every earlier one's.
+    def _analyse_level(self) -> None:
+        """At an analysis: the adaptive cutoff from the notched signal's VIBE level."""
+        level = np.array(list(self._state.notched_vibe.level_m_s2))
+        sos = self._tracking.analyse_level(level)
+        if sos is not None:
+            lib.tl_cascade_change(ffi.addressof(self._state.lowpass), _cascade_settings(sos))
+            self._tracking.changed()
+            self._state.delay_s = self._tracking.delay_s
 
-        Samples in time order (the usual case) and fewer new periods than samples: the first sample at
-        or after each new period's start, by bisection (t >= origin + j period is period index >= j).
-        Otherwise (time going back, a gap of many periods) every sample's period index. The same ticks.
-        """
-        origin, period, n = self._grid_origin_ns, self.tick_period_ns, t.shape[0]
-        first, last = self._last_tick_index + 1, (int(t[-1]) - origin) // period
-        if last - first < n and (n == 1 or bool((t[1:] >= t[:-1]).all())):
-            if last < first:
-                return np.zeros(0, dtype=np.intp)
-            at = np.searchsorted(t, origin + np.arange(first, last + 1, dtype=np.int64) * period)
-            self._last_tick_index = last
-            return at[np.concatenate(([True], at[1:] != at[:-1]))]
-        tick_index = (t - origin) // period
-        previous = np.concatenate([[self._last_tick_index], tick_index[:-1]])
-        at = np.flatnonzero(tick_index > np.maximum.accumulate(previous))
-        if at.size:
-            self._last_tick_index = int(tick_index[at[-1]])
-        return at
+    # ------------------------------------------------------------------ state and diagnostics
 
-    def _plain(self, block: SampleBlock) -> bool:
-        """eq. 8 and the fixed low-pass (with or without the VIBE level): what _process_small covers."""
-        return (
-            self._eq8
-            and isinstance(self._lowpass, LowPass)
-            and (block.temp_c is None or not self._calibration.has_temperature)
-        )
+    @property
+    def tick_period_ns(self) -> int:
+        return int(self._state.ticks.period_ns)
 
-    def _float_constants(self) -> tuple[list[float], list[float], list[list[float]]]:
-        """eq. 8's offset and gain and the mount rotation as Python floats (the same values)."""
-        return self._offset_col[:, 0].tolist(), self._gain_col[:, 0].tolist(), self._rotation.tolist()
+    @property
+    def group_delay_s(self) -> float:
+        """The filter chain's group delay at DC in use, s."""
+        return float(self._state.delay_s)
 
-    def _process_small(self, block: SampleBlock) -> BlockResult | None:
-        """``process`` for a streaming-size block of finite samples inside the rails, on plain floats; the same bits.
+    @property
+    def last_valid_tick(self) -> tuple[float, float] | None:
+        """(pitch_deg, roll_deg) of the last valid tick, for status."""
+        s = self._state
+        return (float(s.last_valid_pitch_deg), float(s.last_valid_roll_deg)) if s.have_last_valid else None
 
-        A read per output tick is tens of samples, where numpy's cost per call is all there is, and
-        after the loop has slept 20 ms each call costs several times more (cold caches, ~3-4 us a
-        call here): the forty-odd calls of eq. 8, the mount, the filter and the tick grid. Here they
-        are Python floats in the block path's order of operations (_tilt_rows, sosfilt's loop), which
-        cost less cold; a whole process() of 20 samples after a 20 ms sleep went 472 -> 354 us
-        (medians, this machine), equal at 64 samples, hence _SMALL_BLOCK. None, with nothing changed,
-        for a block the block path must take (a non-finite or clipped sample: hold, clip counts).
-        """
-        u = block.accel_raw.tolist()
-        # min() passes over a NaN that is not first; the mount's check below catches it (nan * r is nan).
-        lo = min(min(row) for row in u)
-        hi = max(max(row) for row in u)
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            return None
-        if not self._inside_rails(block, lo, hi):
-            return None  # a sample at a rail: the block path counts clips
-        (o0, o1, o2), (g0, g1, g2), ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)) = self._plain_constants
-        mounted = []
-        check = 0.0  # stays 0.0 unless a value is inf or nan (x - x)
-        for ux, uy, uz in u:
-            x, y, z = (ux - o0) / g0, (uy - o1) / g1, (uz - o2) / g2
-            a, b, c = x * r00 + y * r01 + z * r02, x * r10 + y * r11 + z * r12, x * r20 + y * r21 + z * r22
-            check += (a - a) + (b - b) + (c - c)
-            mounted.append((a, b, c))
-        if check != 0.0:
-            return None  # an overflow to inf: the block path holds it
-        self._raw_min_max = (lo, hi)
-        self._hold = list(mounted[-1])
-        filtered = self._lowpass.process_samples(mounted)
-        if self._vibe is not None:
-            self._vibe.process_samples(mounted)
+    @property
+    def clip_count(self) -> np.ndarray:
+        """(3,) samples at or beyond the rails, per sensor axis."""
+        return np.array(list(self._state.clip_count), dtype=np.int64)
 
-        times = block.t_mono_ns.tolist()
-        at = self._plain_tick_samples(times)
-        if len(at) == 1:
-            j = at[0]
-            ticks = self._one_tick(
-                times[j], list(filtered[j]), self._last_nonfinite_ns, self._last_clip_ns, (self.group_delay_s,)
-            )
-        elif at:
-            k = len(at)
-            ticks = self._ticks(
-                np.array([times[j] for j in at], dtype=np.int64),
-                np.array([filtered[j] for j in at], dtype=np.float64).T.copy(),
-                np.full(k, self._last_nonfinite_ns, dtype=np.int64),
-                np.full(k, self._last_clip_ns, dtype=np.int64),
-                np.full(k, self.group_delay_s),
-            )
-        else:
-            ticks = _empty_ticks()
-        m_tilt = np.array(mounted, dtype=np.float64)
-        return BlockResult(block, m_tilt, np.array(filtered, dtype=np.float64), ticks)
-
-    @staticmethod
-    def _inside_rails(block: SampleBlock, lo: float, hi: float) -> bool:
-        """True when no sample is clipped: all finite and strictly inside every axis's rails (a sufficient test).
-
-        ``lo``, ``hi``: the block's smallest and largest raw value. The rails as plain floats: cheaper
-        than numpy's max and min after the loop has slept.
-        """
-        return lo > max(block.range_low.tolist()) and hi < min(block.range_high.tolist())
-
-    def _tilt_rows(self, block: SampleBlock) -> np.ndarray:
-        """eq. 8 (or the full calibration model), then the mount: (3, N) C-contiguous, a row per tilt-frame axis.
-
-        Rows rather than (N, 3): numpy's loops then run along the samples, not along three columns
-        (eq. 8 on a 16384-sample block: ~4 ns a sample instead of ~16). The same arithmetic per element.
-        """
-        u = block.accel_raw
-        lo, hi = float(u.min()), float(u.max())
-        self._raw_min_max = (lo, hi)  # for _inside_rails
-        if self._eq8 and (block.temp_c is None or not self._calibration.has_temperature):
-            m_sensor = np.empty((3, u.shape[0]))
-            np.subtract(u.T, self._offset_col, out=m_sensor)
-            np.divide(m_sensor, self._gain_col, out=m_sensor)
-        else:
-            m_sensor = np.ascontiguousarray(self._calibration.normalise(u, block.temp_c).T)
-        # The mount as three multiply-adds per row, not a matmul: BLAS sums a single column (a one-sample
-        # block) in another order than a wide block, and any split of the stream must give the same bits.
-        r = self._rotation
-        out = np.empty_like(m_sensor)
-        with np.errstate(invalid="ignore") if not (math.isfinite(lo) and math.isfinite(hi)) else _NO_CONTEXT:
-            for i in range(3):
-                np.multiply(m_sensor[0], r[i, 0], out=out[i])
-                out[i] += m_sensor[1] * r[i, 1]
-                out[i] += m_sensor[2] * r[i, 2]
-        return out
+    @property
+    def clip_total(self) -> int:
+        """Samples with any axis at or beyond the rails."""
+        return int(self._state.clip_total)
 
     def next_tick_ns(self) -> int | None:
         """The sample time from which on the next output tick is taken (None before the first sample).
@@ -352,413 +216,187 @@ class Pipeline:
         """
         if self.epoch_ns is None:
             return None
-        return self._grid_origin_ns + (self._last_tick_index + 1) * self.tick_period_ns
+        ticks = self._state.ticks
+        return int(ticks.origin_ns + (self._state.last_tick_index + 1) * ticks.period_ns)
+
+    def enable_vibration_report(self) -> None:
+        """Computes the VIBE level from the next sample on also with the fixed low-pass (some CPU per sample)."""
+        vibe = self._state.vibe
+        if not vibe.enabled:
+            lib.tl_vibe_reset(ffi.addressof(vibe))
+            vibe.enabled = 1
+
+    def vibration_report(self) -> VibrationReport:
+        """Vibration level, tracked lines and clip counts after the last sample (issue 8)."""
+        s, tracking = self._state, self._tracking
+        peaks = self.config.filter.notch_peaks
+        return VibrationReport(
+            level_m_s2=np.array(list(s.vibe.level_m_s2)) if s.vibe.enabled else np.full(3, np.nan),
+            freq_hz=tracking.lines_hz if tracking is not None else np.full(peaks, np.nan),
+            amplitude_g=tracking.lines_amplitude_g if tracking is not None else np.zeros(peaks),
+            clip_count=self.clip_count,
+            clip_total=self.clip_total,
+            cutoff_hz=float(tracking.cutoff_hz if tracking is not None else self.config.filter.cutoff_hz),
+            delay_s=self.group_delay_s,
+        )
+
+    # ------------------------------------------------------------------ configuration
 
     def reconfigure(self, config: Config) -> None:
         """Applies run-time changes (MAVLink parameters) without a restart and without a jump in the output.
 
-        Changes to [filter] (cutoff, order), [calibration].delta_u, [output].rate_hz and the
-        [mount] trim take effect from the next sample. The low-pass state is carried across: a new
-        filter starts settled on the last output (``LowPass.retune``); a new trim rotates the state
-        with the samples (``LowPass.transform_state``), so the output moves by exactly the trim
-        change, with no transient. A new output rate starts a new tick grid at the last tick.
-        Other settings (calibration constants, mount axes, rates) are taken as they were at start.
+        Changes to [filter] (cutoff, order, notches, adaptive cutoff, lag compensation),
+        [calibration].delta_u, [output].rate_hz and the [mount] trim take effect from the next
+        sample. The filter state is carried across: a new fixed low-pass starts settled on the
+        last output; the tracked filter's changes carry each section's history; a new trim rotates
+        every state with the samples, so the output moves by exactly the trim change. A new output
+        rate starts a new tick grid at the last tick. Other settings (calibration constants, mount
+        axes, rates) are taken as they were at start.
         """
         config.check_sample_rate(self.sample_rate_hz)
-        old = self.config
+        old, s = self.config, self._state
         mount = config.mount
         if (mount.trim_roll_deg, mount.trim_pitch_deg) != (old.mount.trim_roll_deg, old.mount.trim_pitch_deg):
             rotation = tilt.mount_rotation(mount_matrix(old.mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
-            change = rotation @ self._rotation.T
-            self._lowpass.transform_state(change)
-            self._rates.transform_state(change)
-            if self._vibe is not None:  # the VIBE floor follows the rotated samples, as the low-pass does
-                self._vibe.transform_state(change)
-            if self._rate_zi is not None:  # FRD rates: the same rotation seen through FRD = diag(1, -1, -1) FLU
-                frd = np.diag([1.0, -1.0, -1.0])
-                self._rate_zi = np.asarray(self._rate_zi, dtype=np.float64) @ (frd @ change @ frd).T
-            if self._hold is not None:
-                self._hold = change @ self._hold
+            change = np.ascontiguousarray(rotation @ self._rotation.T)
+            lib.tl_pipeline_transform(s, ffi.from_buffer("double[]", change))
+            if self._tracking is not None and self._tracking.tracker is not None:
+                self._tracking.tracker.transform_buffer(change)
             self._rotation = rotation
-            self._plain_constants = self._float_constants()
-        if config.filter != old.filter:
-            if not config.filter.adaptive and isinstance(self._lowpass, LowPass):
-                self._lowpass.retune(config.filter)
-            elif _filter_structure(config.filter) != _filter_structure(old.filter) or not config.filter.adaptive:
-                # A different kind of filter: the new one starts settled on the last output (as retune does).
-                last = self._lowpass.last_output
-                self._lowpass = _make_filter(config, self.sample_rate_hz)
-                if last is not None:
-                    self._lowpass.start_settled(last)
-                if config.filter.adaptive and self._vibe is None:
-                    self._vibe = VibeLevel(self.sample_rate_hz)
+            _set_matrix(s.mount, rotation)
+        f, old_f = config.filter, old.filter
+        if f != old_f:
+            if not f.adaptive and self._tracking is None:  # the fixed low-pass, retuned
+                s.lowpass.settings = _cascade_settings(butterworth_sos(f, self.sample_rate_hz))[0]
+                if s.lowpass.started:
+                    lib.tl_cascade_start_settled(ffi.addressof(s.lowpass), list(s.lowpass.y_last))
+                s.delay_s = group_delay_dc_s(f, self.sample_rate_hz)
+            elif filter_structure(f) != filter_structure(old_f) or not f.adaptive:
+                last = list(s.lowpass.y_last) if s.lowpass.started else None
+                self._new_filter(config)
+                if last is not None:  # a different kind of filter: it starts settled on the last output
+                    lib.tl_cascade_start_settled(ffi.addressof(s.notch), last)
+                    lib.tl_cascade_start_settled(ffi.addressof(s.lowpass), last)
+                if f.adaptive and not s.vibe.enabled:
+                    self.enable_vibration_report()
             else:
-                self._lowpass.retune(config.filter)
-            self.group_delay_s = _filter_delay_s(self._lowpass)
+                notch, lowpass = self._tracking.retune(f)
+                lib.tl_cascade_change(ffi.addressof(s.notch), _cascade_settings(notch))
+                if lowpass is not None:
+                    lib.tl_cascade_change(ffi.addressof(s.lowpass), _cascade_settings(lowpass))
+                s.delay_s = self._tracking.delay_s
         if config.output.rate_hz != old.output.rate_hz:
-            self.tick_period_ns = round(1e9 / config.output.rate_hz)
-            if self._last_tick_ns is not None:
-                self._grid_origin_ns = self._last_tick_ns
-                self._last_tick_index = 0
-        self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, self.sample_rate_hz))
-        self._delta_u = config.calibration.delta_u
+            s.ticks.period_ns = round(1e9 / config.output.rate_hz)
+            if s.have_last_tick:
+                s.ticks.origin_ns = s.last_tick_ns
+                s.last_tick_index = 0
         self.config = config
+        self._set_tick_settings(config)
 
-    def enable_vibration_report(self) -> None:
-        """Computes the VIBE level from the next sample on also with the fixed low-pass (some CPU per sample)."""
-        if self._vibe is None:
-            self._vibe = VibeLevel(self.sample_rate_hz)
-
-    def vibration_report(self) -> VibrationReport:
-        """Vibration level, tracked lines and clip counts after the last sample (issue 8)."""
-        f = self._lowpass
-        tracked = isinstance(f, TrackedFilter)
-        peaks = self.config.filter.notch_peaks
-        return VibrationReport(
-            level_m_s2=self._vibe.level_m_s2.copy() if self._vibe is not None else np.full(3, np.nan),
-            freq_hz=f.lines_hz if tracked else np.full(peaks, np.nan),
-            amplitude_g=f.lines_amplitude_g if tracked else np.zeros(peaks),
-            clip_count=self.clip_count.copy(),
-            clip_total=int(self.clip_total),
-            cutoff_hz=float(f.cutoff_hz if tracked else f.settings.cutoff_hz),
-            delay_s=float(self.group_delay_s),
-        )
-
-    # ------------------------------------------------------------------ helpers
-
-    def _smoothed_rates(self, rates: np.ndarray) -> np.ndarray:
-        """The rate used for lag compensation: the Kalman rate through a first-order low-pass over ticks.
-
-        ArduPilot's LowPassFilter form (alpha = dt / (dt + 1 / 2 pi fc), dt the tick period), state
-        carried across blocks and starting on the first tick; lag_rate_smoothing_hz 0: the rate as is.
-        """
-        fc = self.config.filter.lag_rate_smoothing_hz
-        if fc <= 0 or len(rates) == 0:
-            return rates
-        alpha = self._follower_alpha(1.0 / (2 * np.pi * fc))
-        zi = (1.0 - alpha) * rates[:1] if self._rate_zi is None else np.asarray(self._rate_zi, dtype=np.float64)
-        out, self._rate_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), rates, 0, zi)
-        return out
-
-    def _follower_alpha(self, tau_s: float) -> float:
-        """The first-order low-pass over ticks with time constant tau_s: alpha = dt / (dt + tau), dt a tick."""
-        dt = self.tick_period_ns / 1e9
-        return dt / (dt + tau_s)
-
-    def _prediction_delay_s(self, delay_s: np.ndarray) -> np.ndarray:
-        """The delay lag compensation predicts over: the filter's, through a first-order low-pass over ticks.
-
-        After a change of coefficients (a new cutoff, the adaptive cutoff's steps) the output's
-        actual lag moves to the new group delay over the filter's settling, not at once; following
-        it with a time constant of _PREDICTION_DELAY_TAU_S keeps the prediction, and so the output,
-        free of a step (rate x change of delay).
-        """
-        alpha = self._follower_alpha(_PREDICTION_DELAY_TAU_S)
-        d = np.asarray(delay_s, dtype=np.float64).reshape(-1, 1)
-        zi = (1.0 - alpha) * d[:1] if self._delay_zi is None else np.asarray(self._delay_zi, dtype=np.float64)
-        out, self._delay_zi = kernels.lfilter(np.array([alpha]), np.array([1.0, alpha - 1.0]), d, 0, zi)
-        return out[:, 0]
-
-    def _valid_long_enough(self, valid: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """1.0 for ticks that end at least lag_settle_s of valid ticks, else 0.0 (carried across blocks).
-
-        After rejected ticks (an external acceleration, clipping) the Kalman rate holds what it had,
-        then jumps with the first valid ticks: the rate is not a rotation to predict with until it settles.
-        """
-        if self._last_invalid_tick_ns is None:
-            self._last_invalid_tick_ns = int(t[0])
-        start = np.where(valid, _NEVER, t)  # the latest invalid tick up to each tick
-        last_invalid = np.maximum(np.maximum.accumulate(start), self._last_invalid_tick_ns)
-        self._last_invalid_tick_ns = int(last_invalid[-1])
-        settled = valid & (t - last_invalid >= round(self.config.filter.lag_settle_s * 1e9))
-        return settled.astype(np.float64)
-
-    def _count_clips(self, block: SampleBlock) -> None:
-        u = block.accel_raw
-        with np.errstate(invalid="ignore"):
-            at_rail = np.isfinite(u) & ((u <= block.range_low) | (u >= block.range_high))
-        self.clip_count += at_rail.sum(axis=0)
-        self.clip_total += int(np.any(at_rail, axis=1).sum())
-
-    def _hold_nonfinite(self, m_tilt: np.ndarray, finite: np.ndarray) -> np.ndarray:
-        """Non-finite samples never reach the filter: they repeat the last finite one (NaN before any)."""
-        if finite.all():
-            self._hold = m_tilt[-1].copy()
-            return m_tilt
-        index = np.where(finite, np.arange(len(finite)), -1)
-        index = np.maximum.accumulate(index)
-        source = np.vstack([self._hold if self._hold is not None else np.full(3, np.nan), m_tilt])
-        filled = source[index + 1]
-        self._hold = filled[-1].copy()
-        return filled
-
-    def _running_last(self, t: np.ndarray, flag: np.ndarray | None, attr: str, at: np.ndarray) -> np.ndarray:
-        """At the samples ``at``, the time of the latest flagged sample up to each (carried across blocks).
-
-        ``flag`` None: no sample of the block is flagged.
-        """
-        if flag is None:  # the same value for every sample
-            return np.full(at.shape, getattr(self, attr), dtype=np.int64)
-        last = np.maximum.accumulate(np.where(flag, t, _NEVER))
-        last = np.maximum(last, getattr(self, attr))
-        setattr(self, attr, int(last[-1]))
-        return last[at]
-
-    def _ticks(
-        self, t: np.ndarray, m_rows: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray, delay_s: np.ndarray
-    ) -> TickBatch:
-        """The output ticks from the filtered samples they were taken at, ``m_rows`` (3, K) C-contiguous."""
-        k = t.shape[0]
-        if k == 0:
-            return _empty_ticks()
-        if k == 1:
-            return self._one_tick(int(t[0]), m_rows[:, 0].tolist(), int(last_nonfinite[0]), int(last_clip[0]), delay_s)
-        mx, my, mz = m_rows
-        with np.errstate(invalid="ignore", over="ignore"):
-            norm = np.sqrt(mx * mx + my * my + mz * mz)  # eq. 13 on the filtered sample, before any prediction
-            finite = np.isfinite(mx) & np.isfinite(my) & np.isfinite(mz)
-            # tilt.validity_reason as codes (tests/test_pipeline.py compares): strict bounds, nonfinite first
-            code = (norm <= 1.0 - self._delta_u).astype(np.int8) * _CODE_NORM_LOW
-            code += (norm >= 1.0 + self._delta_u).astype(np.int8) * _CODE_NORM_HIGH
-        code[~finite] = _CODE_NONFINITE
-        first = self._last_tick_ns is None
-        previous_tick = np.concatenate([[t[0] if first else self._last_tick_ns], t[:-1]])
-        # A tick's window is the samples after the previous tick up to and including its own
-        # (for the very first tick: just its own sample).
-        window_start = previous_tick.copy()
-        if first:
-            window_start[0] = t[0] - 1
-        code[(t - last_clip < self._clip_holdoff_ns) & (code != _CODE_NONFINITE)] = _CODE_CLIPPED
-        code[last_nonfinite > window_start] = _CODE_NONFINITE
-        reason = _REASON_OF_CODE[code]
-        valid = code == _CODE_VALID
-
-        dt_s = (t - previous_tick) / 1e9
-        rates = self._rates.update(dt_s, m_rows.T, valid)
-        f = self.config.filter
-        if f.lag_compensation:
-            tau = self._prediction_delay_s(delay_s) * self._valid_long_enough(valid, t)
-            m_rows = _predict_rows(m_rows, self._smoothed_rates(rates), tau, f.lag_limit_deg, f.lag_deadband_deg_s)
-        pitch_deg, roll_deg, mav_roll, mav_pitch, quaternion = tilt.tick_angles(m_rows)
-        self._last_tick_ns = int(t[-1])
-
-        counts = np.bincount(code, minlength=len(_REASON_OF_CODE))
-        if counts[_CODE_VALID]:
-            last = int(np.flatnonzero(valid)[-1])
-            self.last_valid_tick = (float(pitch_deg[last]), float(roll_deg[last]))
-        c = self.counters
-        c.ticks += k
-        c.valid += int(counts[_CODE_VALID])
-        for index in np.flatnonzero(counts[1:]).tolist():
-            c.rejected[_REASON_OF_CODE[index + 1]] += int(counts[index + 1])
-        return TickBatch(
-            t_mono_ns=t.copy(),
-            m_tilt=m_rows.T,
-            pitch_deg=pitch_deg,
-            roll_deg=roll_deg,
-            mav_roll_rad=mav_roll,
-            mav_pitch_rad=mav_pitch,
-            quaternion=quaternion,
-            rate_frd_rad_s=rates,
-            norm=norm,
-            valid=valid,
-            reason=reason,
-        )
-
-    def _one_tick(self, t: int, m: list[float], last_nonfinite: int, last_clip: int, delay_s: np.ndarray) -> TickBatch:
-        """_ticks for a block with one tick (streaming: a read per output tick), on plain floats; the same bits.
-
-        numpy costs about a microsecond a call whatever the length, and _ticks makes some sixty; here
-        the arithmetic is Python floats in _ticks' order of operations (IEEE: the same results), lfilter's
-        one-step recursions are written out as in its C loop, and the transcendental functions stay
-        numpy's, a call for several values at once (numpy's elementwise results do not depend on the
-        array's length). tests/test_pipeline.py compares one-tick blocks with one whole block bit for bit.
-        """
-        mx, my, mz = m
-        norm = math.sqrt(mx * mx + my * my + mz * mz)  # (a non-finite m: inf or nan, as np.sqrt)
-        if not (math.isfinite(mx) and math.isfinite(my) and math.isfinite(mz)):
-            code = _CODE_NONFINITE
-        elif norm <= 1.0 - self._delta_u:
-            code = _CODE_NORM_LOW
-        elif norm >= 1.0 + self._delta_u:
-            code = _CODE_NORM_HIGH
+    def _new_filter(self, config: Config) -> None:
+        """The fixed low-pass, or the tracked filter when notches or the adaptive cutoff are on; not started."""
+        s, f, fs = self._state, config.filter, self.sample_rate_hz
+        lib.tl_cascade_reset(ffi.addressof(s.notch))
+        lib.tl_cascade_reset(ffi.addressof(s.lowpass))
+        lib.tl_vibe_reset(ffi.addressof(s.notched_vibe))
+        s.filter_samples = 0
+        if f.adaptive:
+            self._tracking = tracking = FilterTracking(f, fs)
+            s.notch.settings = _cascade_settings(tracking.notch_sos)[0]
+            s.lowpass.settings = _cascade_settings(tracking.lowpass_sos)[0]
+            s.notched_vibe.enabled = bool(f.adaptive_cutoff)
+            s.analysis_hop, s.analysis_first = tracking.hop, tracking.first_analysis
+            s.delay_s = tracking.delay_s
         else:
-            code = _CODE_VALID
-        first = self._last_tick_ns is None
-        previous_tick = t if first else self._last_tick_ns
-        window_start = t - 1 if first else previous_tick
-        if t - last_clip < self._clip_holdoff_ns and code != _CODE_NONFINITE:
-            code = _CODE_CLIPPED
-        if last_nonfinite > window_start:
-            code = _CODE_NONFINITE
-        valid = code == _CODE_VALID
+            self._tracking = None
+            s.notch.settings.sections = 0
+            s.lowpass.settings = _cascade_settings(butterworth_sos(f, fs))[0]
+            s.notched_vibe.enabled = 0
+            s.analysis_hop = s.analysis_first = 0
+            s.delay_s = group_delay_dc_s(f, fs)
 
-        rates = self._rates.update_one((t - previous_tick) / 1e9, m, valid)
-        f = self.config.filter
-        if f.lag_compensation:
-            tau = self._prediction_delay_one(float(delay_s[0])) * self._valid_long_enough_one(valid, t)
-            mx, my, mz = _predict_one(m, self._smoothed_rate_one(rates), float(tau), f)
-        h_yz, h_xz = np.hypot([my, mx], [mz, mz]).tolist()
-        alpha2, beta2, roll = np.arctan2([mx, my, my], [h_yz, h_xz, mz]).tolist()
-        upside_down = not mz >= 0.0
-        alpha3 = ((math.pi if alpha2 >= 0 else -math.pi) - alpha2) if upside_down else alpha2
-        beta3 = ((math.pi if beta2 >= 0 else -math.pi) - beta2) if upside_down else beta2
-        if roll <= -math.pi:
-            roll = math.pi
-        halves = [roll / 2, alpha2 / 2]
-        (cr, cp), (sr, sp) = np.cos(halves).tolist(), np.sin(halves).tolist()
-        pitch_deg, roll_deg = alpha3 * _DEG_PER_RAD, beta3 * _DEG_PER_RAD
-        self._last_tick_ns = t
-
-        c = self.counters
-        c.ticks += 1
-        if valid:
-            c.valid += 1
-            self.last_valid_tick = (pitch_deg, roll_deg)
-        else:
-            c.rejected[_REASON_OF_CODE[code]] += 1
-        # The float fields are views of one (1, 15) array: two numpy calls for the batch instead of twelve.
-        qw, qx, qy, qz = cr * cp, sr * cp, cr * sp, -sr * sp
-        v = np.array([[mx, my, mz, pitch_deg, roll_deg, roll, alpha2, qw, qx, qy, qz, *rates, norm]])
-        return TickBatch(
-            t_mono_ns=np.array([t], dtype=np.int64),
-            m_tilt=v[:, 0:3],
-            pitch_deg=v[0, 3:4],
-            roll_deg=v[0, 4:5],
-            mav_roll_rad=v[0, 5:6],
-            mav_pitch_rad=v[0, 6:7],
-            quaternion=v[:, 7:11],
-            rate_frd_rad_s=v[:, 11:14],
-            norm=v[0, 14:15],
-            valid=_ONE_VALID[valid],
-            reason=_ONE_REASON[code],
-        )
-
-    def _prediction_delay_one(self, delay_s: float) -> float:
-        """_prediction_delay_s for one tick: lfilter's step y = z + b0 x, z = x b1 - y a1 (b1 = 0)."""
-        alpha = self._follower_alpha(_PREDICTION_DELAY_TAU_S)
-        z = (1.0 - alpha) * delay_s if self._delay_zi is None else float(self._delay_zi[0][0])
-        y = z + alpha * delay_s
-        self._delay_zi = [[delay_s * 0.0 - y * (alpha - 1.0)]]
-        return y
-
-    def _valid_long_enough_one(self, valid: bool, t: int) -> float:
-        """_valid_long_enough for one tick."""
-        if self._last_invalid_tick_ns is None:
-            self._last_invalid_tick_ns = t
-        if not valid:
-            self._last_invalid_tick_ns = max(t, self._last_invalid_tick_ns)
-        return 1.0 if valid and t - self._last_invalid_tick_ns >= round(self.config.filter.lag_settle_s * 1e9) else 0.0
-
-    def _smoothed_rate_one(self, rate: list[float]) -> list[float]:
-        """_smoothed_rates for one tick: lfilter's step y = z + b0 x, z = x b1 - y a1 (b1 = 0) per axis."""
-        fc = self.config.filter.lag_rate_smoothing_hz
-        if fc <= 0:
-            return rate
-        alpha = self._follower_alpha(1.0 / (2 * np.pi * fc))
-        a1 = alpha - 1.0
-        if self._rate_zi is None:
-            z = [(1.0 - alpha) * rate[j] for j in range(3)]
-        else:
-            z = [float(v) for v in self._rate_zi[0]]
-        out = [z[j] + alpha * rate[j] for j in range(3)]
-        self._rate_zi = [[rate[j] * 0.0 - out[j] * a1 for j in range(3)]]
-        return out
+    def _set_tick_settings(self, config: Config) -> None:
+        """eq. 13's delta_u, the clip holdoff and lag compensation (they follow the tick period)."""
+        s, f = self._state, config.filter
+        period_ns = s.ticks.period_ns
+        s.ticks.delta_u = config.calibration.delta_u
+        # After a clipped sample the filter output is wrong for about its settling time.
+        s.ticks.clip_holdoff_ns = period_ns + round(2e9 * longest_delay_s(f, self.sample_rate_hz))
+        s.lag.enabled = bool(f.lag_compensation)
+        s.lag.limit_rad = math.radians(f.lag_limit_deg)
+        s.lag.deadband_rad_s = math.radians(f.lag_deadband_deg_s)
+        s.lag.settle_ns = round(f.lag_settle_s * 1e9)
+        dt = period_ns / 1e9  # the followers over ticks: alpha = dt / (dt + tau)
+        s.delay_follower.alpha = dt / (dt + _PREDICTION_DELAY_TAU_S)
+        fc = f.lag_rate_smoothing_hz
+        s.rate_follower.alpha = dt / (dt + 1.0 / (2 * np.pi * fc)) if fc > 0 else 0.0
 
 
 def predict_forward(
-    m_tilt: np.ndarray,
-    rate_frd_rad_s: np.ndarray,
-    delay_s: np.ndarray,
-    limit_deg: float,
-    deadband_deg_s: float = 0.0,
+    m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float = 0.0
 ) -> np.ndarray:
-    """Lag compensation: m turned forward by the body rate over the filter delay, at most limit_deg.
+    """Lag compensation (kernel.c predict_forward): m turned forward by the body rate over the delay, at most limit_deg.
 
-    dm/dt = -omega x m = m x omega (tilt.perpendicular_rate), so over a delay tau the gravity
-    direction moves by theta = |omega| tau about -omega_hat: m cos theta + (m x omega_hat) sin theta
-    (Rodrigues, omega perpendicular to m), which keeps |m|. (K, 3) rows; omega in FRD, rad/s.
-    Below ``deadband_deg_s`` w0 the rate is taken as noise: |omega| is shrunk to
-    |omega| (1 - (w0 / |omega|)^2), zero at and below w0 (a soft threshold, ~4 % less at 5 w0).
+    dm/dt = -omega x m = m x omega, so over a delay tau the gravity direction moves by
+    theta = |omega| tau about -omega_hat (Rodrigues), which keeps |m|. (K, 3) rows; omega FRD, rad/s.
+    Below ``deadband_deg_s`` w0 the rate is shrunk to |omega| (1 - (w0 / |omega|)^2), zero at and below w0.
     """
     m = np.asarray(m_tilt, dtype=np.float64)
-    rows = np.ascontiguousarray(np.atleast_2d(m).T)
-    rates = np.atleast_2d(np.asarray(rate_frd_rad_s, dtype=np.float64))
-    out = _predict_rows(rows, rates, np.atleast_1d(np.asarray(delay_s, dtype=np.float64)), limit_deg, deadband_deg_s)
-    return out.T.reshape(m.shape)
-
-
-def _predict_one(m: list[float], rate_frd: list[float], tau: float, f: FilterSettings) -> tuple[float, float, float]:
-    """_predict_rows for one tick on plain floats (cos and sin from numpy, as there): the same bits."""
-    wx, wy, wz = rate_frd[0], -rate_frd[1], -rate_frd[2]
-    speed = math.sqrt(wx * wx + wy * wy + wz * wz)
-    w0 = f.lag_deadband_deg_s * _RAD_PER_DEG  # np.radians' product
-    if w0 > 0:
-        shrunk = speed - w0 * w0 / speed if speed > w0 else 0.0
-    else:
-        shrunk = speed
-    theta = shrunk * tau
-    limit = f.lag_limit_deg * _RAD_PER_DEG
-    if theta > limit:
-        theta = limit
-    safe = speed if speed > 0 else 1.0
-    ax, ay, az = wx / safe, wy / safe, wz / safe
-    mx, my, mz = m
-    (cos,), (sin,) = np.cos([theta]).tolist(), np.sin([theta]).tolist()
-    return (
-        mx * cos + (my * az - mz * ay) * sin,
-        my * cos + (mz * ax - mx * az) * sin,
-        mz * cos + (mx * ay - my * ax) * sin,
+    rows = np.array(np.atleast_2d(m), dtype=np.float64, order="C")
+    rates = np.ascontiguousarray(np.broadcast_to(np.asarray(rate_frd_rad_s, dtype=np.float64), rows.shape))
+    tau = np.ascontiguousarray(np.broadcast_to(np.asarray(delay_s, dtype=np.float64), rows.shape[:1]))
+    lag = ffi.new("tl_lag_settings *")
+    lag.enabled, lag.limit_rad, lag.deadband_rad_s = 1, math.radians(limit_deg), math.radians(deadband_deg_s)
+    lib.tl_predict_forward(
+        ffi.from_buffer("double[]", rows),
+        ffi.from_buffer("double[]", rates),
+        ffi.from_buffer("double[]", tau),
+        rows.shape[0],
+        lag,
     )
+    return rows.reshape(m.shape)
 
 
-def _predict_rows(
-    m_rows: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float
-) -> np.ndarray:
-    """predict_forward's rotation on (3, K) rows of m (the pipeline's tick layout; rates (K, 3) FRD)."""
-    wx, wy, wz = rate_frd_rad_s[:, 0], -rate_frd_rad_s[:, 1], -rate_frd_rad_s[:, 2]  # tilt_to_frd
-    speed = np.sqrt(wx * wx + wy * wy + wz * wz)
-    w0 = np.radians(deadband_deg_s)
-    if w0 > 0:
-        above = speed > w0
-        shrunk = np.where(above, speed - w0 * w0 / np.where(above, speed, 1.0), 0.0)
-    else:
-        shrunk = speed
-    theta = np.minimum(shrunk * np.asarray(delay_s, dtype=np.float64), np.radians(limit_deg))
-    safe = np.where(speed > 0, speed, 1.0)
-    ax, ay, az = wx / safe, wy / safe, wz / safe
-    mx, my, mz = m_rows
-    cos, sin = np.cos(theta), np.sin(theta)
-    out = np.empty_like(m_rows)
-    np.add(mx * cos, (my * az - mz * ay) * sin, out=out[0])
-    np.add(my * cos, (mz * ax - mx * az) * sin, out=out[1])
-    np.add(mz * cos, (mx * ay - my * ax) * sin, out=out[2])
-    return out
+def _set_matrix(target: object, matrix: np.ndarray) -> None:
+    for i in range(3):
+        target[i] = [float(v) for v in matrix[i]]
 
 
-def _make_filter(config: Config, sample_rate_hz: float) -> LowPass | TrackedFilter:
-    """The fixed low-pass (SPEC §6 as it was), or the tracked filter when notches or the adaptive cutoff are on."""
-    if config.filter.adaptive:
-        return TrackedFilter(config.filter, sample_rate_hz)
-    return LowPass(config.filter, sample_rate_hz)
+def _set_calibration(target: object, model: CalibrationModel) -> None:
+    """The kernel's calibration model from a CalibrationModel (eq. 8 when T = I)."""
+    target.offset = model.offset.tolist()
+    target.gain = model.gain.tolist()
+    _set_matrix(target.misalignment, model.misalignment)
+    target.temp_ref_c = float(model.temp_ref_c)
+    terms = max(model.offset_temp_coeffs.shape[1], model.gain_temp_coeffs.shape[1]) if model.has_temperature else 0
+    if terms > _MAX_TEMP_TERMS:
+        raise ValueError(f"calibration: {terms} temperature terms, the kernel takes at most {_MAX_TEMP_TERMS}")
+    target.temp_terms = terms
+    for name, coeffs in (("offset_temp", model.offset_temp_coeffs), ("gain_temp", model.gain_temp_coeffs)):
+        padded = np.zeros((3, _MAX_TEMP_TERMS))
+        padded[:, : coeffs.shape[1]] = coeffs[:, :_MAX_TEMP_TERMS]
+        _set_matrix_rows(getattr(target, name), padded)
+    target.paper_eq8 = int(np.array_equal(model.misalignment, np.eye(3)))
 
 
-def _filter_delay_s(f: LowPass | TrackedFilter) -> float:
-    if isinstance(f, TrackedFilter):
-        return f.delay_s
-    return group_delay_dc_s(f.settings, f.sample_rate_hz)
+def _set_matrix_rows(target: object, rows: np.ndarray) -> None:
+    for i in range(rows.shape[0]):
+        target[i] = rows[i].tolist()
 
 
-def _longest_delay_s(config: Config, sample_rate_hz: float) -> float:
-    """The low-pass's delay at its lowest cutoff (the adaptive floor): how long a clipped sample lingers."""
-    f = config.filter
-    lowest = min(f.cutoff_hz, f.cutoff_floor_hz) if f.adaptive_cutoff else f.cutoff_hz
-    return group_delay_dc_s(dataclasses.replace(f, cutoff_hz=lowest), sample_rate_hz)
-
-
-def _filter_structure(f: FilterSettings) -> tuple:
-    """The settings that shape the tracked filter's state (a change of any rebuilds it)."""
-    return (f.notch, f.adaptive_cutoff, f.order, f.notch_peaks, f.notch_harmonics, f.fft_length)
+def _cascade_settings(sos: np.ndarray) -> object:
+    """A tl_cascade_settings for second-order sections (K, 6), with their settled state."""
+    sos = np.ascontiguousarray(sos, dtype=np.float64).reshape(-1, 6)
+    k = sos.shape[0]
+    if k > _MAX_SECTIONS:
+        raise ValueError(f"filter: {k} sections, the kernel takes at most {_MAX_SECTIONS}")
+    settings = ffi.new("tl_cascade_settings *")
+    settings.sections = k
+    if k:
+        ffi.memmove(settings.sos, sos, sos.nbytes)
+        zi = np.ascontiguousarray(sosfilt_zi(sos))
+        ffi.memmove(settings.zi_unit, zi, zi.nbytes)
+    return settings
 
 
 def _empty_ticks() -> TickBatch:

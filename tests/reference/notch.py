@@ -32,9 +32,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
+from reference.filters import VaryingSos, butterworth_sos, group_delay_dc_sos_s
+from reference.vibration import PeakTracker, VibeLevel
 from tiltlink.config import FilterSettings
-from tiltlink.filters import VaryingSos, butterworth_sos, group_delay_dc_sos_s
-from tiltlink.vibration import PeakTracker, VibeLevel
 
 _HOLD_FRAMES = 4  # a slot keeps its notch this many analyses after its line was last seen
 _NEW_SLOT_COST = 0.5  # |ln f ratio| beyond which a line takes a free slot rather than an occupied one

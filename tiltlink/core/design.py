@@ -1,81 +1,86 @@
-"""scipy's compiled filter loops and the Butterworth design, without importing ``scipy.signal``.
+"""Filter design for the kernel's biquad cascades: Butterworth, ArduPilot's notch, settled states, group delay.
 
-``import scipy.signal`` costs about a second (its package imports scipy.stats, scipy.interpolate
-and parses docstrings), which was a third of ``tiltlink replay``'s wall time on 1 M samples and
-most of ``tiltlink run``'s start-up. The pipeline needs only two compiled loops from it, the
-second-order-section filter (``_sosfilt``) and the direct-form-II-transposed filter behind
-``lfilter`` (``_sigtools._linear_filter``), plus ``butter`` and ``sosfilt_zi`` at start. The two
-extension modules are loaded here straight from their files (each imports only numpy), and the
-design functions are scipy's own code for this one case, so the coefficients are the same bits
-(tests/test_kernels.py compares them with ``scipy.signal`` for every order and a grid of
-cutoffs). Should a scipy release move the extensions, the public ``scipy.signal`` is used.
+Closed-form designs on numpy only: ``import scipy.signal`` costs ~1 s on a quiet machine (3.5-6 s
+measured here under load), more than a whole ``tiltlink replay`` of 1 M samples should take. The
+Butterworth design is scipy's own code for this one case (butter -> zpk2sos), so the coefficients
+are scipy's bits; tests/test_design.py compares every function with ``scipy.signal``.
 
-Filter design adapted from scipy.signal._filter_design and _signaltools (BSD-3-Clause,
+Butterworth design adapted from scipy.signal._filter_design and _signaltools (BSD-3-Clause,
 Copyright (c) 2001-2002 Enthought, Inc., 2003-2024 SciPy Developers).
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.machinery
-import importlib.util
-import os
-from types import ModuleType
+import dataclasses
+import math
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from tiltlink.config import FilterSettings
+
+IDENTITY_SECTION = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])  # a disabled notch
 
 
-def _extension(name: str) -> ModuleType | None:
-    """scipy.signal's compiled module ``name`` loaded from its file (not through the package), or None."""
-    import scipy
-
-    folder = os.path.join(os.path.dirname(scipy.__file__), "signal")
-    full = f"scipy.signal.{name}"
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        path = os.path.join(folder, name + suffix)
-        if os.path.exists(path):
-            try:
-                spec = importlib.util.spec_from_file_location(full, path)
-                module = importlib.util.module_from_spec(spec)
-                spec.loader.exec_module(module)
-            except (ImportError, AttributeError, OSError):  # pragma: no cover - a scipy built differently
-                return None
-            return module
-    return None  # pragma: no cover
+def butterworth_sos(settings: FilterSettings, sample_rate_hz: float) -> np.ndarray:
+    """Second-order sections of the low-pass of ``settings`` (cutoff_hz, order) at sample_rate_hz."""
+    return butter_lowpass_sos(settings.order, settings.cutoff_hz, sample_rate_hz)
 
 
-_sosfilt_module = _extension("_sosfilt")
-_sigtools_module = _extension("_sigtools")
-_sosfilt_loop = getattr(_sosfilt_module, "_sosfilt", None)
-_linear_filter = getattr(_sigtools_module, "_linear_filter", None)
+def group_delay_dc_s(settings: FilterSettings, sample_rate_hz: float) -> float:
+    """Group delay of the low-pass at DC, seconds: the lag a slow rotation sees."""
+    return group_delay_dc_sos_s(butterworth_sos(settings, sample_rate_hz), sample_rate_hz)
 
 
-def _signal() -> ModuleType:
-    return importlib.import_module("scipy.signal")
+def longest_delay_s(settings: FilterSettings, sample_rate_hz: float) -> float:
+    """The low-pass's delay at its lowest cutoff (the adaptive floor): how long a clipped sample lingers."""
+    f = settings
+    lowest = min(f.cutoff_hz, f.cutoff_floor_hz) if f.adaptive_cutoff else f.cutoff_hz
+    return group_delay_dc_s(dataclasses.replace(f, cutoff_hz=lowest), sample_rate_hz)
 
 
-def sosfilt_inplace(sos: np.ndarray, rows: np.ndarray, zi: np.ndarray) -> None:
-    """Filters C-contiguous float64 ``rows`` (channels, N) in place; ``zi`` (channels, sections, 2) is updated.
+def group_delay_dc_sos_s(sos: ArrayLike, sample_rate_hz: float) -> float:
+    """Group delay at DC of a filter in second-order sections, seconds, summed over the sections.
 
-    The loop inside ``scipy.signal.sosfilt`` (transposed direct form II per section), without its
-    per-call checks and copies.
+    For a polynomial P(z^-1) = sum_k p_k z^-k the group delay at DC is sum_k k p_k / sum_k p_k
+    samples (the derivative of the phase at w = 0); a section B/A delays by that of B minus that
+    of A, and a cascade by the sum of its sections. Working per section keeps the precision that
+    multiplying the sections out (sos2tf) loses at high order and low cutoff.
     """
-    if _sosfilt_loop is not None:
-        _sosfilt_loop(sos, rows, zi)
-        return
-    y, zf = _signal().sosfilt(sos, rows, axis=-1, zi=zi.transpose(1, 0, 2))
-    rows[:] = y
-    zi[:] = zf.transpose(1, 0, 2)
+    sos = np.asarray(sos, dtype=np.float64).reshape(-1, 6)
+    k = np.arange(3)
+    b, a = sos[:, :3], sos[:, 3:]
+    samples = (b @ k) / b.sum(axis=1) - (a @ k) / a.sum(axis=1)
+    return float(samples.sum()) / float(sample_rate_hz)
 
 
-def lfilter(b: np.ndarray, a: np.ndarray, x: np.ndarray, axis: int, zi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``scipy.signal.lfilter(b, a, x, axis, zi)`` for float64 arrays with ``zi`` of exactly the expected shape.
+def notch_sos(
+    freq_hz: ArrayLike, bandwidth_ratio: float, attenuation_db: float, sample_rate_hz: float, min_hz: float = 0.0
+) -> np.ndarray:
+    """(K, 6) sections of ArduPilot's notch (NotchFilter::calculate, Q = 1 / bandwidth_ratio) at each frequency.
 
-    The same compiled call lfilter makes for len(a) > 1 (same bits), without its argument handling.
+    b = (1 + alpha A^2, -2 cos w0, 1 - alpha A^2), a = (1 + alpha, -2 cos w0, 1 - alpha), over 1 + alpha;
+    alpha = sin(w0) / 2Q, A = 10^(-attenuation_dB / 40). Identity where off: NaN, <= min_hz, or
+    within 2 % of Nyquist (where the notch would cut the band edge only).
     """
-    if _linear_filter is not None:
-        return _linear_filter(b, a, x, axis, zi)
-    return _signal().lfilter(b, a, x, axis=axis, zi=zi)
+    f = np.atleast_1d(np.asarray(freq_hz, dtype=np.float64))
+    on = np.isfinite(f) & (f > min_hz) & (f < 0.49 * sample_rate_hz)
+    w0 = 2 * np.pi * np.where(on, f, 0.25 * sample_rate_hz) / sample_rate_hz
+    alpha = np.sin(w0) * bandwidth_ratio / 2.0
+    a_sq = 10.0 ** (-attenuation_db / 20.0)  # A^2
+    c = -2.0 * np.cos(w0)
+    a0 = 1.0 + alpha
+    sos = np.column_stack(
+        [(1 + alpha * a_sq) / a0, c / a0, (1 - alpha * a_sq) / a0, np.ones_like(f), c / a0, (1 - alpha) / a0]
+    )
+    sos[~on] = IDENTITY_SECTION
+    return sos
+
+
+def first_order_alpha(cutoff_hz: float, sample_rate_hz: float) -> float:
+    """ArduPilot's LowPassFilter gain: alpha = dt / (dt + 1 / (2 pi fc)); y += alpha (x - y)."""
+    dt = 1.0 / sample_rate_hz
+    return dt / (dt + 1.0 / (2 * math.pi * cutoff_hz))
 
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from tiltlink import kernels
+from reference import kernels
 from tiltlink.config import FilterSettings
 
 

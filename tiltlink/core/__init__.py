@@ -1,0 +1,1 @@
+"""The estimator's core: the compiled kernel (kernel.c, bound as ``_kernel``), filter design, tracking decisions."""

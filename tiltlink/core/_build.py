@@ -1,0 +1,29 @@
+"""cffi (API mode) build of tiltlink.core._kernel from kernel.c; run by setup.py's cffi_modules."""
+
+import os
+from pathlib import Path
+
+from cffi import FFI
+
+_HERE = Path(__file__).resolve().parent
+
+
+def _cdef() -> str:
+    """kernel.h without its preprocessor lines: the declarations cffi reads."""
+    lines = (_HERE / "kernel.h").read_text(encoding="utf-8").splitlines()
+    return "\n".join(line for line in lines if not line.lstrip().startswith("#"))
+
+
+ffibuilder = FFI()
+ffibuilder.cdef(_cdef())
+ffibuilder.set_source(
+    "tiltlink.core._kernel",
+    '#include "kernel.h"',
+    sources=[os.path.relpath(_HERE / "kernel.c")],
+    include_dirs=[str(_HERE)],
+    extra_compile_args=["-O2", "-ffp-contract=off", "-std=c99"],
+    libraries=["m"],
+)
+
+if __name__ == "__main__":
+    ffibuilder.compile(verbose=True)

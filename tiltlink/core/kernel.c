@@ -1,0 +1,505 @@
+/* tiltlink's per-sample and per-tick work: the one runtime implementation (kernel.h). */
+#include "kernel.h"
+
+#include <math.h>
+#include <string.h>
+
+#define TL_PI 3.14159265358979323846
+#define TL_DEG_PER_RAD (180.0 / TL_PI)
+#define TL_STANDARD_GRAVITY_M_S2 9.80665
+#define TL_DT_TOLERANCE_S 1e-9 /* a tick interval this close to the last one keeps its F and Q */
+
+/* ================================================================ the tilt math (Łuczak 2008) */
+
+/** @brief Paper eq. 8: m_i = (U_i - a_i) / b_i, sensor frame, g. */
+static inline void luczak_eq8_normalise(const double *u, const double *offset, const double *gain, double *m) {
+    for (int i = 0; i < 3; i++) m[i] = (u[i] - offset[i]) / gain[i];
+}
+
+/** @brief The full model at the reference temperature: m = T diag(1/b) (U - a). */
+static inline void calibration_matrix_model(const double *u, const tl_calibration *c, double *m) {
+    double d[3];
+    for (int j = 0; j < 3; j++) d[j] = u[j] - c->offset[j];
+    for (int i = 0; i < 3; i++) {
+        double acc = 0.0;
+        for (int j = 0; j < 3; j++) acc += d[j] * (c->misalignment[i][j] / c->gain[j]);
+        m[i] = acc;
+    }
+}
+
+/** @brief The full model with temperature terms: m = T ((U - a(temp)) / (b s(temp))). */
+static inline void calibration_temperature_model(const double *u, double temp_c, const tl_calibration *c, double *m) {
+    double dt = temp_c - c->temp_ref_c, scaled[3];
+    for (int j = 0; j < 3; j++) {
+        double offset = 0.0, scale = 0.0;
+        for (int k = 0; k < c->temp_terms; k++) {
+            double power = pow(dt, (double)(k + 1));
+            offset += power * c->offset_temp[j][k];
+            scale += power * c->gain_temp[j][k];
+        }
+        scaled[j] = (u[j] - (c->offset[j] + offset)) / (c->gain[j] * (1.0 + scale));
+    }
+    for (int i = 0; i < 3; i++) {
+        double acc = 0.0;
+        for (int j = 0; j < 3; j++) acc += scaled[j] * c->misalignment[i][j];
+        m[i] = acc;
+    }
+}
+
+/** @brief The mount and trim: m_tilt = R m_sensor, as three multiply-adds per axis. */
+static inline void mount_to_tilt(const double r[3][3], const double *m_sensor, double *m_tilt) {
+    for (int i = 0; i < 3; i++) {
+        double acc = m_sensor[0] * r[i][0];
+        acc += m_sensor[1] * r[i][1];
+        acc += m_sensor[2] * r[i][2];
+        m_tilt[i] = acc;
+    }
+}
+
+static inline int finite3(const double *m) { return isfinite(m[0]) && isfinite(m[1]) && isfinite(m[2]); }
+
+static inline double norm3(const double *m) { return sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]); }
+
+/** @brief Paper eq. 13: valid when 1 - dU < |m| < 1 + dU (strict); non-finite first. */
+static inline int luczak_eq13_reason(const double *m, double norm, double delta_u) {
+    if (!finite3(m)) return TL_NONFINITE;
+    if (norm <= 1.0 - delta_u) return TL_NORM_LOW;
+    if (norm >= 1.0 + delta_u) return TL_NORM_HIGH;
+    return TL_VALID;
+}
+
+/** @brief Paper eq. 9-10: alpha2 = atan(mx / sqrt(my^2 + mz^2)), beta2 = atan(my / sqrt(mx^2 + mz^2)), rad. */
+static inline void luczak_eq9_10(const double *m, double *alpha2, double *beta2) {
+    *alpha2 = atan2(m[0], hypot(m[1], m[2]));
+    *beta2 = atan2(m[1], hypot(m[0], m[2]));
+}
+
+/** @brief Paper eq. 11-12: the full-range angle from eq. 9 or 10's and the sign of mz (+180 at mz < 0, angle 0). */
+static inline double luczak_eq11_12_full_range(double angle2, double mz) {
+    if (mz >= 0.0) return angle2;
+    return (angle2 >= 0 ? TL_PI : -TL_PI) - angle2;
+}
+
+/** @brief docs/design.md §5: aeronautical roll atan2(my, mz) in (-pi, pi]. */
+static inline double mav_roll_rad(const double *m) {
+    double roll = atan2(m[1], m[2]);
+    return roll <= -TL_PI ? TL_PI : roll;
+}
+
+/** @brief docs/design.md §5: the zero-yaw quaternion (w, x, y, z) of roll and pitch. */
+static inline void zero_yaw_quaternion(double roll_rad, double pitch_rad, double *q) {
+    double cr = cos(roll_rad / 2), sr = sin(roll_rad / 2), cp = cos(pitch_rad / 2), sp = sin(pitch_rad / 2);
+    q[0] = cr * cp;
+    q[1] = sr * cp;
+    q[2] = cr * sp;
+    q[3] = -sr * sp;
+}
+
+/** @brief eq. 9-12 and the attitude of one m: pitch_deg, roll_deg, mav roll and pitch (rad), quaternion. */
+static void tilt_attitude(const double *m, double *pitch_deg, double *roll_deg, double *roll_rad, double *pitch_rad,
+                          double *q) {
+    double alpha2, beta2;
+    luczak_eq9_10(m, &alpha2, &beta2);
+    *pitch_deg = luczak_eq11_12_full_range(alpha2, m[2]) * TL_DEG_PER_RAD;
+    *roll_deg = luczak_eq11_12_full_range(beta2, m[2]) * TL_DEG_PER_RAD;
+    *roll_rad = mav_roll_rad(m);
+    *pitch_rad = alpha2;
+    zero_yaw_quaternion(*roll_rad, alpha2, q);
+}
+
+/** @brief The body rate perpendicular to gravity, FRD: (dm/dt x m) / |m|^2, then FLU -> FRD. */
+static inline void perpendicular_rate_frd(const double *m, const double *dm, double *rate) {
+    double c0 = dm[1] * m[2] - dm[2] * m[1], c1 = dm[2] * m[0] - dm[0] * m[2], c2 = dm[0] * m[1] - dm[1] * m[0];
+    double n2 = m[0] * m[0] + m[1] * m[1] + m[2] * m[2];
+    if (!(n2 > 0)) n2 = 1.0;
+    rate[0] = c0 / n2;
+    rate[1] = c1 / n2 * -1.0;
+    rate[2] = c2 / n2 * -1.0;
+}
+
+/** @brief Lag compensation: m turned forward by the rate over tau (Rodrigues), at most limit, deadband w0. */
+static void predict_forward(double *m, const double *rate_frd, double tau_s, const tl_lag_settings *s) {
+    double wx = rate_frd[0], wy = -rate_frd[1], wz = -rate_frd[2];
+    double speed = sqrt(wx * wx + wy * wy + wz * wz), w0 = s->deadband_rad_s, shrunk = speed;
+    if (w0 > 0) shrunk = speed > w0 ? speed - w0 * w0 / speed : 0.0;
+    double theta = shrunk * tau_s;
+    if (theta > s->limit_rad) theta = s->limit_rad;
+    double safe = speed > 0 ? speed : 1.0, ax = wx / safe, ay = wy / safe, az = wz / safe;
+    double c = cos(theta), sn = sin(theta), mx = m[0], my = m[1], mz = m[2];
+    m[0] = mx * c + (my * az - mz * ay) * sn;
+    m[1] = my * c + (mz * ax - mx * az) * sn;
+    m[2] = mz * c + (mx * ay - my * ax) * sn;
+}
+
+/* ================================================================ the stages */
+
+void tl_cascade_reset(tl_cascade *c) {
+    c->started = 0;
+    memset(c->z, 0, sizeof c->z);
+}
+
+void tl_cascade_start_settled(tl_cascade *c, const double *value) {
+    for (int ch = 0; ch < 3; ch++) {
+        for (int s = 0; s < c->settings.sections; s++) {
+            c->z[ch][s][0] = c->settings.zi_unit[s][0] * value[ch];
+            c->z[ch][s][1] = c->settings.zi_unit[s][1] * value[ch];
+        }
+        c->x_prev[ch] = c->x_last[ch] = c->y_last[ch] = value[ch];
+    }
+    c->started = 1;
+}
+
+void tl_cascade_step(tl_cascade *c, const double *x, double *y) {
+    if (!c->started) tl_cascade_start_settled(c, x);
+    int sections = c->settings.sections;
+    for (int ch = 0; ch < 3; ch++) {
+        double v = x[ch];
+        for (int s = 0; s < sections; s++) {
+            const double *k = c->settings.sos[s];
+            double *z = c->z[ch][s];
+            double out = k[0] * v + z[0];
+            z[0] = k[1] * v - k[4] * out + z[1];
+            z[1] = k[2] * v - k[5] * out;
+            v = out;
+        }
+        c->x_prev[ch] = c->x_last[ch];
+        c->x_last[ch] = x[ch];
+        c->y_last[ch] = y[ch] = v;
+    }
+}
+
+void tl_cascade_change(tl_cascade *c, const tl_cascade_settings *settings) {
+    /* New coefficients continuing the same past: each section's last two inputs and outputs (the
+     * direct-form-I history, solved from the state) give the new state, so the output does not jump. */
+    if (c->started) {
+        for (int ch = 0; ch < 3; ch++) {
+            double u_prev = c->x_prev[ch], u_now = c->x_last[ch];
+            for (int s = 0; s < c->settings.sections; s++) {
+                const double *o = c->settings.sos[s], *k = settings->sos[s];
+                double z1 = c->z[ch][s][0], z2 = c->z[ch][s][1], y_now, y_prev;
+                if (o[5] != 0.0) {
+                    y_now = (o[2] * u_now - z2) / o[5];
+                    y_prev = (o[1] * u_now + o[2] * u_prev - o[4] * y_now - z1) / o[5];
+                } else if (o[4] != 0.0) { /* first order */
+                    y_now = (o[1] * u_now - z1) / o[4];
+                    y_prev = y_now;
+                } else { /* a gain (the identity of a disabled notch) */
+                    y_now = o[0] * u_now;
+                    y_prev = o[0] * u_prev;
+                }
+                c->z[ch][s][0] = k[1] * u_now + k[2] * u_prev - k[4] * y_now - k[5] * y_prev;
+                c->z[ch][s][1] = k[2] * u_now - k[5] * y_now;
+                u_prev = y_prev;
+                u_now = y_now;
+            }
+        }
+    }
+    c->settings = *settings;
+}
+
+static void map3(const double *a, double *v) {
+    double x = v[0], y = v[1], z = v[2];
+    for (int i = 0; i < 3; i++) v[i] = a[3 * i] * x + a[3 * i + 1] * y + a[3 * i + 2] * z;
+}
+
+void tl_cascade_transform(tl_cascade *c, const double *matrix) {
+    /* The same linear filter on each channel: mapping the state is filtering the mapped input. */
+    if (!c->started) return;
+    for (int s = 0; s < c->settings.sections; s++) {
+        for (int k = 0; k < 2; k++) {
+            double v[3] = {c->z[0][s][k], c->z[1][s][k], c->z[2][s][k]};
+            map3(matrix, v);
+            for (int ch = 0; ch < 3; ch++) c->z[ch][s][k] = v[ch];
+        }
+    }
+    map3(matrix, c->x_prev);
+    map3(matrix, c->x_last);
+    map3(matrix, c->y_last);
+}
+
+void tl_vibe_reset(tl_vibe *v) {
+    v->started = 0;
+    for (int i = 0; i < 3; i++) v->z_floor[i] = v->z_smooth[i] = v->level_m_s2[i] = 0.0;
+}
+
+void tl_vibe_step(tl_vibe *v, const double *x) {
+    double fa = v->settings.floor_alpha, sa = v->settings.smooth_alpha;
+    if (!v->started) { /* the floor starts on the first sample */
+        for (int i = 0; i < 3; i++) v->z_floor[i] = (1.0 - fa) * x[i];
+        v->started = 1;
+    }
+    for (int i = 0; i < 3; i++) {
+        double floor = v->z_floor[i] + fa * x[i];
+        v->z_floor[i] = x[i] * 0.0 - floor * (fa - 1.0);
+        double d = (x[i] - floor) * TL_STANDARD_GRAVITY_M_S2, d2 = d * d;
+        double mean2 = v->z_smooth[i] + sa * d2;
+        v->z_smooth[i] = d2 * 0.0 - mean2 * (sa - 1.0);
+        v->level_m_s2[i] = sqrt(mean2 < 0.0 ? 0.0 : mean2);
+    }
+}
+
+void tl_rates_reset(tl_rates *r) {
+    r->started = 0;
+    r->have_dt = 0;
+}
+
+static void rates_set_dt(tl_rates *r, double dt) {
+    if (r->have_dt && fabs(dt - r->dt_s) < TL_DT_TOLERANCE_S) return;
+    double var = r->settings.process_var;
+    r->have_dt = 1;
+    r->dt_s = dt;
+    r->q11 = 0.25 * pow(dt, 4.0) * var; /* Q_discrete_white_noise(dim=2, dt, var) */
+    r->q12 = 0.5 * pow(dt, 3.0) * var;
+    r->q22 = pow(dt, 2.0) * var;
+}
+
+void tl_rates_step(tl_rates *r, double dt_s, const double *z, int valid, double *rate_frd) {
+    /* Kalman predict (x = F x, P = F P F' + Q) when dt > 0, and the update with a valid tick
+     * (Joseph form, as filterpy's KalmanFilter); F = [[1, dt], [0, 1]] and H = [1, 0] per axis. */
+    rate_frd[0] = rate_frd[1] = rate_frd[2] = 0.0;
+    if (!r->started) {
+        if (!valid) return;
+        for (int i = 0; i < 3; i++) r->m[i] = z[i], r->v[i] = 0.0;
+        r->p11 = r->settings.measurement_var;
+        r->p12 = 0.0;
+        r->p22 = 1.0;
+        r->started = 1;
+        return;
+    }
+    if (dt_s > 0) {
+        rates_set_dt(r, dt_s);
+        double f = r->dt_s, fp11 = r->p11 + f * r->p12, fp12 = r->p12 + f * r->p22;
+        r->p11 = fp11 + fp12 * f + r->q11;
+        r->p12 = fp12 + r->q12;
+        r->p22 = r->p22 + r->q22;
+        for (int i = 0; i < 3; i++) r->m[i] = r->m[i] + f * r->v[i];
+    }
+    if (valid) {
+        double r2 = r->settings.measurement_var, p11 = r->p11, p12 = r->p12, p22 = r->p22;
+        double s = p11 + r2, k1 = p11 / s, k2 = p12 / s;
+        for (int i = 0; i < 3; i++) {
+            double y = z[i] - r->m[i];
+            r->m[i] = r->m[i] + k1 * y;
+            r->v[i] = r->v[i] + k2 * y;
+        }
+        double a11 = 1.0 - k1, a21 = -k2, t11 = a11 * p11, t12 = a11 * p12;
+        double t21 = a21 * p11 + p12, t22 = a21 * p12 + p22;
+        r->p11 = t11 * a11 + k1 * r2 * k1;
+        r->p12 = t11 * a21 + t12 + k1 * r2 * k2;
+        r->p22 = t21 * a21 + t22 + k2 * r2 * k2;
+    }
+    perpendicular_rate_frd(r->m, r->v, rate_frd);
+}
+
+void tl_follower_reset(tl_follower *f) { f->started = 0; }
+
+void tl_follower_step(tl_follower *f, const double *x, double *y, int channels) {
+    double alpha = f->alpha;
+    if (alpha == 0.0) { /* off */
+        for (int i = 0; i < channels; i++) y[i] = x[i];
+        return;
+    }
+    if (!f->started) {
+        for (int i = 0; i < channels; i++) f->z[i] = (1.0 - alpha) * x[i];
+        f->started = 1;
+    }
+    for (int i = 0; i < channels; i++) {
+        y[i] = f->z[i] + alpha * x[i];
+        f->z[i] = x[i] * 0.0 - y[i] * (alpha - 1.0);
+    }
+}
+
+/* ================================================================ the pipeline */
+
+#define TL_NEVER (INT64_MIN / 2)
+
+void tl_pipeline_reset(tl_pipeline *p) {
+    tl_cascade_reset(&p->notch);
+    tl_cascade_reset(&p->lowpass);
+    tl_vibe_reset(&p->vibe);
+    tl_vibe_reset(&p->notched_vibe);
+    tl_rates_reset(&p->rates);
+    tl_follower_reset(&p->rate_follower);
+    tl_follower_reset(&p->delay_follower);
+    p->filter_samples = 0;
+    p->have_hold = 0;
+    p->last_nonfinite_ns = TL_NEVER;
+    p->last_clip_ns = TL_NEVER;
+    p->last_tick_index = -1;
+    p->have_last_tick = 0;
+    p->have_last_invalid = 0;
+    p->have_last_valid = 0;
+    p->clip_total = 0;
+    for (int i = 0; i < 3; i++) p->clip_count[i] = 0;
+}
+
+static inline int64_t floor_div(int64_t a, int64_t b) {
+    int64_t q = a / b;
+    return (a % b != 0 && ((a < 0) != (b < 0))) ? q - 1 : q;
+}
+
+int64_t tl_pipeline_tick_bound(const tl_pipeline *p, const int64_t *t_mono_ns, int64_t n) {
+    int64_t top = p->last_tick_index;
+    for (int64_t j = 0; j < n; j++) {
+        int64_t index = floor_div(t_mono_ns[j] - p->ticks.origin_ns, p->ticks.period_ns);
+        if (index > top) top = index;
+    }
+    int64_t bound = top - p->last_tick_index;
+    return bound < n ? bound : n;
+}
+
+/** @brief The rejection reason of a tick: eq. 13, then the clip and non-finite holdoffs. */
+static int tick_reason(const tl_pipeline *p, const double *m, double norm, int64_t t, int64_t window_start) {
+    int reason = luczak_eq13_reason(m, norm, p->ticks.delta_u);
+    if (t - p->last_clip_ns < p->ticks.clip_holdoff_ns && reason != TL_NONFINITE) reason = TL_CLIPPED;
+    if (p->last_nonfinite_ns > window_start) reason = TL_NONFINITE;
+    return reason;
+}
+
+/** @brief Lag compensation's settling: 1 for a valid tick after lag.settle_ns of valid ticks, else 0. */
+static double valid_long_enough(tl_pipeline *p, int valid, int64_t t) {
+    if (!p->have_last_invalid) {
+        p->have_last_invalid = 1;
+        p->last_invalid_tick_ns = t;
+    }
+    if (!valid && t > p->last_invalid_tick_ns) p->last_invalid_tick_ns = t;
+    return (valid && t - p->last_invalid_tick_ns >= p->lag.settle_ns) ? 1.0 : 0.0;
+}
+
+/** @brief One output tick from the filtered sample m at time t (delay_s: the filter's group delay there). */
+static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_output *out) {
+    int first = !p->have_last_tick;
+    int64_t previous = first ? t : p->last_tick_ns, window_start = first ? t - 1 : previous;
+    double *row = out->tick_float + out->ticks * TL_TICK_FLOATS, m[3] = {filtered[0], filtered[1], filtered[2]};
+    double norm = norm3(m);
+    int reason = tick_reason(p, m, norm, t, window_start), valid = reason == TL_VALID;
+    double *rate = row + TL_TICK_RATE;
+    tl_rates_step(&p->rates, (double)(t - previous) / 1e9, m, valid, rate);
+    if (p->lag.enabled) {
+        double delay, smoothed[3];
+        tl_follower_step(&p->delay_follower, &p->delay_s, &delay, 1);
+        double tau = delay * valid_long_enough(p, valid, t);
+        tl_follower_step(&p->rate_follower, rate, smoothed, 3);
+        predict_forward(m, smoothed, tau, &p->lag);
+    }
+    tilt_attitude(m, row + TL_TICK_PITCH_DEG, row + TL_TICK_ROLL_DEG, row + TL_TICK_MAV_ROLL, row + TL_TICK_MAV_PITCH,
+                  row + TL_TICK_QUAT);
+    for (int i = 0; i < 3; i++) row[TL_TICK_M + i] = m[i];
+    row[TL_TICK_NORM] = norm;
+    p->have_last_tick = 1;
+    p->last_tick_ns = t;
+    if (valid) {
+        p->have_last_valid = 1;
+        p->last_valid_pitch_deg = row[TL_TICK_PITCH_DEG];
+        p->last_valid_roll_deg = row[TL_TICK_ROLL_DEG];
+    }
+    out->tick_t_ns[out->ticks] = t;
+    out->tick_reason[out->ticks] = (int8_t)reason;
+    out->reason_count[reason]++;
+    out->ticks++;
+}
+
+/** @brief Calibration and mount of one raw sample: m in the tilt frame, g. */
+static void pipeline_tilt_sample(const tl_pipeline *p, const double *u, const double *temp_c, double *m_tilt) {
+    double m_sensor[3];
+    const tl_calibration *c = &p->calibration;
+    if (temp_c != NULL && c->temp_terms > 0)
+        calibration_temperature_model(u, *temp_c, c, m_sensor);
+    else if (c->paper_eq8)
+        luczak_eq8_normalise(u, c->offset, c->gain, m_sensor);
+    else
+        calibration_matrix_model(u, c, m_sensor);
+    mount_to_tilt(p->mount, m_sensor, m_tilt);
+}
+
+/** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail). */
+static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double *u, int64_t t) {
+    int any = 0;
+    for (int i = 0; i < 3; i++) {
+        if (isfinite(u[i]) && (u[i] <= b->range_low[i] || u[i] >= b->range_high[i])) {
+            p->clip_count[i]++;
+            any = 1;
+        }
+    }
+    if (any) {
+        p->clip_total++;
+        if (t > p->last_clip_ns) p->last_clip_ns = t;
+    }
+}
+
+void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_output *out) {
+    /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, and the
+     * tick grid; returns early after a sample that completes an analysis window (out->analysis_due). */
+    out->analysis_due = 0;
+    int64_t j = start;
+    for (; j < b->n; j++) {
+        const double *u = b->accel_raw + 3 * j;
+        int64_t t = b->t_mono_ns[j];
+        double *m_tilt = out->m_tilt + 3 * j, *filtered = out->filtered + 3 * j;
+        pipeline_tilt_sample(p, u, b->temp_c ? b->temp_c + j : NULL, m_tilt);
+        if (finite3(m_tilt)) {
+            for (int i = 0; i < 3; i++) p->hold[i] = m_tilt[i];
+            p->have_hold = 1;
+        } else if (t > p->last_nonfinite_ns) {
+            p->last_nonfinite_ns = t;
+        }
+        pipeline_count_clips(p, b, u, t);
+        if (p->have_hold) { /* non-finite samples repeat the last finite one; none before the first */
+            double notched[3];
+            if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, p->hold, sizeof p->hold);
+            if (p->vibe.enabled) tl_vibe_step(&p->vibe, p->hold);
+            tl_cascade_step(&p->notch, p->hold, notched);
+            if (p->notched_vibe.enabled) tl_vibe_step(&p->notched_vibe, notched);
+            tl_cascade_step(&p->lowpass, notched, filtered);
+            p->filter_samples++;
+        } else {
+            filtered[0] = filtered[1] = filtered[2] = NAN;
+        }
+        int64_t index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
+        if (index > p->last_tick_index && out->ticks < out->max_ticks) {
+            p->last_tick_index = index;
+            pipeline_tick(p, t, filtered, out);
+        }
+        if (p->have_hold && p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
+            p->filter_samples % p->analysis_hop == 0) {
+            out->analysis_due = 1;
+            j++;
+            break;
+        }
+    }
+    out->consumed = j;
+}
+
+void tl_pipeline_transform(tl_pipeline *p, const double *matrix) {
+    /* A new trim (R_new R_old'): every linear state follows the rotated samples; the caller sets the mount. */
+    tl_cascade_transform(&p->notch, matrix);
+    tl_cascade_transform(&p->lowpass, matrix);
+    if (p->vibe.started) map3(matrix, p->vibe.z_floor);
+    if (p->notched_vibe.started) map3(matrix, p->notched_vibe.z_floor);
+    map3(matrix, p->rates.m);
+    map3(matrix, p->rates.v);
+    if (p->rate_follower.started) { /* FRD rates: the same rotation seen through FRD = diag(1, -1, -1) FLU */
+        double frd[9];
+        for (int i = 0; i < 3; i++)
+            for (int k = 0; k < 3; k++) frd[3 * i + k] = matrix[3 * i + k] * (i == 0 ? 1.0 : -1.0) * (k == 0 ? 1.0 : -1.0);
+        map3(frd, p->rate_follower.z);
+    }
+    if (p->have_hold) map3(matrix, p->hold);
+}
+
+/* ================================================================ the tilt math on arrays */
+
+void tl_tilt_angles(const double *m_tilt, int64_t n, double *pitch_deg, double *roll_deg, double *mav_roll,
+                    double *mav_pitch, double *quaternion) {
+    for (int64_t j = 0; j < n; j++)
+        tilt_attitude(m_tilt + 3 * j, pitch_deg + j, roll_deg + j, mav_roll + j, mav_pitch + j, quaternion + 4 * j);
+}
+
+void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *reason) {
+    for (int64_t j = 0; j < n; j++) reason[j] = (int8_t)luczak_eq13_reason(m_tilt + 3 * j, norm3(m_tilt + 3 * j), delta_u);
+}
+
+void tl_predict_forward(double *m_tilt, const double *rate_frd, const double *tau_s, int64_t n,
+                        const tl_lag_settings *settings) {
+    for (int64_t j = 0; j < n; j++) predict_forward(m_tilt + 3 * j, rate_frd + 3 * j, tau_s[j], settings);
+}

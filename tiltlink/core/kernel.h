@@ -1,0 +1,204 @@
+/* tiltlink's per-sample and per-tick work (docs/design.md §6): one C implementation.
+ *
+ * Every stage has the same shape: a settings struct (coefficients, units in the names), a state
+ * struct, a process function for one sample or tick, and a reset. Python designs the coefficients
+ * and owns the tl_pipeline struct; tl_pipeline_process runs a block.
+ * This header is also the cffi cdef (lines starting with '#' are dropped there), so array sizes
+ * are literal numbers: 3 axes, TL_MAX_SECTIONS = 40, TL_MAX_TEMP_TERMS = 4.
+ */
+#ifndef TILTLINK_KERNEL_H
+#define TILTLINK_KERNEL_H
+#include <stdint.h>
+
+/* Validity reasons, in the order they are checked (tiltlink.samples.REASONS). A new reason is one
+ * entry here (before TL_REASONS), one check in tick_reason, one name in Python's list. */
+enum {
+    TL_VALID = 0,
+    TL_NONFINITE = 1,
+    TL_CLIPPED = 2,
+    TL_NORM_LOW = 3,
+    TL_NORM_HIGH = 4,
+    TL_REASONS = 5
+};
+
+/* Columns of a tick row (tl_output.tick_float). */
+enum {
+    TL_TICK_M = 0,          /* mx, my, mz: filtered (and lag-compensated) m, tilt frame, g */
+    TL_TICK_PITCH_DEG = 3,  /* eq. 11 alpha3 */
+    TL_TICK_ROLL_DEG = 4,   /* eq. 12 beta3 */
+    TL_TICK_MAV_ROLL = 5,   /* docs/design.md §5 phi, rad */
+    TL_TICK_MAV_PITCH = 6,  /* eq. 9 alpha2 = theta, rad */
+    TL_TICK_QUAT = 7,       /* w, x, y, z */
+    TL_TICK_RATE = 11,      /* FRD body rate perpendicular to gravity, rad/s */
+    TL_TICK_NORM = 14,      /* |m| before the lag compensation (eq. 13) */
+    TL_TICK_FLOATS = 15
+};
+
+/* ---- calibration: eq. 8 or the full model m = T ((U - a(temp)) / (b s(temp))) ---- */
+typedef struct {
+    double offset[3];             /* a, driver unit */
+    double gain[3];               /* b, driver unit per g */
+    double misalignment[3][3];    /* T, dimensionless */
+    double temp_ref_c;
+    int temp_terms;               /* K: columns of the temperature polynomials (0: none) */
+    double offset_temp[3][4];     /* c[i][k]: coefficient of (temp - ref)^(k+1), driver unit */
+    double gain_temp[3][4];       /* d[i][k]: the same for s - 1 */
+    int paper_eq8;                /* T == I: eq. 8 without the matrix */
+} tl_calibration;
+
+/* ---- a cascade of biquads (transposed direct form II per section, as scipy's sosfilt) ---- */
+typedef struct {
+    int sections;                 /* 0: the cascade is a pass-through */
+    double sos[40][6];            /* b0 b1 b2 a0 a1 a2 per section, a0 = 1 */
+    double zi_unit[40][2];        /* the state settled on a unit input (sosfilt_zi) */
+} tl_cascade_settings;
+
+typedef struct {
+    tl_cascade_settings settings;
+    int started;
+    double z[3][40][2];
+    double x_prev[3];             /* the last two inputs: the direct-form-I history for a change */
+    double x_last[3];
+    double y_last[3];
+} tl_cascade;
+
+/* ---- VIBE (ArduPilot): sample minus a 5 Hz floor, squared, 2 Hz smoothing, square root ---- */
+typedef struct {
+    double floor_alpha;           /* first-order low-pass gains dt / (dt + 1 / (2 pi fc)) */
+    double smooth_alpha;
+} tl_vibe_settings;
+
+typedef struct {
+    tl_vibe_settings settings;
+    int enabled;
+    int started;
+    double z_floor[3];
+    double z_smooth[3];
+    double level_m_s2[3];         /* after the last sample */
+} tl_vibe;
+
+/* ---- the rate Kalman filter: constant velocity on m, the same 2-state filter on each axis ---- */
+typedef struct {
+    double process_var;           /* process_noise^2 */
+    double measurement_var;       /* measurement_noise^2 */
+} tl_rates_settings;
+
+typedef struct {
+    tl_rates_settings settings;
+    int started;
+    int have_dt;
+    double dt_s;                  /* the tick interval F and Q were made for */
+    double q11, q12, q22;
+    double m[3], v[3];            /* state: m and dm/dt, tilt frame */
+    double p11, p12, p22;         /* covariance, the same 2 x 2 block on each axis */
+} tl_rates;
+
+/* ---- a first-order low-pass over ticks (lag compensation's rate and delay followers) ---- */
+typedef struct {
+    double alpha;                 /* 0: off (the input as is) */
+    int started;
+    double z[3];
+} tl_follower;
+
+/* ---- lag compensation ---- */
+typedef struct {
+    int enabled;
+    double limit_rad;
+    double deadband_rad_s;
+    int64_t settle_ns;            /* valid ticks this long before predicting */
+} tl_lag_settings;
+
+/* ---- the tick grid and the validity of a tick ---- */
+typedef struct {
+    int64_t period_ns;
+    int64_t origin_ns;
+    double delta_u;               /* eq. 13 */
+    int64_t clip_holdoff_ns;      /* a clipped sample rejects ticks this long */
+} tl_tick_settings;
+
+typedef struct {
+    tl_calibration calibration;
+    double mount[3][3];           /* m_tilt = R m_sensor (mount and trim) */
+    tl_cascade notch;             /* the tracked notches (0 sections: off) */
+    tl_cascade lowpass;
+    tl_vibe vibe;                 /* VIBE of the unfiltered samples (the report) */
+    tl_vibe notched_vibe;         /* VIBE after the notches (the adaptive cutoff) */
+    tl_rates rates;
+    tl_follower rate_follower;
+    tl_follower delay_follower;
+    tl_lag_settings lag;
+    tl_tick_settings ticks;
+    double delay_s;               /* the filter chain's group delay at DC now */
+    int64_t analysis_hop;         /* filter samples between analyses (0: none) */
+    int64_t analysis_first;       /* the first analysis after this many filter samples */
+    /* state */
+    int64_t filter_samples;       /* samples the filter has taken (non-finite ones held) */
+    int have_hold;
+    double hold[3];               /* last finite tilt-frame sample */
+    int64_t last_nonfinite_ns;
+    int64_t last_clip_ns;
+    int64_t last_tick_index;
+    int have_last_tick;
+    int64_t last_tick_ns;
+    int have_last_invalid;
+    int64_t last_invalid_tick_ns;
+    /* diagnostics */
+    int64_t clip_count[3];        /* samples at or beyond the rails, per sensor axis */
+    int64_t clip_total;           /* samples with any axis there */
+    int have_last_valid;
+    double last_valid_pitch_deg;
+    double last_valid_roll_deg;
+} tl_pipeline;
+
+typedef struct {
+    int64_t n;
+    const int64_t *t_mono_ns;     /* (n,) */
+    const double *accel_raw;      /* (n, 3) driver unit, sensor frame */
+    const double *temp_c;         /* (n,) or NULL */
+    double range_low[3];
+    double range_high[3];
+} tl_block;
+
+typedef struct {
+    double *m_tilt;               /* (n, 3) normalised and mounted, before the filter */
+    double *filtered;             /* (n, 3) after the low-pass (NaN before the first finite sample) */
+    double *filter_input;         /* (n, 3) the samples the filter took (held), or NULL */
+    int64_t *tick_t_ns;           /* (max_ticks,) */
+    int8_t *tick_reason;          /* (max_ticks,) */
+    double *tick_float;           /* (max_ticks, TL_TICK_FLOATS) */
+    int64_t max_ticks;
+    /* written by tl_pipeline_process */
+    int64_t consumed;             /* block samples processed (up to an analysis) */
+    int64_t ticks;
+    int64_t filter_inputs;
+    int analysis_due;
+    int64_t reason_count[5];
+} tl_output;
+
+/* The pipeline */
+void tl_pipeline_reset(tl_pipeline *p);
+int64_t tl_pipeline_tick_bound(const tl_pipeline *p, const int64_t *t_mono_ns, int64_t n);
+void tl_pipeline_process(tl_pipeline *p, const tl_block *block, int64_t start, tl_output *out);
+void tl_pipeline_transform(tl_pipeline *p, const double *matrix);
+
+/* The stages, one shape each */
+void tl_cascade_reset(tl_cascade *c);
+void tl_cascade_step(tl_cascade *c, const double *x, double *y);
+void tl_cascade_start_settled(tl_cascade *c, const double *value);
+void tl_cascade_change(tl_cascade *c, const tl_cascade_settings *settings);
+void tl_cascade_transform(tl_cascade *c, const double *matrix);
+void tl_vibe_reset(tl_vibe *v);
+void tl_vibe_step(tl_vibe *v, const double *x);
+void tl_rates_reset(tl_rates *r);
+void tl_rates_step(tl_rates *r, double dt_s, const double *z, int valid, double *rate_frd);
+void tl_follower_reset(tl_follower *f);
+void tl_follower_step(tl_follower *f, const double *x, double *y, int channels);
+
+/* The tilt math on arrays of samples (tiltlink.tilt) */
+void tl_tilt_angles(const double *m_tilt, int64_t n, double *pitch_deg, double *roll_deg,
+                    double *mav_roll_rad, double *mav_pitch_rad, double *quaternion);
+void tl_predict_forward(double *m_tilt, const double *rate_frd, const double *tau_s, int64_t n,
+                        const tl_lag_settings *settings);
+void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *reason);
+
+#endif

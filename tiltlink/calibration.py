@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltlink.errors import InputError
-from tiltlink.tilt import mount_rotation, normalise, normalise_matrix
+from tiltlink.tilt import calibrate, calibration_struct, mount_rotation
 
 
 class CalibrationError(InputError):
@@ -137,16 +137,21 @@ class CalibrationModel:
     def normalise(self, u: ArrayLike, temp_c: ArrayLike | None = None) -> np.ndarray:
         """m (g, sensor frame) for a sample (3,) or block (N, 3); temp_c None: at the reference temperature.
 
-        With T = I and no temperature terms this is ``tilt.normalise`` (eq. 8), bit for bit.
+        With T = I and no temperature terms this is ``tilt.normalise`` (eq. 8). The kernel's model
+        (kernel.c calibrate_sample), as the pipeline runs it.
         """
-        if temp_c is None or not self.has_temperature:
-            if np.array_equal(self.misalignment, np.eye(3)):
-                return normalise(u, self.offset, self.gain)
-            return normalise_matrix(u, self.offset, self.matrix)
-        u = np.asarray(u, dtype=np.float64)
-        with np.errstate(invalid="ignore"):
-            scaled = (u - self.offset_at(temp_c)) / (self.gain * self.gain_scale_at(temp_c))
-            return scaled @ self.misalignment.T
+        return calibrate(self.kernel_struct(), u, temp_c)
+
+    def kernel_struct(self) -> object:
+        """The model as the kernel's ``tl_calibration``."""
+        return calibration_struct(
+            self.offset,
+            self.gain,
+            self.misalignment,
+            self.temp_ref_c,
+            self.offset_temp_coeffs if self.has_temperature else None,
+            self.gain_temp_coeffs if self.has_temperature else None,
+        )
 
     def to_reference(self, u: ArrayLike, temp_c: ArrayLike) -> np.ndarray:
         """Raw readings taken at temp_c, corrected to what they would be at temp_ref_c (same driver unit)."""

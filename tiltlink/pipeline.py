@@ -27,7 +27,6 @@ from tiltlink.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
 # The kernel's reason codes (kernel.h TL_VALID, TL_NONFINITE, ...) are indexes of this array.
 _REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
-_MAX_TEMP_TERMS = 4  # kernel.h tl_calibration.offset_temp's columns
 _MAX_SECTIONS = 40  # kernel.h tl_cascade_settings.sos's rows
 
 
@@ -68,7 +67,7 @@ class Pipeline:
         self._out = ffi.new("tl_output *")
         self._block = ffi.new("tl_block *")
         lib.tl_pipeline_reset(s)
-        _set_calibration(s.calibration, CalibrationModel.from_settings(config.calibration))
+        s.calibration = CalibrationModel.from_settings(config.calibration).kernel_struct()[0]
         mount = config.mount
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
         _set_matrix(s.mount, self._rotation)
@@ -360,28 +359,6 @@ def predict_forward(
 def _set_matrix(target: object, matrix: np.ndarray) -> None:
     for i in range(3):
         target[i] = [float(v) for v in matrix[i]]
-
-
-def _set_calibration(target: object, model: CalibrationModel) -> None:
-    """The kernel's calibration model from a CalibrationModel (eq. 8 when T = I)."""
-    target.offset = model.offset.tolist()
-    target.gain = model.gain.tolist()
-    _set_matrix(target.misalignment, model.misalignment)
-    target.temp_ref_c = float(model.temp_ref_c)
-    terms = max(model.offset_temp_coeffs.shape[1], model.gain_temp_coeffs.shape[1]) if model.has_temperature else 0
-    if terms > _MAX_TEMP_TERMS:
-        raise ValueError(f"calibration: {terms} temperature terms, the kernel takes at most {_MAX_TEMP_TERMS}")
-    target.temp_terms = terms
-    for name, coeffs in (("offset_temp", model.offset_temp_coeffs), ("gain_temp", model.gain_temp_coeffs)):
-        padded = np.zeros((3, _MAX_TEMP_TERMS))
-        padded[:, : coeffs.shape[1]] = coeffs[:, :_MAX_TEMP_TERMS]
-        _set_matrix_rows(getattr(target, name), padded)
-    target.paper_eq8 = int(np.array_equal(model.misalignment, np.eye(3)))
-
-
-def _set_matrix_rows(target: object, rows: np.ndarray) -> None:
-    for i in range(rows.shape[0]):
-        target[i] = rows[i].tolist()
 
 
 def _cascade_settings(sos: np.ndarray) -> object:

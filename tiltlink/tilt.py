@@ -1,7 +1,8 @@
 """The tilt math of Łuczak (PAR 7-8/2008), eq. 8-13, and the aeronautical attitude of SPEC §5.
 
-Pure functions over numpy: no I/O, no state. Each takes one sample ``(3,)`` or a block
-``(N, 3)`` with the same body and returns arrays of the matching shape. Frames are named in the
+Pure functions over numpy arrays: no I/O, no state. Each takes one sample ``(3,)`` or a block
+``(N, 3)`` and returns arrays of the matching shape. The equations themselves are the kernel's
+(tiltlink/core/kernel.c), the one implementation the pipeline runs too. Frames are named in the
 arguments: ``*_sensor`` is the chip's own axes, ``*_tilt`` the vehicle's FLU tilt frame.
 """
 
@@ -10,13 +11,64 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from tiltlink.samples import REASON_NONFINITE, REASON_NORM_HIGH, REASON_NORM_LOW, REASON_VALID
+from tiltlink.core._kernel import ffi, lib
+from tiltlink.samples import REASON_VALID, REASONS
+
+_REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)  # kernel.h TL_VALID, TL_NONFINITE, ...
+_MAX_TEMP_TERMS = 4  # kernel.h tl_calibration.offset_temp's columns
+
+
+def calibration_struct(
+    offset: ArrayLike,
+    gain: ArrayLike,
+    misalignment: ArrayLike | None = None,
+    temp_ref_c: float = 25.0,
+    offset_temp_coeffs: ArrayLike | None = None,
+    gain_temp_coeffs: ArrayLike | None = None,
+) -> object:
+    """The kernel's ``tl_calibration`` for a model (eq. 8 when the misalignment is I and no temperature terms)."""
+    c = ffi.new("tl_calibration *")
+    c.offset = np.broadcast_to(np.asarray(offset, dtype=np.float64), (3,)).tolist()
+    c.gain = np.broadcast_to(np.asarray(gain, dtype=np.float64), (3,)).tolist()
+    t = np.eye(3) if misalignment is None else np.asarray(misalignment, dtype=np.float64).reshape(3, 3)
+    for i in range(3):
+        c.misalignment[i] = t[i].tolist()
+    c.temp_ref_c = float(temp_ref_c)
+    columns = 0
+    for name, coeffs in (("offset_temp", offset_temp_coeffs), ("gain_temp", gain_temp_coeffs)):
+        d = np.zeros((3, 0)) if coeffs is None else np.asarray(coeffs, dtype=np.float64).reshape(3, -1)
+        if not np.any(d):
+            continue
+        if d.shape[1] > _MAX_TEMP_TERMS:
+            raise ValueError(f"calibration: {d.shape[1]} temperature terms, the kernel takes at most {_MAX_TEMP_TERMS}")
+        padded = np.zeros((3, _MAX_TEMP_TERMS))
+        padded[:, : d.shape[1]] = d
+        for i in range(3):
+            getattr(c, name)[i] = padded[i].tolist()
+        columns = max(columns, d.shape[1])
+    c.temp_terms = columns
+    c.paper_eq8 = int(np.array_equal(t, np.eye(3)))
+    return c
+
+
+def calibrate(calibration: object, u: ArrayLike, temp_c: ArrayLike | None = None) -> np.ndarray:
+    """m (g, sensor frame) of raw samples (3,) or (N, 3) through a ``calibration_struct`` (kernel.c)."""
+    raw = np.asarray(u, dtype=np.float64)
+    rows = np.ascontiguousarray(raw.reshape(-1, 3))
+    out = np.empty_like(rows)
+    temp = ffi.NULL
+    if temp_c is not None:
+        temp_rows = np.ascontiguousarray(np.broadcast_to(np.asarray(temp_c, dtype=np.float64), raw.shape[:-1]))
+        temp = ffi.from_buffer("double[]", temp_rows.reshape(-1))
+    lib.tl_calibrate(
+        calibration, ffi.from_buffer("double[]", rows), temp, rows.shape[0], ffi.from_buffer("double[]", out)
+    )
+    return out.reshape(raw.shape)
 
 
 def normalise(u: ArrayLike, offset: ArrayLike, gain: ArrayLike) -> np.ndarray:
-    """Paper eq. 8: m_i = (U_i - a_i) / b_i. U, a, b in the driver unit; m in g (sensor frame)."""
-    u = np.asarray(u, dtype=np.float64)
-    return (u - np.asarray(offset, dtype=np.float64)) / np.asarray(gain, dtype=np.float64)
+    """Paper eq. 8: m_i = (U_i - a_i) / b_i. U, a, b in the driver unit; m in g (sensor frame). A sample or (N, 3)."""
+    return calibrate(calibration_struct(offset, gain), u)
 
 
 def normalise_matrix(u: ArrayLike, offset: ArrayLike, matrix: ArrayLike) -> np.ndarray:
@@ -24,9 +76,10 @@ def normalise_matrix(u: ArrayLike, offset: ArrayLike, matrix: ArrayLike) -> np.n
 
     A sample (3,) or each row of a block (N, 3); m in g, sensor frame.
     """
-    u = np.asarray(u, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        return (u - np.asarray(offset, dtype=np.float64)) @ np.asarray(matrix, dtype=np.float64).T
+    m = np.asarray(matrix, dtype=np.float64)
+    c = calibration_struct(offset, np.ones(3), m)
+    c.paper_eq8 = 0  # M itself, whatever it is
+    return calibrate(c, u)
 
 
 def mount_rotation(axes_tilt: ArrayLike, trim_roll_deg: float = 0.0, trim_pitch_deg: float = 0.0) -> np.ndarray:
@@ -60,24 +113,35 @@ def validity_reason(m: ArrayLike, delta_u: float) -> np.ndarray:
     """Paper eq. 13: valid when 1 - ΔU < |m| < 1 + ΔU (strict). Returns "" (valid) or the reason.
 
     Non-finite components are reason "nonfinite" (checked first). Returns a str array of
-    shape () for a sample, (N,) for a block.
+    shape () for a sample, (N,) for a block (kernel.c luczak_eq13_reason).
     """
-    m = np.asarray(m, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        n = np.linalg.norm(m, axis=-1)
-        finite = np.all(np.isfinite(m), axis=-1)
-        low = n <= 1.0 - delta_u
-        high = n >= 1.0 + delta_u
-    return np.where(
-        ~finite,
-        REASON_NONFINITE,
-        np.where(low, REASON_NORM_LOW, np.where(high, REASON_NORM_HIGH, REASON_VALID)),
-    ).astype(object)
+    rows, shape = _rows(m)
+    codes = np.empty(rows.shape[0], dtype=np.int8)
+    lib.tl_tilt_reasons(
+        ffi.from_buffer("double[]", rows), rows.shape[0], float(delta_u), ffi.from_buffer("int8_t[]", codes)
+    )
+    return _REASON_OF_CODE[codes].reshape(shape)
 
 
-def _sign_of_z(mz: np.ndarray) -> np.ndarray:
-    """s = +1 if mz >= 0 else -1 (SPEC §4). A negative zero counts as >= 0, like +0."""
-    return np.where(mz >= 0.0, 1.0, -1.0)
+def _rows(m: ArrayLike) -> tuple[np.ndarray, tuple[int, ...]]:
+    """(N, 3) C-contiguous float64 rows of a sample (3,) or a block (..., 3), and the leading shape."""
+    a = np.asarray(m, dtype=np.float64)
+    return np.ascontiguousarray(a.reshape(-1, 3)), a.shape[:-1]
+
+
+def _attitude(m_tilt: ArrayLike) -> tuple[tuple[int, ...], np.ndarray]:
+    """kernel.c tilt_attitude of each m: (shape, (5 + 4, N) rows: pitch_deg, roll_deg, mav roll, mav pitch, q)."""
+    rows, shape = _rows(m_tilt)
+    n = rows.shape[0]
+    out = np.empty((4, n))
+    q = np.empty((n, 4))
+    lib.tl_tilt_angles(
+        ffi.from_buffer("double[]", rows),
+        n,
+        *(ffi.from_buffer("double[]", out[i]) for i in range(4)),
+        ffi.from_buffer("double[]", q),
+    )
+    return shape, out, q
 
 
 def seed_angles_deg(m_tilt: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -85,44 +149,37 @@ def seed_angles_deg(m_tilt: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
 
     alpha2 = arctan(mx / sqrt(my^2 + mz^2)), beta2 = arctan(my / sqrt(mx^2 + mz^2))   (9), (10)
     alpha3 = alpha2 if mz >= 0, 180 - alpha2 if mz < 0 and alpha2 >= 0, -180 - alpha2 otherwise (11)
-    and beta3 the same with beta2 (12). Written as atan2(mx, s*sqrt(my^2+mz^2)) with s = sign(mz)
-    (+1 for mz >= 0). With mz < 0 and alpha2 = 0 (also -0.0) the result is +180, as in eq. 11.
-    Each angle is in [-180, 180]; they are not a rotation sequence (upside-down level is (180, 180)).
+    and beta3 the same with beta2 (12). With mz < 0 and alpha2 = 0 (also -0.0) the result is +180,
+    as in eq. 11. Each angle is in [-180, 180]; they are not a rotation sequence (upside-down level
+    is (180, 180)). Computed by the kernel (kernel.c luczak_eq9_10, luczak_eq11_12_full_range).
     """
-    m = np.asarray(m_tilt, dtype=np.float64)
-    mx, my, mz = m[..., 0], m[..., 1], m[..., 2]
-    s = _sign_of_z(mz)
-    alpha2 = np.arctan2(mx, np.hypot(my, mz))  # denominator >= 0, so this is arctan(mx / ...)
-    beta2 = np.arctan2(my, np.hypot(mx, mz))
-    alpha3 = np.where(s > 0, alpha2, np.where(alpha2 >= 0, np.pi - alpha2, -np.pi - alpha2))
-    beta3 = np.where(s > 0, beta2, np.where(beta2 >= 0, np.pi - beta2, -np.pi - beta2))
-    return np.degrees(alpha3), np.degrees(beta3)
+    shape, out, _ = _attitude(m_tilt)
+    return out[0].reshape(shape), out[1].reshape(shape)
 
 
 def mav_roll_pitch_rad(m_tilt: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-    """SPEC §5: aeronautical roll phi = atan2(my, mz) in (-pi, pi], pitch theta = atan2(mx, sqrt(my^2+mz^2)).
+    """docs/design.md §5: aeronautical roll phi = atan2(my, mz) in (-pi, pi], pitch theta = eq. 9's alpha2.
 
     m in the tilt frame (FLU); angles in radians, for the FRD body frame of MAVLink ATTITUDE.
     A level vehicle upside-down reads roll = pi (not -pi).
     """
-    m = np.asarray(m_tilt, dtype=np.float64)
-    mx, my, mz = m[..., 0], m[..., 1], m[..., 2]
-    roll = np.arctan2(my, mz)
-    roll = np.where(roll <= -np.pi, np.pi, roll)  # atan2(-0.0, -1) = -pi: fold to the half-open range
-    pitch = np.arctan2(mx, np.hypot(my, mz))
-    return roll, pitch
+    shape, out, _ = _attitude(m_tilt)
+    return out[2].reshape(shape), out[3].reshape(shape)
 
 
 def zero_yaw_quaternion(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> np.ndarray:
-    """SPEC §5: (w, x, y, z) = [c(phi/2)c(th/2), s(phi/2)c(th/2), c(phi/2)s(th/2), -s(phi/2)s(th/2)].
+    """docs/design.md §5: (w, x, y, z) = [c(phi/2)c(th/2), s(phi/2)c(th/2), c(phi/2)s(th/2), -s(phi/2)s(th/2)].
 
     The rotation from the FRD body frame to the level (NED) frame for yaw 0 with the ZYX
     (yaw-pitch-roll) sequence, as ATTITUDE_QUATERNION q1..q4. Shape (..., 4).
     """
-    h_roll = np.asarray(roll_rad, dtype=np.float64) / 2
-    h_pitch = np.asarray(pitch_rad, dtype=np.float64) / 2
-    cr, sr, cp, sp = np.cos(h_roll), np.sin(h_roll), np.cos(h_pitch), np.sin(h_pitch)
-    return np.stack([cr * cp, sr * cp, cr * sp, -sr * sp], axis=-1)
+    roll, pitch = np.broadcast_arrays(np.asarray(roll_rad, dtype=np.float64), np.asarray(pitch_rad, dtype=np.float64))
+    r, p = np.ascontiguousarray(roll.reshape(-1)), np.ascontiguousarray(pitch.reshape(-1))
+    q = np.empty((r.shape[0], 4))
+    lib.tl_quaternion(
+        ffi.from_buffer("double[]", r), ffi.from_buffer("double[]", p), r.shape[0], ffi.from_buffer("double[]", q)
+    )
+    return q.reshape((*roll.shape, 4))
 
 
 def tilt_to_frd(v_tilt: ArrayLike) -> np.ndarray:
@@ -136,42 +193,3 @@ def gravity_from_roll_pitch(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> np.nda
     roll = np.asarray(roll_rad, dtype=np.float64)
     pitch = np.asarray(pitch_rad, dtype=np.float64)
     return np.stack([np.sin(pitch), np.sin(roll) * np.cos(pitch), np.cos(roll) * np.cos(pitch)], axis=-1)
-
-
-def perpendicular_rate(m_tilt: ArrayLike, dm_dt: ArrayLike) -> np.ndarray:
-    """Body angular rate perpendicular to gravity from the gravity direction and its derivative.
-
-    A world-fixed vector seen from a body turning at omega moves as dm/dt = -omega x m, so the
-    component of omega perpendicular to m is omega_perp = (dm/dt x m) / |m|^2 (tilt frame, rad/s).
-    (SPEC §6 writes m x dm/dt, which is the rate of the gravity vector, the opposite sign.)
-    """
-    m = np.asarray(m_tilt, dtype=np.float64)
-    dm = np.asarray(dm_dt, dtype=np.float64)
-    n2 = np.sum(m * m, axis=-1, keepdims=True)
-    return np.cross(dm, m) / np.where(n2 > 0, n2, 1.0)
-
-
-def tick_angles(m_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """seed_angles_deg, mav_roll_pitch_rad and zero_yaw_quaternion of the same m, in one pass (same bits).
-
-    ``m_rows`` is (3, K): the components mx, my, mz as contiguous rows (the pipeline's tick layout,
-    where numpy's loops run along K instead of along 3). SPEC §5's pitch is eq. 9's alpha2, so it is
-    computed once. Returns pitch_deg, roll_deg (eq. 11-12), mav_roll_rad, mav_pitch_rad (K,) and the
-    quaternion (K, 4); tests/test_tilt.py compares each with the separate functions bit for bit.
-    """
-    mx, my, mz = m_rows[0], m_rows[1], m_rows[2]
-    upside_down = ~(mz >= 0.0)  # s = -1 (NaN included, as _sign_of_z)
-    alpha2 = np.arctan2(mx, np.hypot(my, mz))
-    beta2 = np.arctan2(my, np.hypot(mx, mz))
-    alpha3 = np.where(upside_down, np.where(alpha2 >= 0, np.pi, -np.pi) - alpha2, alpha2)
-    beta3 = np.where(upside_down, np.where(beta2 >= 0, np.pi, -np.pi) - beta2, beta2)
-    roll = np.arctan2(my, mz)
-    roll[roll <= -np.pi] = np.pi
-    h_roll, h_pitch = roll / 2, alpha2 / 2
-    cr, sr, cp, sp = np.cos(h_roll), np.sin(h_roll), np.cos(h_pitch), np.sin(h_pitch)
-    quaternion = np.empty((mx.shape[0], 4))
-    np.multiply(cr, cp, out=quaternion[:, 0])
-    np.multiply(sr, cp, out=quaternion[:, 1])
-    np.multiply(cr, sp, out=quaternion[:, 2])
-    np.multiply(-sr, sp, out=quaternion[:, 3])
-    return np.degrees(alpha3), np.degrees(beta3), roll, alpha2, quaternion

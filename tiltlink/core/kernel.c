@@ -399,16 +399,20 @@ static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_
     out->ticks++;
 }
 
-/** @brief Calibration and mount of one raw sample: m in the tilt frame, g. */
-static void pipeline_tilt_sample(const tl_pipeline *p, const double *u, const double *temp_c, double *m_tilt) {
-    double m_sensor[3];
-    const tl_calibration *c = &p->calibration;
+/** @brief The calibration model of one raw sample: eq. 8, or the full model (with temperature when known). */
+static inline void calibrate_sample(const tl_calibration *c, const double *u, const double *temp_c, double *m_sensor) {
     if (temp_c != NULL && c->temp_terms > 0)
         calibration_temperature_model(u, *temp_c, c, m_sensor);
     else if (c->paper_eq8)
         luczak_eq8_normalise(u, c->offset, c->gain, m_sensor);
     else
         calibration_matrix_model(u, c, m_sensor);
+}
+
+/** @brief Calibration and mount of one raw sample: m in the tilt frame, g. */
+static void pipeline_tilt_sample(const tl_pipeline *p, const double *u, const double *temp_c, double *m_tilt) {
+    double m_sensor[3];
+    calibrate_sample(&p->calibration, u, temp_c, m_sensor);
     mount_to_tilt(p->mount, m_sensor, m_tilt);
 }
 
@@ -502,4 +506,14 @@ void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *re
 void tl_predict_forward(double *m_tilt, const double *rate_frd, const double *tau_s, int64_t n,
                         const tl_lag_settings *settings) {
     for (int64_t j = 0; j < n; j++) predict_forward(m_tilt + 3 * j, rate_frd + 3 * j, tau_s[j], settings);
+}
+
+void tl_calibrate(const tl_calibration *calibration, const double *accel_raw, const double *temp_c, int64_t n,
+                  double *m_sensor) {
+    for (int64_t j = 0; j < n; j++)
+        calibrate_sample(calibration, accel_raw + 3 * j, temp_c ? temp_c + j : NULL, m_sensor + 3 * j);
+}
+
+void tl_quaternion(const double *roll_rad, const double *pitch_rad, int64_t n, double *quaternion) {
+    for (int64_t j = 0; j < n; j++) zero_yaw_quaternion(roll_rad[j], pitch_rad[j], quaternion + 4 * j);
 }

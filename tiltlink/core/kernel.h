@@ -194,7 +194,10 @@ void tl_rates_step(tl_rates *r, double dt_s, const double *z, int valid, double 
 void tl_follower_reset(tl_follower *f);
 void tl_follower_step(tl_follower *f, const double *x, double *y, int channels);
 
-/* The tilt math on arrays of samples (tiltlink.tilt) */
+/* The tilt math on arrays of samples (tiltlink.tilt, tiltlink.calibration) */
+void tl_calibrate(const tl_calibration *calibration, const double *accel_raw, const double *temp_c, int64_t n,
+                  double *m_sensor);
+void tl_quaternion(const double *roll_rad, const double *pitch_rad, int64_t n, double *quaternion);
 void tl_tilt_angles(const double *m_tilt, int64_t n, double *pitch_deg, double *roll_deg,
                     double *mav_roll_rad, double *mav_pitch_rad, double *quaternion);
 void tl_predict_forward(double *m_tilt, const double *rate_frd, const double *tau_s, int64_t n,

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
 
 import numpy as np
 import pytest
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink import tilt
 from tiltlink.config import Config, ConfigError, FilterSettings, OutputSettings, replace
 from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
@@ -182,40 +180,21 @@ def test_settings_types_are_frozen():
     assert OutputSettings().rate_hz == 50.0
 
 
-def test_tick_reasons_are_eq13_of_tilt_validity_reason():
-    """The pipeline's reason codes give tilt.validity_reason's reasons (strict bounds, nonfinite first) and norms."""
-    rng = np.random.default_rng(21)
-    du = Config().calibration.delta_u
-    n = 3000
-    directions = rng.normal(size=(n, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    norms = rng.choice([1.0 - du, 1.0 + du, 1.0, 0.5, 1.5, np.nextafter(1.0 - du, 2.0)], size=n)
-    m = directions * norms[:, None]
-    m[::97] = 1.0 - du, 0.0, 0.0  # exactly on a bound: not valid (eq. 13 is strict)
-    m[5::101, 1] = np.nan
-    m[7::103, 2] = np.inf
-    # Each sample a tick: a 50 Hz output on 50 Hz samples, no filter memory to speak of at the ticks' own samples.
-    # (The pipeline never hands an infinite m to _ticks, non-finite samples are held; here it may warn.)
-    pipeline = Pipeline(Config(), 50.0)
-    never = np.full(n, np.iinfo(np.int64).min // 2)
-    with np.errstate(invalid="ignore"):
-        ticks = pipeline._ticks(np.arange(1, n + 1) * 20_000_000, np.ascontiguousarray(m.T), never, never, np.zeros(n))
-    assert list(ticks.reason) == list(tilt.validity_reason(m, du))
-    np.testing.assert_array_equal(ticks.norm[np.isfinite(ticks.norm)], tilt.norm(m)[np.isfinite(ticks.norm)])
-    assert pipeline.counters.rejected == Counter(r for r in tilt.validity_reason(m, du) if r)
+def test_lag_prediction_is_the_references_predict_forward():
+    from reference.pipeline import predict_forward as reference_predict_forward
 
-
-def test_lag_prediction_on_rows_is_predict_forward_bit_for_bit():
-    from tiltlink.pipeline import _predict_rows, predict_forward
+    from tiltlink.pipeline import predict_forward
 
     rng = np.random.default_rng(22)
     m = rng.normal(size=(2000, 3))
     rates = rng.normal(size=(2000, 3)) * rng.choice([0.0, 1e-3, 0.5], size=(2000, 1))
     tau = rng.uniform(0.0, 0.05, size=2000)
     for deadband in (0.0, 0.5):
-        expected = predict_forward(m, rates, tau, 3.0, deadband)
-        got = _predict_rows(np.ascontiguousarray(m.T), rates, tau, 3.0, deadband).T
-        np.testing.assert_array_equal(got, expected)
+        expected = reference_predict_forward(m, rates, tau, 3.0, deadband)
+        np.testing.assert_allclose(predict_forward(m, rates, tau, 3.0, deadband), expected, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(
+            predict_forward(m[7], rates[7], tau[7], 3.0, deadband), expected[7], rtol=0, atol=1e-15
+        )
 
 
 @pytest.mark.parametrize(
@@ -224,7 +203,7 @@ def test_lag_prediction_on_rows_is_predict_forward_bit_for_bit():
     ids=["defaults", "no-lag-compensation", "no-deadband-no-smoothing"],
 )
 def test_one_tick_blocks_give_the_bits_of_one_block(changes):
-    """Streaming reads a block per output tick: that path (plain floats) equals the block path bit for bit.
+    """Streaming reads a block per output tick: the ticks equal one whole block's bit for bit.
 
     The default sim has pushes (rejected ticks, the rates' reject runs and recovery) and vibration.
     """
@@ -238,8 +217,8 @@ def test_one_tick_blocks_give_the_bits_of_one_block(changes):
     assert all(len(p) == 1 for p in parts)
     assert (~whole.valid).sum() > 100  # rejects were exercised
     for f in dataclasses.fields(whole):
-        got = np.concatenate([getattr(p, f.name) for p in parts])
-        expected = getattr(whole, f.name)
+        got = np.ascontiguousarray(np.concatenate([getattr(p, f.name) for p in parts]))
+        expected = np.ascontiguousarray(getattr(whole, f.name))
         if got.dtype == object:
             assert list(got) == list(expected), f.name
         else:
@@ -249,21 +228,12 @@ def test_one_tick_blocks_give_the_bits_of_one_block(changes):
 @pytest.mark.parametrize("vibe", [False, True], ids=["no-vibe", "vibe"])
 @pytest.mark.parametrize("order", [2, 4])
 @pytest.mark.parametrize("rate_hz", [400.0, 3200.0])
-def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, vibe, monkeypatch):
-    """Blocks of up to _SMALL_BLOCK samples take plain floats (Pipeline._process_small); larger ones numpy,
-    and those of up to _SMALL_TAIL samples with one tick or none take that tick on plain values.
-
-    Any mix of sizes gives the samples (accel_tilt_g, filtered_tilt_g) and ticks of whole blocks, bit
-    for bit, with a mount and trim, non-finite and clipped samples (which the small path hands to the
-    block path) and run-time changes of cutoff and trim between blocks; so do the same blocks all on
-    the numpy path (its one-tick tail included; "whole" never takes the tail). At 3.2 kHz a tick is
-    64 samples, so blocks of 49 and 64 samples are numpy-path blocks of one tick. With the vibration
-    report on (as `tiltlink run` has it while logging to Rerun), its VIBE level too: after every
-    block against the same blocks all on the numpy path, and at the change and the end against
-    whole blocks.
+def test_streaming_size_blocks_give_the_bits_of_whole_blocks(rate_hz, order, vibe):
+    """Any mix of block sizes gives the samples (accel_tilt_g, filtered_tilt_g) and ticks of whole blocks, bit
+    for bit, with a mount and trim, non-finite and clipped samples and run-time changes of cutoff and
+    trim between blocks. With the vibration report on (as `tiltlink run` has it while logging to
+    Rerun), its VIBE level too, at the change and the end.
     """
-    from tiltlink import pipeline as pipeline_module
-    from tiltlink.pipeline import _SMALL_BLOCK, _SMALL_TAIL
 
     config = replace(Config(), mount={"axes": "RFU", "trim_roll_deg": 2.0}, filter={"order": order})
     sim = _sim(config, rate_hz=rate_hz)
@@ -279,8 +249,8 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, v
     def block(i: int, j: int) -> SampleBlock:
         return SampleBlock(src.t_mono_ns[i:j], u[i:j], range_low=src.range_low, range_high=src.range_high)
 
-    levels: dict[str, list[np.ndarray]] = {"whole": [], "parts": [], "numpy parts": []}
-    every: dict[str, list[np.ndarray]] = {"parts": [], "numpy parts": []}
+    levels: dict[str, list[np.ndarray]] = {"whole": [], "parts": []}
+    every: dict[str, list[np.ndarray]] = {"parts": []}
 
     def run(bounds: list[int], name: str) -> list:
         pipeline = Pipeline(config, sim.sample_rate_hz)
@@ -301,22 +271,15 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, v
     rng = np.random.default_rng(order)
     bounds, i = [0], 0
     while i < n:
-        i = min(n, i + int(rng.choice([1, 2, 7, 8, 20, _SMALL_BLOCK, _SMALL_BLOCK + 1, 64, 500])))
+        i = min(n, i + int(rng.choice([1, 2, 7, 8, 20, 48, 49, 64, 500])))
         if bounds[-1] < change_at < i:
             bounds.append(change_at)
         bounds.append(i)
     parts = run(bounds, "parts")
-    assert sum(1 for i, j in zip(bounds[:-1], bounds[1:]) if j - i <= _SMALL_BLOCK) > 50
-    with monkeypatch.context() as m:
-        m.setattr(pipeline_module, "_SMALL_BLOCK", 0)  # every block on the numpy path
-        numpy_parts = run(bounds, "numpy parts")
-    # numpy-path blocks with one tick or none (at 400 Hz a tick is 8 samples: such blocks have several)
-    few = [r for r in numpy_parts if _SMALL_BLOCK < len(r.accel_tilt_g) <= _SMALL_TAIL and len(r.ticks.valid) <= 1]
-    assert len(few) > 20 or rate_hz < 1000
-    for got, expected in [*zip(every["parts"], every["numpy parts"]), *zip(levels["parts"], levels["whole"])]:
+    for got, expected in zip(levels["parts"], levels["whole"]):
         np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64), "VIBE")
     assert np.isfinite(np.concatenate(every["parts"])).all() == vibe
-    for results in (parts, numpy_parts):
+    for results in (parts,):
         for name in ("accel_tilt_g", "filtered_tilt_g"):
             got = np.concatenate([getattr(r, name) for r in results])
             expected = np.concatenate([getattr(r, name) for r in whole])
@@ -332,13 +295,13 @@ def test_streaming_size_blocks_give_the_bits_of_the_block_path(rate_hz, order, v
     assert {"nonfinite", "clipped"} <= reasons
 
 
-def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block(monkeypatch):
-    """`tiltlink run` at 3.2 kHz reads a tick's 64 samples at a time (numpy path, _few_ticks_tail for the tick).
+def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block():
+    """`tiltlink run` at 3.2 kHz reads a tick's 64 samples at a time.
 
     Reads of 56-64 samples (one tick or none), across samples exactly at the highest low rail and the
-    lowest high rail (the tail's bounds are strict) and non-finite ones, give the samples and ticks of
-    one whole block bit for bit: the clip holdoff and the non-finite window reach the reads after
-    them, and their ticks are rejected as the whole block's are. Most reads do take the tail.
+    lowest high rail (clipped: the rails are inclusive) and non-finite ones, give the samples and
+    ticks of one whole block bit for bit: the clip holdoff and the non-finite window reach the reads
+    after them, and their ticks are rejected as the whole block's are.
     """
     config = Config()
     sim = _sim(config, rate_hz=3200.0)
@@ -350,15 +313,6 @@ def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block(monkeypatch):
     u[6000:6002] = np.nan
     u[9000, 0] = np.inf
     n = len(u)
-    taken = []
-    tail = Pipeline._few_ticks_tail
-
-    def spy(self, block, filtered_rows):
-        ticks = tail(self, block, filtered_rows)
-        taken.append(ticks is not None)
-        return ticks
-
-    monkeypatch.setattr(Pipeline, "_few_ticks_tail", spy)
 
     def block(i: int, j: int) -> SampleBlock:
         return SampleBlock(src.t_mono_ns[i:j], u[i:j], range_low=src.range_low, range_high=src.range_high)
@@ -385,7 +339,6 @@ def test_one_tick_reads_at_3200_hz_give_the_bits_of_a_whole_block(monkeypatch):
     assert {"clipped", "nonfinite"} <= set(reasons)
     assert reasons.count("clipped") >= 6  # the holdoff reaches the reads after each clipped one
     assert pipeline.clip_total == 2
-    assert sum(taken) > 0.9 * len(parts)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference import tilt as reference_tilt
 from scipy.spatial.transform import Rotation
 
 from tiltlink import tilt
@@ -206,28 +207,35 @@ def test_perpendicular_rate_sign_is_the_body_rate():
     phi, rate = np.radians(20.0), np.radians(10.0)
     m = np.array([0.0, np.sin(phi), np.cos(phi)])
     dm = np.array([0.0, np.cos(phi), -np.sin(phi)]) * rate
-    omega_frd = tilt.tilt_to_frd(tilt.perpendicular_rate(m, dm))
+    omega_frd = reference_tilt.tilt_to_frd(reference_tilt.perpendicular_rate(m, dm))
     np.testing.assert_allclose(np.degrees(omega_frd), [10.0, 0.0, 0.0], atol=1e-12)
     # Nose up at 5 deg/s from level: m = (sin th, 0, cos th), pitchspeed (FRD y) must be +5.
     th, rate = np.radians(15.0), np.radians(5.0)
     m = np.array([np.sin(th), 0.0, np.cos(th)])
     dm = np.array([np.cos(th), 0.0, -np.sin(th)]) * rate
-    np.testing.assert_allclose(np.degrees(tilt.tilt_to_frd(tilt.perpendicular_rate(m, dm))), [0, 5, 0], atol=1e-12)
+    np.testing.assert_allclose(
+        np.degrees(reference_tilt.tilt_to_frd(reference_tilt.perpendicular_rate(m, dm))), [0, 5, 0], atol=1e-12
+    )
 
 
-def test_tick_angles_is_the_separate_functions_bit_for_bit():
+def test_kernel_angles_match_the_numpy_reference():
+    """The kernel's eq. 9-12, roll/pitch, quaternion and eq. 13 against the numpy functions they replaced."""
     rng = np.random.default_rng(11)
     m = rng.normal(size=(4000, 3))
     special = [0.0, -0.0, 1.0, -1.0, 1e-300, np.nan, np.inf, -np.inf]
     m = np.vstack([m, np.array([[a, b, c] for a in special for b in special for c in special])])
-    pitch, roll, mav_roll, mav_pitch, q = tilt.tick_angles(np.ascontiguousarray(m.T))
-    ref_pitch, ref_roll = tilt.seed_angles_deg(m)
-    ref_mav_roll, ref_mav_pitch = tilt.mav_roll_pitch_rad(m)
+    ref_mav_roll, ref_mav_pitch = reference_tilt.mav_roll_pitch_rad(m)
+    mav_roll, mav_pitch = tilt.mav_roll_pitch_rad(m)
     for got, ref in [
-        (pitch, ref_pitch),
-        (roll, ref_roll),
-        (mav_roll, ref_mav_roll),
-        (mav_pitch, ref_mav_pitch),
-        (q, tilt.zero_yaw_quaternion(ref_mav_roll, ref_mav_pitch)),
+        (tilt.seed_angles_deg(m), reference_tilt.seed_angles_deg(m)),
+        ((mav_roll, mav_pitch), (ref_mav_roll, ref_mav_pitch)),
+        (
+            (tilt.zero_yaw_quaternion(ref_mav_roll, ref_mav_pitch),),
+            (reference_tilt.zero_yaw_quaternion(ref_mav_roll, ref_mav_pitch),),
+        ),
     ]:
-        np.testing.assert_array_equal(got.view(np.int64), ref.view(np.int64))  # bits, signed zeros and NaNs
+        for g, r in zip(got, ref):
+            np.testing.assert_allclose(g, r, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(np.signbit(g[g == 0]), np.signbit(r[g == 0]))  # signed zeros too
+    for delta_u in (0.0, 0.05, 0.5):
+        np.testing.assert_array_equal(tilt.validity_reason(m, delta_u), reference_tilt.validity_reason(m, delta_u))

@@ -6,12 +6,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from reference.filters import LowPass, VaryingSos
+from reference.notch import TrackedFilter
 from scipy import signal
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, ConfigError, FilterSettings, config_from_dict
-from tiltlink.filters import LowPass, VaryingSos, butterworth_sos, group_delay_dc_sos_s
-from tiltlink.notch import TrackedFilter, notch_sos
+from tiltlink.core.design import butterworth_sos, group_delay_dc_sos_s, notch_sos
 from tiltlink.pipeline import Pipeline, predict_forward
 
 FS = 1000.0
@@ -264,7 +265,7 @@ def test_reconfigure_between_filters_without_a_jump(start: dict, end: dict) -> N
     after = pipeline.process(sim.read(1.0)).filtered_tilt_g
     steps = np.linalg.norm(np.diff(np.vstack([before[-100:], after[:100]]), axis=0), axis=1)
     assert steps[99] < 3 * np.median(steps[:99])  # the step across the change is like the ones before it
-    assert isinstance(pipeline._lowpass, TrackedFilter) == b.filter.adaptive
+    assert (pipeline._tracking is not None) == b.filter.adaptive
 
 
 def test_filter_settings_errors_name_the_key() -> None:

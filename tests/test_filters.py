@@ -1,41 +1,56 @@
-"""The streaming low-pass: block == one by one, settled start, the designed response."""
+"""The low-pass: the kernel's biquad cascade is sosfilt, starts settled; the design's response and delay."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy import signal
+from tiltlink.core._kernel import ffi, lib
 
 from tiltlink.config import FilterSettings
-from tiltlink.filters import LowPass, butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
+from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
 
-@pytest.mark.parametrize("order", [1, 2, 4])
-def test_block_equals_samples_one_by_one(order):
-    rng = np.random.default_rng(7)
-    x = rng.normal(size=(400, 3)) + np.array([0.1, -0.2, 1.0])
-    settings = FilterSettings(cutoff_hz=5.0, order=order)
-    whole = LowPass(settings, 400.0).process(x)
-    one = LowPass(settings, 400.0)
-    stepped = np.array([one.step(row) for row in x])
-    np.testing.assert_array_equal(whole, stepped)
-    split = LowPass(settings, 400.0)
-    cuts = [0, 1, 7, 8, 150, 399, 400]
-    parts = np.vstack([split.process(x[a:b]) for a, b in zip(cuts[:-1], cuts[1:])])
-    np.testing.assert_array_equal(whole, parts)
+def _cascade(sos: np.ndarray) -> object:
+    from tiltlink.pipeline import _cascade_settings
+
+    cascade = ffi.new("tl_cascade *")
+    cascade.settings = _cascade_settings(sos)[0]
+    lib.tl_cascade_reset(cascade)
+    return cascade
+
+
+def _run(cascade: object, x: np.ndarray) -> np.ndarray:
+    """The kernel's cascade (kernel.c tl_cascade_step) sample by sample."""
+    y = np.empty_like(x)
+    for j, row in enumerate(np.ascontiguousarray(x, dtype=np.float64)):
+        out = ffi.new("double[3]")
+        lib.tl_cascade_step(cascade, ffi.from_buffer("double[]", row), out)
+        y[j] = list(out)
+    return y
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 7])
+def test_kernel_cascade_is_sosfilt_started_settled_bit_for_bit(order):
+    settings = FilterSettings(cutoff_hz=4.0, order=order)
+    x = np.random.default_rng(order).normal(size=(1500, 3)) + [0.1, -0.2, 1.0]
+    sos = butterworth_sos(settings, 400.0)
+    expected, _ = signal.sosfilt(sos, x, axis=0, zi=signal.sosfilt_zi(sos)[:, :, None] * x[0][None, None, :])
+    got = _run(_cascade(sos), x)
+    np.testing.assert_array_equal(got.view(np.uint64), expected.view(np.uint64))
 
 
 def test_starts_settled_on_the_first_sample():
     constant = np.tile([0.3, -0.4, 0.866], (200, 1))
-    y = LowPass(FilterSettings(), 400.0).process(constant)
+    y = _run(_cascade(butterworth_sos(FilterSettings(), 400.0)), constant)
     np.testing.assert_allclose(y, constant, atol=1e-12)
 
 
 def test_reset_forgets_the_state():
-    f = LowPass(FilterSettings(), 400.0)
-    f.process(np.zeros((100, 3)))
-    f.reset()
-    np.testing.assert_allclose(f.process(np.ones((5, 3))), 1.0, atol=1e-12)
+    cascade = _cascade(butterworth_sos(FilterSettings(), 400.0))
+    _run(cascade, np.zeros((100, 3)))
+    lib.tl_cascade_reset(cascade)
+    np.testing.assert_allclose(_run(cascade, np.ones((5, 3))), 1.0, atol=1e-12)
 
 
 def test_response_is_the_designed_butterworth():
@@ -73,32 +88,3 @@ def test_group_delay_at_dc_is_right_at_high_order_and_low_cutoff(order, cutoff_h
     assert delay_s == pytest.approx(_step_delay_s(sos, rate_hz, seconds=30.0), rel=1e-6)
     analog_s = 1.0 / (2 * np.pi * cutoff_hz * np.sin(np.pi / (2 * order)))
     assert delay_s == pytest.approx(analog_s, rel=2e-3)
-
-
-def test_float32_input_is_accepted():
-    y = LowPass(FilterSettings(), 400.0).process(np.ones((10, 3), dtype=np.float32))
-    assert y.dtype == np.float64
-
-
-@pytest.mark.parametrize("order", [1, 2, 3, 4, 7])
-def test_plain_float_samples_give_the_bits_of_sosfilt(order):
-    """process_samples (the streaming path, floats) and process_rows (sosfilt) in any mix: the same bits."""
-    settings = FilterSettings(cutoff_hz=4.0, order=order)
-    x = np.random.default_rng(order).normal(size=(3000, 3)) + [0.1, -0.2, 1.0]
-    whole = LowPass(settings, 400.0).process(x)
-    mixed = LowPass(settings, 400.0)
-    out, i = [], 0
-    rng = np.random.default_rng(7)
-    while i < len(x):
-        n = int(rng.integers(1, 300))
-        part = x[i : i + n]
-        if n <= 40:
-            out.append(np.array(mixed.process_samples([tuple(r) for r in part.tolist()])))
-        else:
-            out.append(mixed.process(part))
-        if rng.random() < 0.1:  # the state's other users see the same state whichever path left it
-            np.testing.assert_array_equal(mixed.last_output, out[-1][-1])
-            mixed.transform_state(np.eye(3))
-        i += n
-    got = np.concatenate(out)
-    np.testing.assert_array_equal(got.view(np.uint64), whole.view(np.uint64))

@@ -12,17 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
+from tiltlink.core._kernel import ffi, lib
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, config_from_dict
+from tiltlink.core.design import first_order_alpha
 from tiltlink.pipeline import Pipeline
-from tiltlink.vibration import (
-    STANDARD_GRAVITY_M_S2,
-    PeakTracker,
-    VibeLevel,
-    alias_hz,
-    first_order_alpha,
-)
+from tiltlink.vibration import STANDARD_GRAVITY_M_S2, PeakTracker, alias_hz
 
 FS = 1000.0
 
@@ -92,6 +88,19 @@ def test_alias() -> None:
     np.testing.assert_allclose(alias_hz([100.0, 600.0, 750.0, 1000.0, 1230.0], FS), [100.0, 400.0, 250.0, 0.0, 230.0])
 
 
+def _kernel_vibe(x: np.ndarray) -> np.ndarray:
+    """The kernel's VIBE stage (kernel.c tl_vibe_step) sample by sample: the level after each, m/s^2."""
+    vibe = ffi.new("tl_vibe *")
+    vibe.settings.floor_alpha = first_order_alpha(5.0, FS)
+    vibe.settings.smooth_alpha = first_order_alpha(2.0, FS)
+    lib.tl_vibe_reset(vibe)
+    levels = []
+    for sample in np.ascontiguousarray(x, dtype=np.float64):
+        lib.tl_vibe_step(vibe, ffi.from_buffer("double[]", sample))
+        levels.append(list(vibe.level_m_s2))
+    return np.array(levels)
+
+
 def test_vibe_level_is_ardupilots_recursion() -> None:
     """The oracle: AP_InertialSensor::calc_vibration_and_clipping, one sample at a time in plain Python."""
     x = _lines(3000, [(60.0, 0.3), (140.0, 0.1)], noise_g=0.01)
@@ -105,44 +114,14 @@ def test_vibe_level_is_ardupilots_recursion() -> None:
         diff = (sample - floor) * STANDARD_GRAVITY_M_S2
         vibe = vibe + a_vibe * (diff * diff - vibe)  # _accel_vibe_filter.apply(diff squared)
         expected.append(np.sqrt(vibe))
-    level = VibeLevel(FS)
-    got = np.vstack([level.process(x[i : i + 91]) for i in range(0, len(x), 91)])
+    got = _kernel_vibe(x)
     np.testing.assert_allclose(got, np.array(expected), rtol=1e-9, atol=1e-12)
-
-
-def test_plain_float_samples_give_the_bits_of_process() -> None:
-    """process_samples (streaming-size blocks as plain floats) and process (numpy) in any mix: the same bits.
-
-    Compared after every block with a level that only ever took process(), across a trim's state transform.
-    """
-    x = _lines(4000, [(60.0, 0.3), (140.0, 0.1)], noise_g=0.01) + np.array([0.1, -0.2, 0.97])
-    turn = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(0.1), -np.sin(0.1)], [0.0, np.sin(0.1), np.cos(0.1)]])
-    rng = np.random.default_rng(3)
-    mixed, reference = VibeLevel(FS), VibeLevel(FS)
-    i, plain_blocks, turned = 0, 0, False
-    while i < len(x):
-        j = min(len(x), i + int(rng.choice([1, 3, 20, 48, 200])))
-        if i >= 2000 and not turned:  # once, near the middle: a new trim rotates the floor's state
-            mixed.transform_state(turn)
-            reference.transform_state(turn)
-            turned = True
-        block = x[i:j]
-        reference.process(block)
-        if rng.random() < 0.7:
-            mixed.process_samples([tuple(row) for row in block.tolist()])
-            plain_blocks += 1
-        else:
-            mixed.process(block)
-        np.testing.assert_array_equal(mixed.level_m_s2.view(np.uint64), reference.level_m_s2.view(np.uint64))
-        i = j
-    assert plain_blocks > 20
-    assert reference.level_m_s2.min() > 0.5  # the lines are there (m/s^2)
 
 
 def test_vibe_level_of_a_sine_is_its_rms_in_m_s2() -> None:
     t = np.arange(20000) / FS
     x = np.column_stack([np.zeros_like(t), 0.5 * np.sin(2 * np.pi * 80.0 * t), np.ones_like(t)])
-    level = VibeLevel(FS).process(x)[-1]
+    level = _kernel_vibe(x)[-1]
     assert level[1] == pytest.approx(0.5 / np.sqrt(2) * STANDARD_GRAVITY_M_S2, rel=0.02)
     assert level[0] == 0 and level[2] < 1e-6
 

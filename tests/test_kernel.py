@@ -1,0 +1,130 @@
+"""The kernel pipeline against the numpy/filterpy reference: streams, splits, reconfigures, NaN, clipping."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from reference.pipeline import Pipeline as ReferencePipeline
+from tiltlink.drivers.sim import SimSensor
+
+from tiltlink.config import Config, replace
+from tiltlink.pipeline import Pipeline
+from tiltlink.samples import SampleBlock
+
+_FILTERS = {
+    "fixed": {},
+    "tracked": {"notch": True, "adaptive_cutoff": True, "fft_length": 64},
+    "notch-only": {"notch": True, "fft_length": 64, "notch_harmonics": 2},
+    "adaptive-only": {"adaptive_cutoff": True, "fft_length": 32},
+}
+
+
+def _stream(config: Config, seconds: float, rate_hz: float, seed: int) -> SampleBlock:
+    """The sim (pushes, vibration) with NaN, inf and clipped samples put in."""
+    sim = SimSensor(dataclasses.replace(config.sensor.sim, rate_hz=rate_hz), realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    src = sim.read(seconds)
+    rng = np.random.default_rng(seed)
+    u = src.accel_raw.copy()
+    n = len(u)
+    for at in rng.integers(100, n - 10, size=4):
+        u[at : at + rng.integers(1, 4), rng.integers(0, 3)] = rng.choice([np.nan, np.inf])
+    for at in rng.integers(100, n - 10, size=3):
+        u[at, rng.integers(0, 3)] = src.range_high[0]
+    return SampleBlock(src.t_mono_ns, u, range_low=src.range_low, range_high=src.range_high)
+
+
+def _run(cls, config: Config, stream: SampleBlock, bounds: list[int], changes: dict[int, Config]) -> list:
+    pipeline = cls(config, 1e9 / np.median(np.diff(stream.t_mono_ns)))
+    pipeline.enable_vibration_report()
+    out = []
+    for i, j in zip(bounds[:-1], bounds[1:]):
+        if i in changes:
+            pipeline.reconfigure(changes[i])
+        block = SampleBlock(
+            stream.t_mono_ns[i:j], stream.accel_raw[i:j], range_low=stream.range_low, range_high=stream.range_high
+        )
+        out.append(pipeline.process(block))
+    return pipeline, out
+
+
+def _compare(got: list, expected: list) -> None:
+    for name in ("accel_tilt_g", "filtered_tilt_g"):
+        a = np.concatenate([getattr(r, name) for r in got])
+        b = np.concatenate([getattr(r, name) for r in expected])
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b), name)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, err_msg=name)
+    for f in dataclasses.fields(got[0].ticks):
+        a = np.concatenate([getattr(r.ticks, f.name) for r in got])
+        b = np.concatenate([getattr(r.ticks, f.name) for r in expected])
+        if a.dtype == object or a.dtype == bool or a.dtype == np.int64:
+            assert a.tolist() == b.tolist(), f.name
+        else:
+            # rates: filterpy's 6 x 6 matrix products round differently from the per-axis 2 x 2 form
+            np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12 if "deg" not in f.name else 1e-10, err_msg=f.name)
+
+
+@pytest.mark.parametrize("filter_kind", list(_FILTERS))
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kernel_equals_the_reference_on_random_splits_and_reconfigures(filter_kind: str, seed: int) -> None:
+    config = replace(Config(), mount={"axes": "RFU", "trim_roll_deg": 1.5}, filter=_FILTERS[filter_kind])
+    stream = _stream(config, 6.0, 1000.0, seed)
+    n = len(stream)
+    later = replace(
+        config,
+        mount={"axes": "RFU", "trim_roll_deg": -2.0, "trim_pitch_deg": 1.0},
+        filter={**_FILTERS[filter_kind], "cutoff_hz": 7.0, "lag_rate_smoothing_hz": 2.0},
+        calibration={"delta_u": 0.08},
+        output={"rate_hz": 40.0},
+    )
+    kinds = {"fixed": {}, "tracked": _FILTERS["notch-only"]}
+    other = replace(later, filter=kinds["tracked" if filter_kind == "fixed" else "fixed"])
+    changes = {2000: later, 4000: other}
+    rng = np.random.default_rng(seed)
+    bounds = [0]
+    while bounds[-1] < n:
+        step = int(rng.choice([1, 3, 17, 20, 64, 333, 1000]))
+        nxt = min(n, bounds[-1] + step)
+        bounds += [c for c in changes if bounds[-1] < c < nxt] + [nxt]
+    kernel, got = _run(Pipeline, config, stream, bounds, changes)
+    reference, expected = _run(ReferencePipeline, config, stream, [0, *sorted(changes), n], changes)
+    _compare(got, expected)
+    assert vars(kernel.counters) == vars(reference.counters)
+    reasons = set(np.concatenate([r.ticks.reason for r in got]))
+    assert {"nonfinite", "clipped", ""} <= reasons
+    k, r = kernel.vibration_report(), reference.vibration_report()
+    for f in dataclasses.fields(k):
+        np.testing.assert_allclose(getattr(k, f.name), getattr(r, f.name), rtol=1e-12, atol=1e-12, err_msg=f.name)
+    assert kernel.last_valid_tick == pytest.approx(reference.last_valid_tick, abs=1e-10)
+    assert kernel.next_tick_ns() == reference.next_tick_ns()
+
+
+def test_kernel_equals_the_reference_with_the_full_calibration_model() -> None:
+    """Misalignment and temperature terms (a block with temp_c) and a split of the stream."""
+    config = replace(
+        Config(),
+        calibration={
+            "misalignment": [[1.0, 0.01, -0.02], [0.0, 1.0, 0.015], [0.0, 0.0, 1.0]],
+            "offset_temp_coeffs": [[1e-3, 2e-5, 0.0], [-5e-4, 0.0, 1e-7], [2e-4, 1e-5, 0.0]],
+            "gain_temp_coeffs": [[1e-4, 0.0, 0.0], [0.0, -2e-6, 0.0], [3e-5, 0.0, 1e-8]],
+        },
+    )
+    stream = _stream(config, 3.0, 400.0, 4)
+    temp = 25.0 + 10.0 * np.sin(np.arange(len(stream)) / 300.0)
+    stream = dataclasses.replace(stream, temp_c=temp)
+    n = len(stream)
+
+    def run(cls, bounds):
+        pipeline = cls(config, 400.0)
+        return [
+            pipeline.process(
+                SampleBlock(
+                    stream.t_mono_ns[i:j], stream.accel_raw[i:j], temp_c=temp[i:j], range_high=stream.range_high
+                )
+            )
+            for i, j in zip(bounds[:-1], bounds[1:])
+        ]
+
+    _compare(run(Pipeline, [0, 5, 250, 251, 700, n]), run(ReferencePipeline, [0, n]))

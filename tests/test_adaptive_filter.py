@@ -297,7 +297,9 @@ def test_no_prediction_until_the_ticks_have_been_valid_for_lag_settle_s() -> Non
 
     t, predicted = ticks(config)
     _, plain = ticks(dataclasses.replace(config, filter=dataclasses.replace(config.filter, lag_compensation=False)))
-    same = np.all(np.abs(predicted - plain) < 1e-12, axis=1)
+    same = np.all(
+        (np.abs(predicted - plain) < 1e-12) | (np.isnan(predicted) & np.isnan(plain)), axis=1
+    )  # NaN: start-up
     resumed = t[np.flatnonzero(~same & (t > 3.1))[0]]  # the first predicted tick after the rejects
     assert same[(t > 3.1) & (t < resumed)].all()
     assert 0.5 <= resumed - 3.3 < 0.5 + 0.1  # valid again from ~3.3 s (the filter's hold-off), then 0.5 s

@@ -52,7 +52,7 @@ def test_holds_without_vibration_or_external_acceleration_within_0p1_deg():
     _, t = _run(config, sim, 240)
     hold = sim.in_hold(t["t_s"]) & t["valid"]
     err = _tilt_error_deg(t["m_tilt"][hold], sim.truth_gravity_tilt(t["t_s"][hold]))
-    assert t["valid"].all()
+    assert t["valid"][1:].all() and not t["valid"][0]  # the first tick comes before the start-up median (5 samples)
     assert np.sqrt(np.mean(err**2)) <= 0.1
 
 
@@ -119,10 +119,11 @@ def test_nonfinite_samples_never_poison_the_filter():
     u[401, 1] = np.inf
     result = pipeline.process(SampleBlock(block.t_mono_ns, u))
     ticks = result.ticks
-    assert np.all(np.isfinite(result.filtered_tilt_g))
+    assert np.all(np.isfinite(result.filtered_tilt_g[4:]))  # the filter starts at the 5th sample (start-up)
     bad = ticks.reason == "nonfinite"
-    # Samples 100 and 401 fall in the windows of ticks 13 (samples 97..104) and 51 (401..408).
-    assert np.flatnonzero(bad).tolist() == [13, 51]
+    # Samples 100 and 401 fall in the windows of ticks 13 (samples 97..104) and 51 (401..408); tick 0 is
+    # before the filter started.
+    assert np.flatnonzero(bad).tolist() == [0, 13, 51]
     assert ticks.valid[~bad].all()
 
 
@@ -375,3 +376,26 @@ def test_ticks_fall_on_the_first_sample_of_each_new_period_whatever_the_timestam
             i = j
         assert np.concatenate(got).tolist() == expected
     assert len(expected) > 300 and np.any(np.diff(t) < 0)
+
+
+def test_a_fresh_pipeline_is_not_decided_by_its_first_sample():
+    """Issue 16: a cut ascii line read at open (``52,0,999`` of ``-52,0,999``) is a plausible sample; the
+    filter starts on the median of the first 5, so no tick is off by it, in any split of the stream."""
+    config = replace(Config(), calibration={"offset": [0.0, 0.0, 0.0], "gain": [1.0, 1.0, 1.0]})
+    rate_hz = 1000.0
+    m_true = np.array([-0.052, 0.0, 0.999])
+    m_true = m_true / np.linalg.norm(m_true)
+    rng = np.random.default_rng(16)
+    n = 2000
+    u = m_true + rng.normal(0.0, 0.001, (n, 3))
+    u[0] = [0.052, 0.0, 0.999]  # the tail of the cut line: pitch the other way, |m| inside eq. 13
+    t = np.arange(n, dtype=np.int64) * 1_000_000
+    expected_pitch_deg = np.degrees(np.arcsin(m_true[0]))
+    for sizes in ([n], [1, 1, 1, 1, 1, n], [3, n], [20] * 100):
+        pipeline = Pipeline(config, rate_hz)
+        bounds = np.cumsum([0, *sizes])
+        ticks = [pipeline.process(SampleBlock(t[i:j], u[i:j])).ticks for i, j in zip(bounds[:-1], bounds[1:]) if i < n]
+        valid = np.concatenate([b.valid for b in ticks])
+        pitch = np.concatenate([b.pitch_deg for b in ticks])
+        assert np.max(np.abs(pitch[valid] - expected_pitch_deg)) < 0.1, sizes  # was 5.96 deg off, 5 ticks > 0.5 deg
+        assert not valid[0] and valid[1:].all()  # the first tick precedes the filter's start

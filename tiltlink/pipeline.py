@@ -28,6 +28,9 @@ from tiltlink.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
 _REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
 _MAX_SECTIONS = 40  # kernel.h tl_cascade_settings.sos's rows
+# Start-up (issue 16): a fresh pipeline's filter starts settled on the per-axis median of its first
+# _START_SAMPLES finite samples, not on the first one alone (a cut line's tail read at open, a glitch).
+_START_SAMPLES = 5
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -67,6 +70,7 @@ class Pipeline:
         self._out = ffi.new("tl_output *")
         self._block = ffi.new("tl_block *")
         lib.tl_pipeline_reset(s)
+        s.start_samples = _START_SAMPLES
         s.calibration = CalibrationModel.from_settings(config.calibration).kernel_struct()[0]
         mount = config.mount
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)

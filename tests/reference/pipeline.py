@@ -53,6 +53,7 @@ _ONE_REASON = [_read_only(_REASON_OF_CODE[code : code + 1].copy()) for code in r
 _RAD_PER_DEG = math.pi / 180.0  # np.radians(x) is x * this, np.degrees(x) x * _DEG_PER_RAD (the same bits)
 _DEG_PER_RAD = 180.0 / math.pi
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
+_START_SAMPLES = 5  # the filter starts settled on the median of the first finite samples (issue 16)
 
 
 @dataclass
@@ -110,6 +111,7 @@ class Pipeline:
         self._hold: np.ndarray | list[float] | None = None  # last finite tilt-frame sample
         self._last_nonfinite_ns = _NEVER
         self._last_clip_ns = _NEVER
+        self._start_run: list[np.ndarray] | None = []  # the first finite tilt samples; None once the filter started
 
     def process(self, block: SampleBlock) -> BlockResult:
         n = len(block)
@@ -121,6 +123,7 @@ class Pipeline:
         if self.epoch_ns is None:
             self.epoch_ns = int(t[0])
             self._grid_origin_ns = self.epoch_ns
+        starting = self._start_run is not None
         rows = self._tilt_rows(block)  # (3, N): normalised and mounted, a contiguous row per axis
         tracked = isinstance(self._lowpass, TrackedFilter)
         # (N, 3) for the paths that work on samples as rows: C-contiguous for those that filter, since
@@ -131,7 +134,7 @@ class Pipeline:
         all_finite = bool(np.isfinite(rows.min()) and np.isfinite(rows.max()))
         delay_rows: np.ndarray | None = None  # per-sample filter delay (the tracked filter's changes)
         filtered_rows: np.ndarray | None = None  # (3, N) when the fixed low-pass filtered the whole block
-        if all_finite:  # what _hold_nonfinite does for an all-finite block
+        if all_finite and not starting:  # what _hold_nonfinite does for an all-finite block
             self._hold = rows[:, -1].copy()
             if tracked:
                 filtered = self._lowpass.process(m_tilt)
@@ -146,6 +149,8 @@ class Pipeline:
             finite = np.all(np.isfinite(m_tilt), axis=1)
             filled = self._hold_nonfinite(m_tilt, finite)
             started = ~np.isnan(filled[:, 0])
+            if starting:
+                started &= self._start_filter(m_tilt, finite)
             filtered = np.full_like(filled, np.nan)
             if tracked:
                 delay_rows = np.full(n, self._lowpass.delay_s)
@@ -168,6 +173,18 @@ class Pipeline:
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
         ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
         return BlockResult(block, m_tilt, filtered, ticks)
+
+    def _start_filter(self, m_tilt: np.ndarray, finite: np.ndarray) -> np.ndarray:
+        """Start-up: which rows of the block the filter takes (from the _START_SAMPLES-th finite sample on)."""
+        run = self._start_run
+        index = np.flatnonzero(finite)
+        need = _START_SAMPLES - len(run)
+        run.extend(m_tilt[index[:need]])
+        if index.size < need:
+            return np.zeros(finite.shape[0], dtype=bool)
+        self._lowpass.start_settled(np.median(np.array(run), axis=0))
+        self._start_run = None
+        return np.arange(finite.shape[0]) >= index[need - 1]
 
     def _tick_samples(self, t: np.ndarray) -> np.ndarray:
         """Indexes of the samples that become ticks: each the first whose tick period is past every earlier one's.
@@ -261,6 +278,8 @@ class Pipeline:
                 self._rate_zi = np.asarray(self._rate_zi, dtype=np.float64) @ (frd @ change @ frd).T
             if self._hold is not None:
                 self._hold = change @ self._hold
+            if self._start_run is not None:
+                self._start_run = [change @ v for v in self._start_run]
             self._rotation = rotation
         if config.filter != old.filter:
             if not config.filter.adaptive and isinstance(self._lowpass, LowPass):

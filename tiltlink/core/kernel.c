@@ -2,6 +2,7 @@
 #include "kernel.h"
 
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define TL_PI 3.14159265358979323846
@@ -322,6 +323,8 @@ void tl_pipeline_reset(tl_pipeline *p) {
     tl_follower_reset(&p->rate_follower);
     tl_follower_reset(&p->delay_follower);
     p->filter_samples = 0;
+    p->filter_started = 0;
+    p->start_count = 0;
     p->have_hold = 0;
     p->last_nonfinite_ns = TL_NEVER;
     p->last_clip_ns = TL_NEVER;
@@ -431,6 +434,27 @@ static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double
     }
 }
 
+static int compare_double(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+/** @brief Start-up: the filter starts settled on the per-axis median of the first start_samples finite samples. */
+static void pipeline_start_filter(tl_pipeline *p, const double *m_tilt) {
+    int need = p->start_samples < 1 ? 1 : (p->start_samples > 5 ? 5 : p->start_samples);
+    for (int i = 0; i < 3; i++) p->start_run[p->start_count][i] = m_tilt[i];
+    if (++p->start_count < need) return;
+    double median[3], axis[5];
+    for (int i = 0; i < 3; i++) {
+        for (int k = 0; k < need; k++) axis[k] = p->start_run[k][i];
+        qsort(axis, (size_t)need, sizeof axis[0], compare_double);
+        median[i] = need % 2 ? axis[need / 2] : (axis[need / 2 - 1] + axis[need / 2]) / 2;
+    }
+    tl_cascade_start_settled(&p->notch, median);
+    tl_cascade_start_settled(&p->lowpass, median);
+    p->filter_started = 1;
+}
+
 void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_output *out) {
     /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, and the
      * tick grid; returns early after a sample that completes an analysis window (out->analysis_due). */
@@ -448,7 +472,8 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
             p->last_nonfinite_ns = t;
         }
         pipeline_count_clips(p, b, u, t);
-        if (p->have_hold) { /* non-finite samples repeat the last finite one; none before the first */
+        if (!p->filter_started && finite3(m_tilt)) pipeline_start_filter(p, m_tilt);
+        if (p->filter_started) { /* non-finite samples repeat the last finite one */
             double notched[3];
             if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, p->hold, sizeof p->hold);
             if (p->vibe.enabled) tl_vibe_step(&p->vibe, p->hold);
@@ -464,7 +489,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
             p->last_tick_index = index;
             pipeline_tick(p, t, filtered, out);
         }
-        if (p->have_hold && p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
+        if (p->filter_started && p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
             p->filter_samples % p->analysis_hop == 0) {
             out->analysis_due = 1;
             j++;
@@ -489,6 +514,7 @@ void tl_pipeline_transform(tl_pipeline *p, const double *matrix) {
         map3(frd, p->rate_follower.z);
     }
     if (p->have_hold) map3(matrix, p->hold);
+    for (int k = 0; k < p->start_count && !p->filter_started; k++) map3(matrix, p->start_run[k]);
 }
 
 /* ================================================================ the tilt math on arrays */

@@ -131,8 +131,12 @@ typedef struct {
     double delay_s;               /* the filter chain's group delay at DC now */
     int64_t analysis_hop;         /* filter samples between analyses (0: none) */
     int64_t analysis_first;       /* the first analysis after this many filter samples */
+    int start_samples;            /* the filter starts settled on the median of this many finite samples (1..5) */
     /* state */
     int64_t filter_samples;       /* samples the filter has taken (non-finite ones held) */
+    int filter_started;
+    int start_count;
+    double start_run[5][3];       /* the first finite tilt-frame samples, until the filter starts */
     int have_hold;
     double hold[3];               /* last finite tilt-frame sample */
     int64_t last_nonfinite_ns;

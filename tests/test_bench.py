@@ -15,7 +15,7 @@ from tiltlink.drivers.sim import SimSensor
 from tiltlink import tilt
 from tiltlink.bench import filter_table, scenarios
 from tiltlink.config import Config, FilterSettings
-from tiltlink.filters import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
+from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SECTIONS = ("Targets", "Accuracy", "Throughput", "Replay", "Streaming", "Streaming on the serial path", "Filter design")

@@ -8,7 +8,7 @@ import numpy as np
 from scipy import signal
 
 from tiltlink.config import FilterSettings
-from tiltlink.filters import butterworth_sos, group_delay_dc_sos_s
+from tiltlink.core.design import butterworth_sos, group_delay_dc_sos_s
 
 # ----------------------------------------------------------------------------- filter design
 

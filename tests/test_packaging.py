@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> zipfile.ZipFile:
     src = tmp_path_factory.mktemp("src")
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy(ROOT / name, src / name)
     for name in ("tiltlink", "drivers"):
         shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
@@ -47,6 +47,9 @@ def test_wheel_declares_the_dependencies_and_entry_point(wheel):
     for dep in ("pymavlink", "mavsdk", "numpy", "scipy", "filterpy", "pyserial", "rerun-sdk"):
         assert f"Requires-Dist: {dep}" in text
     assert "Requires-Python: >=3.10" in text
+    assert "License-Expression: MIT" in text and "License-File: LICENSE" in text
+    (licence,) = [n for n in wheel.namelist() if n.endswith(".dist-info/licenses/LICENSE")]
+    assert wheel.read(licence).decode().startswith("MIT License\n\nCopyright (c) 2026 the tiltlink authors")
     (entry,) = [n for n in wheel.namelist() if n.endswith(".dist-info/entry_points.txt")]
     assert "tiltlink = tiltlink.cli:main" in wheel.read(entry).decode()
 

@@ -441,10 +441,10 @@ def test_live_temperature_records_the_warm_up(tmp_path, config_file):
     assert "c1_x" in out and "largest offset change" in out
 
 
-def test_readme_worked_example_runs_on_the_sim(tmp_path):
-    """The README's calibration walk-through, step by step, as a user would type it."""
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
-    section = readme.split("## Calibration", 1)[1].split("\n## ", 1)[0]
+def test_the_calibration_page_worked_example_runs_on_the_sim(tmp_path):
+    """docs/calibration.md's walk-through on the sim, step by step, as a user would type it."""
+    section = (Path(__file__).resolve().parents[1] / "docs" / "calibration.md").read_text(encoding="utf-8")
+    section = section.split("## Worked example on the sim", 1)[1]
     blocks = [b.split("```", 1)[0] for b in section.split("```toml\n")[1:]]
     config = tmp_path / "sim-cal.toml"
     config.write_text(blocks[0], encoding="utf-8")
@@ -458,12 +458,12 @@ def test_readme_worked_example_runs_on_the_sim(tmp_path):
 
     out = tiltlink("calibrate", "poses", "--live", "--config", "sim-cal.toml", "--record", "poses.csv", stdin="\n" * 12)
     assert "verdict: accepted" in out and "not written" in out
-    assert "worst-case angle error over the sphere (3 u) = 0.024 deg" in out  # as the README shows
+    assert "worst-case angle error over the sphere (3 u) = 0.024 deg" in out  # as the page shows
     tiltlink("calibrate", "poses", "poses.csv", "--config", "sim-cal.toml", "--write")
     assert load_config(config).calibration.offset == pytest.approx((1.531, 1.472, 1.508), abs=1e-4)
     tiltlink("calibrate", "level", "--live", "--config", "sim-cal.toml", "--write", stdin="\n")
     assert abs(load_config(config).mount.trim_roll_deg) < 0.05
-    # The README says: add these lines to [sensor.sim] (the first table of the file).
+    # The page says: add these lines to [sensor.sim] (the first table of the file).
     head, rest = config.read_text().split("\n[calibration]", 1)
     config.write_text(head + "\n" + blocks[1] + "\n[calibration]" + rest)
     out = tiltlink(

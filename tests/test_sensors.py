@@ -73,9 +73,8 @@ def test_probing_names_the_chips_and_gives_their_config(tmp_path):
     assert "IIO accelerometers:\n  none" in text and "Serial ports:\n  none" in text
 
 
-def test_the_readme_hardware_configs_are_valid():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
-    section = readme.split("## Hardware", 1)[1].split("\n## ", 1)[0]
+def test_the_hardware_page_configs_are_valid():
+    section = (Path(__file__).resolve().parents[1] / "docs" / "hardware.md").read_text(encoding="utf-8")
     blocks = section.split("```toml\n")[1:]
     assert len(blocks) == 3
     drivers = []

@@ -17,10 +17,10 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> zipfile.ZipFile:
     src = tmp_path_factory.mktemp("src")
-    for name in ("pyproject.toml", "README.md", "LICENSE"):
+    for name in ("pyproject.toml", "setup.py", "README.md", "LICENSE"):
         shutil.copy(ROOT / name, src / name)
-    for name in ("tiltlink", "drivers"):
-        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("tiltlink", "drivers"):  # no compiled kernel from an in-place build: the wheel builds its own
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.so", "*.o"))
     out = tmp_path_factory.mktemp("dist")
     done = subprocess.run(
         [sys.executable, "-m", "build", "--wheel", "--no-isolation", "--outdir", str(out), str(src)],
@@ -39,6 +39,12 @@ def test_wheel_maps_drivers_to_tiltlink_drivers(wheel):
         assert f"tiltlink/drivers/{module}" in names
     assert not any(n.startswith("drivers/") for n in names)
     assert "tiltlink/tilt.py" in names and "tiltlink/pipeline.py" in names
+
+
+def test_wheel_carries_the_compiled_kernel_and_its_source(wheel):
+    names = set(wheel.namelist())
+    assert any(re.fullmatch(r"tiltlink/core/_kernel\..*\.so", n) for n in names), sorted(names)
+    assert {"tiltlink/core/kernel.c", "tiltlink/core/kernel.h"} <= names  # an sdist rebuilds it from these
 
 
 def test_wheel_declares_the_dependencies_and_entry_point(wheel):

@@ -34,8 +34,8 @@ from scipy.spatial.transform import Rotation
 from tiltlink.drivers.base import Driver
 
 from tiltlink.config import SimSettings, mount_matrix
+from tiltlink.core.tilt import mav_roll_pitch_rad, seed_angles_deg
 from tiltlink.samples import SampleBlock
-from tiltlink.tilt import mav_roll_pitch_rad, seed_angles_deg
 
 log = logging.getLogger(__name__)
 

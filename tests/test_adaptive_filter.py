@@ -13,7 +13,7 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, ConfigError, FilterSettings, config_from_dict
 from tiltlink.core.design import butterworth_sos, group_delay_dc_sos_s, notch_sos
-from tiltlink.pipeline import Pipeline, predict_forward
+from tiltlink.core.pipeline import Pipeline, predict_forward
 
 FS = 1000.0
 TRACKED = FilterSettings(notch=True, adaptive_cutoff=True, cutoff_ceiling_hz=20.0)
@@ -324,8 +324,8 @@ def test_tracked_filter_transform_state_equals_filtering_the_rotated_input() -> 
 def test_trim_change_with_lag_compensation_is_exact() -> None:
     """A new mount trim rotates the low-pass, the Kalman filter and the rate smoother: the predicted
     output is the one a pipeline with the new trim from the start gives (a step would be predicted on)."""
-    from tiltlink import tilt
     from tiltlink.config import replace
+    from tiltlink.core import tilt
     from tiltlink.samples import SampleBlock
 
     rate = 400.0

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink import tilt
 from tiltlink.bench import filter_table, scenarios
 from tiltlink.config import Config, FilterSettings
+from tiltlink.core import tilt
 from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -24,8 +24,8 @@ from calibration_data import (
 import tiltlink.calibration as cal
 from tiltlink.calibration import CalibrationModel, Pose
 from tiltlink.config import CalibrationSettings, Config
-from tiltlink.pipeline import Pipeline
-from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
+from tiltlink.core.pipeline import Pipeline
+from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 
 TRIALS = 200
 

@@ -7,7 +7,7 @@ import pytest
 
 from tiltlink.calibration import CalibrationError, level_trim_deg
 from tiltlink.config import mount_matrix
-from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, mount_rotation, to_tilt_frame
+from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, mount_rotation, to_tilt_frame
 
 
 @pytest.mark.parametrize("axes", ["FLU", "FRD", "RFU", "BRU"])

@@ -13,9 +13,9 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.calibration.model import CalibrationModel
 from tiltlink.config import CalibrationSettings, Config, SimSettings
-from tiltlink.pipeline import Pipeline
+from tiltlink.core.pipeline import Pipeline
+from tiltlink.core.tilt import gravity_from_roll_pitch, normalise, normalise_matrix
 from tiltlink.samples import SampleBlock
-from tiltlink.tilt import gravity_from_roll_pitch, normalise, normalise_matrix
 
 
 def test_default_model_is_eq_8_bit_for_bit():

@@ -8,12 +8,12 @@ import pytest
 from gcs_peer import GcsPeer
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink import tilt
 from tiltlink.config import Config, MavlinkSettings, replace
+from tiltlink.core import tilt
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.mavlink import commands as cmd
 from tiltlink.mavlink.commands import Commands, MessageIntervals
 from tiltlink.mavlink.output import MavlinkOutput
-from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock, TickBatch
 
 RATE_HZ = 400.0

@@ -18,8 +18,8 @@ import pytest
 from tiltlink.drivers import create_driver
 
 from tiltlink.config import Config, ConfigError, load_config
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.mavlink.output import MavlinkOutput
-from tiltlink.pipeline import Pipeline
 
 
 def leaves(cls: type, path: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], Any]]:

@@ -56,9 +56,9 @@ def test_sosfilt_zi_and_notch_are_scipys() -> None:
 def test_pipeline_and_replay_start_without_scipy_signal_or_filterpy(tmp_path) -> None:
     """The ~1 s imports stay out of start-up: the design is closed form on numpy, the loops are the kernel's."""
     code = (
-        "import sys, tiltlink.app.replay, tiltlink.pipeline\n"
+        "import sys, tiltlink.app.replay, tiltlink.core.pipeline\n"
         "from tiltlink.config import Config\n"
-        "from tiltlink.pipeline import Pipeline\n"
+        "from tiltlink.core.pipeline import Pipeline\n"
         "Pipeline(Config(), 400.0)\n"
         "print(sorted(m for m in sys.modules if m in ('scipy.signal', 'scipy.stats', 'filterpy')))\n"
     )

@@ -318,7 +318,7 @@ def test_tiltlink_run_reads_a_buffered_iio_device(tmp_path):
 
     from test_run_e2e import Listener
 
-    from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, seed_angles_deg
+    from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, seed_angles_deg
 
     types = {
         "in_accel_x": (0, "le:s16/16>>0"),
@@ -404,7 +404,7 @@ def test_tiltlink_run_survives_the_iio_device_removed_and_back(tmp_path):
     from pymavlink.dialects.v20 import common as mavlink2
     from test_reliability import ThreadedListener
 
-    from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
+    from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 
     types = {
         "in_accel_x": (0, "le:s16/16>>0"),

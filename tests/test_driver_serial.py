@@ -28,9 +28,9 @@ from tiltlink.drivers.serial_bridge import (
 from tiltlink.drivers.timing import ClockMap, unwrap_counter
 
 from tiltlink.config import SerialSettings, config_from_dict
+from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, seed_angles_deg
 from tiltlink.errors import ConfigError, DriverError
 from tiltlink.samples import GAP_DEVICE_RESTART, GAP_LOST_FRAMES
-from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad, seed_angles_deg
 
 PROTOCOL = Path(__file__).resolve().parents[1] / "drivers" / "PROTOCOL.md"
 

@@ -12,8 +12,8 @@ from tiltlink.drivers.csv_file import CsvSensor
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, CsvSettings, SimSettings
+from tiltlink.core.tilt import normalise
 from tiltlink.errors import InputError
-from tiltlink.tilt import normalise
 
 
 def _sim(**changes) -> SimSensor:

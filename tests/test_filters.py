@@ -12,7 +12,7 @@ from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_
 
 
 def _cascade(sos: np.ndarray) -> object:
-    from tiltlink.pipeline import _cascade_settings
+    from tiltlink.core.pipeline import _cascade_settings
 
     cascade = ffi.new("tl_cascade *")
     cascade.settings = _cascade_settings(sos)[0]

@@ -772,7 +772,7 @@ def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite
     parser keeps them as non-finite samples (not bad lines: the sample existed), the CSV reader
     takes them in x/y/z, and the pipeline never publishes a tick whose window holds one."""
     from tiltlink.config import Config
-    from tiltlink.pipeline import Pipeline
+    from tiltlink.core.pipeline import Pipeline
     from tiltlink.samples import REASON_NONFINITE, SampleBlock
 
     lines = [b"%d,0,0,4096\n" % (1000 * i) for i in range(400)]

@@ -6,7 +6,7 @@ import numpy as np
 
 from tiltlink.app.health import Health
 from tiltlink.config import MavlinkSettings
-from tiltlink.pipeline import _empty_ticks
+from tiltlink.core.pipeline import _empty_ticks
 from tiltlink.samples import TickBatch
 
 S = 1_000_000_000

@@ -10,7 +10,7 @@ from reference.pipeline import Pipeline as ReferencePipeline
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, replace
-from tiltlink.pipeline import Pipeline
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 _FILTERS = {

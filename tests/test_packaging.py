@@ -38,7 +38,7 @@ def test_wheel_maps_drivers_to_tiltlink_drivers(wheel):
     for module in ("base.py", "sim.py", "csv_file.py", "__init__.py"):
         assert f"tiltlink/drivers/{module}" in names
     assert not any(n.startswith("drivers/") for n in names)
-    assert "tiltlink/tilt.py" in names and "tiltlink/pipeline.py" in names
+    assert "tiltlink/core/tilt.py" in names and "tiltlink/core/pipeline.py" in names
 
 
 def test_wheel_carries_the_compiled_kernel_and_its_source(wheel):

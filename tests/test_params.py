@@ -17,9 +17,9 @@ import tomlkit
 from gcs_peer import GcsPeer, free_udp_port
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink import tilt
 from tiltlink.app.replay import replay
 from tiltlink.config import Config, MavlinkSettings, load_config, replace
+from tiltlink.core import tilt
 from tiltlink.errors import OutputError
 from tiltlink.mavlink.output import MavlinkOutput
 from tiltlink.mavlink.params import PARAMS, ParamTable, persist_settings

@@ -9,7 +9,7 @@ import pytest
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, ConfigError, FilterSettings, OutputSettings, replace
-from tiltlink.pipeline import Pipeline
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 
@@ -184,7 +184,7 @@ def test_settings_types_are_frozen():
 def test_lag_prediction_is_the_references_predict_forward():
     from reference.pipeline import predict_forward as reference_predict_forward
 
-    from tiltlink.pipeline import predict_forward
+    from tiltlink.core.pipeline import predict_forward
 
     rng = np.random.default_rng(22)
     m = rng.normal(size=(2000, 3))

@@ -23,7 +23,7 @@ from installed import tiltlink_argv as _tiltlink
 from pymavlink.dialects.v20 import common as mavlink2
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
 
-from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
+from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 
 CYCLES = 20
 UP_S = 0.5  # the bridge plays this long after tiltlink publishes again

@@ -18,8 +18,8 @@ import rerun as rr
 from gcs_peer import free_udp_port
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink import tilt
 from tiltlink.config import load_config
+from tiltlink.core import tilt
 
 TILTLINK = Path(sys.executable).with_name("tiltlink")
 RUN_S = 5.0

@@ -25,8 +25,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, SimSettings, load_config
-from tiltlink.pipeline import Pipeline
-from tiltlink.tilt import gravity_from_roll_pitch
+from tiltlink.core.pipeline import Pipeline
+from tiltlink.core.tilt import gravity_from_roll_pitch
 
 pytestmark = pytest.mark.slow
 

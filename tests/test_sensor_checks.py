@@ -24,8 +24,8 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.app.stream_checks import RateMonitor, SensorWatch, StuckDetector
 from tiltlink.config import SensorSettings, SimSettings
+from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 from tiltlink.samples import SampleBlock
-from tiltlink.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 
 MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 4, 5
 

@@ -23,8 +23,8 @@ import pytest
 from gcs_peer import GcsPeer
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink import tilt
 from tiltlink.config import Config, ConfigError, MavlinkSettings, config_from_dict
+from tiltlink.core import tilt
 from tiltlink.mavlink import commands as cmd
 from tiltlink.mavlink.commands import Commands
 from tiltlink.mavlink.output import MavlinkOutput

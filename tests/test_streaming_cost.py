@@ -16,7 +16,7 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.app.run import _read_s
 from tiltlink.config import Config, SensorSettings, SimSettings, config_from_dict
-from tiltlink.pipeline import Pipeline
+from tiltlink.core.pipeline import Pipeline
 
 
 class _Clock:

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from reference import tilt as reference_tilt
 from scipy.spatial.transform import Rotation
 
-from tiltlink import tilt
 from tiltlink.config import mount_matrix
+from tiltlink.core import tilt
 
 
 def _wrap_deg(a: np.ndarray) -> np.ndarray:

@@ -17,8 +17,8 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, config_from_dict
 from tiltlink.core.design import first_order_alpha
-from tiltlink.pipeline import Pipeline
-from tiltlink.vibration import STANDARD_GRAVITY_M_S2, PeakTracker, alias_hz
+from tiltlink.core.pipeline import Pipeline
+from tiltlink.core.vibration import STANDARD_GRAVITY_M_S2, PeakTracker, alias_hz
 
 FS = 1000.0
 

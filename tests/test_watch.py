@@ -16,8 +16,8 @@ import pytest
 from gcs_peer import free_udp_port
 from pymavlink.dialects.v20 import common as mavlink2
 
-from tiltlink import tilt
 from tiltlink.app.watch import Watch, attitude_indicator, mavsdk_url, render
+from tiltlink.core import tilt
 from tiltlink.errors import InputError
 
 TILTLINK = Path(sys.executable).with_name("tiltlink")

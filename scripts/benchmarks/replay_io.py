@@ -124,7 +124,7 @@ def main() -> int:
     args = parser.parse_args()
 
     from tiltlink.config import Config
-    from tiltlink.pipeline import Pipeline
+    from tiltlink.core.pipeline import Pipeline
 
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)

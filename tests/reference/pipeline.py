@@ -1,4 +1,4 @@
-"""The reference: the numpy pipeline before the compiled kernel (tiltlink.pipeline), its general path only.
+"""The reference: the numpy pipeline before the compiled kernel (tiltlink.core.pipeline), its general path only.
 
 SPEC §6: driver samples -> eq. 8 -> mount + trim -> low-pass -> decimate -> eq. 13 -> angles.
 

@@ -39,8 +39,8 @@ import numpy as np
 import tiltlink.calibration as cal
 from tiltlink.calibration import CalibrationError, CalibrationModel, FitLimits, FitResult, Pose
 from tiltlink.config import Config, config_from_dict, load_config, mount_matrix, updated_toml, write_text_atomically
+from tiltlink.core.tilt import mav_roll_pitch_rad, mount_rotation
 from tiltlink.errors import ConfigError, InputError
-from tiltlink.tilt import mav_roll_pitch_rad, mount_rotation
 
 log = logging.getLogger(__name__)
 
@@ -404,7 +404,7 @@ def plan(method: str, config: Config, count: int = 12, step_deg: float = 15.0) -
 
 
 def _roll_pitch_g(roll_deg: float, pitch_deg: float) -> np.ndarray:
-    from tiltlink.tilt import gravity_from_roll_pitch
+    from tiltlink.core.tilt import gravity_from_roll_pitch
 
     return gravity_from_roll_pitch(np.radians(roll_deg), np.radians(pitch_deg))
 

@@ -11,9 +11,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from tiltlink.config import Config
+from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers.csv_file import CsvSensor
 from tiltlink.errors import InputError
-from tiltlink.pipeline import Pipeline, PipelineCounters
 from tiltlink.samples import SampleBlock, TickBatch
 
 if TYPE_CHECKING:

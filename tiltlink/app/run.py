@@ -29,13 +29,13 @@ from tiltlink.app.health import Event, Health
 from tiltlink.app.sdnotify import SystemdNotifier
 from tiltlink.app.stream_checks import SensorWatch
 from tiltlink.config import Config, SensorSettings
+from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers import Driver, DriverError, create_driver
 from tiltlink.errors import ConfigError, InputError, OutputError
 from tiltlink.mavlink import commands as cmd
 from tiltlink.mavlink.commands import Commands
 from tiltlink.mavlink.output import MavlinkOutput
 from tiltlink.mavlink.params import ParamSpec, ParamTable, config_change, persist_settings
-from tiltlink.pipeline import Pipeline, PipelineCounters
 from tiltlink.rerun.logger import RerunLogger
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
 

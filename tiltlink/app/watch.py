@@ -368,7 +368,7 @@ class _RerunStream:
             self._key = key
         if key != self._key:
             return
-        from tiltlink import tilt
+        from tiltlink.core import tilt
         from tiltlink.samples import BlockResult, SampleBlock, TickBatch
 
         roll, pitch = np.array([float(fields["roll"])]), np.array([float(fields["pitch"])])

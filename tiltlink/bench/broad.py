@@ -18,8 +18,8 @@ from scipy import signal
 from scipy.spatial.transform import Rotation
 
 from tiltlink.config import Config, config_from_dict
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.errors import InputError
-from tiltlink.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 STANDARD_GRAVITY_MS2 = 9.80665
@@ -105,7 +105,7 @@ class TrialRun:
 
 
 def run_pipeline(trial: BroadTrial, config: Config | None = None) -> TrialRun:
-    """The trial through ``tiltlink.pipeline.Pipeline`` in blocks, as `replay` feeds it."""
+    """The trial through ``tiltlink.core.pipeline.Pipeline`` in blocks, as `replay` feeds it."""
     config = config or broad_config()
     pipeline = Pipeline(config, trial.sample_rate_hz)
     t = trial.t_ns

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tiltlink import tilt
 from tiltlink.bench.scenarios import CONFIGURATIONS, Plan
 from tiltlink.config import Config, config_from_dict, mount_matrix
-from tiltlink.pipeline import Pipeline
+from tiltlink.core import tilt
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 # ----------------------------------------------------------------------------- throughput

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-from tiltlink import tilt
 from tiltlink.config import Config, config_from_dict, mount_matrix
-from tiltlink.pipeline import Pipeline
+from tiltlink.core import tilt
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 FALSE_ACCEPT_DEG = 2.0  # a published tick further off than this is a false accept

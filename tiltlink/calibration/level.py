@@ -7,7 +7,7 @@ from numpy.typing import ArrayLike
 
 from tiltlink.calibration.model import IDENTITY_AXES, CalibrationError, CalibrationModel
 from tiltlink.calibration.results import FitLimits, FitResult, residual_checks
-from tiltlink.tilt import mount_rotation
+from tiltlink.core.tilt import mount_rotation
 
 
 def level_trim_deg(
@@ -21,7 +21,7 @@ def level_trim_deg(
     (mount and the *current* trim applied): one sample (3,), or a block (N, 3) which is averaged.
     The current trim is undone first, so the result replaces it (it is not an increment). The
     trim is the SPEC §5 roll phi = atan2(my, mz) and pitch theta = atan2(mx, sqrt(my^2 + mz^2)) of
-    the untrimmed reading, the convention of ``tiltlink.tilt.mount_rotation``: with
+    the untrimmed reading, the convention of ``tiltlink.core.tilt.mount_rotation``: with
     ``mount_rotation(axes, *level_trim_deg(m))`` the same vehicle then reads (0, 0, |m|).
     Raises CalibrationError for a non-finite or zero reading, or a trim beyond 45 degrees
     (the vehicle is not level, or the mount axes are wrong).

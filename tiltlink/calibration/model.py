@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from tiltlink.core.tilt import calibrate, calibration_struct
 from tiltlink.errors import InputError
-from tiltlink.tilt import calibrate, calibration_struct
 
 
 class CalibrationError(InputError):

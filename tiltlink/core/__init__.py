@@ -1,1 +1,2 @@
-"""The estimator's core: the compiled kernel (kernel.c, bound as ``_kernel``), filter design, tracking decisions."""
+"""The estimator's core (pure, no I/O): the compiled kernel (kernel.c, bound as ``_kernel``), the pipeline, the tilt
+math, filter design, the tracked filter's decisions and the vibration analysis."""

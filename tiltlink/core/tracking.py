@@ -29,7 +29,7 @@ import numpy as np
 
 from tiltlink.config import FilterSettings
 from tiltlink.core.design import IDENTITY_SECTION, butterworth_sos, group_delay_dc_sos_s, notch_sos
-from tiltlink.vibration import PeakTracker
+from tiltlink.core.vibration import PeakTracker
 
 _HOLD_FRAMES = 4  # a slot keeps its notch this many analyses after its line was last seen
 _NEW_SLOT_COST = 0.5  # |ln f ratio| beyond which a line takes a free slot rather than an occupied one

@@ -48,6 +48,7 @@ import serial
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltlink.config import MavlinkSettings
+from tiltlink.core.vibration import VibrationReport
 from tiltlink.errors import OutputError
 from tiltlink.mavlink.commands import (
     MAV_RESULT_ACCEPTED,
@@ -65,7 +66,6 @@ from tiltlink.mavlink.commands import (
 from tiltlink.mavlink.params import ParamTable
 from tiltlink.mavlink.signing import load_signing_key, signing_timestamp_now
 from tiltlink.samples import TickBatch
-from tiltlink.vibration import VibrationReport
 
 logger = logging.getLogger(__name__)
 

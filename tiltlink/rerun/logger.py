@@ -58,11 +58,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from tiltlink.config import RerunSettings
+from tiltlink.core.vibration import VibrationReport
 from tiltlink.errors import OutputError
 from tiltlink.rerun.files import MB, first_path, prune, segment_path
 from tiltlink.rerun.schema import EVENT_LEVELS, EntityWriter, Event, Vibration, default_blueprint, log_static
 from tiltlink.samples import BlockResult
-from tiltlink.vibration import VibrationReport
 
 _log = logging.getLogger(__name__)
 

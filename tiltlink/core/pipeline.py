@@ -15,14 +15,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tiltlink import tilt
 from tiltlink.calibration import CalibrationModel
 from tiltlink.config import Config, mount_matrix
+from tiltlink.core import tilt
 from tiltlink.core._kernel import ffi, lib
 from tiltlink.core.design import butterworth_sos, first_order_alpha, group_delay_dc_s, longest_delay_s, sosfilt_zi
 from tiltlink.core.tracking import FilterTracking, filter_structure
+from tiltlink.core.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
 from tiltlink.samples import REASON_VALID, REASONS, BlockResult, SampleBlock, TickBatch
-from tiltlink.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
 
 # The kernel's reason codes (kernel.h TL_VALID, TL_NONFINITE, ...) are indexes of this array.
 _REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)

@@ -69,14 +69,39 @@ def test_installed_package_has_its_drivers():
     assert Path(tiltlink.drivers.__file__).name == "__init__.py"
 
 
-def test_only_mavlink_out_imports_pymavlink_and_only_rerun_log_and_rrd_input_import_rerun():
-    for path in list((ROOT / "tiltlink").glob("*.py")) + list((ROOT / "drivers").glob("*.py")):
-        text = path.read_text(encoding="utf-8")
-        if path.name != "mavlink_out.py":
-            assert "import pymavlink" not in text and "from pymavlink" not in text, path
-        # rerun_log.py writes recordings live; rrd_input.py reads them back for `replay FILE.rrd` and writes
-        # the replay comparison (--rrd). No other module imports rerun.
-        if path.name not in ("rerun_log.py", "rrd_input.py"):
-            assert "import rerun" not in text and "from rerun" not in text, path
+def _runtime_modules() -> list[tuple[str, str]]:
+    """(package path such as "core/pipeline.py" or "drivers/sim.py", source) of every runtime module."""
+    found = [(str(p.relative_to(ROOT / "tiltlink")), p) for p in (ROOT / "tiltlink").rglob("*.py")]
+    found += [("drivers/" + p.name, p) for p in (ROOT / "drivers").glob("*.py")]
+    return [(name, p.read_text(encoding="utf-8")) for name, p in sorted(found)]
+
+
+def _imports(text: str, module: str) -> bool:
+    return re.search(rf"^\s*(import|from) {re.escape(module)}\b", text, flags=re.M) is not None
+
+
+def test_each_library_is_imported_on_its_own_side_only():
+    """pymavlink in tiltlink/mavlink/ (and the bench's paced script, the baseline a user would write), MAVSDK in
+    `tiltlink watch`, rerun in tiltlink/rerun/; no print() for diagnostics anywhere."""
+    for name, text in _runtime_modules():
+        if not (name.startswith("mavlink/") or name == "bench/paced_script.py"):
+            assert not _imports(text, "pymavlink"), name
+        if name != "app/watch.py":
+            assert not _imports(text, "mavsdk"), name
+        if not name.startswith("rerun/"):
+            assert not _imports(text, "rerun"), name
         code = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
-        assert not re.search(r"(?<![\w.])print\(", code), path
+        if name != "bench/paced_script.py":
+            assert not re.search(r"(?<![\w.])print\(", code), name
+
+
+def test_dependencies_point_inward():
+    """The core and the calibration depend on nothing outside them but the shared values; drivers depend on the
+    core's values, never on the applications, the MAVLink or the Rerun side."""
+    outer = ("tiltlink.app", "tiltlink.mavlink", "tiltlink.rerun", "tiltlink.bench")
+    for name, text in _runtime_modules():
+        if name.startswith(("core/", "calibration/", "drivers/")) or name in ("samples.py", "errors.py"):
+            for side in outer:
+                assert not _imports(text, side), f"{name} imports {side}"
+        if name.startswith(("core/", "calibration/")):
+            assert not _imports(text, "tiltlink.drivers"), name

@@ -12,7 +12,7 @@ __all__ = ["Driver", "DriverError"]
 
 
 class Driver(abc.ABC):
-    """A source of SampleBlocks in the driver's unit (SPEC §2), sensor frame.
+    """A source of SampleBlocks in the driver's unit (docs/design.md §2), sensor frame.
 
     ``sample_rate_hz`` is known after ``open()``. ``read(duration_s)`` returns about that much
     data: a paced driver waits until it is there, an unpaced one returns at once. ``exhausted``

@@ -1,4 +1,4 @@
-"""The ``csv`` driver: a recorded input CSV (SPEC §7) played as a sensor.
+"""The ``csv`` driver: a recorded input CSV (docs/design.md §7) played as a sensor.
 
 Columns by name from the header: ``time_s,x,y,z`` and optionally ``temp_c`` (other columns are
 ignored, so calibration files with extra columns play too). x, y, z are in the driver unit.

@@ -239,7 +239,7 @@ class SimSensor(Driver):
         """Replaces the motion profile from the next sample on: turn to (roll, pitch, yaw) and hold there.
 
         What a person does when told to set up a calibration pose: the sim stands in for them
-        (``tiltlink calibrate --live`` on the sim driver). Angles in the sense of SPEC §5 (roll
+        (``tiltlink calibrate --live`` on the sim driver). Angles in the sense of docs/design.md §5 (roll
         about x, then pitch, nose up positive), turned at ``rate_deg_s`` about a fixed axis.
         Returns the sim time (s) at which the pose is reached.
         """
@@ -363,7 +363,7 @@ class SimSensor(Driver):
         return rot.inv().apply(np.array([0.0, 0.0, 1.0]))
 
     def truth_mav_deg(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """True aeronautical (roll, pitch) in degrees (SPEC §5)."""
+        """True aeronautical (roll, pitch) in degrees (docs/design.md §5)."""
         roll, pitch = mav_roll_pitch_rad(self.truth_gravity_tilt(t_s))
         return np.degrees(roll), np.degrees(pitch)
 

@@ -183,7 +183,7 @@ class SimSettings:
 
 @dataclass(frozen=True)
 class CsvSettings:
-    """A recorded input CSV (SPEC §7) played as a sensor."""
+    """A recorded input CSV (docs/design.md §7) played as a sensor."""
 
     path: str = ""  # the CSV file (columns time_s,x,y,z[,temp_c])
     realtime: bool = True  # pace samples at their recorded times (false: as fast as read)
@@ -342,7 +342,7 @@ class SensorSettings:
 
 @dataclass(frozen=True)
 class CalibrationSettings:
-    """SPEC §2: m_i = (U_i - a_i) / b_i. Defaults are the sim's true constants (volts)."""
+    """docs/design.md §2: m_i = (U_i - a_i) / b_i. Defaults are the sim's true constants (volts)."""
 
     offset: tuple[float, float, float] = (1.502, 1.497, 1.510)  # a: zero-g output, driver unit
     gain: tuple[float, float, float] = (0.300, 0.297, 0.303)  # b: output for 1 g, driver unit
@@ -386,7 +386,7 @@ class CalibrationSettings:
 
 @dataclass(frozen=True)
 class MountSettings:
-    """SPEC §1: which vehicle direction the chip's x, y, z axes point to, plus a level trim."""
+    """docs/design.md §1: which vehicle direction the chip's x, y, z axes point to, plus a level trim."""
 
     axes: str = "FLU"  # three letters from F/B, L/R, U/D, right-handed
     trim_roll_deg: float = 0.0  # the roll the mounted chip reads when the vehicle is level (removed after the mount)
@@ -415,7 +415,7 @@ def mount_matrix(axes: str, key: str = "[mount] axes") -> tuple[tuple[int, int, 
 
 @dataclass(frozen=True)
 class FilterSettings:
-    """SPEC §6 low-pass, applied at the sensor rate on the normalised tilt-frame reading."""
+    """docs/design.md §6 low-pass, applied at the sensor rate on the normalised tilt-frame reading."""
 
     cutoff_hz: float = 5.0  # Butterworth cutoff (-3 dB); with adaptive_cutoff, the start value
     order: int = 2  # Butterworth order, 1..8

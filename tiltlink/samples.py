@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Validity reasons (SPEC §3), in the order they are checked. The empty string means valid.
+# Validity reasons (docs/design.md §3), in the order they are checked. The empty string means valid.
 REASON_VALID = ""
 REASON_NONFINITE = "nonfinite"
 REASON_CLIPPED = "clipped"
@@ -40,7 +40,7 @@ class Gap:
 
 @dataclass(frozen=True)
 class SampleBlock:
-    """N raw samples from a driver, in the driver's unit (SPEC §2), sensor frame.
+    """N raw samples from a driver, in the driver's unit (docs/design.md §2), sensor frame.
 
     t_mono_ns   (N,) int64   host monotonic clock of each sample, nanoseconds
     accel_raw   (N, 3) float64  U in the driver unit (volts, counts, g, m/s^2), sensor frame
@@ -89,7 +89,7 @@ class TickBatch:
       t_mono_ns (K,) int64        time of the sample the tick was taken at
       m_tilt (K, 3)               filtered, normalised specific force in the tilt frame (FLU)
       pitch_deg, roll_deg (K,)    paper's full-range alpha3, beta3 (eq. 9-12)
-      mav_roll_rad, mav_pitch_rad (K,)  aeronautical roll and pitch (SPEC §5)
+      mav_roll_rad, mav_pitch_rad (K,)  aeronautical roll and pitch (docs/design.md §5)
       quaternion (K, 4)           zero-yaw (w, x, y, z), FRD body to NED-like level frame
       rate_frd_rad_s (K, 3)       body rate perpendicular to gravity (Kalman filter), FRD, rad/s
     Health:

@@ -1,4 +1,4 @@
-"""Command line (SPEC §7): argument parsing and wiring only.
+"""Command line (docs/design.md §7): argument parsing and wiring only.
 
 Exit codes: 0 done, 1 a runtime failure (sensor or link could not be used, an output such as the
 Rerun log folder or replay --out cannot be written: the config is valid, the disk is not), 2 a usage,

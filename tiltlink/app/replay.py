@@ -36,7 +36,7 @@ OUTPUT_COLUMNS = (
 def replay(
     config: Config, input_path: str | Path, out_path: str | Path, rrd_out: str | Path | None = None
 ) -> PipelineCounters:
-    """Runs the pipeline over INPUT (a CSV of SPEC §7, or a tiltlink .rrd) and writes one row per output tick.
+    """Runs the pipeline over INPUT (a CSV of docs/design.md §7, or a tiltlink .rrd) and writes one row per output tick.
 
     From an .rrd the raw samples are taken at their recorded times (``t_mono_ns``) with the
     recorded sample rate and clipping limits, so the same config gives back the recorded estimate
@@ -147,7 +147,7 @@ def _concat_ticks(batches: list[TickBatch]) -> TickBatch:
 
 
 def format_ticks(ticks: TickBatch) -> str:
-    """Output-CSV rows (SPEC §7) for a batch of ticks."""
+    """Output-CSV rows (docs/design.md §7) for a batch of ticks."""
     if len(ticks) == 0:
         return ""
     pitch = _numbers(ticks.pitch_deg)

@@ -639,7 +639,7 @@ class _Services:
 
     def _level(self) -> int:
         """MAV_CMD_PREFLIGHT_CALIBRATION, board level: the trim that makes the vehicle read level now."""
-        from tiltlink.calibration import level_trim_deg  # issue 3's level step (SPEC §1 trim)
+        from tiltlink.calibration import level_trim_deg  # issue 3's level step (docs/design.md §1 trim)
 
         if self._recent_samples < self._window // 2:
             log.warning("level calibration: not enough samples yet")

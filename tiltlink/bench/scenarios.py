@@ -418,7 +418,7 @@ def _attenuation_db(m_in: np.ndarray, m_out: np.ndarray, sim: Any) -> float:
 def ahrs_gravity(m_tilt: np.ndarray) -> np.ndarray:
     """Baseline (a): ahrs.filters.Tilt per sample; its (roll, pitch) back to a gravity direction.
 
-    ahrs's roll is SPEC §5's roll; its pitch is the negative of SPEC §5's (checked on known attitudes).
+    ahrs's roll is docs/design.md §5's roll; its pitch is the negative of §5's (checked on known attitudes).
     """
     from ahrs.filters import Tilt
 

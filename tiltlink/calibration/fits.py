@@ -27,7 +27,7 @@ def fit_sweep(
     cross_axis: bool = True,
     limits: FitLimits = FitLimits(),
 ) -> FitResult:
-    """The paper's regression over tilt sweeps with known reference angles (SPEC §2).
+    """The paper's regression over tilt sweeps with known reference angles (docs/design.md §2).
 
     ``f_sensor`` (N, 3) is the known unit specific force in the sensor frame for each raw sample
     ``u`` (N, 3): for the pitch sweep (sin a, 0, cos a), for the roll sweep (0, sin b, cos b),
@@ -134,9 +134,9 @@ def fit_sweep(
 def sweep_reference_g(alpha_deg: ArrayLike, beta_deg: ArrayLike) -> np.ndarray:
     """Tilt-frame unit specific force for the paper's sweeps: pitch alpha (roll 0) or roll beta (pitch 0).
 
-    SPEC §2: in the pitch sweep U_x = a_x + b_x sin(alpha), U_z = a_z + b_z cos(alpha); in the roll
+    docs/design.md §2: in the pitch sweep U_x = a_x + b_x sin(alpha), U_z = a_z + b_z cos(alpha); in the roll
     sweep U_y = a_y + b_y sin(beta), U_z = a_z + b_z cos(beta). A row with both angles non-zero is
-    the general pose (sin a, sin b cos a, cos b cos a) of SPEC §5 (pitch alpha, roll beta).
+    the general pose (sin a, sin b cos a, cos b cos a) of docs/design.md §5 (pitch alpha, roll beta).
     """
     a = np.radians(np.asarray(alpha_deg, dtype=np.float64))
     b = np.radians(np.asarray(beta_deg, dtype=np.float64))
@@ -150,7 +150,7 @@ THREE_POSES = ("level", "pitch90", "roll90")
 
 
 def fit_three(poses: dict[str, Pose], *, limits: FitLimits = FitLimits()) -> FitResult:
-    """The paper's quick method (SPEC §2): level, vertical in the pitch plane, vertical in the roll plane.
+    """The paper's quick method (docs/design.md §2): level, vertical in the pitch plane, vertical in the roll plane.
 
     Level: Ux = ax, Uy = ay, Uz = az + bz. Pitch 90: Ux = ax + bx, Uz = az. Roll 90: Uy = ay + by,
     Uz = az. So a_x = Ux(L), a_y = Uy(L), a_z = (Uz(P) + Uz(R)) / 2, b_x = Ux(P) - a_x,
@@ -223,7 +223,7 @@ def fit_three(poses: dict[str, Pose], *, limits: FitLimits = FitLimits()) -> Fit
 def delta_u_from_samples(
     model: CalibrationModel, u: ArrayLike, temp_c: ArrayLike | None = None, coverage: float = 3.0
 ) -> float:
-    """SPEC §2 delta_u: coverage * std(|m|) over raw still samples, with the fitted model."""
+    """docs/design.md §2 delta_u: coverage * std(|m|) over raw still samples, with the fitted model."""
     temp = None if temp_c is None else np.asarray(temp_c, dtype=np.float64)
     return fitted_delta_u(model, np.asarray(u, dtype=np.float64).reshape(-1, 3), temp, coverage)
 

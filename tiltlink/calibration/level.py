@@ -15,12 +15,12 @@ def level_trim_deg(
     current_trim_roll_deg: float = 0.0,
     current_trim_pitch_deg: float = 0.0,
 ) -> tuple[float, float]:
-    """Level step (SPEC §1): the mount trim (roll, pitch) in degrees that makes a level vehicle read 0.
+    """Level step (docs/design.md §1): the mount trim (roll, pitch) in degrees that makes a level vehicle read 0.
 
     ``accel_tilt_g`` is the normalised reading in the tilt frame (FLU), as the pipeline makes it
     (mount and the *current* trim applied): one sample (3,), or a block (N, 3) which is averaged.
     The current trim is undone first, so the result replaces it (it is not an increment). The
-    trim is the SPEC §5 roll phi = atan2(my, mz) and pitch theta = atan2(mx, sqrt(my^2 + mz^2)) of
+    trim is the docs/design.md §5 roll phi = atan2(my, mz) and pitch theta = atan2(mx, sqrt(my^2 + mz^2)) of
     the untrimmed reading, the convention of ``tiltlink.core.tilt.mount_rotation``: with
     ``mount_rotation(axes, *level_trim_deg(m))`` the same vehicle then reads (0, 0, |m|).
     Raises CalibrationError for a non-finite or zero reading, or a trim beyond 45 degrees

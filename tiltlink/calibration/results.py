@@ -67,7 +67,7 @@ class FitResult:
 
 
 def fitted_delta_u(model: CalibrationModel, u: np.ndarray, temp_c: np.ndarray | None, coverage: float) -> float:
-    """SPEC §2: delta_u = coverage * std(|m|) over the raw calibration samples."""
+    """docs/design.md §2: delta_u = coverage * std(|m|) over the raw calibration samples."""
     n = np.linalg.norm(model.normalise(u, temp_c), axis=-1)
     return float(coverage * np.std(n)) if n.size > 1 else 0.0
 

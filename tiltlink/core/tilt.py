@@ -1,4 +1,4 @@
-"""The tilt math of Łuczak (PAR 7-8/2008), eq. 8-13, and the aeronautical attitude of SPEC §5.
+"""The tilt math of Łuczak (PAR 7-8/2008), eq. 8-13, and the aeronautical attitude of docs/design.md §5.
 
 Pure functions over numpy arrays: no I/O, no state. Each takes one sample ``(3,)`` or a block
 ``(N, 3)`` and returns arrays of the matching shape. The equations themselves are the kernel's
@@ -83,10 +83,10 @@ def normalise_matrix(u: ArrayLike, offset: ArrayLike, matrix: ArrayLike) -> np.n
 
 
 def mount_rotation(axes_tilt: ArrayLike, trim_roll_deg: float = 0.0, trim_pitch_deg: float = 0.0) -> np.ndarray:
-    """The 3x3 matrix R with m_tilt = R @ m_sensor: the mount (SPEC §1), then the level trim.
+    """The 3x3 matrix R with m_tilt = R @ m_sensor: the mount (docs/design.md §1), then the level trim.
 
     ``axes_tilt`` is three rows, the tilt-frame direction of the chip's x, y and z axes
-    (``tiltlink.config.mount_matrix``). The trim is the roll and pitch (SPEC §5 sense) that the
+    (``tiltlink.config.mount_matrix``). The trim is the roll and pitch (docs/design.md §5 sense) that the
     mounted chip reads while the vehicle is level; it is removed, so a level vehicle reads level.
     That reading is m = Rx(-roll) Ry(pitch) e_z, so the trim applies Ry(-pitch) Rx(roll).
     """
@@ -189,7 +189,7 @@ def tilt_to_frd(v_tilt: ArrayLike) -> np.ndarray:
 
 
 def gravity_from_roll_pitch(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> np.ndarray:
-    """Inverse of SPEC §5: m_tilt = (sin th, sin phi cos th, cos phi cos th) for a vehicle at rest."""
+    """Inverse of docs/design.md §5: m_tilt = (sin th, sin phi cos th, cos phi cos th) for a vehicle at rest."""
     roll = np.asarray(roll_rad, dtype=np.float64)
     pitch = np.asarray(pitch_rad, dtype=np.float64)
     return np.stack([np.sin(pitch), np.sin(roll) * np.cos(pitch), np.cos(roll) * np.cos(pitch)], axis=-1)

@@ -1,4 +1,4 @@
-"""MAVLink output: HEARTBEAT, ATTITUDE, ATTITUDE_QUATERNION, NAMED_VALUE_FLOAT and STATUSTEXT (SPEC §5, §7).
+"""MAVLink output: HEARTBEAT, ATTITUDE, ATTITUDE_QUATERNION, NAMED_VALUE_FLOAT and STATUSTEXT (docs/design.md §5, §7).
 
 The only module of tiltlink that imports pymavlink. The link is any pymavlink connection string
 (``udpout:``, ``udpin:``, ``tcp:``, ``tcpin:``, serial ``DEV,BAUD`` or ``DEV``); pymavlink opens it,

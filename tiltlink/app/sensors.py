@@ -149,7 +149,7 @@ def _i2c_buses(root: Path, probe: bool, bus_factory: Callable[[int], Any] | None
 _HEADINGS = {"serial": "Serial ports", "iio": "IIO accelerometers", "i2c": "I2C buses"}
 _NONE = {
     "serial": "none (plug the bridge in; USB bridges appear as /dev/ttyACM* or /dev/ttyUSB*)",
-    "iio": "none (no kernel driver bound; a device-tree overlay loads one, see README Hardware)",
+    "iio": "none (no kernel driver bound; a device-tree overlay loads one, see docs/hardware.md)",
     "i2c": "none (enable I2C: dtparam=i2c_arm=on on a Raspberry Pi)",
 }
 

@@ -110,10 +110,35 @@ class SimSettings:
     gain_temp: tuple[float, float, float] = (0.0, 0.0, 0.0)  # relative sensitivity drift per deg C (~2e-4)
     report_temp: bool = False  # the sim reports temp_c with its samples (as an MPU-6050 driver does)
     # Motion and external-acceleration variants (benchmarks); the defaults are the tour above.
-    profile: str = "tour"  # "tour" (holds + slow rotations) | "static" (holds, jumps between poses) | "rotate"
+    # "tour" (holds + slow rotations) | "static" (holds, jumps between poses) | "rotate" | motion that fools
+    # eq. 13: "handheld" (swings about a pivot) | "translate" (horizontal strokes) | "turn" (a vehicle's
+    # constant-speed turns) | "flight" (a multirotor: specific force along its thrust axis)
+    profile: str = "tour"
     rotation_axis: str = "x"  # profile "rotate": full turns about this body axis ("x" roll, "y" pitch)
     ext_accel_s: tuple[float, float] = (0.5, 4.0)  # range of an episode's duration, s
     ext_accel_direction: str = "vertical"  # "vertical" (mainly, 0-25 % horizontal) | "horizontal" | "any"
+    # Profile "handheld": holds, then swings to the next pose (minimum-jerk) about a pivot (wrist, elbow).
+    lever_arm_m: tuple[float, float, float] = (0.25, 0.0, 0.05)  # the sensor from the pivot, body frame FLU, m
+    handheld_rate_deg_s: tuple[float, float] = (60.0, 180.0)  # range of a swing's peak angular rate, deg/s
+    # Profile "translate": the tour's rotations, with back-and-forth horizontal strokes (minimum-jerk).
+    translate_accel_g: tuple[float, float] = (0.08, 0.22)  # range of a stroke's peak acceleration, g
+    translate_stroke_m: tuple[float, float] = (0.1, 0.4)  # range of a stroke's length, m
+    translate_strokes: tuple[int, int] = (2, 6)  # strokes per episode (episodes hold_s apart)
+    # Profile "turn": a level vehicle at constant speed, straights (hold_s) and turns, yaw rate eased in/out.
+    turn_speed_m_s: float = 10.0  # forward speed, m/s
+    turn_accel_g: tuple[float, float] = (0.1, 0.25)  # range of a turn's centripetal acceleration, g
+    turn_angle_deg: tuple[float, float] = (45.0, 270.0)  # range of a turn's heading change, deg (left or right)
+    # Profile "flight": hover (hold_s), then a horizontal move (minimum-snap); the attitude is the thrust's.
+    flight_tilt_deg: tuple[float, float] = (5.0, 25.0)  # range of a move's peak tilt (from its peak acceleration)
+    flight_move_m: tuple[float, float] = (2.0, 8.0)  # range of a move's length, m
+    flight_drag_per_s: float = 0.15  # rotor drag: -k v in the rotor plane, (m/s^2) per (m/s)
+    # Gyro (MPU-6050-like): w_out = clip((1 + scale_error) w + bias + walk + noise, +/- gyro_range_deg_s).
+    gyro: bool = False  # the sim reports gyro_rad_s with its samples (chip axes, as the accelerometer's)
+    gyro_range_deg_s: float = 500.0  # full scale, deg/s (MPU-6050: 250, 500, 1000 or 2000)
+    gyro_noise_density_deg_s: float = 0.005  # white rate noise, deg/s per sqrt(Hz) (sampled at rate_hz)
+    gyro_bias_deg_s: tuple[float, float, float] = (0.5, -0.8, 0.3)  # zero-rate offset at t = 0, deg/s
+    gyro_bias_walk_deg_s: float = 0.002  # bias random walk, deg/s per sqrt(s)
+    gyro_scale_error: tuple[float, float, float] = (0.01, -0.015, 0.02)  # relative sensitivity error per axis
 
     def validate(self, key: str) -> None:
         _check(self.seed >= 0, f"{key}.seed", self.seed, "must be >= 0")
@@ -151,7 +176,7 @@ class SimSettings:
             list(self.rotation_deg_s),
             "must be [low, high] with 0 < low <= high",
         )
-        profiles = ("tour", "static", "rotate")
+        profiles = ("tour", "static", "rotate", "handheld", "translate", "turn", "flight")
         _check(self.profile in profiles, f"{key}.profile", self.profile, f"one of {', '.join(profiles)}")
         _check(self.rotation_axis in ("x", "y"), f"{key}.rotation_axis", self.rotation_axis, 'one of "x", "y"')
         _check(
@@ -179,6 +204,65 @@ class SimSettings:
             "every term must be within +/-0.2",
         )
         _check(self.temp_ramp_s > 0, f"{key}.temp_ramp_s", self.temp_ramp_s, "must be > 0 s")
+        _check(
+            all(math.isfinite(v) and abs(v) <= 2.0 for v in self.lever_arm_m),
+            f"{key}.lever_arm_m",
+            list(self.lever_arm_m),
+            "every term must be within +/-2 m",
+        )
+        for name, unit in (
+            ("handheld_rate_deg_s", "deg/s"),
+            ("translate_accel_g", "g"),
+            ("translate_stroke_m", "m"),
+            ("turn_accel_g", "g"),
+            ("turn_angle_deg", "deg"),
+            ("flight_move_m", "m"),
+        ):
+            low, high = getattr(self, name)
+            _check(
+                0 < low <= high < math.inf, f"{key}.{name}", [low, high], f"must be [low, high] {unit}, 0 < low <= high"
+            )
+        _check(
+            1 <= self.translate_strokes[0] <= self.translate_strokes[1] <= 100,
+            f"{key}.translate_strokes",
+            list(self.translate_strokes),
+            "must be [low, high] with 1 <= low <= high <= 100",
+        )
+        _check(0 < self.turn_speed_m_s <= 100, f"{key}.turn_speed_m_s", self.turn_speed_m_s, "must be in (0, 100] m/s")
+        _check(
+            0 < self.flight_tilt_deg[0] <= self.flight_tilt_deg[1] <= 60,
+            f"{key}.flight_tilt_deg",
+            list(self.flight_tilt_deg),
+            "must be [low, high] with 0 < low <= high <= 60 deg",
+        )
+        _check(
+            0 <= self.flight_drag_per_s <= 5, f"{key}.flight_drag_per_s", self.flight_drag_per_s, "must be in [0, 5]"
+        )
+        _check(
+            0 < self.gyro_range_deg_s <= 10_000,
+            f"{key}.gyro_range_deg_s",
+            self.gyro_range_deg_s,
+            "must be in (0, 10000] deg/s",
+        )
+        _check(
+            self.gyro_noise_density_deg_s >= 0,
+            f"{key}.gyro_noise_density_deg_s",
+            self.gyro_noise_density_deg_s,
+            "must be >= 0",
+        )
+        _check(
+            all(math.isfinite(v) for v in self.gyro_bias_deg_s),
+            f"{key}.gyro_bias_deg_s",
+            list(self.gyro_bias_deg_s),
+            "every term must be finite",
+        )
+        _check(self.gyro_bias_walk_deg_s >= 0, f"{key}.gyro_bias_walk_deg_s", self.gyro_bias_walk_deg_s, "must be >= 0")
+        _check(
+            all(abs(v) < 0.5 for v in self.gyro_scale_error),
+            f"{key}.gyro_scale_error",
+            list(self.gyro_scale_error),
+            "every term must be within +/-0.5",
+        )
 
 
 @dataclass(frozen=True)

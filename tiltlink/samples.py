@@ -47,6 +47,7 @@ class SampleBlock:
     temp_c      (N,) float64 or None  temperature, when the driver reports it
     range_low, range_high  (3,) float64  the raw value at which each axis saturates (clipping)
     gaps        tuple of Gap  samples lost since the previous block (events; empty for most blocks)
+    gyro_rad_s  (N, 3) float64 or None  angular rate, rad/s, on the chip's axes, when the driver reads a gyro
     """
 
     t_mono_ns: np.ndarray
@@ -55,6 +56,7 @@ class SampleBlock:
     range_low: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
     range_high: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
     gaps: tuple[Gap, ...] = ()
+    gyro_rad_s: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t_mono_ns, dtype=np.int64).reshape(-1)
@@ -68,6 +70,11 @@ class SampleBlock:
             if temp.shape[0] != t.shape[0]:
                 raise ValueError("SampleBlock: temp_c length differs from the sample count")
             object.__setattr__(self, "temp_c", temp)
+        if self.gyro_rad_s is not None:
+            gyro = np.asarray(self.gyro_rad_s, dtype=np.float64).reshape(-1, 3)
+            if gyro.shape[0] != t.shape[0]:
+                raise ValueError(f"SampleBlock: {gyro.shape[0]} gyro samples for {t.shape[0]} timestamps")
+            object.__setattr__(self, "gyro_rad_s", gyro)
         object.__setattr__(self, "range_low", np.broadcast_to(np.asarray(self.range_low, np.float64), (3,)))
         object.__setattr__(self, "range_high", np.broadcast_to(np.asarray(self.range_high, np.float64), (3,)))
 

@@ -39,6 +39,7 @@ def slice_block(block: SampleBlock, start: int, stop: int, *, with_gaps: bool) -
         range_low=block.range_low,
         range_high=block.range_high,
         gaps=block.gaps if with_gaps else (),
+        gyro_rad_s=block.gyro_rad_s[start:stop] if block.gyro_rad_s is not None else None,
     )
 
 

@@ -319,7 +319,8 @@ class SimSensor(Driver):
     def _gyro_draws(self, count: int) -> tuple[np.ndarray, np.ndarray]:
         """The next count samples' white noise and bias walk (rad/s, (count, 3) each); advances the stream."""
         draws = self._gyro_rng.standard_normal((count, 6))
-        walk = self._gyro_walk + np.cumsum(draws[:, 3:] * self._gyro_walk_step_rad_s, axis=0)
+        steps = draws[:, 3:] * self._gyro_walk_step_rad_s
+        walk = np.cumsum(np.vstack([self._gyro_walk, steps]), axis=0)[1:]  # sequential sums: any split, same bits
         if count:
             self._gyro_walk = walk[-1].copy()
         return draws[:, :3] * self._gyro_sigma_rad_s, walk
@@ -397,7 +398,7 @@ class SimSensor(Driver):
                 t0, current = last.t1, Rotation.from_rotvec(last.rotvec) * last.start
             else:
                 t0, current = 0.0, Rotation.identity()
-            hold = rng.uniform(*s.hold_s)
+            hold = rng.uniform(*(s.handheld_hold_s if handheld else s.hold_s))
             self._segments.append(_Segment(t0, t0 + hold, current, np.zeros(3)))
             if self._targets_used < len(_FIRST_TARGETS):
                 roll, pitch, yaw = _FIRST_TARGETS[self._targets_used]
@@ -530,16 +531,19 @@ class SimSensor(Driver):
         return self.settings.profile == "flight" and not self._posed
 
     def time_in_segment_s(self, t_s: np.ndarray) -> np.ndarray:
-        """Time since the current hold or rotation began (flight: hover or move), s.
+        """Time since the current hold or rotation began (translate, flight: or the current pause or move), s.
 
         Benchmarks skip the settling after a jump.
         """
         t_s = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
-        if self._track_orientation():
+        since_move = np.full(t_s.shape, np.inf)
+        if self.settings.profile in ("translate", "flight"):
             *_, index = self._move_state(t_s)
-            return t_s - self._move_cache[1][0][index]
+            since_move = t_s - self._move_cache[1][0][index]
+            if self._track_orientation():
+                return since_move
         _, index = self._body_to_world(t_s)
-        return t_s - np.array([seg.t0 for seg in self._segments])[index]
+        return np.minimum(t_s - np.array([seg.t0 for seg in self._segments])[index], since_move)
 
     def _body_to_world(self, t_s: np.ndarray) -> tuple[Rotation, np.ndarray]:
         """Orientation at each time and the index of its segment (flight: of its move)."""

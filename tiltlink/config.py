@@ -118,8 +118,9 @@ class SimSettings:
     ext_accel_s: tuple[float, float] = (0.5, 4.0)  # range of an episode's duration, s
     ext_accel_direction: str = "vertical"  # "vertical" (mainly, 0-25 % horizontal) | "horizontal" | "any"
     # Profile "handheld": holds, then swings to the next pose (minimum-jerk) about a pivot (wrist, elbow).
-    lever_arm_m: tuple[float, float, float] = (0.25, 0.0, 0.05)  # the sensor from the pivot, body frame FLU, m
-    handheld_rate_deg_s: tuple[float, float] = (60.0, 180.0)  # range of a swing's peak angular rate, deg/s
+    lever_arm_m: tuple[float, float, float] = (0.3, 0.1, 0.05)  # the sensor from the pivot, body frame FLU, m
+    handheld_rate_deg_s: tuple[float, float] = (90.0, 200.0)  # range of a swing's peak angular rate, deg/s
+    handheld_hold_s: tuple[float, float] = (0.5, 2.0)  # range of the pauses between swings, s
     # Profile "translate": the tour's rotations, with back-and-forth horizontal strokes (minimum-jerk).
     translate_accel_g: tuple[float, float] = (0.08, 0.22)  # range of a stroke's peak acceleration, g
     translate_stroke_m: tuple[float, float] = (0.1, 0.4)  # range of a stroke's length, m
@@ -212,6 +213,7 @@ class SimSettings:
         )
         for name, unit in (
             ("handheld_rate_deg_s", "deg/s"),
+            ("handheld_hold_s", "s"),
             ("translate_accel_g", "g"),
             ("translate_stroke_m", "m"),
             ("turn_accel_g", "g"),

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, ConfigError, SimSettings, config_from_dict
-from tiltlink.pipeline import Pipeline
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 G0 = 9.80665

@@ -537,7 +537,7 @@ class SimSensor(Driver):
         """
         t_s = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
         since_move = np.full(t_s.shape, np.inf)
-        if self.settings.profile in ("translate", "flight"):
+        if self.settings.profile in ("translate", "flight") and not self._posed:
             *_, index = self._move_state(t_s)
             since_move = t_s - self._move_cache[1][0][index]
             if self._track_orientation():
@@ -626,7 +626,10 @@ class SimSensor(Driver):
         return self.truth_rate_tilt(t_s) * np.array([1.0, -1.0, -1.0])
 
     def truth_position_world_m(self, t_s: np.ndarray) -> np.ndarray:
-        """The sensor's position, world (z up), m, (N, 3): "handheld" (from the pivot), "translate", "flight"."""
+        """The sensor's position, world (z up), m, (N, 3): "handheld" (from the pivot), "translate", "flight".
+
+        The track's, until move_to() (which stops the profile's own motion).
+        """
         t_s = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
         profile = self.settings.profile
         if profile == "handheld":
@@ -639,7 +642,7 @@ class SimSensor(Driver):
     def in_hold(self, t_s: np.ndarray) -> np.ndarray:
         """True where the vehicle is still (a hold segment; translate: and no stroke; flight: hovering)."""
         t_s = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
-        if self._track_orientation() or self.settings.profile == "translate":
+        if self._track_orientation() or (self.settings.profile == "translate" and not self._posed):
             *_, index = self._move_state(t_s)
             still = np.array([not np.any(self._moves[i].delta_m) for i in index], dtype=bool)
             if self._track_orientation():

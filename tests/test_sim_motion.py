@@ -236,6 +236,23 @@ def test_gyro_samples_do_not_depend_on_how_reads_split_the_stream():
     assert _sim(profile="handheld").read(1.0).gyro_rad_s is None  # off by default
 
 
+@pytest.mark.parametrize("profile", ["handheld", "translate", "turn", "flight"])
+def test_move_to_takes_over_any_profile_and_holds_the_pose(profile):
+    """calibrate --live on the sim: the pose is reached from wherever the profile was, then held still."""
+    sim = _sim(profile=profile, **QUIET, **IDEAL_GYRO)
+    sim.read(7.3)  # mid-motion for most profiles
+    reached = sim.move_to(30.0, -20.0, rate_deg_s=60.0)
+    m, block = _read_g(sim, reached - 7.3 + 2.0)
+    t = np.arange(len(m)) / sim.sample_rate_hz + 7.3
+    held = t > reached + 1e-6
+    roll, pitch = sim.truth_mav_deg(t[held])
+    np.testing.assert_allclose(roll, 30.0, atol=1e-9)
+    np.testing.assert_allclose(pitch, -20.0, atol=1e-9)
+    np.testing.assert_allclose(m[held], sim.truth_gravity_tilt(t[held]), atol=1e-12)  # gravity only
+    np.testing.assert_allclose(block.gyro_rad_s[held], 0.0, atol=1e-12)
+    assert sim.in_hold(t[held]).all()
+
+
 def test_the_gyro_leaves_the_accelerometer_samples_as_they_were():
     plain, with_gyro = _sim(profile="flight"), _sim(profile="flight", gyro=True)
     np.testing.assert_array_equal(plain.read(3.0).accel_raw, with_gyro.read(3.0).accel_raw)

@@ -305,7 +305,7 @@ class SerialSensor(Driver):
         if not s.port:
             raise ConfigError("[sensor.serial] port is empty: name the bridge's port (`tiltlink sensors` lists them)")
         if self._serial_factory is None and not os.path.exists(s.port):
-            raise DriverError(f"serial port {s.port} does not exist (`tiltlink sensors` lists the ports found)")
+            raise DriverError(_missing_port_text(s.port))
         try:
             if self._serial_factory is not None:
                 self._serial = self._serial_factory(s.port, s.baud)
@@ -588,6 +588,16 @@ def _auto_columns(data: bytes) -> tuple[str, ...]:
         if len(fields) in AUTO_COLUMNS:
             return AUTO_COLUMNS[len(fields)]
     return ()
+
+
+def _missing_port_text(port: str) -> str:
+    """A port that does not exist, by its full path; a bare name (``ttyUSB0``) is most likely meant under /dev."""
+    full = os.path.abspath(port)
+    hint = "`tiltlink sensors` lists the ports found"
+    under_dev = os.path.join("/dev", port)
+    if not os.path.isabs(port) and os.path.exists(under_dev):
+        return f"serial port {full} does not exist (did you mean {under_dev}? {hint})"
+    return f"serial port {full} does not exist ({hint})"
 
 
 def _reason(exc: BaseException) -> str:

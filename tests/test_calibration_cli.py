@@ -86,7 +86,9 @@ def test_poses_from_a_file_writes_the_config_keeping_comments(tmp_path, config_f
     before = config_file.read_text()
     assert main(["calibrate", "poses", str(data), "--config", str(config_file), "--write"]) == 0
     after = config_file.read_text()
-    assert "# my drone's tiltlink settings" in after and "# nominal datasheet values until calibrated" in after
+    assert "# my drone's tiltlink settings" in after
+    assert "# before `tiltlink calibrate poses` on " in after  # the old provenance line, kept as history
+    assert ": nominal datasheet values until calibrated\n" in after
     assert "rate_hz = 25.0  # a setting the calibration must not touch" in after
     (backup,) = tmp_path.glob("tiltlink.toml.*.bak")
     assert backup.read_text() == before

@@ -116,7 +116,8 @@ def command(
         more = f" (and {len(result.refusals) - 1} more, see the report)" if len(result.refusals) > 1 else ""
         raise CalibrationError(f"calibration refused: {result.refusals[0]}{more}; nothing written")
     if args.write:
-        backup = write_config(Path(args.config), result, keep_delta_u=args.keep_delta_u)
+        source = path if args.live else Path(args.input)
+        backup = write_config(Path(args.config), result, keep_delta_u=args.keep_delta_u, source=source)
         stdout.write(f"wrote {args.config} (backup: {backup})\n")
     else:
         stdout.write("not written (add --write --config FILE to update the config)\n")
@@ -308,8 +309,45 @@ def updates_for(result: FitResult, *, keep_delta_u: bool = False) -> dict[str, d
     return {"calibration": section}
 
 
-def write_config(path: Path, result: FitResult, *, keep_delta_u: bool = False) -> Path:
-    """Updates the config file in place (tomlkit keeps comments and layout) after a backup. Returns the backup."""
+# What each written key is, for its new comment (the comment the file had may say "nominal values
+# from the datasheet" or anything else the fit has made wrong), and the FitResult names of its terms.
+_MEANING: dict[str, tuple[str, tuple[str, ...]]] = {
+    "offset": ("a, zero-g output", ("a_",)),
+    "gain": ("b, output per g", ("b_",)),
+    "misalignment": ("T, cross-axis", ("e_", "t_")),
+    "temp_ref_c": ("deg C", ("temp_ref_c",)),
+    "offset_temp_coeffs": ("c1..c3 per axis", ("c1_", "c2_", "c3_")),
+    "gain_temp_coeffs": ("d1..d3 per axis", ("d1_", "d2_", "d3_")),
+    "delta_u": ("eq. 13, 3 std of |m|", ()),
+    "trim_roll_deg": ("deg", ("trim_roll_deg",)),
+    "trim_pitch_deg": ("deg", ("trim_pitch_deg",)),
+}
+
+
+def fitted_comment(key: str, result: FitResult, source: str, date: str) -> str:
+    """The comment for a key ``--write`` sets: what it is, fitted by which method on which date from
+    which file, and the standard uncertainty (u) of its terms when the fit gives one."""
+    meaning, prefixes = _MEANING.get(key, ("", ()))
+    by = f"`tiltlink calibrate {result.method}` on {date} from {source}"
+    if key == "misalignment" and not any(name.startswith(prefixes) for name in result.values):
+        return f"{meaning}: identity, not fitted by {by}"
+    text = f"{meaning}: fitted by {by}" if meaning else f"fitted by {by}"
+    u = [v for name, v in result.uncertainties.items() if prefixes and name.startswith(prefixes) and np.isfinite(v)]
+    if len(u) in (1, 2, 3):
+        text += f", u = {', '.join(f'{x:.2g}' for x in u)}"
+    elif u:
+        text += f", u <= {max(u):.2g}"
+    return text
+
+
+def write_config(
+    path: Path, result: FitResult, *, keep_delta_u: bool = False, source: str | Path | None = None
+) -> Path:
+    """Updates the config file in place (tomlkit keeps layout and other comments) after a backup. Returns the backup.
+
+    Each key written gets a new comment: what it is, fitted by which method on which date from
+    ``source`` (the input file), with the standard uncertainty of its terms when the fit gives one.
+    """
     import tomlkit  # only --write needs it
 
     try:
@@ -327,6 +365,16 @@ def write_config(path: Path, result: FitResult, *, keep_delta_u: bool = False) -
         text = updated_toml(original, changes)
     except ValueError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    doc = tomlkit.parse(text)
+    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
+    for section, key in changes:
+        item = doc[section][key]
+        item.comment(fitted_comment(key, result, str(source or "live samples"), date))
+        item.trivia.comment_ws = "  "  # the file's style: two spaces before a comment
+    for section in {section for section, _ in changes}:
+        keys = {key for s, key in changes if s == section}
+        _date_provenance_lines(doc[section], keys, f"before `tiltlink calibrate {result.method}` on {date}")
+    text = tomlkit.dumps(doc)
     try:
         config_from_dict(tomlkit.parse(text).unwrap())
     except ConfigError as exc:
@@ -340,6 +388,29 @@ def write_config(path: Path, result: FitResult, *, keep_delta_u: bool = False) -
     except OSError as exc:
         raise ConfigError(f"{path}: cannot write: {exc.strerror}") from exc
     return backup
+
+
+# A comment line that says where values came from, and is wrong once they are fitted.
+_PROVENANCE_WORDS = ("nominal", "datasheet", "data sheet", "uncalibrated", "until calibrated", "placeholder", "typical")
+
+
+def _date_provenance_lines(table: Any, keys: set[str], note: str) -> None:
+    """Comment lines just above a written key that say where the old values came from ("nominal values
+    from the datasheet") get ``note`` in front, so they read as history; other comment lines (what a
+    key means, the model) are left as they are."""
+    from tomlkit.items import Comment
+
+    body = table.value.body
+    for i, (key, _item) in enumerate(body):
+        if key is None or key.key not in keys:
+            continue
+        j = i - 1
+        while j >= 0 and body[j][0] is None and isinstance(body[j][1], Comment):
+            trivia = body[j][1].trivia
+            old = trivia.comment.lstrip("#").strip()
+            if any(w in old.lower() for w in _PROVENANCE_WORDS) and not old.startswith("before `tiltlink calibrate"):
+                trivia.comment = f"# {note}: {old}"
+            j -= 1
 
 
 def _utc_stamp() -> str:
@@ -454,67 +525,79 @@ class _Live:
             "keep it still, press Enter (s = skip, q = quit).\n"
         )
         k = 0
-        while k < len(steps):
-            step = steps[k]
-            prompt = f"[{k + 1}/{len(steps)}] {step.label}: put {step.text}"
-            if method == "sweep":
-                prompt += "; enter the angle you read (Enter: the nominal)"
-            answer = self._ask(prompt + " > ")
-            if answer.lower() == "q":
-                raise CalibrationError("calibration stopped by the user; nothing written")
-            if answer.lower() == "s":
-                self._say("  skipped\n")
-                k += 1
-                continue
-            reference = None
-            if method == "sweep" and answer:
-                try:
-                    reference = float(answer)
-                except ValueError:
-                    self._say(f"  {answer!r} is not an angle in degrees; again\n")
-                    continue
-            if is_sim:
-                roll, pitch = (float(np.degrees(v)) for v in mav_roll_pitch_rad(step.gravity_tilt))
-                driver.move_to(roll, pitch)
-            samples = self._capture(driver, step)
-            if samples is None:
-                continue
-            block_u, block_t, block_temp = samples
-            m_mean = self.model.normalise(block_u.mean(axis=0))
-            if method not in ("temperature",):
-                clash = next(
-                    (
-                        (label, cal.separation_deg(m, m_mean))
-                        for label, m in accepted
-                        if cal.separation_deg(m, m_mean) < FitLimits.min_separation_deg
-                    ),
-                    None,
-                )
-                if clash is not None and method != "sweep":
-                    self._say(
-                        f"  rejected: it repeats pose {clash[0]!r} ({clash[1]:.1f} deg apart); set up {step.text}\n"
-                    )
-                    continue
-            accepted.append((step.label, m_mean))
-            if has_temp is None:
-                has_temp = block_temp is not None
-            if t_first is None:
-                t_first = int(block_t[0])
-            alpha, beta = step.alpha_deg, step.beta_deg
-            if reference is not None:
-                alpha, beta = (reference, 0.0) if step.label.startswith("pitch") else (0.0, reference)
-            for i in range(len(block_u)):
-                row: list[Any] = [f"{(block_t[i] - t_first) / 1e9:.6f}", *(f"{v:.9g}" for v in block_u[i])]
-                if has_temp:
-                    row.append(f"{block_temp[i]:.4f}" if block_temp is not None else "nan")
-                row.append(step.label)
+        try:
+            while k < len(steps):
+                step = steps[k]
+                prompt = f"[{k + 1}/{len(steps)}] {step.label}: put {step.text}"
                 if method == "sweep":
-                    row += [f"{alpha:.6g}", f"{beta:.6g}"]
-                rows.append(row)
-            self._say("  accepted\n")
-            k += 1
+                    prompt += "; enter the angle you read (Enter: the nominal)"
+                answer = self._ask(prompt + " > ")
+                if answer.lower() == "q":
+                    raise CalibrationError("calibration stopped by the user; nothing written")
+                if answer.lower() == "s":
+                    self._say("  skipped\n")
+                    k += 1
+                    continue
+                reference = None
+                if method == "sweep" and answer:
+                    try:
+                        reference = float(answer)
+                    except ValueError:
+                        self._say(f"  {answer!r} is not an angle in degrees; again\n")
+                        continue
+                if is_sim:
+                    roll, pitch = (float(np.degrees(v)) for v in mav_roll_pitch_rad(step.gravity_tilt))
+                    driver.move_to(roll, pitch)
+                samples = self._capture(driver, step)
+                if samples is None:
+                    continue
+                block_u, block_t, block_temp = samples
+                m_mean = self.model.normalise(block_u.mean(axis=0))
+                if method not in ("temperature",):
+                    clash = next(
+                        (
+                            (label, cal.separation_deg(m, m_mean))
+                            for label, m in accepted
+                            if cal.separation_deg(m, m_mean) < FitLimits.min_separation_deg
+                        ),
+                        None,
+                    )
+                    if clash is not None and method != "sweep":
+                        self._say(
+                            f"  rejected: it repeats pose {clash[0]!r} ({clash[1]:.1f} deg apart); set up {step.text}\n"
+                        )
+                        continue
+                if has_temp is None:
+                    has_temp = block_temp is not None
+                if t_first is None:
+                    t_first = int(block_t[0])
+                alpha, beta = step.alpha_deg, step.beta_deg
+                if reference is not None:
+                    alpha, beta = (reference, 0.0) if step.label.startswith("pitch") else (0.0, reference)
+                pose_rows: list[list[Any]] = []
+                for i in range(len(block_u)):
+                    row: list[Any] = [f"{(block_t[i] - t_first) / 1e9:.6f}", *(f"{v:.9g}" for v in block_u[i])]
+                    if has_temp:
+                        row.append(f"{block_temp[i]:.4f}" if block_temp is not None else "nan")
+                    row.append(step.label)
+                    if method == "sweep":
+                        row += [f"{alpha:.6g}", f"{beta:.6g}"]
+                    pose_rows.append(row)
+                rows.extend(pose_rows)  # a pose whole or not at all (Ctrl-C keeps what is in rows)
+                accepted.append((step.label, m_mean))
+                self._say("  accepted\n")
+                k += 1
+        except KeyboardInterrupt:  # Ctrl-C: the accepted poses are kept, so they need not be done again
+            if rows:
+                self._record(record, rows, has_temp)
+                self._say(f"\ninterrupted: the {len(accepted)} accepted pose(s) are in {record}\n")
+            raise
+        self._record(record, rows, has_temp)
+
+    def _record(self, record: Path, rows: list[list[Any]], has_temp: bool | None) -> None:
+        """The accepted samples to ``record``, a CSV the file mode reads."""
         header = ["time_s", "x", "y", "z"] + (["temp_c"] if has_temp else []) + ["pose"]
-        if method == "sweep":
+        if self.args.method == "sweep":
             header += ["alpha_deg", "beta_deg"]
         try:
             with open(record, "w", newline="", encoding="utf-8") as f:

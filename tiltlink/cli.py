@@ -1,8 +1,9 @@
 """Command line (SPEC §7): argument parsing and wiring only.
 
-Exit codes: 0 done, 1 a runtime failure (sensor or link could not be used, an output such as the
-Rerun log folder or replay --out cannot be written: the config is valid, the disk is not), 2 a usage,
-config or input error. A user's mistake is one line on stderr, never a traceback.
+Exit codes: 0 done, 1 a runtime failure (sensor or link could not be used, the Rerun log folder of
+``run`` cannot be written: the config is valid, the disk is not), 2 a usage, config or input error
+(a path given on the command line that cannot be read or written included), 130 interrupted (Ctrl-C).
+A user's mistake is one line on stderr, never a traceback.
 """
 
 from __future__ import annotations
@@ -14,12 +15,15 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
 
 from tiltlink import __version__
 from tiltlink.config import load_config, replace
 from tiltlink.errors import ConfigError, DriverError, InputError, OutputError
 
-EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130  # 130 = 128 + SIGINT, as a shell reports it
+LOG_LEVELS = ("debug", "info", "warning", "error")
 log = logging.getLogger("tiltlink")
 
 
@@ -33,14 +37,46 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _add_common(parser: argparse.ArgumentParser, *, top: bool) -> None:
+    """The logging flags, accepted before the command and after it (``tiltlink run -v``); the last one wins.
+
+    After the command their default is SUPPRESS, so ``tiltlink -v run`` is not undone by the subcommand's default.
+    """
+    default: dict[str, object] = {"default": "info"} if top else {"default": argparse.SUPPRESS}
+    group = parser.add_argument_group("logging")
+    group.add_argument(
+        "-v", "--verbose", dest="log_level", action="store_const", const="debug", help="debug logging", **default
+    )
+    group.add_argument(
+        "-q",
+        "--quiet",
+        dest="log_level",
+        action="store_const",
+        const="warning",
+        help="warnings and errors only",
+        **default,
+    )
+    group.add_argument(
+        "--log-level", dest="log_level", choices=LOG_LEVELS, help="logging level (default: info)", **default
+    )
+
+
+class _SubParser(argparse.ArgumentParser):
+    """Every subcommand's parser: takes the logging flags too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        _add_common(self, top=False)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tiltlink",
         description="Full-range tilt from an extra MEMS accelerometer, sent over MAVLink and logged to Rerun.",
     )
     parser.add_argument("--version", action="version", version=f"tiltlink {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_common(parser, top=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_SubParser)
 
     run = sub.add_parser("run", help="the companion process (defaults: sim sensor, udpout:127.0.0.1:14550, logs/)")
     run.add_argument("--config", metavar="FILE", help="TOML config (default: the embedded defaults)")
@@ -80,8 +116,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    _setup_logging(args.verbose)
+    """The ``tiltlink`` command. Ctrl-C ends it with one line and status 130, never a traceback."""
+    try:
+        return _main(sys.argv[1:] if argv is None else list(argv))
+    except KeyboardInterrupt:
+        # Whatever was being written is closed by now (``with`` blocks); replay and calibrate --live
+        # say what they kept before this reaches here.
+        _error("interrupted", prefix="")
+        return EXIT_INTERRUPTED
+
+
+def _main(argv: list[str]) -> int:
+    parser = build_parser()
+    if not argv:  # a first try: the list of commands, not only "COMMAND is required"
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    args = parser.parse_args(argv)
+    _setup_logging(args.log_level)
     try:
         if args.command == "run":
             return _run(args)
@@ -98,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sensors":
             from tiltlink.sensors import discover, format_report
 
+            if not Path(args.root).is_dir():
+                raise ConfigError(f"--root {args.root}: no such folder")
             sys.stdout.write(format_report(discover(args.root, probe_i2c=not args.no_probe)))
             return EXIT_OK
     except (ConfigError, InputError) as exc:
@@ -116,10 +169,11 @@ class _TerminalHandler(logging.StreamHandler):
         return "\r\x1b[K" + super().format(record)
 
 
-def _setup_logging(verbose: bool) -> None:
+def _setup_logging(level_name: str) -> None:
+    level = getattr(logging, level_name.upper())
     root = logging.getLogger()
     if root.handlers:  # embedded (tests, another program): leave its logging alone
-        root.setLevel(logging.DEBUG if verbose else logging.INFO)
+        root.setLevel(level)
         return
     if sys.stderr.isatty():
         handler: logging.Handler = _TerminalHandler(sys.stderr)
@@ -128,11 +182,11 @@ def _setup_logging(verbose: bool) -> None:
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root.addHandler(handler)
-    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+    root.setLevel(level)
 
 
-def _error(message: str) -> None:
-    sys.stderr.write(f"tiltlink: error: {message}\n")
+def _error(message: str, prefix: str = "error: ") -> None:
+    sys.stderr.write(f"tiltlink: {prefix}{message}\n")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -159,9 +213,12 @@ def _run(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
-    """SIGINT/SIGTERM set ``stop`` so the main loop ends and closes its outputs.
+    """SIGINT/SIGTERM/SIGHUP set ``stop`` so the main loop ends and closes its outputs (the .rrd footer too).
 
-    The previous handlers are put back afterwards, except a default SIGTERM: a SIGTERM that
+    SIGHUP is what a closed terminal or SSH session sends: by default it kills the process on the
+    spot, so it is a clean stop here like SIGTERM.
+
+    The previous handlers are put back afterwards, except a default SIGTERM or SIGHUP: one that
     arrives while the process is already shutting down (systemd stopping a run that has just
     finished) must not kill it on its way out; it then only sets ``stop`` again.
     """
@@ -170,12 +227,12 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
         log.info("%s: stopping", signal.Signals(signum).name)
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
     finally:
         for s, handler in previous.items():
-            if not (s == signal.SIGTERM and handler in (signal.SIG_DFL, None)):
+            if not (s in (signal.SIGTERM, signal.SIGHUP) and handler in (signal.SIG_DFL, None)):
                 signal.signal(s, handler)
 
 
@@ -186,6 +243,10 @@ def _bench(args: argparse.Namespace) -> int:
     if missing:
         _error(f"bench needs the bench extra ({', '.join(missing)} not installed): pip install 'tiltlink[bench]'")
         return EXIT_USAGE
+    try:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out {args.out}: cannot create the folder: {exc.strerror}") from None
     bench(args.out, quick=args.quick, stream=sys.stdout)
     return EXIT_OK
 
@@ -199,10 +260,16 @@ def _watch(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from tiltlink.replay import replay
+    from tiltlink.replay import ReplayInterrupted, replay
 
     config = load_config(args.config)
-    counters = replay(config, args.input, args.out, rrd_out=args.rrd)
+    out = "stdout" if args.out == "-" else args.out
+    try:
+        counters = replay(config, args.input, args.out, rrd_out=args.rrd)
+    except ReplayInterrupted as stopped:
+        c = stopped.counters
+        log.warning("interrupted: %s has the first %d rows (%d samples read)", out, stopped.rows, c.samples)
+        raise
     log.info(
         "%s: %d samples -> %d ticks (%d valid, rejected %s) -> %s",
         args.input,
@@ -210,7 +277,7 @@ def _replay(args: argparse.Namespace) -> int:
         counters.ticks,
         counters.valid,
         dict(counters.rejected) or "none",
-        args.out,
+        out,
     )
     return EXIT_OK
 

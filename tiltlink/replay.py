@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import os
+import signal
+import sys
+import threading
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
 from tiltlink.config import Config
 from tiltlink.drivers.csv_file import CsvSensor
-from tiltlink.errors import InputError
+from tiltlink.errors import InputError, OutputError
 from tiltlink.pipeline import Pipeline, PipelineCounters
-from tiltlink.samples import SampleBlock, TickBatch
+from tiltlink.samples import REASON_CLIPPED, REASON_NONFINITE, SampleBlock, TickBatch
 
 if TYPE_CHECKING:
     from tiltlink.rrd_input import RrdRecording
@@ -31,6 +36,19 @@ OUTPUT_COLUMNS = (
     "roll_rate_deg_s",
     "pitch_rate_deg_s",
 )
+STDOUT = "-"  # --out -: the rows go to stdout (logs and warnings stay on stderr)
+_DIAGNOSIS_SAMPLES = 4096  # raw samples kept to name the likely cause when every tick is rejected
+
+log = logging.getLogger(__name__)
+
+
+class ReplayInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a replay: OUT holds the complete rows written so far (and NEW.rrd its footer)."""
+
+    def __init__(self, counters: PipelineCounters, rows: int) -> None:
+        super().__init__(f"replay interrupted after {rows} rows")
+        self.counters = counters
+        self.rows = rows
 
 
 def replay(
@@ -43,66 +61,247 @@ def replay(
     exactly; ``time_s`` is then the recording's ``t`` timeline. ``rrd_out``: also a Rerun recording
     with the raw samples, the recorded estimate (``recorded/``) and the new one (``replay/``).
     The output appears only when the whole input was read: it is written beside OUT and renamed
-    into place, so a malformed input leaves no half-written OUT behind.
+    into place, so a malformed input leaves no half-written OUT behind. OUT ``-`` is stdout.
+    Ctrl-C (SIGINT) stops at a block boundary: OUT then holds the complete rows so far, NEW.rrd
+    the samples and ticks so far with its footer, and ReplayInterrupted is raised. Outputs that
+    cannot be written, or that are the input, are refused (InputError) before any work.
+    When every tick is rejected, a warning names the counts by reason and the likely cause.
     """
-    input_path, out_path = Path(input_path), Path(out_path)
-    partial = out_path.with_name(out_path.name + ".partial")
+    input_path = Path(input_path)
+    out = None if str(out_path) == STDOUT else Path(out_path)
+    rrd = None if rrd_out is None else Path(rrd_out)
+    _check_outputs(input_path, out, rrd)
     all_ticks: list[TickBatch] = []
-    if input_path.suffix.lower() == ".rrd":
-        from tiltlink.rrd_input import read_rrd
+    raw_head: list[np.ndarray] = []  # the first raw samples, for the diagnosis of an all-rejected replay
+    with _HeldInterrupts() as interrupts:
+        if input_path.suffix.lower() == ".rrd":
+            from tiltlink.rrd_input import read_rrd
 
-        recording = read_rrd(input_path)
-        pipeline = Pipeline(config, recording.sample_rate_hz)
-        blocks = _rrd_blocks(recording)
-        time_origin_ns = recording.epoch_ns
-        _write_csv(pipeline, blocks, partial, out_path, time_origin_ns, all_ticks)
-    else:
-        settings = dataclasses.replace(config.sensor.csv, path=str(input_path))
-        driver = CsvSensor(settings, realtime=False)
-        samples: list[SampleBlock] = []
-        with driver:
-            pipeline = Pipeline(config, driver.sample_rate_hz)
+            recording = read_rrd(input_path)
+            pipeline = Pipeline(config, recording.sample_rate_hz)
+            raw_head.append(recording.accel_raw[:_DIAGNOSIS_SAMPLES])
+            blocks = _rrd_blocks(recording)
+            rows = _write_csv(pipeline, blocks, out, recording.epoch_ns, all_ticks, interrupts)
+        else:
+            settings = dataclasses.replace(config.sensor.csv, path=str(input_path))
+            driver = CsvSensor(settings, realtime=False)
+            samples: list[SampleBlock] = []
+            with driver:
+                pipeline = Pipeline(config, driver.sample_rate_hz)
 
-            def read() -> Iterator[SampleBlock]:
-                while not driver.exhausted:
-                    block = driver.read(0.0)
-                    if rrd_out is not None:
-                        samples.append(block)
-                    yield block
+                def read() -> Iterator[SampleBlock]:
+                    while not driver.exhausted:
+                        block = driver.read(0.0)
+                        if rrd is not None:
+                            samples.append(block)
+                        if not raw_head and len(block):
+                            raw_head.append(block.accel_raw[:_DIAGNOSIS_SAMPLES])
+                        yield block
 
-            _write_csv(pipeline, read(), partial, out_path, 0, all_ticks)
-        if rrd_out is not None:
-            recording = _recording_of(input_path, samples, driver.sample_rate_hz)
-    if rrd_out is not None:
-        from tiltlink.rrd_input import write_comparison
+                rows = _write_csv(pipeline, read(), out, 0, all_ticks, interrupts)
+            if rrd is not None:
+                recording = _recording_of(input_path, samples, driver.sample_rate_hz)
+        if rrd is not None:
+            from tiltlink.rrd_input import write_comparison
 
-        write_comparison(rrd_out, recording, _concat_ticks(all_ticks))
+            with interrupts.held():  # a second Ctrl-C must not cut the recording before its footer
+                try:
+                    write_comparison(rrd, recording, _concat_ticks(all_ticks))
+                except OutputError as exc:  # a path the user gave (exit 2, like --out)
+                    raise InputError(str(exc)) from None
+        if interrupts.stopped:
+            raise ReplayInterrupted(pipeline.counters, rows)
+    warning = all_rejected_warning(pipeline.counters, all_ticks, raw_head, config)
+    if warning is not None:
+        log.warning("%s", warning)
     return pipeline.counters
+
+
+def _check_outputs(input_path: Path, out: Path | None, rrd: Path | None) -> None:
+    """Refuses, before any work, an output that is the input (or the other output) or cannot be written."""
+    named = [("INPUT", input_path), ("--out", out), ("--rrd", rrd)]
+    for i, (name, path) in enumerate(named):
+        for other_name, other in named[:i]:
+            if path is not None and other is not None and _same_file(path, other):
+                raise InputError(
+                    f"{path}: {name} is the same file as {other_name} {other}; it would be overwritten "
+                    "(give another file name)"
+                )
+    for name, path in named[1:]:
+        if path is None:
+            continue
+        what = "the output CSV" if name == "--out" else "the Rerun recording"
+        if path.is_dir():
+            raise InputError(f"{path}: {name} is a folder; give a file name for {what}")
+        folder = path.parent
+        if not folder.is_dir():
+            raise InputError(f"{path}: cannot write {what}: no folder {folder}")
+        existed = path.exists()
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as exc:
+            raise InputError(f"{path}: cannot write {what}: {exc.strerror}") from None
+        if not existed:
+            path.unlink()
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)  # through symlinks and hard links
+    except OSError:  # one of them does not exist (yet): not the same file
+        return False
+
+
+class _HeldInterrupts:
+    """Ctrl-C (SIGINT) as KeyboardInterrupt, except inside ``held()``: there it waits until the block ends.
+
+    So an interrupt never cuts a row batch or a recording's footer in half, and a blocking read
+    (a FIFO, a slow disk) is still interrupted at once. Only in the main thread (signals go there).
+    """
+
+    def __init__(self) -> None:
+        self._depth = 0
+        self._pending = False
+        self.stopped = False  # an interrupt ended the reading early
+        self._previous: object = None
+        self._installed = False
+
+    def __enter__(self) -> _HeldInterrupts:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._installed:
+            signal.signal(signal.SIGINT, self._previous)  # type: ignore[arg-type]
+
+    def _on_sigint(self, _signum: int, _frame: object) -> None:
+        if self._depth:
+            self._pending = True
+            return
+        raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+        if self._pending and not self._depth:
+            self._pending = False
+            raise KeyboardInterrupt
 
 
 def _write_csv(
     pipeline: Pipeline,
     blocks: Iterable[SampleBlock],
-    partial: Path,
-    out_path: Path,
+    out_path: Path | None,
     time_origin_ns: int,
     keep: list[TickBatch],
-) -> None:
+    interrupts: _HeldInterrupts,
+) -> int:
+    """Writes the header and a row per tick to OUT (None: stdout); returns the number of rows written."""
+    partial = None if out_path is None else out_path.with_name(out_path.name + ".partial")
+    rows = 0
     try:
-        with open(partial, "w", encoding="utf-8", newline="") as out:
-            out.write(",".join(OUTPUT_COLUMNS) + "\n")
-            for block in blocks:
-                ticks = pipeline.process(block).ticks
-                keep.append(ticks)
-                if time_origin_ns:
-                    ticks = dataclasses.replace(ticks, t_mono_ns=ticks.t_mono_ns - time_origin_ns)
-                out.write(format_ticks(ticks))
-        os.replace(partial, out_path)
+        out: TextIO
+        with open(partial, "w", encoding="utf-8", newline="") if partial is not None else _stdout() as out:
+            try:
+                with interrupts.held():
+                    out.write(",".join(OUTPUT_COLUMNS) + "\n")
+                for block in blocks:
+                    ticks = pipeline.process(block).ticks
+                    shifted = ticks
+                    if time_origin_ns:
+                        shifted = dataclasses.replace(ticks, t_mono_ns=ticks.t_mono_ns - time_origin_ns)
+                    text = format_ticks(shifted)
+                    with interrupts.held():  # the rows of a block are written whole, or not at all
+                        keep.append(ticks)
+                        out.write(text)
+                        rows += len(ticks)
+            except KeyboardInterrupt:
+                interrupts.stopped = True
+            except BrokenPipeError:  # --out - into `head`: the reader has what it wanted
+                _silence_stdout()
+                return rows
+            with interrupts.held():
+                out.flush()
+        if partial is not None and out_path is not None:
+            os.replace(partial, out_path)
+    except BrokenPipeError:
+        _silence_stdout()
     except OSError as exc:
         raise InputError(f"{out_path}: cannot write: {exc.strerror}") from exc
     finally:
-        if partial.exists():
+        if partial is not None and partial.exists():
             partial.unlink()
+    return rows
+
+
+@contextlib.contextmanager
+def _stdout() -> Iterator[TextIO]:
+    yield sys.stdout  # not closed: it is the process's
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe: stdout to /dev/null, so the interpreter's last flush raises nothing."""
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+
+
+def all_rejected_warning(
+    counters: PipelineCounters, ticks: list[TickBatch], raw_head: list[np.ndarray], config: Config
+) -> str | None:
+    """One line when a replay gave ticks and none was valid: the counts by reason and the likely cause."""
+    if counters.ticks == 0 or counters.valid:
+        return None
+    counts = ", ".join(f"{reason} {n}" for reason, n in counters.rejected.most_common())
+    top = counters.rejected.most_common(1)[0][0] if counters.rejected else ""
+    cause = _cause(top, ticks, raw_head, config)
+    return f"every tick was rejected ({counters.ticks} ticks: {counts}); likely cause: {cause}"
+
+
+_STANDARD_GRAVITY = 9.80665
+
+
+def _cause(top_reason: str, ticks: list[TickBatch], raw_head: list[np.ndarray], config: Config) -> str:
+    if top_reason == REASON_NONFINITE:
+        return "the samples are not finite numbers (nan or inf in the input)"
+    if top_reason == REASON_CLIPPED:
+        return "the samples sit on the sensor's range limits ([sensor] range, or a saturated sensor)"
+    norms = np.concatenate([t.norm for t in ticks]) if ticks else np.zeros(0)
+    norms = norms[np.isfinite(norms)]
+    raw = np.concatenate(raw_head) if raw_head else np.zeros((0, 3))
+    raw = raw[np.all(np.isfinite(raw), axis=1)]
+    m = float(np.median(norms)) if len(norms) else float("nan")
+    u = float(np.median(np.linalg.norm(raw, axis=1))) if len(raw) else float("nan")
+    gains = config.calibration.gain
+
+    def near(x: float, target: float) -> bool:
+        return abs(x - target) < 0.06 * target
+
+    if near(m, _STANDARD_GRAVITY):
+        return (
+            f"units: |m| ~ {m:.2f}, the input is in m/s^2 read with gain 1 "
+            f"(set [calibration] gain = [{_STANDARD_GRAVITY}, {_STANDARD_GRAVITY}, {_STANDARD_GRAVITY}], or give g)"
+        )
+    units = {"m/s^2": _STANDARD_GRAVITY, "g": 1.0, "mg": 1000.0}
+    for unit, one_g in units.items():
+        if near(u, one_g) and not all(abs(b - one_g) < 0.2 * one_g for b in gains):  # a gain for another unit
+            return (
+                f"units: the samples look like {unit} (|x,y,z| ~ {u:.3g}) but [calibration] offset/gain are for "
+                f"another unit (set offset = [0, 0, 0], gain = [{one_g:g}, {one_g:g}, {one_g:g}])"
+            )
+    return (
+        f"calibration: |m| ~ {m:.3g} instead of 1 g, so [calibration] offset/gain do not fit this sensor "
+        "(tiltlink calibrate fits them), or the x,y,z columns are not in the sensor's axis order "
+        "(the [mount] rotation keeps |m|, it is not the cause)"
+    )
 
 
 _RRD_BLOCK_SAMPLES = 4096  # the pipeline gives the same ticks for any split; this only bounds memory per call

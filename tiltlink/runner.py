@@ -17,7 +17,7 @@ import math
 import re
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -128,7 +128,7 @@ def run(
                     if down_reason is None and sensor.error is not None:
                         down_reason = sensor.error
                         summary.sensor_lost += 1
-                        _announce(mav, rerun, now, Event("critical", _lost_text(down_reason)))
+                        _announce(mav, rerun, now, Event("critical", _lost_text(down_reason)), down_reason)
                     mav.poll()
                     continue
                 # Connected (again): a fresh pipeline, settled on its first sample, on the same time_boot epoch.
@@ -524,11 +524,12 @@ class _VibrationOut:
             self._next_mav_ns = t + self._mav_period_ns
 
 
-def _announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event) -> None:
+def _announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event, lost: str | None = None) -> None:
+    """Logs, sends (STATUSTEXT) and records an event; ``lost``: the full reason for the log ("sensor lost: ...")."""
     level = {"critical": logging.CRITICAL, "error": logging.ERROR, "warning": logging.WARNING}.get(
         event.severity, logging.INFO
     )
-    log.log(level, "%s", event.text)
+    log.log(level, "%s", event.text if lost is None else f"sensor lost: {lost}")  # the log has room for the path
     mav.send_statustext(event.severity, event.text)
     rerun.event(
         now_ns, "warning" if level == logging.WARNING else ("error" if level > logging.WARNING else "info"), event.text
@@ -536,7 +537,11 @@ def _announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event)
 
 
 class _StatusLine:
-    """One live line on a terminal; a periodic log line otherwise."""
+    """One live line on a terminal; a periodic log line otherwise.
+
+    The angles shown are those of a valid tick since the last refresh; while none was valid (at
+    start, or every tick rejected) they are ``---`` with the reason, e.g. ``---  (norm_high)``.
+    """
 
     def __init__(self, stream: TextIO | None, rrd_path: Path | None) -> None:
         self._stream = stream if stream is not None and stream.isatty() else None
@@ -545,6 +550,8 @@ class _StatusLine:
         self._period_ns = _STATUS_PERIOD_NS if self._stream else _LOG_SUMMARY_PERIOD_NS
         self._last_samples = 0
         self._last_ns: int | None = None
+        self._last_valid = 0
+        self._last_rejected: Counter[str] = Counter()
         self._shown = False
 
     def update(self, now_ns: int, pipeline: Pipeline, health: Health) -> None:
@@ -553,24 +560,33 @@ class _StatusLine:
         self._next_ns = now_ns + self._period_ns
         c = pipeline.counters
         if c.samples < self._last_samples:  # a new pipeline (the sensor reconnected): count afresh
-            self._last_samples = 0
+            self._last_samples, self._last_valid, self._last_rejected = 0, 0, Counter()
         have_rate = self._last_ns is not None and now_ns > self._last_ns
         rate = (c.samples - self._last_samples) * 1e9 / (now_ns - self._last_ns) if have_rate else 0.0
         self._last_samples, self._last_ns = c.samples, now_ns
-        pitch = roll = float("nan")
-        last = pipeline.last_valid_tick
-        if last is not None:
-            pitch, roll = last
-        text = (
-            f"{rate:7.1f} Hz  pitch {pitch:+7.2f}°  roll {roll:+7.2f}°  "
-            f"rejected {health.rejected_percent():5.1f}%  log {self._rrd}"
-        )
+        text = f"{rate:7.1f} Hz  {self._angles(pipeline)}  rejected {health.rejected_percent():5.1f}%  log {self._rrd}"
         if self._stream is not None:
             self._stream.write("\r\x1b[K" + text)
             self._stream.flush()
             self._shown = True
         elif have_rate:  # a service logs a summary line once a minute, from the second one on
             log.info("%s", text)
+
+    def _angles(self, pipeline: Pipeline) -> str:
+        """The last valid angles if a tick since the last refresh was valid, else ``---`` and why not."""
+        c = pipeline.counters
+        new_valid = c.valid - self._last_valid
+        new_rejected = c.rejected - self._last_rejected
+        self._last_valid, self._last_rejected = c.valid, Counter(c.rejected)
+        last = pipeline.last_valid_tick
+        if new_valid > 0 and last is not None:
+            pitch, roll = last
+            return f"pitch {pitch:+7.2f}°  roll {roll:+7.2f}°"
+        if new_rejected:
+            reason = new_rejected.most_common(1)[0][0]
+        else:
+            reason = "starting" if not c.ticks else "no new tick"
+        return f"---  ({reason})".ljust(29)  # the width of the angles, so the rest of the line stays put
 
     def finish(self) -> None:
         if self._stream is not None and self._shown:

@@ -485,6 +485,8 @@ def test_an_unknown_subcommand_is_exit_2_naming_the_choices(tmp_path):
         (["replay", ".", "--out", "o.csv"], ".: cannot open: Is a directory"),
         (["replay", "header.csv", "--out", "o.csv"], "header.csv: needs at least 2 samples"),
         (["replay", "empty.csv", "--out", "o.csv"], "empty.csv: empty file"),
+        (["replay", "in.csv", "--out", "o.csv", "--rrd", "-"], "--rrd -: the Rerun recording goes to a file"),
+        (["run", "--duration", "1", "--latency-out", "/proc/nodir/x.npy"], "--latency-out /proc/nodir/x.npy: no such"),
         (["replay", "in.rrd", "--out", "o.csv"], "in.rrd: not a readable Rerun recording: Failed to read RRD file"),
     ],
 )
@@ -497,7 +499,7 @@ def test_first_mistakes_are_one_line_and_exit_2(tmp_path, capsys, monkeypatch, a
     assert main(argv) == 2
     line = _one_line(capsys.readouterr().err)
     assert line.startswith("tiltlink: error: ") and message in line, line
-    assert not (tmp_path / "o.csv").exists()
+    assert not (tmp_path / "o.csv").exists() and not (tmp_path / "-").exists()
 
 
 # ----------------------------------------------------------------------------- calibrate --write comments

@@ -198,6 +198,8 @@ def _run(args: argparse.Namespace) -> int:
             config = replace(config, mavlink={"connect": args.connect})
         except ConfigError as exc:
             raise ConfigError(f"--connect: {exc}") from None
+    if args.latency_out is not None and not Path(args.latency_out).resolve().parent.is_dir():
+        raise ConfigError(f"--latency-out {args.latency_out}: no such folder")
     stop = threading.Event()
     with _stop_on_signals(stop):
         run(

@@ -68,6 +68,8 @@ def replay(
     When every tick is rejected, a warning names the counts by reason and the likely cause.
     """
     input_path = Path(input_path)
+    if rrd_out is not None and str(rrd_out) == STDOUT:
+        raise InputError("--rrd -: the Rerun recording goes to a file, not to stdout; give a file name (NEW.rrd)")
     out = None if str(out_path) == STDOUT else Path(out_path)
     rrd = None if rrd_out is None else Path(rrd_out)
     _check_outputs(input_path, out, rrd)

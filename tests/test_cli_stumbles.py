@@ -559,3 +559,38 @@ def _utc_date() -> str:
     import datetime
 
     return datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d")
+
+
+def test_the_status_line_on_a_real_terminal_never_shows_nan(tmp_path):
+    """`tiltlink run` with stderr on a pseudo-terminal and every tick rejected: ``---  (norm_high)``, no ``nan``."""
+    import pty
+
+    (tmp_path / "bad.toml").write_text("[calibration]\noffset = [0, 0, 0]\ngain = [1, 1, 1]\n[rerun]\nsink = 'off'\n")
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(
+        _tiltlink("run", "--config", "bad.toml", "--duration", "2", "--connect", "udpout:127.0.0.1:9"),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=slave,
+        cwd=tmp_path,
+    )
+    os.close(slave)
+    chunks = []
+    try:
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # EIO: the process has closed the terminal
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+    text = b"".join(chunks).decode(errors="replace")
+    status = [part for part in text.split("\r\x1b[K") if " Hz  " in part]
+    assert status, text
+    assert "---  (norm_high)" in text and "nan" not in text, status

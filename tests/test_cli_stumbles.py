@@ -594,3 +594,42 @@ def test_the_status_line_on_a_real_terminal_never_shows_nan(tmp_path):
     status = [part for part in text.split("\r\x1b[K") if " Hz  " in part]
     assert status, text
     assert "---  (norm_high)" in text and "nan" not in text, status
+
+
+def test_replay_into_a_fifo_writes_through_it_and_leaves_it_a_fifo(tmp_path):
+    """--out naming a FIFO (or /dev/null): written as it is; a file renamed over it would replace it."""
+    import select
+    import stat
+
+    _write_sim_csv(tmp_path / "in.csv", 2.0)
+    assert _run("replay", "in.csv", "--out", "file.csv", cwd=tmp_path).returncode == 0
+    fifo = tmp_path / "rows.fifo"
+    os.mkfifo(fifo)
+    reader = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)  # open first, so the replay's open for writing succeeds
+    got = bytearray()
+    try:
+        proc = subprocess.Popen(
+            _tiltlink("replay", "in.csv", "--out", str(fifo)),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            cwd=tmp_path,
+        )
+        while True:
+            finished = proc.poll() is not None
+            select.select([reader], [], [], 0.05)  # wake when there is something to read (or the writer closed)
+            try:
+                chunk = os.read(reader, 65536)
+            except BlockingIOError:
+                chunk = b""
+            got += chunk
+            if finished and not chunk:
+                break
+        assert proc.stderr is not None
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+    finally:
+        os.close(reader)
+    assert proc.returncode == 0, err
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    assert bytes(got) == (tmp_path / "file.csv").read_bytes()
+    assert not list(tmp_path.glob("*.partial"))

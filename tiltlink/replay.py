@@ -206,11 +206,15 @@ def _write_csv(
     interrupts: _HeldInterrupts,
 ) -> int:
     """Writes the header and a row per tick to OUT (None: stdout); returns the number of rows written."""
-    partial = None if out_path is None else out_path.with_name(out_path.name + ".partial")
+    # A device or FIFO (/dev/null, a pipe to another program) is written as it is: renaming a file over it
+    # would replace it.
+    special = out_path is not None and out_path.exists() and not out_path.is_file()
+    partial = None if out_path is None or special else out_path.with_name(out_path.name + ".partial")
     rows = 0
     try:
         out: TextIO
-        with open(partial, "w", encoding="utf-8", newline="") if partial is not None else _stdout() as out:
+        target = partial if partial is not None else out_path
+        with open(target, "w", encoding="utf-8", newline="") if target is not None else _stdout() as out:
             try:
                 with interrupts.held():
                     out.write(",".join(OUTPUT_COLUMNS) + "\n")

@@ -293,7 +293,7 @@ def test_ctrl_c_in_calibrate_live_exits_130_and_keeps_the_accepted_poses(tmp_pat
 
 
 def test_ctrl_c_in_bench_exits_130_without_a_traceback(tmp_path):
-    from tiltlink.bench import missing_extra
+    from tiltlink.bench.report import missing_extra
 
     if missing_extra():
         pytest.skip(f"bench extra not installed: {missing_extra()}")

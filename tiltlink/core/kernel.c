@@ -341,11 +341,20 @@ static inline int64_t floor_div(int64_t a, int64_t b) {
     return (a % b != 0 && ((a < 0) != (b < 0))) ? q - 1 : q;
 }
 
+/** @brief The first sample time of the tick after ``index``: a sample at or after it starts a new tick.
+ * (Tick index = floor((t - origin) / period), so index > last exactly when t >= this; one compare a sample
+ * instead of a 64-bit division.) */
+static inline int64_t tick_start_after(const tl_pipeline *p, int64_t index) {
+    return p->ticks.origin_ns + (index + 1) * p->ticks.period_ns;
+}
+
 int64_t tl_pipeline_tick_bound(const tl_pipeline *p, const int64_t *t_mono_ns, int64_t n) {
-    int64_t top = p->last_tick_index;
+    int64_t top = p->last_tick_index, next = tick_start_after(p, top);
     for (int64_t j = 0; j < n; j++) {
-        int64_t index = floor_div(t_mono_ns[j] - p->ticks.origin_ns, p->ticks.period_ns);
-        if (index > top) top = index;
+        if (t_mono_ns[j] >= next) {
+            top = floor_div(t_mono_ns[j] - p->ticks.origin_ns, p->ticks.period_ns);
+            next = tick_start_after(p, top);
+        }
     }
     int64_t bound = top - p->last_tick_index;
     return bound < n ? bound : n;
@@ -459,7 +468,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
     /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, and the
      * tick grid; returns early after a sample that completes an analysis window (out->analysis_due). */
     out->analysis_due = 0;
-    int64_t j = start;
+    int64_t j = start, next_tick = tick_start_after(p, p->last_tick_index);
     for (; j < b->n; j++) {
         const double *u = b->accel_raw + 3 * j;
         int64_t t = b->t_mono_ns[j];
@@ -477,16 +486,19 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
             double notched[3];
             if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, p->hold, sizeof p->hold);
             if (p->vibe.enabled) tl_vibe_step(&p->vibe, p->hold);
-            tl_cascade_step(&p->notch, p->hold, notched);
+            if (p->notch.settings.sections > 0 || !p->notch.started)
+                tl_cascade_step(&p->notch, p->hold, notched);
+            else /* no notch: a pass-through (its history is only read by a change, which starts it settled) */
+                memcpy(notched, p->hold, sizeof notched);
             if (p->notched_vibe.enabled) tl_vibe_step(&p->notched_vibe, notched);
             tl_cascade_step(&p->lowpass, notched, filtered);
             p->filter_samples++;
         } else {
             filtered[0] = filtered[1] = filtered[2] = NAN;
         }
-        int64_t index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
-        if (index > p->last_tick_index && out->ticks < out->max_ticks) {
-            p->last_tick_index = index;
+        if (t >= next_tick && out->ticks < out->max_ticks) {
+            p->last_tick_index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
+            next_tick = tick_start_after(p, p->last_tick_index);
             pipeline_tick(p, t, filtered, out);
         }
         if (p->filter_started && p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&

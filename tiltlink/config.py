@@ -597,6 +597,25 @@ class RerunSettings:
 
 
 @dataclass(frozen=True)
+class CrosscheckSettings:
+    """Issue 20: tiltlink's tilt against the autopilot's ATTITUDE (tiltlink/core/crosscheck.py)."""
+
+    enabled: bool = True  # compare with the autopilot's ATTITUDE, send TILT_DIFF and warn on a disagreement
+    warn_deg: float = 10.0  # STATUSTEXT WARNING once the difference has stayed above this for hold_s, deg
+    hold_s: float = 2.0  # ... this long (and a recovery message once below 0.8 x warn_deg this long), s
+    stale_s: float = 0.5  # ATTITUDE messages further apart than this: no comparison in between, s
+    report_hz: float = 2.0  # NAMED_VALUE_FLOAT TILT_DIFF (deg) at this rate, Hz
+    min_interval_s: float = 10.0  # at most one cross-check STATUSTEXT per this interval (a later one waits), s
+
+    def validate(self, key: str) -> None:
+        _check(0 < self.warn_deg <= 90, f"{key}.warn_deg", self.warn_deg, "must be in (0, 90] deg")
+        _check(0 <= self.hold_s <= 600, f"{key}.hold_s", self.hold_s, "must be in [0, 600] s")
+        _check(0 < self.stale_s <= 60, f"{key}.stale_s", self.stale_s, "must be in (0, 60] s")
+        _check(1 <= self.report_hz <= 5, f"{key}.report_hz", self.report_hz, "must be in [1, 5] Hz")
+        _check(0 <= self.min_interval_s <= 3600, f"{key}.min_interval_s", self.min_interval_s, "must be in [0, 3600] s")
+
+
+@dataclass(frozen=True)
 class Config:
     sensor: SensorSettings = field(default_factory=SensorSettings)
     calibration: CalibrationSettings = field(default_factory=CalibrationSettings)
@@ -606,6 +625,7 @@ class Config:
     rates: RatesSettings = field(default_factory=RatesSettings)
     mavlink: MavlinkSettings = field(default_factory=MavlinkSettings)
     rerun: RerunSettings = field(default_factory=RerunSettings)
+    crosscheck: CrosscheckSettings = field(default_factory=CrosscheckSettings)
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
@@ -789,6 +809,7 @@ __all__ = [
     "Adxl345Settings",
     "CalibrationSettings",
     "Config",
+    "CrosscheckSettings",
     "CsvSettings",
     "IioSettings",
     "Mpu6050Settings",

@@ -601,7 +601,7 @@ class CrosscheckSettings:
     """Issue 20: tiltlink's tilt against the autopilot's ATTITUDE (tiltlink/core/crosscheck.py)."""
 
     enabled: bool = True  # compare with the autopilot's ATTITUDE, send TILT_DIFF and warn on a disagreement
-    warn_deg: float = 10.0  # STATUSTEXT WARNING once the difference has stayed above this for hold_s, deg
+    warn_deg: float = 5.0  # STATUSTEXT WARNING once the difference has stayed above this for hold_s, deg
     hold_s: float = 2.0  # ... this long (and a recovery message once below 0.8 x warn_deg this long), s
     stale_s: float = 0.5  # ATTITUDE messages further apart than this: no comparison in between, s
     report_hz: float = 2.0  # NAMED_VALUE_FLOAT TILT_DIFF (deg) at this rate, Hz

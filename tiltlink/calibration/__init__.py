@@ -1,9 +1,11 @@
 """Calibration (docs/design.md §2): the model and its fits. PURE: no I/O, no state, no logging.
 
 ``model`` is the per-sample model; ``results`` what a fit takes and gives; ``fits`` the paper's sweep and
-three-position fits and the pose fit; ``temperature`` the temperature fit; ``level`` the level trim.
+three-position fits and the pose fit; ``temperature`` the temperature fit; ``level`` the level trim;
+``align`` the level trim from the autopilot's attitude.
 """
 
+from tiltlink.calibration.align import align_trim_deg, fit_align
 from tiltlink.calibration.fits import (
     THREE_POSES,
     delta_u_from_samples,
@@ -35,9 +37,11 @@ __all__ = [
     "IDENTITY_AXES",
     "Pose",
     "THREE_POSES",
+    "align_trim_deg",
     "common_checks",
     "delta_u_from_samples",
     "distinct_poses",
+    "fit_align",
     "fit_level",
     "fit_poses",
     "fit_sweep",

@@ -241,3 +241,13 @@ def test_config_errors_name_the_key(key, value, message):
     with pytest.raises(ConfigError) as info:
         config_from_dict({"crosscheck": {key: value}})
     assert str(info.value) == message
+
+
+def test_a_message_ahead_of_the_ticks_keeps_the_one_before_it_for_the_next_tick():
+    """ATTITUDEs at 0 and 30 ms, ticks at 10 and 20 ms fed one call each: both lie between the two messages."""
+    check = CrossCheck(SETTINGS)
+    check.attitude([0, 30_000_000], [0.0, 0.03], [0.0, 0.0])
+    first = check.process([10_000_000], [[0.0, 0.0, 1.0]], [True])
+    second = check.process([20_000_000], [[0.0, 0.0, 1.0]], [True])
+    assert first.compared.all() and second.compared.all()
+    assert second.difference_deg[0] == pytest.approx(np.degrees(0.02), rel=1e-6)

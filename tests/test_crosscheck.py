@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tiltlink.config import ConfigError, CrosscheckSettings, config_from_dict
+from tiltlink.config import Config, ConfigError, CrosscheckSettings, config_from_dict
 from tiltlink.core.crosscheck import (
     RECOVER_RATIO,
     CrossCheck,
@@ -15,8 +15,10 @@ from tiltlink.core.crosscheck import (
     crosscheck_recorded,
     slerp_directions,
 )
+from tiltlink.core.pipeline import Pipeline
 from tiltlink.core.tilt import gravity_from_roll_pitch
 from tiltlink.mavlink.output import STATUSTEXT_MAX_BYTES, STATUSTEXT_PREFIX
+from tiltlink.samples import SampleBlock
 
 TICK_NS = 20_000_000  # tiltlink at 50 Hz
 AP_PERIOD_NS = 33_333_333  # the autopilot's ATTITUDE at 30 Hz, not on tiltlink's grid
@@ -251,3 +253,16 @@ def test_a_message_ahead_of_the_ticks_keeps_the_one_before_it_for_the_next_tick(
     second = check.process([20_000_000], [[0.0, 0.0, 1.0]], [True])
     assert first.compared.all() and second.compared.all()
     assert second.difference_deg[0] == pytest.approx(np.degrees(0.02), rel=1e-6)
+
+
+def test_process_ticks_takes_the_pipelines_tick_batch():
+    config = config_from_dict({"calibration": {"offset": [0.0] * 3, "gain": [1.0] * 3}})
+    t = np.arange(400, dtype=np.int64) * 2_500_000  # 1 s at 400 Hz, level
+    ticks = (
+        Pipeline(config, 400.0).process(SampleBlock(t_mono_ns=t, accel_raw=np.tile([0.0, 0.0, 1.0], (400, 1)))).ticks
+    )
+    check = CrossCheck(Config().crosscheck)
+    check.attitude(np.arange(0, 1_100_000_000, 20_000_000), np.zeros(55), np.zeros(55))
+    out = check.process_ticks(ticks)
+    np.testing.assert_array_equal(out.t_ns, ticks.t_mono_ns)
+    assert out.compared.sum() == ticks.valid.sum() > 40 and np.nanmax(out.difference_deg) < 1e-6

@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike
 
 from tiltlink.config import CrosscheckSettings
 from tiltlink.core.tilt import gravity_from_roll_pitch
+from tiltlink.samples import TickBatch
 
 RECOVER_RATIO = 0.8  # hysteresis: recovered below this share of warn_deg
 _MAX_ATTITUDES = 4096  # ATTITUDE messages kept while ticks lag behind (only those still needed are kept)
@@ -187,7 +188,7 @@ class CrossCheck:
             self._now_ns = newest if self._now_ns is None else max(self._now_ns, newest)
         return self._judge()
 
-    def process_ticks(self, ticks: object) -> CrossCheckOutput:
+    def process_ticks(self, ticks: TickBatch) -> CrossCheckOutput:
         """``process`` of a ``tiltlink.samples.TickBatch``."""
         return self.process(ticks.t_mono_ns, ticks.m_tilt, ticks.valid)
 

@@ -18,8 +18,9 @@ from tiltlink.errors import InputError
 pytest.importorskip("pyulog", reason="pyulog (the bench and test extras) reads the PX4 log")
 from tiltlink.bench import px4  # noqa: E402  (after the skip: px4 imports pyulog only when reading)
 
-PX4_LOG = Path(__file__).resolve().parents[1].parent.parent / "shared" / "data" / "px4" / "sample.ulg"
-PX4_LOG = PX4_LOG if PX4_LOG.exists() else Path("/work/shared/data/px4/sample.ulg")
+ROOT = Path(__file__).resolve().parents[1]
+_CANDIDATES = [base / "shared" / "data" / "px4" / "sample.ulg" for base in (ROOT.parent, ROOT.parent.parent)]
+PX4_LOG = next((p for p in _CANDIDATES if p.exists()), _CANDIDATES[0])  # ../shared/data/px4 beside the repo
 BROAD_SLICES = Path(__file__).parent / "data" / "broad"
 DEFAULTS = Config().crosscheck
 

@@ -33,7 +33,7 @@ def _one_error_line(capsys) -> str:
         ("[filter]\ncutof_hz = 3\n", "unknown key '[filter].cutof_hz'; did you mean 'cutoff_hz'?"),
         ("[filter]\ncutoff_hz = 'low'\n", "[filter].cutoff_hz = 'low': must be a number"),
         ("[calibration]\ngain = [0.3, 0, 0.3]\n", "[calibration].gain = [0.3, 0.0, 0.3]: every gain must be finite"),
-        ("[filter]\ncutoff_hz = -5\n", "[filter].cutoff_hz = -5.0: must be >= 0.1 Hz"),
+        ("[filter]\ncutoff_hz = -5\n", "[filter].cutoff_hz = -5.0: must be in [0.1, 50000] Hz"),
         (
             "[filter]\ncutoff_hz = 300\n",
             "[filter].cutoff_hz = 300.0: must be below the Nyquist frequency of the 400 Hz",

@@ -56,7 +56,7 @@ def test_no_file_means_defaults():
         ({"fliter": {}}, "unknown section [fliter]; did you mean [filter]?"),
         ({"filter": {"cutoff_hz": "five"}}, "[filter].cutoff_hz = 'five': must be a number"),
         ({"filter": {"order": 2.5}}, "[filter].order = 2.5: must be an integer"),
-        ({"filter": {"cutoff_hz": -1.0}}, "[filter].cutoff_hz = -1.0: must be >= 0.1 Hz"),
+        ({"filter": {"cutoff_hz": -1.0}}, "[filter].cutoff_hz = -1.0: must be in [0.1, 50000] Hz"),
         ({"filter": {"order": 0}}, "[filter].order = 0: must be in 1..8"),
         ({"calibration": {"gain": [0.3, 0.0, 0.3]}}, "[calibration].gain = [0.3, 0.0, 0.3]: every gain must be finite"),
         ({"calibration": {"gain": [0.3, 0.3]}}, "[calibration].gain = [0.3, 0.3]: must be a list of 3 numbers"),
@@ -73,7 +73,7 @@ def test_no_file_means_defaults():
         ({"mount": {"axes": "FFU"}}, "[mount].axes = 'FFU': two axes point along the same line"),
         ({"mount": {"axes": "FRU"}}, "[mount].axes = 'FRU': left-handed"),
         ({"mount": {"axes": "XYZ"}}, "[mount].axes = 'XYZ': must be three letters"),
-        ({"output": {"rate_hz": 0}}, "[output].rate_hz = 0.0: must be >= 0.1 Hz"),
+        ({"output": {"rate_hz": 0}}, "[output].rate_hz = 0.0: must be in [0.1, 100000] Hz"),
         ({"sensor": {"driver": "i2c"}}, "[sensor].driver = 'i2c': must be one of sim, csv"),
         ({"sensor": {"sim": {"rate_hz": -400}}}, "[sensor].sim.rate_hz = -400.0: must be in [1, 100000] Hz"),
         ({"sensor": {"sim": 3}}, "[sensor].sim must be a table"),
@@ -93,7 +93,7 @@ def test_bad_settings_name_the_key(data, message):
 def test_errors_name_the_file(tmp_path):
     path = tmp_path / "bad.toml"
     path.write_text("[filter]\ncutoff_hz = -3\n")
-    with pytest.raises(ConfigError, match=r"bad.toml: \[filter\].cutoff_hz = -3.0: must be >= 0.1 Hz"):
+    with pytest.raises(ConfigError, match=r"bad.toml: \[filter\].cutoff_hz = -3.0: must be in \[0.1, 50000\] Hz"):
         load_config(path)
     path.write_text("[filter\n")
     with pytest.raises(ConfigError, match=r"bad.toml: not valid TOML"):
@@ -135,7 +135,7 @@ def test_a_calibration_that_divides_by_zero_names_the_file_the_key_and_the_range
     cases = {
         "gain = [0.3, 0.0, 0.3]": "[calibration].gain = [0.3, 0.0, 0.3]: every gain must be finite and non-zero",
         "misalignment = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]": "[calibration].misalignment = ",
-        "misalignment = [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]": "(determinant > 0.5)",  # a mirror
+        "misalignment = [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]": "determinant > 0.5)",  # a mirror
         "gain_temp_coeffs = [[0.0, 0.0, 0.0], [-0.02, 0.0, 0.0], [0.0, 0.0, 0.0]]": "must stay >= 0.5 from -40 to 85",
     }
     for line, message in cases.items():

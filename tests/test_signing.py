@@ -436,7 +436,7 @@ def test_a_world_readable_key_file_stops_tiltlink_run_with_exit_2(tmp_path: Path
     )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("tiltlink: error: [mavlink].signing_key_file = "), proc.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"tiltlink: error: {config}: [mavlink].signing_key_file = ")
     assert "mode 0644" in lines[0] and "chmod 600" in lines[0] and KEY_HEX not in proc.stderr
 
 

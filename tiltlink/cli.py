@@ -10,13 +10,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
 from collections.abc import Iterator, Sequence
 
 from tiltlink import __version__
-from tiltlink.config import load_config, replace
+from tiltlink.config import check_connect_target, check_regular_file, load_config, replace
 from tiltlink.errors import ConfigError, DriverError, InputError, OutputError
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
@@ -142,6 +143,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.connect is not None:
         try:
             config = replace(config, mavlink={"connect": args.connect})
+            check_connect_target("[mavlink].connect", args.connect)
         except ConfigError as exc:
             raise ConfigError(f"--connect: {exc}") from None
     stop = threading.Event()
@@ -202,7 +204,15 @@ def _replay(args: argparse.Namespace) -> int:
     from tiltlink.replay import replay
 
     config = load_config(args.config)
-    counters = replay(config, args.input, args.out, rrd_out=args.rrd)
+    if os.path.lexists(args.input):  # a FIFO or a device would block the read: only a regular file will do
+        try:
+            check_regular_file(args.input, args.input)
+        except ConfigError as exc:
+            raise InputError(str(exc)) from None
+    try:
+        counters = replay(config, args.input, args.out, rrd_out=args.rrd)
+    except ConfigError as exc:  # the config does not fit the recording's sample rate
+        raise ConfigError(f"{args.config}: {exc}" if args.config is not None else str(exc)) from None
     log.info(
         "%s: %d samples -> %d ticks (%d valid, rejected %s) -> %s",
         args.input,

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import ipaddress
 import math
 import os
+import re
+import stat
 import sys
 import typing
 from collections.abc import Mapping
@@ -36,9 +39,135 @@ def _det3(m: Matrix3) -> float:
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
+_SHOWN_CHARS = 120  # an error quotes at most this much of a value (a 1 MB string is not echoed whole)
+
+
+def _shown(value: Any) -> str:
+    """repr(value) for an error message, cut to _SHOWN_CHARS."""
+    try:
+        text = repr(value)
+    except RecursionError:  # a list nested too deep to print
+        text = f"<{type(value).__name__} nested too deep to show>"
+    return text if len(text) <= _SHOWN_CHARS else text[: _SHOWN_CHARS - 5] + "[...]"
+
+
 def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
     if not ok:
-        raise ConfigError(f"{key} = {value!r}: {allowed}")
+        raise ConfigError(f"{key} = {_shown(value)}: {allowed}")
+
+
+def _check_in(key: str, value: float, lo: float, hi: float, unit: str = "", *, off: bool = False) -> None:
+    """value in [lo, hi] (or exactly 0 when ``off``: the setting's "0: off"), with a message saying so."""
+    unit_text = f" {unit}" if unit else ""
+    allowed = f"must be 0 (off) or in [{lo:g}, {hi:g}]{unit_text}" if off else f"must be in [{lo:g}, {hi:g}]{unit_text}"
+    _check((off and value == 0) or lo <= value <= hi, key, value, allowed)
+
+
+def _check_all_in(key: str, values: tuple[float, ...], lo: float, hi: float, unit: str = "") -> None:
+    """Every element of a list setting in [lo, hi]."""
+    unit_text = f" {unit}" if unit else ""
+    _check(all(lo <= v <= hi for v in values), key, list(values), f"every value must be in [{lo:g}, {hi:g}]{unit_text}")
+
+
+MAX_TEXT_CHARS = 4096  # a setting's string (a path: Linux PATH_MAX) is at most this long
+MAX_NESTING = 8  # tables and lists in a config file nest at most this deep (the deepest setting needs 4)
+
+
+def _check_text(key: str, value: str) -> None:
+    """A string setting: no control characters (a NUL cuts a path short in the C library), bounded length.
+
+    The message never quotes the value (it may be the signing key)."""
+    if len(value) > MAX_TEXT_CHARS:
+        raise ConfigError(f"{key}: must be at most {MAX_TEXT_CHARS} characters, not {len(value)}")
+    for position, char in enumerate(value, start=1):
+        if ord(char) < 0x20 or 0x7F <= ord(char) < 0xA0:
+            raise ConfigError(f"{key}: must not contain control characters (U+{ord(char):04X} at character {position})")
+
+
+_LABEL = r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+_HOSTNAME = re.compile(rf"{_LABEL}(\.{_LABEL})*\.?")
+
+
+def _is_host(text: str) -> bool:
+    """An IPv4/IPv6 address or a DNS host name (RFC 1123)."""
+    try:
+        ipaddress.ip_address(text)
+        return True
+    except ValueError:
+        return len(text) <= 253 and _HOSTNAME.fullmatch(text) is not None
+
+
+def _check_host(key: str, value: str) -> None:
+    _check(_is_host(value), key, value, "must be an IP address or a host name, e.g. '127.0.0.1' or '0.0.0.0'")
+
+
+CONNECT_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
+_CONNECT_FORMS = (
+    "must be udpin:HOST:PORT, udpout:HOST:PORT, udpbcast:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT "
+    "(port 1-65535) or a serial device /dev/...[,BAUD]"
+)
+
+
+def check_connect(key: str, connect: str) -> None:
+    """A MAVLink connection string tiltlink can open: a known scheme with a host and a port in 1..65535,
+    or a serial device path with an optional baud rate. Syntax only: see ``check_connect_target``."""
+    _check_text(key, connect)
+    if connect.startswith("/"):
+        device, sep, baud = connect.rpartition(",")
+        if not sep:
+            device = connect
+        elif not (baud.isdigit() and 50 <= int(baud) <= 10_000_000):
+            _check(False, key, connect, f"baud rate {baud!r} of {device} must be an integer in 50..10000000")
+        _check(device not in ("/", ""), key, connect, _CONNECT_FORMS)
+        return
+    scheme, _, rest = connect.partition(":")
+    host, _, port = rest.rpartition(":")
+    if scheme not in CONNECT_SCHEMES or not _is_host(host):
+        _check(False, key, connect, _CONNECT_FORMS)
+    _check(port.isdigit() and 1 <= int(port) <= 65535, key, connect, f"port {port!r} must be an integer in 1..65535")
+
+
+def check_connect_target(key: str, connect: str) -> None:
+    """A serial-device connection string must not name something that exists and is not a device
+    (a log file, a folder, a FIFO): pymavlink would read a regular file as a flight log."""
+    if not connect.startswith("/"):
+        return
+    device = connect.rpartition(",")[0] if "," in connect else connect
+    try:
+        info = os.stat(device)
+    except OSError:
+        return  # missing: the output waits for it (a USB adapter plugged in later)
+    if not stat.S_ISCHR(info.st_mode):
+        raise ConfigError(f"{key} = {_shown(connect)}: {device} is {_file_kind(info.st_mode)}, not a serial device")
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in (
+        (stat.S_ISREG, "a regular file"),
+        (stat.S_ISDIR, "a folder"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_regular_file(where: str, path: str | os.PathLike[str]) -> os.stat_result:
+    """Stats a file the config names that tiltlink reads, before opening it: only a regular file will
+    do (a FIFO would block the open forever, a device could be a serial port that resets its board).
+
+    Returns the stat result; raises ConfigError (naming ``where``) when it is missing or not a regular file.
+    """
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise ConfigError(f"{where}: cannot open: {exc.strerror}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ConfigError(f"{where}: {_file_kind(info.st_mode)}, not a regular file")
+    return info
 
 
 # Operating range of the accelerometers tiltlink reads (ADXL345, MPU-6050, LIS3DH, ADXL335: -40..85 deg C).
@@ -67,7 +196,7 @@ def _lowest_on(coeffs: tuple[float, ...], lo: float, hi: float) -> tuple[float, 
 
 def _check_backoff(key: str, min_s: float, max_s: float) -> None:
     """A reconnect backoff: reconnect_min_s in (0, 60], reconnect_max_s in [reconnect_min_s, 60]."""
-    _check(0 < min_s <= 60, f"{key}.reconnect_min_s", min_s, "must be in (0, 60] s")
+    _check_in(f"{key}.reconnect_min_s", min_s, 0.01, 60, "s")
     _check(min_s <= max_s <= 60, f"{key}.reconnect_max_s", max_s, "must be in [reconnect_min_s, 60] s")
 
 
@@ -116,49 +245,51 @@ class SimSettings:
     ext_accel_direction: str = "vertical"  # "vertical" (mainly, 0-25 % horizontal) | "horizontal" | "any"
 
     def validate(self, key: str) -> None:
-        _check(self.seed >= 0, f"{key}.seed", self.seed, "must be >= 0")
-        _check(1 <= self.rate_hz <= 100_000, f"{key}.rate_hz", self.rate_hz, "must be in [1, 100000] Hz")
-        _check(all(abs(b) > 0 for b in self.gain), f"{key}.gain", list(self.gain), "every gain must be non-zero")
-        _check(self.range_g > 1, f"{key}.range_g", self.range_g, "must be > 1 g")
-        _check(self.bandwidth_hz > 0, f"{key}.bandwidth_hz", self.bandwidth_hz, "must be > 0")
-        _check(self.noise_density_ug >= 0, f"{key}.noise_density_ug", self.noise_density_ug, "must be >= 0")
-        _check(0 <= self.adc_bits <= 32, f"{key}.adc_bits", self.adc_bits, "must be in 0..32")
-        _check(self.adc_ref_v > 0, f"{key}.adc_ref_v", self.adc_ref_v, "must be > 0")
-        _check(self.vibration_rms_g >= 0, f"{key}.vibration_rms_g", self.vibration_rms_g, "must be >= 0")
+        _check_in(f"{key}.seed", self.seed, 0, 2**63 - 1)
+        _check_in(f"{key}.rate_hz", self.rate_hz, 1, 100_000, "Hz")
+        _check_all_in(f"{key}.offset", self.offset, -1000, 1000, "V")
         _check(
-            0 < self.vibration_min_hz <= self.vibration_max_hz,
+            all(1e-6 <= abs(b) <= 1000 for b in self.gain),
+            f"{key}.gain",
+            list(self.gain),
+            "every gain must be non-zero, 1e-6 to 1000 V/g in size",
+        )
+        _check(1 < self.range_g <= 1000, f"{key}.range_g", self.range_g, "must be in (1, 1000] g")
+        _check_in(f"{key}.bandwidth_hz", self.bandwidth_hz, 0.01, 100_000, "Hz")
+        _check_in(f"{key}.noise_density_ug", self.noise_density_ug, 0, 1e6, "ug/sqrt(Hz)")
+        _check(0 <= self.adc_bits <= 32, f"{key}.adc_bits", self.adc_bits, "must be in 0..32")
+        _check_in(f"{key}.adc_ref_v", self.adc_ref_v, 0.001, 1000, "V")
+        _check_in(f"{key}.vibration_rms_g", self.vibration_rms_g, 0, 100, "g")
+        _check_in(f"{key}.vibration_max_hz", self.vibration_max_hz, 0.01, 100_000, "Hz")
+        _check(
+            0.01 <= self.vibration_min_hz <= self.vibration_max_hz,
             f"{key}.vibration_min_hz",
             self.vibration_min_hz,
-            "must be > 0 and <= vibration_max_hz",
+            "must be >= 0.01 Hz and <= vibration_max_hz",
         )
         _check(1 <= self.motors <= 16, f"{key}.motors", self.motors, "must be in 1..16")
+        _check_in(f"{key}.vibration_sweep_s", self.vibration_sweep_s, 0.1, 1e6, "s (0: fixed lines)", off=True)
         _check(
-            self.vibration_sweep_s >= 0 and math.isfinite(self.vibration_sweep_s),
-            f"{key}.vibration_sweep_s",
-            self.vibration_sweep_s,
-            "must be >= 0 s (0: fixed lines)",
-        )
-        _check(
-            0 <= self.ext_accel_g[0] <= self.ext_accel_g[1],
+            0 <= self.ext_accel_g[0] <= self.ext_accel_g[1] <= 100,
             f"{key}.ext_accel_g",
             list(self.ext_accel_g),
-            "must be [low, high] with 0 <= low <= high",
+            "must be [low, high] with 0 <= low <= high <= 100 g",
         )
-        _check(self.ext_accel_every_s > 0, f"{key}.ext_accel_every_s", self.ext_accel_every_s, "must be > 0")
+        _check_in(f"{key}.ext_accel_every_s", self.ext_accel_every_s, 0.01, 1e6, "s")
         _check(
-            0 < self.rotation_deg_s[0] <= self.rotation_deg_s[1],
+            0.001 <= self.rotation_deg_s[0] <= self.rotation_deg_s[1] <= 3600,
             f"{key}.rotation_deg_s",
             list(self.rotation_deg_s),
-            "must be [low, high] with 0 < low <= high",
+            "must be [low, high] with 0.001 <= low <= high <= 3600 deg/s",
         )
         profiles = ("tour", "static", "rotate")
         _check(self.profile in profiles, f"{key}.profile", self.profile, f"one of {', '.join(profiles)}")
         _check(self.rotation_axis in ("x", "y"), f"{key}.rotation_axis", self.rotation_axis, 'one of "x", "y"')
         _check(
-            0 < self.ext_accel_s[0] <= self.ext_accel_s[1],
+            0.001 <= self.ext_accel_s[0] <= self.ext_accel_s[1] <= 1e6,
             f"{key}.ext_accel_s",
             list(self.ext_accel_s),
-            "must be [low, high] with 0 < low <= high",
+            "must be [low, high] with 0.001 <= low <= high <= 1e6 s",
         )
         _check(
             self.ext_accel_direction in ("vertical", "horizontal", "any"),
@@ -167,10 +298,10 @@ class SimSettings:
             'one of "vertical", "horizontal", "any"',
         )
         _check(
-            0 < self.hold_s[0] <= self.hold_s[1],
+            0.001 <= self.hold_s[0] <= self.hold_s[1] <= 1e6,
             f"{key}.hold_s",
             list(self.hold_s),
-            "must be [low, high], 0 < low <= high",
+            "must be [low, high], 0.001 <= low <= high <= 1e6 s",
         )
         _check(
             all(abs(v) <= 0.2 for v in self.misalignment),
@@ -178,7 +309,12 @@ class SimSettings:
             list(self.misalignment),
             "every term must be within +/-0.2",
         )
-        _check(self.temp_ramp_s > 0, f"{key}.temp_ramp_s", self.temp_ramp_s, "must be > 0 s")
+        for name in ("temp_start_c", "temp_end_c", "temp_ref_c"):
+            _check_in(f"{key}.{name}", getattr(self, name), -60, 150, "deg C")
+        _check_in(f"{key}.temp_ramp_s", self.temp_ramp_s, 0.001, 1e7, "s")
+        _check_all_in(f"{key}.offset_temp_g", self.offset_temp_g, -1, 1, "g/deg C")
+        _check_all_in(f"{key}.offset_temp2_g", self.offset_temp2_g, -0.01, 0.01, "g/deg C^2")
+        _check_all_in(f"{key}.gain_temp", self.gain_temp, -0.005, 0.005, "per deg C")
 
 
 @dataclass(frozen=True)
@@ -190,7 +326,7 @@ class CsvSettings:
     block_samples: int = 4096  # samples per block when not paced
 
     def validate(self, key: str) -> None:
-        _check(self.block_samples >= 1, f"{key}.block_samples", self.block_samples, "must be >= 1")
+        _check_in(f"{key}.block_samples", self.block_samples, 1, 1_000_000)
 
 
 @dataclass(frozen=True)
@@ -211,7 +347,7 @@ class SerialSettings:
     def validate(self, key: str) -> None:
         formats = ("ascii", "binary")
         _check(self.format in formats, f"{key}.format", self.format, f"must be one of {', '.join(formats)}")
-        _check(self.baud > 0, f"{key}.baud", self.baud, "must be > 0")
+        _check_in(f"{key}.baud", self.baud, 50, 10_000_000, "baud")
         names = [c.strip() for c in self.columns.split(",")] if self.columns else []
         allowed = ("t_us", "x", "y", "z", "temp_c")
         _check(
@@ -220,11 +356,13 @@ class SerialSettings:
             self.columns,
             "must be empty or a comma list of x,y,z with optional t_us and temp_c, each once",
         )
-        _check(self.scale != 0, f"{key}.scale", self.scale, "must be non-zero")
+        _check(1e-12 <= abs(self.scale) <= 1e12, f"{key}.scale", self.scale, "must be non-zero, 1e-12 to 1e12 in size")
+        _check_in(f"{key}.raw_min", self.raw_min, -(2.0**32), 2.0**32)
+        _check_in(f"{key}.raw_max", self.raw_max, -(2.0**32), 2.0**32)
         _check(self.raw_min < self.raw_max, f"{key}.raw_min", self.raw_min, "must be < raw_max")
-        _check(self.rate_hz >= 0, f"{key}.rate_hz", self.rate_hz, "must be >= 0 Hz (0: measure)")
+        _check_in(f"{key}.rate_hz", self.rate_hz, 1, 100_000, "Hz (0: measure)", off=True)
         _check(0.05 <= self.probe_s <= 10, f"{key}.probe_s", self.probe_s, "must be in [0.05, 10] s")
-        _check(self.timeout_s > 0, f"{key}.timeout_s", self.timeout_s, "must be > 0 s")
+        _check_in(f"{key}.timeout_s", self.timeout_s, 0.01, 3600, "s")
 
 
 @dataclass(frozen=True)
@@ -243,9 +381,9 @@ class IioSettings:
         modes = ("buffered", "sysfs")
         _check(self.mode in modes, f"{key}.mode", self.mode, f"must be one of {', '.join(modes)}")
         _check(bool(self.root), f"{key}.root", self.root, "must be a directory ('/' on a real system)")
-        _check(self.rate_hz >= 0, f"{key}.rate_hz", self.rate_hz, "must be >= 0 Hz (0: keep the device's)")
-        _check(self.buffer_samples >= 2, f"{key}.buffer_samples", self.buffer_samples, "must be >= 2")
-        _check(self.timeout_s > 0, f"{key}.timeout_s", self.timeout_s, "must be > 0 s")
+        _check_in(f"{key}.rate_hz", self.rate_hz, 1, 100_000, "Hz (0: keep the device's)", off=True)
+        _check_in(f"{key}.buffer_samples", self.buffer_samples, 2, 1_000_000)
+        _check_in(f"{key}.timeout_s", self.timeout_s, 0.01, 3600, "s")
 
 
 @dataclass(frozen=True)
@@ -317,10 +455,10 @@ class SensorSettings:
 
     def validate(self, key: str) -> None:
         _check(self.driver in DRIVERS, f"{key}.driver", self.driver, f"must be one of {', '.join(DRIVERS)}")
-        _check(0 < self.block_s <= 1.0, f"{key}.block_s", self.block_s, "must be in (0, 1] s")
+        _check_in(f"{key}.block_s", self.block_s, 0.001, 1, "s")
         _check_backoff(key, self.reconnect_min_s, self.reconnect_max_s)
         _check(0 <= self.gap_burst_s <= 3600, f"{key}.gap_burst_s", self.gap_burst_s, "must be in [0, 3600] s")
-        _check(0 <= self.stuck_s <= 3600, f"{key}.stuck_s", self.stuck_s, "must be in [0, 3600] s (0: off)")
+        _check_in(f"{key}.stuck_s", self.stuck_s, 0.01, 3600, "s", off=True)
         _check(0 <= self.rate_tolerance < 1, f"{key}.rate_tolerance", self.rate_tolerance, "must be in [0, 1) (0: off)")
         _check(
             self.rate_stop_factor == 0 or 1 + self.rate_tolerance < self.rate_stop_factor <= 100,
@@ -355,22 +493,30 @@ class CalibrationSettings:
     gain_temp_coeffs: Matrix3 = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))  # rows x,y,z: d1..d3
 
     def validate(self, key: str) -> None:
-        _check(all(math.isfinite(a) for a in self.offset), f"{key}.offset", list(self.offset), "must be finite")
+        _check_all_in(f"{key}.offset", self.offset, -1e9, 1e9, "driver units")
         rows = [list(r) for r in self.misalignment]
-        det = _det3(self.misalignment)
+        near_identity = all(abs(v - (i == j)) <= 0.5 for i, r in enumerate(self.misalignment) for j, v in enumerate(r))
         _check(
-            all(math.isfinite(v) for r in self.misalignment for v in r) and det > 0.5,  # not a mirror (det < 0)
+            near_identity and _det3(self.misalignment) > 0.5,  # not a mirror (det < 0)
             f"{key}.misalignment",
             rows,
-            "must be a finite 3x3 matrix close to the identity (determinant > 0.5)",
+            "must be a 3x3 matrix close to the identity (each term within 0.5 of it, determinant > 0.5)",
         )
         _check(-60 <= self.temp_ref_c <= 150, f"{key}.temp_ref_c", self.temp_ref_c, "must be in [-60, 150] deg C")
         _check(
-            all(math.isfinite(b) and abs(b) > 1e-12 for b in self.gain),
+            all(1e-12 <= abs(b) <= 1e12 for b in self.gain),
             f"{key}.gain",
             list(self.gain),
-            "every gain must be finite and non-zero (it divides the reading, eq. 8)",
+            "every gain must be finite and non-zero, 1e-12 to 1e12 in size (it divides the reading, eq. 8)",
         )
+        for name, limit in (("offset_temp_coeffs", 1e6), ("gain_temp_coeffs", 1.0)):
+            rows_c = getattr(self, name)
+            _check(
+                all(abs(v) <= limit for r in rows_c for v in r),
+                f"{key}.{name}",
+                [list(r) for r in rows_c],
+                f"every coefficient must be within +/-{limit:g}",
+            )
         _check(0 < self.delta_u < 1, f"{key}.delta_u", self.delta_u, "must be in (0, 1)")
         lo_c, hi_c = CHIP_TEMP_RANGE_C
         for axis, row in zip("xyz", self.gain_temp_coeffs):
@@ -442,38 +588,35 @@ class FilterSettings:
     lag_settle_s: float = 0.5  # predict only after this long of valid ticks (the rate settles after rejects)
 
     def validate(self, key: str) -> None:
-        _check(self.cutoff_hz >= 0.1, f"{key}.cutoff_hz", self.cutoff_hz, "must be >= 0.1 Hz")
+        _check_in(f"{key}.cutoff_hz", self.cutoff_hz, 0.1, 50_000, "Hz")
         _check(1 <= self.order <= 8, f"{key}.order", self.order, "must be in 1..8")
         _check(1 <= self.notch_peaks <= 8, f"{key}.notch_peaks", self.notch_peaks, "must be in 1..8")
         _check(1 <= self.notch_harmonics <= 4, f"{key}.notch_harmonics", self.notch_harmonics, "must be in 1..4")
         ratio = self.notch_bandwidth_ratio
-        _check(0 < ratio < 1, f"{key}.notch_bandwidth_ratio", ratio, "must be in (0, 1)")
-        att = self.notch_attenuation_db
-        _check(0 < att <= 200, f"{key}.notch_attenuation_db", att, "must be in (0, 200] dB")
+        _check_in(f"{key}.notch_bandwidth_ratio", ratio, 0.01, 0.99)
+        _check_in(f"{key}.notch_attenuation_db", self.notch_attenuation_db, 0.1, 200, "dB")
         n = self.fft_length
         _check(32 <= n <= 1024 and n & (n - 1) == 0, f"{key}.fft_length", n, "must be a power of 2 in 32..1024")
+        _check_in(f"{key}.track_max_hz", self.track_max_hz, 0.1, 50_000, "Hz")
         _check(
-            0 < self.track_min_hz < self.track_max_hz and math.isfinite(self.track_max_hz),
+            0.1 <= self.track_min_hz < self.track_max_hz,
             f"{key}.track_min_hz",
             self.track_min_hz,
-            "must be > 0 Hz and below track_max_hz",
+            "must be >= 0.1 Hz and below track_max_hz",
         )
-        _check(self.track_snr_db >= 0, f"{key}.track_snr_db", self.track_snr_db, "must be >= 0 dB")
+        _check_in(f"{key}.track_snr_db", self.track_snr_db, 0, 200, "dB")
+        _check_in(f"{key}.cutoff_ceiling_hz", self.cutoff_ceiling_hz, 0.1, 50_000, "Hz")
         _check(
-            0 < self.cutoff_floor_hz <= self.cutoff_ceiling_hz and math.isfinite(self.cutoff_ceiling_hz),
+            0.1 <= self.cutoff_floor_hz <= self.cutoff_ceiling_hz,
             f"{key}.cutoff_floor_hz",
             self.cutoff_floor_hz,
-            "must be > 0 Hz and <= cutoff_ceiling_hz",
+            "must be >= 0.1 Hz and <= cutoff_ceiling_hz",
         )
-        _check(self.calm_level_m_s2 > 0, f"{key}.calm_level_m_s2", self.calm_level_m_s2, "must be > 0 m/s^2")
-        _check(0 < self.lag_limit_deg <= 45, f"{key}.lag_limit_deg", self.lag_limit_deg, "must be in (0, 45] deg")
-        dead = self.lag_deadband_deg_s
-        _check(0 <= dead <= 90 and math.isfinite(dead), f"{key}.lag_deadband_deg_s", dead, "must be in [0, 90] deg/s")
-        _check(0 <= self.lag_settle_s <= 60, f"{key}.lag_settle_s", self.lag_settle_s, "must be in [0, 60] s")
-        smooth = self.lag_rate_smoothing_hz
-        _check(
-            smooth >= 0 and math.isfinite(smooth), f"{key}.lag_rate_smoothing_hz", smooth, "must be >= 0 Hz (0: off)"
-        )
+        _check_in(f"{key}.calm_level_m_s2", self.calm_level_m_s2, 0.001, 1000, "m/s^2")
+        _check_in(f"{key}.lag_limit_deg", self.lag_limit_deg, 0.001, 45, "deg")
+        _check_in(f"{key}.lag_deadband_deg_s", self.lag_deadband_deg_s, 0, 90, "deg/s")
+        _check_in(f"{key}.lag_settle_s", self.lag_settle_s, 0, 60, "s")
+        _check_in(f"{key}.lag_rate_smoothing_hz", self.lag_rate_smoothing_hz, 0.01, 1000, "Hz", off=True)
 
     @property
     def adaptive(self) -> bool:
@@ -486,7 +629,7 @@ class OutputSettings:
     rate_hz: float = 50.0  # output (tick) rate; must be <= the sensor rate
 
     def validate(self, key: str) -> None:
-        _check(self.rate_hz >= 0.1, f"{key}.rate_hz", self.rate_hz, "must be >= 0.1 Hz")
+        _check_in(f"{key}.rate_hz", self.rate_hz, 0.1, 100_000, "Hz")
 
 
 @dataclass(frozen=True)
@@ -497,8 +640,8 @@ class RatesSettings:
     measurement_noise: float = 0.002  # standard deviation of a filtered m component
 
     def validate(self, key: str) -> None:
-        _check(self.process_noise > 0, f"{key}.process_noise", self.process_noise, "must be > 0")
-        _check(self.measurement_noise > 0, f"{key}.measurement_noise", self.measurement_noise, "must be > 0")
+        _check_in(f"{key}.process_noise", self.process_noise, 1e-6, 1e4, "1/s^2/sqrt(Hz)")
+        _check_in(f"{key}.measurement_noise", self.measurement_noise, 1e-9, 10)
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -531,31 +674,21 @@ class MavlinkSettings:
         from tiltlink.signing import check_key_settings
 
         check_key_settings(key, self.signing_key, self.signing_key_file)
-        _check(bool(self.connect), f"{key}.connect", self.connect, "must be a pymavlink connection string")
+        check_connect(f"{key}.connect", self.connect)
         _check(0 <= self.system_id <= 255, f"{key}.system_id", self.system_id, "must be in 0..255 (0: adopt)")
         _check(1 <= self.component_id <= 255, f"{key}.component_id", self.component_id, "must be in 1..255")
-        _check(0 < self.heartbeat_hz <= 10, f"{key}.heartbeat_hz", self.heartbeat_hz, "must be in (0, 10] Hz")
-        _check(0 <= self.vibration_hz <= 50, f"{key}.vibration_hz", self.vibration_hz, "must be in [0, 50] Hz (0: off)")
-        _check(self.critical_after_s > 0, f"{key}.critical_after_s", self.critical_after_s, "must be > 0 s")
+        _check_in(f"{key}.heartbeat_hz", self.heartbeat_hz, 0.1, 10, "Hz")
+        _check_in(f"{key}.vibration_hz", self.vibration_hz, 0.1, 50, "Hz", off=True)
+        _check_in(f"{key}.critical_after_s", self.critical_after_s, 0.01, 3600, "s")
         _check(
             0 < self.reject_warn_percent <= 100,
             f"{key}.reject_warn_percent",
             self.reject_warn_percent,
             "must be in (0, 100]",
         )
-        _check(self.reject_window_s > 0, f"{key}.reject_window_s", self.reject_window_s, "must be > 0 s")
-        _check(
-            self.statustext_min_interval_s >= 0,
-            f"{key}.statustext_min_interval_s",
-            self.statustext_min_interval_s,
-            "must be >= 0 s",
-        )
-        _check(
-            self.serial_write_timeout_s > 0,
-            f"{key}.serial_write_timeout_s",
-            self.serial_write_timeout_s,
-            "must be > 0 s (0 would spin)",
-        )
+        _check_in(f"{key}.reject_window_s", self.reject_window_s, 0.1, 3600, "s")
+        _check_in(f"{key}.statustext_min_interval_s", self.statustext_min_interval_s, 0, 3600, "s")
+        _check_in(f"{key}.serial_write_timeout_s", self.serial_write_timeout_s, 0.001, 10, "s")
         _check_backoff(key, self.reconnect_min_s, self.reconnect_max_s)
 
 
@@ -577,9 +710,10 @@ class RerunSettings:
 
     def validate(self, key: str) -> None:
         sinks = ("file", "live", "off")
-        for name in ("rotate_mb", "rotate_min", "max_total_mb"):
-            value = getattr(self, name)
-            _check(value >= 0 and math.isfinite(value), f"{key}.{name}", value, "must be >= 0 (0: off)")
+        _check_host(f"{key}.bind", self.bind)
+        _check_in(f"{key}.rotate_mb", self.rotate_mb, 0.1, 1e6, "MB", off=True)
+        _check_in(f"{key}.rotate_min", self.rotate_min, 0.1, 1e5, "min", off=True)
+        _check_in(f"{key}.max_total_mb", self.max_total_mb, 0.2, 1e9, "MB", off=True)
         _check(
             self.max_total_mb == 0 or self.rotate_mb == 0 or self.max_total_mb >= 2 * self.rotate_mb,
             f"{key}.max_total_mb",
@@ -592,7 +726,7 @@ class RerunSettings:
         _check(self.sink in sinks, f"{key}.sink", self.sink, f"must be one of {', '.join(sinks)}")
         _check(1 <= self.port <= 65535, f"{key}.port", self.port, "must be in 1..65535")
         _check(0.05 <= self.batch_s <= 5, f"{key}.batch_s", self.batch_s, "must be in [0.05, 5] s")
-        _check(self.queue_blocks >= 1, f"{key}.queue_blocks", self.queue_blocks, "must be >= 1")
+        _check_in(f"{key}.queue_blocks", self.queue_blocks, 1, 1_000_000)
         _check(0 < self.orientation_hz <= 100, f"{key}.orientation_hz", self.orientation_hz, "must be in (0, 100] Hz")
 
 
@@ -609,7 +743,25 @@ class Config:
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
-            getattr(self, f.name).validate(f"[{f.name}]")
+            section = getattr(self, f.name)
+            _check_strings(section, f"[{f.name}]")
+            section.validate(f"[{f.name}]")
+
+    def nominal_sample_rate_hz(self) -> float | None:
+        """The sensor rate this config fixes before any sensor is opened, or None when it is measured at open.
+
+        sim: its rate_hz; adxl345 / mpu6050: the output data rate set; serial / iio: a configured
+        rate_hz (0 means measured or the device's own); csv: the file's, known only once read.
+        """
+        s = self.sensor
+        rate = {
+            "sim": s.sim.rate_hz,
+            "adxl345": s.adxl345.rate_hz,
+            "mpu6050": s.mpu6050.rate_hz,
+            "serial": s.serial.rate_hz,
+            "iio": s.iio.rate_hz,
+        }.get(s.driver, 0.0)
+        return rate if rate > 0 else None
 
     def check_sample_rate(self, sample_rate_hz: float) -> None:
         """Checks that need the sensor rate (known once the driver is open)."""
@@ -639,6 +791,16 @@ class Config:
         )
 
 
+def _check_strings(settings: Any, key: str) -> None:
+    """_check_text on every string of a settings dataclass and its sub-tables."""
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_strings(value, f"{key}.{f.name}")
+        elif isinstance(value, str):
+            _check_text(f"{key}.{f.name}", value)
+
+
 # ----------------------------------------------------------------------------- loading
 
 
@@ -655,25 +817,30 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list) or len(value) != len(args):
-            raise ConfigError(f"{key} = {value!r}: must be {_type_name(tp)}")
+            raise ConfigError(f"{key} = {_shown(value)}: must be {_type_name(tp)}")
         return tuple(_coerce(a, v, f"{key}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key} = {value!r}: must be true or false")
+            raise ConfigError(f"{key} = {_shown(value)}: must be true or false")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} = {value!r}: must be an integer")
+            raise ConfigError(f"{key} = {_shown(value)}: must be an integer")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key} = {value!r}: must be a number")
-        if not math.isfinite(float(value)):
-            raise ConfigError(f"{key} = {value!r}: must be finite")
-        return float(value)
+            raise ConfigError(f"{key} = {_shown(value)}: must be a number")
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond the float range (TOML integers are unbounded here)
+            raise ConfigError(f"{key} = {_shown(value)}: must be a finite number") from None
+        if not math.isfinite(number):
+            raise ConfigError(f"{key} = {_shown(value)}: must be finite")
+        return number
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key} = {value!r}: must be a string")
+            raise ConfigError(f"{key} = {_shown(value)}: must be a string")
+        _check_text(key, value)
         return value
     raise TypeError(f"unsupported settings type {tp!r} for {key}")  # a programming error, not a user's
 
@@ -687,7 +854,7 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
         if key not in names:
             close = difflib.get_close_matches(key, names, n=1)
             hint = f"; did you mean '{close[0]}'?" if close else f"; known keys: {', '.join(names)}"
-            raise ConfigError(f"unknown key {full!r}{hint}")
+            raise ConfigError(f"unknown key {_shown(full)}{hint}")
         tp = hints[key]
         if dataclasses.is_dataclass(tp):
             if not isinstance(value, dict):
@@ -700,12 +867,23 @@ def _build(cls: type, table: dict[str, Any], where: str) -> Any:
     return cls(**kwargs)
 
 
+def _depth(value: Any, limit: int) -> int:
+    """Nesting depth of tables and lists (a scalar: 0), counted up to ``limit + 1`` and no further."""
+    if limit < 0 or not isinstance(value, (dict, list)):
+        return 0
+    items = value.values() if isinstance(value, dict) else value
+    return 1 + max((_depth(v, limit - 1) for v in items), default=0)
+
+
 def config_from_dict(data: dict[str, Any]) -> Config:
     """Builds and validates a Config from parsed TOML. Raises ConfigError."""
+    if _depth(data, MAX_NESTING) > MAX_NESTING:
+        raise ConfigError(f"tables and lists nest deeper than {MAX_NESTING} levels (no setting needs more than 4)")
     hints = typing.get_type_hints(Config)
     kwargs: dict[str, Any] = {}
     for section, table in data.items():
         if section not in hints:
+            section = section if section.isprintable() and len(section) <= 40 else _shown(section)
             close = difflib.get_close_matches(section, list(hints), n=1)
             hint = f"; did you mean [{close[0]}]?" if close else f"; known sections: {', '.join(hints)}"
             raise ConfigError(f"unknown section [{section}]{hint}")
@@ -736,6 +914,10 @@ def load_config(path: str | Path | None) -> Config:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively (~500 deep)
+        raise ConfigError(
+            f"{path}: tables and lists nest deeper than {MAX_NESTING} levels (no setting needs more than 4)"
+        ) from None
     try:
         return config_from_dict(data)
     except ConfigError as exc:

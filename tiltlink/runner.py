@@ -14,6 +14,7 @@ import contextlib
 import gc
 import logging
 import math
+import os
 import re
 import threading
 import time
@@ -27,7 +28,7 @@ import numpy as np
 
 from tiltlink import commands as cmd
 from tiltlink.commands import Commands
-from tiltlink.config import Config, SensorSettings
+from tiltlink.config import Config, SensorSettings, check_connect_target, check_regular_file
 from tiltlink.drivers import Driver, DriverError, create_driver
 from tiltlink.errors import ConfigError, InputError, OutputError
 from tiltlink.health import Event, Health
@@ -84,13 +85,22 @@ def run(
     start_ns = time.monotonic_ns()
     end_ns = start_ns + round(duration_s * 1e9) if duration_s is not None else None
     first_driver = create_driver(config)  # a config error (exit 2) before anything is opened
-    mav = MavlinkOutput(config.mavlink)
+    _check_before_open(config, config_path)
+    try:
+        mav = MavlinkOutput(config.mavlink)  # reads the signing key file
+    except ConfigError as exc:
+        raise _in_file(config_path, exc) from None
     rerun = RerunLogger(config.rerun)
     sensor = _SensorLink(config, first_driver)
     pipeline: Pipeline | None = None
     finished: list[PipelineCounters] = []  # the pipelines of earlier sensor connections
     notifier = SystemdNotifier.from_environment()  # under systemd: READY=1, WATCHDOG=1 from this loop
     with mav, rerun, sensor, frozen_heap():
+        try:  # a rate known only once the sensor is open: checked before anything is sent
+            _check_rate(config, config_path, sensor.first_rate_hz(_first_open_wait_s(config), stop))
+        except ConfigError:
+            rerun.discard()  # nothing was recorded: no empty recording left behind
+            raise
         summary.rrd_path = rerun.path
         health = Health(config.mavlink, start_ns)
         services: _Services | None = None
@@ -139,7 +149,7 @@ def run(
                 except ConfigError as exc:
                     if services is None:  # at start: the configuration does not fit this sensor (exit 2)
                         rerun.discard()  # nothing was recorded: no empty recording left behind
-                        raise
+                        raise _in_file(config_path, exc) from None
                     # Reconnected at a rate the settings cannot take (a bad probe?): down again, retried.
                     sensor.lost(driver)
                     driver = None
@@ -303,6 +313,38 @@ def frozen_heap() -> Iterator[None]:
         gc.unfreeze()
 
 
+def _in_file(config_path: str | Path | None, exc: ConfigError) -> ConfigError:
+    """The error prefixed with the config file it is about (as load_config's errors are)."""
+    return ConfigError(f"{config_path}: {exc}") if config_path is not None else exc
+
+
+def _check_before_open(config: Config, config_path: str | Path | None) -> None:
+    """What the config alone decides, before MAVLink, Rerun or the sensor is opened (exit 2)."""
+    try:
+        check_connect_target("[mavlink].connect", config.mavlink.connect)
+        if config.sensor.driver == "csv" and os.path.lexists(config.sensor.csv.path):
+            check_regular_file(f"[sensor].csv.path = {config.sensor.csv.path!r}", config.sensor.csv.path)
+        _check_rate(config, None, config.nominal_sample_rate_hz())
+    except ConfigError as exc:
+        raise _in_file(config_path, exc) from None
+
+
+def _check_rate(config: Config, config_path: str | Path | None, sample_rate_hz: float | None) -> None:
+    """Config.check_sample_rate for a known rate (cutoff below Nyquist, output rate, tracker band)."""
+    if sample_rate_hz is None:
+        return
+    try:
+        config.check_sample_rate(sample_rate_hz)
+    except ConfigError as exc:
+        raise _in_file(config_path, exc) from None
+
+
+def _first_open_wait_s(config: Config) -> float:
+    """How long the start waits for the first sensor open (a serial bridge listens probe_s to measure its rate)."""
+    return _FIRST_OPEN_WAIT_S + (config.sensor.serial.probe_s if config.sensor.driver == "serial" else 0.0)
+
+
+_FIRST_OPEN_WAIT_S = 3.0  # beyond this the run starts without the sensor (reported down, retried)
 _DOWN_POLL_S = 0.02  # while the sensor is down, the loop wakes this often (MAVLink poll, heartbeats)
 
 
@@ -398,6 +440,7 @@ class _SensorLink:
         self._wanted = threading.Event()
         self._quit = threading.Event()
         self._fatal: BaseException | None = None
+        self._attempted = threading.Event()  # the first open has succeeded or failed
         self.error: str | None = None
         self._thread = threading.Thread(target=self._run, name="tiltlink-sensor", daemon=True)
 
@@ -423,6 +466,17 @@ class _SensorLink:
             driver, self._ready = self._ready, None
             self._opened.clear()
         return driver
+
+    def first_rate_hz(self, timeout_s: float, stop: threading.Event) -> float | None:
+        """Waits (at most timeout_s, or until stop) for the first open: the opened sensor's rate, or None
+        when it failed or takes longer. Raises the ConfigError or InputError of the open."""
+        deadline_s = time.monotonic() + timeout_s
+        while not self._attempted.wait(0.05) and not stop.is_set() and time.monotonic() < deadline_s:
+            pass
+        with self._lock:
+            if self._fatal is not None:
+                raise self._fatal
+            return self._ready.sample_rate_hz if self._ready is not None else None
 
     def lost(self, driver: Driver) -> None:
         """The driver failed: it is closed and a fresh one opened."""
@@ -452,6 +506,7 @@ class _SensorLink:
                 with contextlib.suppress(DriverError):
                     driver.close()
                 self.error = str(exc)
+                self._attempted.set()
                 log.debug("sensor open failed, next try in %.2f s: %s", delay_s, exc)
                 self._quit.wait(delay_s)
                 delay_s = min(2 * delay_s, settings.reconnect_max_s)
@@ -460,6 +515,7 @@ class _SensorLink:
                 with self._lock:
                     self._fatal = exc
                 self._opened.set()
+                self._attempted.set()
                 return
             if self._quit.is_set():
                 driver.close()
@@ -469,6 +525,7 @@ class _SensorLink:
             with self._lock:
                 self._ready = driver
             self._opened.set()
+            self._attempted.set()
 
 
 class LatencyProbe:

@@ -18,6 +18,7 @@ import os
 import stat
 import time
 
+from tiltlink.config import check_regular_file
 from tiltlink.errors import ConfigError
 
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01T00:00:00Z, the MAVLink signing epoch
@@ -70,8 +71,9 @@ def load_signing_key(signing_key: str, signing_key_file: str, key: str = "[mavli
     if not signing_key_file:
         return None
     where = f"{key}.signing_key_file = {signing_key_file!r}"
-    try:
-        fd = os.open(signing_key_file, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    check_regular_file(where, signing_key_file)  # a FIFO would block the open below forever
+    try:  # non-blocking: should the name be swapped for a FIFO after the stat, the open still returns
+        fd = os.open(signing_key_file, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
         raise ConfigError(f"{where}: cannot open: {exc.strerror}") from None
     try:

@@ -656,13 +656,14 @@ def test_statustext_queue_is_bounded() -> None:
 @pytest.mark.parametrize(
     ("connect", "match"),
     [
-        # A malformed string (no port, a bad baud rate) is refused by the config (tests/test_config_values.py).
-        ("udpin:192.0.2.1:14550", r"'udpin:192.0.2.1:14550': cannot open: \[Errno 99\] Cannot assign"),  # not ours
+        ("/dev/ttyS0,fast", r"baud rate 'fast' of /dev/ttyS0 must be a positive integer"),
+        ("udpout:127.0.0.1", r"'udpout:127.0.0.1': cannot open: UDP ports must be specified as host:port"),
+        ("tcp:127.0.0.1", r"'tcp:127.0.0.1': cannot open: TCP ports must be specified as host:port"),
     ],
 )
 def test_unopenable_connection_raises_output_error(connect: str, match: str) -> None:
     connect = connect.format(port=free_port(socket.SOCK_STREAM))
-    out = MavlinkOutput(settings(connect))
+    out = MavlinkOutput(MavlinkSettings(connect=connect))  # not validated: the config refuses these (exit 2) first
     with pytest.raises(OutputError, match=match) as info:
         out.open()
     assert "\n" not in str(info.value)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import ipaddress
 import math
 import os
@@ -845,8 +846,14 @@ def _coerce(tp: Any, value: Any, key: str) -> Any:
     raise TypeError(f"unsupported settings type {tp!r} for {key}")  # a programming error, not a user's
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    """typing.get_type_hints of a settings class, evaluated once (it was most of a load's 5 ms)."""
+    return typing.get_type_hints(cls)
+
+
 def _build(cls: type, table: dict[str, Any], where: str) -> Any:
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     kwargs: dict[str, Any] = {}
     for key, value in table.items():
@@ -879,7 +886,7 @@ def config_from_dict(data: dict[str, Any]) -> Config:
     """Builds and validates a Config from parsed TOML. Raises ConfigError."""
     if _depth(data, MAX_NESTING) > MAX_NESTING:
         raise ConfigError(f"tables and lists nest deeper than {MAX_NESTING} levels (no setting needs more than 4)")
-    hints = typing.get_type_hints(Config)
+    hints = _type_hints(Config)
     kwargs: dict[str, Any] = {}
     for section, table in data.items():
         if section not in hints:

@@ -45,6 +45,19 @@ def test_documented_file_lists_every_setting_with_its_default():
             assert "#" in line, f"setting without a comment: {line}"
 
 
+def test_documented_file_gives_every_numeric_setting_its_range():
+    """Issue 16: every number has a physical range, written after its comment as [lo..hi]."""
+    section = ""
+    for line in (ROOT / "config" / "tiltlink.toml").read_text(encoding="utf-8").splitlines():
+        if line.startswith("["):
+            section = line.split("]")[0] + "]"
+        elif "=" in line and not line.startswith("#"):
+            key, value = (part.strip() for part in line.split("#")[0].split("=", 1))
+            number = tomllib.loads(f"v = {value}")["v"]
+            if not isinstance(number, (str, bool)):
+                assert line.rstrip().endswith("]") and "  [" in line, f"{section} {key}: no [lo..hi] range"
+
+
 def test_no_file_means_defaults():
     assert load_config(None) == Config()
 

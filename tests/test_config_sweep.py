@@ -74,8 +74,8 @@ def test_a_wrong_type_names_the_file_and_the_key(tmp_path: Path, path: tuple[str
     assert "must be" in message
 
 
-FLOAT_EXTREMES = [-1e12, -1.0, 0.0, 1e-12, 1e12]
-INT_EXTREMES = [-(2**40), -1, 0, 1, 2**40]
+FLOAT_EXTREMES = [-1e300, -1e12, -1.0, 0.0, 5e-324, 1e-300, 1e-12, 1e12, 1e300]  # issue 16: 5e-324 and 1e300 crashed
+INT_EXTREMES = [-(2**63), -(2**40), -1, 0, 1, 2**40, 2**64]
 
 
 def extremes(tp: Any) -> list[Any]:
@@ -126,3 +126,20 @@ def test_extreme_values_are_refused_by_name_or_run(tmp_path: Path, path: tuple[s
         except ConfigError as exc:  # refused once the sample rate is known (cutoff vs Nyquist etc.)
             message = str(exc)  # names the setting it conflicts with (cutoff_hz vs the sensor's Nyquist, ...)
             assert "\n" not in message and "must" in message, message
+
+
+STRINGS = [(p, tp) for p, tp in LEAVES if tp is str]
+
+
+@pytest.mark.parametrize(("path", "tp"), STRINGS, ids=[".".join(p) for p, _ in STRINGS])
+def test_a_control_character_in_any_string_names_the_file_and_the_key(
+    tmp_path: Path, path: tuple[str, ...], tp: Any
+) -> None:
+    """Issue 16: a NUL in a path or in [rerun] bind passed validation and crashed run (ValueError, TypeError)."""
+    for escaped, code in (("\\u0000", "U+0000"), ("\\n", "U+000A"), ("\\u001b", "U+001B")):
+        file = write_config(tmp_path, path, f"a{escaped}b")
+        with pytest.raises(ConfigError) as caught:
+            load_config(file)
+        assert str(caught.value) == (
+            f"{file}: {key_text(path)}: must not contain control characters ({code} at character 2)"
+        ), caught.value

@@ -421,7 +421,7 @@ class Mpu6050Settings:
         _check(self.address in (0x68, 0x69), f"{key}.address", self.address, "must be 0x68 (104) or 0x69 (105)")
         _check(self.range_g in (2, 4, 8, 16), f"{key}.range_g", self.range_g, "must be 2, 4, 8 or 16")
         _check(
-            self.rate_hz > 0
+            1000.0 / 256 <= self.rate_hz <= 1000.0  # first: 1000 / 5e-324 is inf, and round(inf) raises
             and abs(1000.0 / self.rate_hz - round(1000.0 / self.rate_hz)) < 1e-9
             and 1 <= round(1000.0 / self.rate_hz) <= 256,
             f"{key}.rate_hz",

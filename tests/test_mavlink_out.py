@@ -663,7 +663,7 @@ def test_statustext_queue_is_bounded() -> None:
 )
 def test_unopenable_connection_raises_output_error(connect: str, match: str) -> None:
     connect = connect.format(port=free_port(socket.SOCK_STREAM))
-    out = MavlinkOutput(settings(connect))
+    out = MavlinkOutput(MavlinkSettings(connect=connect))  # not validated: the config refuses these (exit 2) first
     with pytest.raises(OutputError, match=match) as info:
         out.open()
     assert "\n" not in str(info.value)

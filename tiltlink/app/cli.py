@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -19,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from tiltlink import __version__
-from tiltlink.config import load_config, replace
+from tiltlink.config import check_connect_target, check_regular_file, load_config, replace
 from tiltlink.errors import ConfigError, DriverError, InputError, OutputError
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130  # 130 = 128 + SIGINT, as a shell reports it
@@ -196,6 +197,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.connect is not None:
         try:
             config = replace(config, mavlink={"connect": args.connect})
+            check_connect_target("[mavlink].connect", args.connect)
         except ConfigError as exc:
             raise ConfigError(f"--connect: {exc}") from None
     if args.latency_out is not None and not Path(args.latency_out).resolve().parent.is_dir():
@@ -265,6 +267,11 @@ def _replay(args: argparse.Namespace) -> int:
     from tiltlink.app.replay import ReplayInterrupted, replay
 
     config = load_config(args.config)
+    if os.path.lexists(args.input):  # a FIFO or a device would block the read: only a regular file will do
+        try:
+            check_regular_file(args.input, args.input)
+        except ConfigError as exc:
+            raise InputError(str(exc)) from None
     out = "stdout" if args.out == "-" else args.out
     try:
         counters = replay(config, args.input, args.out, rrd_out=args.rrd)
@@ -272,6 +279,8 @@ def _replay(args: argparse.Namespace) -> int:
         c = stopped.counters
         log.warning("interrupted: %s has the first %d rows (%d samples read)", out, stopped.rows, c.samples)
         raise
+    except ConfigError as exc:  # the config does not fit the recording's sample rate
+        raise ConfigError(f"{args.config}: {exc}" if args.config is not None else str(exc)) from None
     log.info(
         "%s: %d samples -> %d ticks (%d valid, rejected %s) -> %s",
         args.input,

@@ -501,6 +501,55 @@ class RatesSettings:
         _check(self.measurement_noise > 0, f"{key}.measurement_noise", self.measurement_noise, "must be > 0")
 
 
+@dataclass(frozen=True)
+class GyroSettings:
+    """Gyro-aided tilt (docs/design.md §8): the specific force low-passed in the gyro-propagated frame."""
+
+    use: str = "auto"  # "auto": fuse whenever the driver delivers gyro samples | "off": accel-only, the gyro ignored
+    tau_s: float = 4.0  # time scale of the low-pass (mean age of the accelerometer information), s
+    stages: int = 3  # first-order stages of the low-pass, each of time constant tau_s / stages, 1..8
+    tau_rest_s: float = 1.0  # time scale of the low-pass while at rest, s
+    rest_gyro_deg_s: float = 2.0  # rest: rate and rate spread below this, deg/s
+    rest_accel_g: float = 0.05  # rest: specific-force spread below this, g
+    rest_filter_tau_s: float = 0.5  # time constant of the rest test's low-passes, s
+    rest_min_s: float = 1.5  # rest must last this long before the bias is learnt (and the estimate converged), s
+    bias_tau_rest_s: float = 3.0  # time constant of the bias at rest (a running mean until then), s
+    bias_tau_motion_s: float = 30.0  # time constant of the bias in motion, s (0: learnt at rest only)
+    bias_motion_max_rate_rad_s: float = 1.0  # the bias is learnt in motion only below this rate, rad/s
+    gyro_range_deg_s: float = 2000.0  # the gyro's full scale, deg/s (a sample there: gyro_saturated)
+    accel_range_g: float = 16.0  # an accelerometer sample beyond this on any axis is not used, g
+    settle_s: float = 12.0  # convergence time after start (without rest) or after saturation, s
+    gyro_hold_s: float = 20.0  # longest stretch without a usable accelerometer sample still valid, s
+    initial_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # gyro bias at start, chip axes, rad/s
+
+    def validate(self, key: str) -> None:
+        _check(self.use in ("auto", "off"), f"{key}.use", self.use, "must be one of auto, off")
+        _check(1 <= self.stages <= 8, f"{key}.stages", self.stages, "must be in 1..8")
+        for name in ("tau_s", "tau_rest_s", "rest_filter_tau_s", "bias_tau_rest_s", "gyro_hold_s"):
+            value = getattr(self, name)
+            _check(value > 0, f"{key}.{name}", value, "must be > 0 s")
+        for name in ("rest_gyro_deg_s", "gyro_range_deg_s"):
+            value = getattr(self, name)
+            _check(value > 0, f"{key}.{name}", value, "must be > 0 deg/s")
+        _check(self.rest_accel_g > 0, f"{key}.rest_accel_g", self.rest_accel_g, "must be > 0 g")
+        _check(self.accel_range_g > 0, f"{key}.accel_range_g", self.accel_range_g, "must be > 0 g")
+        for name in ("rest_min_s", "settle_s", "bias_tau_motion_s"):
+            value = getattr(self, name)
+            _check(value >= 0, f"{key}.{name}", value, "must be >= 0 s")
+        _check(
+            self.bias_motion_max_rate_rad_s >= 0,
+            f"{key}.bias_motion_max_rate_rad_s",
+            self.bias_motion_max_rate_rad_s,
+            "must be >= 0 rad/s",
+        )
+        _check(
+            all(abs(b) < math.radians(self.gyro_range_deg_s) for b in self.initial_bias_rad_s),
+            f"{key}.initial_bias_rad_s",
+            list(self.initial_bias_rad_s),
+            "must be below the gyro's full scale (gyro_range_deg_s) on every axis",
+        )
+
+
 # ----------------------------------------------------------------------------- outputs
 
 
@@ -604,6 +653,7 @@ class Config:
     filter: FilterSettings = field(default_factory=FilterSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     rates: RatesSettings = field(default_factory=RatesSettings)
+    gyro: GyroSettings = field(default_factory=GyroSettings)
     mavlink: MavlinkSettings = field(default_factory=MavlinkSettings)
     rerun: RerunSettings = field(default_factory=RerunSettings)
 
@@ -794,6 +844,7 @@ __all__ = [
     "Mpu6050Settings",
     "SerialSettings",
     "FilterSettings",
+    "GyroSettings",
     "MavlinkSettings",
     "MountSettings",
     "OutputSettings",

@@ -16,7 +16,19 @@ REASON_NONFINITE = "nonfinite"
 REASON_CLIPPED = "clipped"
 REASON_NORM_LOW = "norm_low"
 REASON_NORM_HIGH = "norm_high"
-REASONS = (REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH)
+# The fused estimator's own (docs/design.md §8), used instead of the above when the block has gyro samples
+REASON_GYRO_SATURATED = "gyro_saturated"  # the gyro reached its full scale (settle_s since)
+REASON_NOT_CONVERGED = "not_converged"  # no rest seen yet and not settle_s since start
+REASON_ACCEL_UNTRUSTED = "accel_untrusted"  # no usable accelerometer sample for longer than gyro_hold_s
+REASONS = (
+    REASON_NONFINITE,
+    REASON_CLIPPED,
+    REASON_NORM_LOW,
+    REASON_NORM_HIGH,
+    REASON_GYRO_SATURATED,
+    REASON_NOT_CONVERGED,
+    REASON_ACCEL_UNTRUSTED,
+)
 
 # Gap kinds a driver reports (samples the sensor made that never reached tiltlink).
 GAP_LOST_FRAMES = "lost_frames"  # serial: sequence counter skipped (noise, bad CRC, dropped bytes)
@@ -47,6 +59,7 @@ class SampleBlock:
     temp_c      (N,) float64 or None  temperature, when the driver reports it
     range_low, range_high  (3,) float64  the raw value at which each axis saturates (clipping)
     gaps        tuple of Gap  samples lost since the previous block (events; empty for most blocks)
+    gyro_rad_s  (N, 3) float64 or None  angular rate in rad/s on the chip's axes, when the driver has a gyro
     """
 
     t_mono_ns: np.ndarray
@@ -55,6 +68,7 @@ class SampleBlock:
     range_low: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
     range_high: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
     gaps: tuple[Gap, ...] = ()
+    gyro_rad_s: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t_mono_ns, dtype=np.int64).reshape(-1)
@@ -68,6 +82,11 @@ class SampleBlock:
             if temp.shape[0] != t.shape[0]:
                 raise ValueError("SampleBlock: temp_c length differs from the sample count")
             object.__setattr__(self, "temp_c", temp)
+        if self.gyro_rad_s is not None:
+            gyro = np.asarray(self.gyro_rad_s, dtype=np.float64).reshape(-1, 3)
+            if gyro.shape[0] != t.shape[0]:
+                raise ValueError(f"SampleBlock: {gyro.shape[0]} gyro samples for {t.shape[0]} timestamps")
+            object.__setattr__(self, "gyro_rad_s", gyro)
         object.__setattr__(self, "range_low", np.broadcast_to(np.asarray(self.range_low, np.float64), (3,)))
         object.__setattr__(self, "range_high", np.broadcast_to(np.asarray(self.range_high, np.float64), (3,)))
 
@@ -87,13 +106,15 @@ class TickBatch:
 
     Estimate (meaningful only where ``valid``):
       t_mono_ns (K,) int64        time of the sample the tick was taken at
-      m_tilt (K, 3)               filtered, normalised specific force in the tilt frame (FLU)
+      m_tilt (K, 3)               filtered, normalised specific force in the tilt frame (FLU);
+                                  with a gyro, the fused gravity direction (unit), tilt frame
       pitch_deg, roll_deg (K,)    paper's full-range alpha3, beta3 (eq. 9-12)
       mav_roll_rad, mav_pitch_rad (K,)  aeronautical roll and pitch (SPEC §5)
       quaternion (K, 4)           zero-yaw (w, x, y, z), FRD body to NED-like level frame
-      rate_frd_rad_s (K, 3)       body rate perpendicular to gravity (Kalman filter), FRD, rad/s
+      rate_frd_rad_s (K, 3)       body rate perpendicular to gravity (Kalman filter), FRD, rad/s;
+                                  with a gyro, the bias-corrected gyro rate, FRD, rad/s
     Health:
-      norm (K,)                   |m| (eq. 13)
+      norm (K,)                   |m| of the filtered specific force (eq. 13), also with a gyro
       valid (K,) bool
       reason (K,) str             "" when valid, otherwise one of REASONS
     """

@@ -310,6 +310,178 @@ void tl_follower_step(tl_follower *f, const double *x, double *y, int channels) 
     }
 }
 
+/* ================================================================ gyro fusion (docs/design.md §8) */
+
+/* The specific force low-passed in the gyro-propagated frame: n first-order stages kept as body-frame
+ * vectors, each rotated by the bias-corrected gyro every sample; "up" is the last stage normalised.
+ * The gyro bias is learnt at rest (a rest test) and in motion below a rate. tests/reference/gyro_fusion.py
+ * is the reference, step by step. */
+
+void tl_fusion_reset(tl_fusion *f) {
+    f->started = 0;
+    f->t_last_s = NAN;
+    for (int i = 0; i < 3; i++) {
+        f->bias_rad_s[i] = f->settings.initial_bias_rad_s[i];
+        f->gyro_lp[i] = f->accel_lp[i] = 0.0;
+        f->up[i] = f->rate_rad_s[i] = NAN;
+    }
+    f->rest_s = 0.0;
+    f->rest_n = 0;
+    f->t_start_s = NAN;
+    f->converged = 0;
+    f->t_saturated_s = -INFINITY;
+    f->t_accel_s = NAN;
+    f->at_rest = 0;
+    f->reason = TL_NOT_CONVERGED;
+}
+
+static inline int fusion_stages(const tl_fusion *f) {
+    int n = f->settings.stages;
+    return n < 1 ? 1 : (n > 8 ? 8 : n);
+}
+
+/** @brief The gravity direction: the last stage normalised (NaN before the start or at zero length). */
+static void fusion_up(const tl_fusion *f, double *up) {
+    const double *v = f->stage[fusion_stages(f) - 1];
+    double n = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+    for (int i = 0; i < 3; i++) up[i] = (f->started && n > 0) ? v[i] / n : NAN;
+}
+
+/** @brief The validity after a sample: gyro saturated, not converged, accelerometer untrusted too long. */
+static int fusion_reason(tl_fusion *f, double t, const double *w) {
+    const tl_fusion_settings *s = &f->settings;
+    if (fmax(fmax(fabs(w[0]), fabs(w[1])), fabs(w[2])) >= s->gyro_range_rad_s) f->t_saturated_s = t;
+    if (t - f->t_saturated_s < s->settle_s) return TL_GYRO_SATURATED;
+    if (!f->converged && t - f->t_start_s >= s->settle_s) f->converged = 1;
+    if (!f->converged) return TL_NOT_CONVERGED;
+    if (t - f->t_accel_s > s->gyro_hold_s) return TL_ACCEL_UNTRUSTED;
+    return TL_VALID;
+}
+
+static inline double square_distance3(const double *a, const double *b) {
+    double d0 = a[0] - b[0], d1 = a[1] - b[1], d2 = a[2] - b[2];
+    return d0 * d0 + d1 * d1 + d2 * d2;
+}
+
+/** @brief The rest test (first-order low-passes of the rate and the specific force) and the bias at rest. */
+static void fusion_rest(tl_fusion *f, double dt, const double *a, const double *w) {
+    const tl_fusion_settings *s = &f->settings;
+    double kr = fmin(1.0, dt / s->rest_filter_tau_s), *b = f->bias_rad_s;
+    for (int j = 0; j < 3; j++) {
+        f->gyro_lp[j] += kr * (w[j] - f->gyro_lp[j]);
+        f->accel_lp[j] += kr * (a[j] - f->accel_lp[j]);
+    }
+    double limit_gyro = s->rest_gyro_rad_s * s->rest_gyro_rad_s, limit_accel = s->rest_accel_g * s->rest_accel_g;
+    int still = square_distance3(f->gyro_lp, b) < limit_gyro && square_distance3(w, f->gyro_lp) < limit_gyro &&
+                square_distance3(a, f->accel_lp) < limit_accel;
+    f->rest_s = still ? f->rest_s + dt : 0.0;
+    f->at_rest = f->rest_s >= s->rest_min_s;
+    f->rest_n = f->at_rest ? f->rest_n + 1 : 0;
+    if (f->at_rest) { /* a running mean, then a low-pass of time constant bias_tau_rest_s */
+        double kb = fmax(fmin(1.0, dt / s->bias_tau_rest_s), 1.0 / (double)f->rest_n);
+        for (int j = 0; j < 3; j++) b[j] += kb * (w[j] - b[j]);
+        f->converged = 1;
+    }
+}
+
+/** @brief Every stage turned by -|omega| dt about omega (Rodrigues, exact for a constant rate). */
+static void fusion_propagate(tl_fusion *f, const double *omega, double rate, double dt) {
+    double angle = rate * dt;
+    if (!(angle > 0.0)) return;
+    double kx = omega[0] / rate, ky = omega[1] / rate, kz = omega[2] / rate, c = cos(angle), sn = sin(angle);
+    for (int k = 0; k < fusion_stages(f); k++) {
+        double *v = f->stage[k];
+        double cx = ky * v[2] - kz * v[1], cy = kz * v[0] - kx * v[2], cz = kx * v[1] - ky * v[0];
+        double kd = (1.0 - c) * (kx * v[0] + ky * v[1] + kz * v[2]);
+        double x = v[0] * c - sn * cx + kd * kx, y = v[1] * c - sn * cy + kd * ky, z = v[2] * c - sn * cz + kd * kz;
+        v[0] = x, v[1] = y, v[2] = z;
+    }
+}
+
+/** @brief The accelerometer through the cascade (the same weight every sample), and the bias in motion. */
+static void fusion_correct(tl_fusion *f, double dt, const double *a, double rate) {
+    const tl_fusion_settings *s = &f->settings;
+    double before[3], after[3], *b = f->bias_rad_s;
+    fusion_up(f, before);
+    double k = fmin(1.0, dt * (double)fusion_stages(f) / (f->at_rest ? s->tau_rest_s : s->tau_s));
+    const double *x = a;
+    for (int n = 0; n < fusion_stages(f); n++) {
+        double *v = f->stage[n];
+        for (int i = 0; i < 3; i++) v[i] += k * (x[i] - v[i]);
+        x = v;
+    }
+    if (s->bias_tau_motion_s > 0 && !f->at_rest && rate < s->bias_motion_max_rate_rad_s) {
+        fusion_up(f, after); /* the correction's rotation over this step, into the bias */
+        double kb = 1.0 / s->bias_tau_motion_s;
+        b[0] += kb * (before[1] * after[2] - before[2] * after[1]);
+        b[1] += kb * (before[2] * after[0] - before[0] * after[2]);
+        b[2] += kb * (before[0] * after[1] - before[1] * after[0]);
+    }
+}
+
+int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int trusted) {
+    /* One sample at t (s): a specific force (g) and w the measured rate (rad/s), both in the tilt frame;
+     * trusted: the caller's say on the accelerometer (not clipped). Sets up, rate_rad_s and reason. */
+    const tl_fusion_settings *s = &f->settings;
+    double *b = f->bias_rad_s;
+    if (!(isfinite(t) && finite3(a) && finite3(w))) {
+        fusion_up(f, f->up);
+        f->rate_rad_s[0] = f->rate_rad_s[1] = f->rate_rad_s[2] = NAN;
+        return f->reason = TL_NONFINITE;
+    }
+    int accel_ok = trusted && fmax(fmax(fabs(a[0]), fabs(a[1])), fabs(a[2])) < s->accel_range_g;
+    for (int i = 0; i < 3; i++) f->rate_rad_s[i] = w[i] - b[i];
+    if (!f->started) { /* the first usable sample sets every stage */
+        if (!accel_ok) {
+            fusion_up(f, f->up);
+            return f->reason = TL_NOT_CONVERGED;
+        }
+        for (int k = 0; k < fusion_stages(f); k++)
+            for (int i = 0; i < 3; i++) f->stage[k][i] = a[i];
+        for (int i = 0; i < 3; i++) f->gyro_lp[i] = w[i], f->accel_lp[i] = a[i];
+        f->t_last_s = f->t_start_s = f->t_accel_s = t;
+        f->at_rest = 0;
+        f->started = 1;
+        fusion_up(f, f->up);
+        return f->reason = fusion_reason(f, t, w);
+    }
+    double dt = t - f->t_last_s;
+    f->t_last_s = t;
+    if (!(dt > 0)) { /* repeated or backwards time: nothing to integrate */
+        fusion_up(f, f->up);
+        return f->reason = fusion_reason(f, t, w);
+    }
+    fusion_rest(f, dt, a, w);
+    double omega[3] = {w[0] - b[0], w[1] - b[1], w[2] - b[2]};
+    double rate = sqrt(omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]);
+    fusion_propagate(f, omega, rate, dt);
+    if (accel_ok) {
+        f->t_accel_s = t;
+        fusion_correct(f, dt, a, rate);
+    }
+    for (int i = 0; i < 3; i++) f->rate_rad_s[i] = omega[i];
+    fusion_up(f, f->up);
+    return f->reason = fusion_reason(f, t, w);
+}
+
+void tl_fusion_transform(tl_fusion *f, const double *matrix) {
+    /* A new trim: every tilt-frame vector of the state follows the rotated samples. */
+    for (int k = 0; k < fusion_stages(f); k++) map3(matrix, f->stage[k]);
+    map3(matrix, f->bias_rad_s);
+    map3(matrix, f->gyro_lp);
+    map3(matrix, f->accel_lp);
+    map3(matrix, f->up);
+    map3(matrix, f->rate_rad_s);
+}
+
+void tl_fusion_process(tl_fusion *f, const double *t_s, const double *accel_g, const double *gyro_rad_s,
+                       const int8_t *trusted, int64_t n, double *up, double *rate_rad_s, int8_t *reason) {
+    for (int64_t j = 0; j < n; j++) {
+        reason[j] = (int8_t)tl_fusion_step(f, t_s[j], accel_g + 3 * j, gyro_rad_s + 3 * j, trusted ? trusted[j] : 1);
+        for (int i = 0; i < 3; i++) up[3 * j + i] = f->up[i], rate_rad_s[3 * j + i] = f->rate_rad_s[i];
+    }
+}
+
 /* ================================================================ the pipeline */
 
 #define TL_NEVER (INT64_MIN / 2)
@@ -334,6 +506,9 @@ void tl_pipeline_reset(tl_pipeline *p) {
     p->have_last_valid = 0;
     p->clip_total = 0;
     for (int i = 0; i < 3; i++) p->clip_count[i] = 0;
+    tl_fusion_reset(&p->fusion);
+    p->fusion_in_use = 0;
+    p->have_fusion_epoch = 0;
 }
 
 static inline int64_t floor_div(int64_t a, int64_t b) {
@@ -369,6 +544,16 @@ static double valid_long_enough(tl_pipeline *p, int valid, int64_t t) {
     return (valid && t - p->last_invalid_tick_ns >= p->lag.settle_ns) ? 1.0 : 0.0;
 }
 
+/** @brief A fused tick: m becomes the fused gravity direction, rate the bias-corrected gyro (FRD); its reason. */
+static int pipeline_fusion_tick(const tl_pipeline *p, double *m, double *rate_frd) {
+    const tl_fusion *f = &p->fusion;
+    for (int i = 0; i < 3; i++) m[i] = f->up[i];
+    rate_frd[0] = f->rate_rad_s[0]; /* FLU -> FRD */
+    rate_frd[1] = -f->rate_rad_s[1];
+    rate_frd[2] = -f->rate_rad_s[2];
+    return f->reason;
+}
+
 /** @brief One output tick from the filtered sample m at time t (delay_s: the filter's group delay there). */
 static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_output *out) {
     int first = !p->have_last_tick;
@@ -385,6 +570,7 @@ static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_
         tl_follower_step(&p->rate_follower, rate, smoothed, 3);
         predict_forward(m, smoothed, tau, &p->lag);
     }
+    if (p->fusion_in_use) reason = pipeline_fusion_tick(p, m, rate), valid = reason == TL_VALID;
     tilt_attitude(m, row + TL_TICK_PITCH_DEG, row + TL_TICK_ROLL_DEG, row + TL_TICK_MAV_ROLL, row + TL_TICK_MAV_PITCH,
                   row + TL_TICK_QUAT);
     for (int i = 0; i < 3; i++) row[TL_TICK_M + i] = m[i];
@@ -434,6 +620,21 @@ static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double
     }
 }
 
+/** @brief The fused estimator's sample: the gyro mounted with the accelerometer, the accelerometer trusted unless clipped. */
+static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt) {
+    const double *u = b->accel_raw + 3 * j, *gyro = b->gyro_rad_s + 3 * j;
+    int64_t t = b->t_mono_ns[j];
+    double w_tilt[3];
+    mount_to_tilt(p->mount, gyro, w_tilt);
+    int clipped = 0;
+    for (int i = 0; i < 3; i++) clipped |= isfinite(u[i]) && (u[i] <= b->range_low[i] || u[i] >= b->range_high[i]);
+    if (!p->have_fusion_epoch) {
+        p->have_fusion_epoch = 1;
+        p->fusion_epoch_ns = t;
+    }
+    tl_fusion_step(&p->fusion, (double)(t - p->fusion_epoch_ns) / 1e9, m_tilt, w_tilt, !clipped);
+}
+
 static int compare_double(const void *a, const void *b) {
     double x = *(const double *)a, y = *(const double *)b;
     return (x > y) - (x < y);
@@ -459,6 +660,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
     /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, and the
      * tick grid; returns early after a sample that completes an analysis window (out->analysis_due). */
     out->analysis_due = 0;
+    p->fusion_in_use = b->gyro_rad_s != NULL;
     int64_t j = start;
     for (; j < b->n; j++) {
         const double *u = b->accel_raw + 3 * j;
@@ -472,6 +674,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
             p->last_nonfinite_ns = t;
         }
         pipeline_count_clips(p, b, u, t);
+        if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt);
         if (!p->filter_started && finite3(m_tilt)) pipeline_start_filter(p, m_tilt);
         if (p->filter_started) { /* non-finite samples repeat the last finite one */
             double notched[3];
@@ -515,6 +718,7 @@ void tl_pipeline_transform(tl_pipeline *p, const double *matrix) {
     }
     if (p->have_hold) map3(matrix, p->hold);
     for (int k = 0; k < p->start_count && !p->filter_started; k++) map3(matrix, p->start_run[k]);
+    if (p->fusion.started) tl_fusion_transform(&p->fusion, matrix);
 }
 
 /* ================================================================ the tilt math on arrays */

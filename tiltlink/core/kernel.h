@@ -4,7 +4,7 @@
  * struct, a process function for one sample or tick, and a reset. Python designs the coefficients
  * and owns the tl_pipeline struct; tl_pipeline_process runs a block.
  * This header is also the cffi cdef (lines starting with '#' are dropped there), so array sizes
- * are literal numbers: 3 axes, TL_MAX_SECTIONS = 40, TL_MAX_TEMP_TERMS = 4.
+ * are literal numbers: 3 axes, TL_MAX_SECTIONS = 40, TL_MAX_TEMP_TERMS = 4, TL_MAX_FUSION_STAGES = 8.
  */
 #ifndef TILTLINK_KERNEL_H
 #define TILTLINK_KERNEL_H
@@ -18,7 +18,10 @@ enum {
     TL_CLIPPED = 2,
     TL_NORM_LOW = 3,
     TL_NORM_HIGH = 4,
-    TL_REASONS = 5
+    TL_GYRO_SATURATED = 5,  /* the fused estimator (tl_fusion): the gyro reached its full scale */
+    TL_NOT_CONVERGED = 6,   /* ... no rest seen yet and not settle_s since start */
+    TL_ACCEL_UNTRUSTED = 7, /* ... no usable accelerometer sample for longer than gyro_hold_s */
+    TL_REASONS = 8
 };
 
 /* Columns of a tick row (tl_output.tick_float). */
@@ -108,6 +111,46 @@ typedef struct {
     int64_t settle_ns;            /* valid ticks this long before predicting */
 } tl_lag_settings;
 
+/* ---- gyro fusion: the specific force low-passed in the gyro-propagated frame (docs/design.md §8) ---- */
+typedef struct {
+    int stages;                   /* first-order stages of the low-pass, 1..8 */
+    double tau_s;                 /* time scale of the low-pass, s (each stage tau_s / stages) */
+    double tau_rest_s;            /* ... while at rest, s */
+    double rest_gyro_rad_s;       /* rest: rate and rate spread below this, rad/s */
+    double rest_accel_g;          /* rest: specific-force spread below this, g */
+    double rest_filter_tau_s;     /* time constant of the rest test's low-passes, s */
+    double rest_min_s;            /* rest must last this long before the bias is learnt, s */
+    double bias_tau_rest_s;       /* time constant of the bias at rest, s */
+    double bias_tau_motion_s;     /* time constant of the bias in motion, s (0: off) */
+    double bias_motion_max_rate_rad_s; /* the bias is learnt in motion only below this rate, rad/s */
+    double gyro_range_rad_s;      /* the gyro's full scale, rad/s */
+    double accel_range_g;         /* the accelerometer's full scale, g */
+    double settle_s;              /* convergence time after start or saturation, s */
+    double gyro_hold_s;           /* longest gyro-only stretch still valid, s */
+    double initial_bias_rad_s[3]; /* tilt frame */
+} tl_fusion_settings;
+
+typedef struct {
+    tl_fusion_settings settings;
+    int started;
+    double stage[8][3];           /* the low-pass stages, tilt frame, g */
+    double t_last_s;
+    double bias_rad_s[3];         /* tilt frame */
+    double gyro_lp[3];            /* the rest test's low-passes */
+    double accel_lp[3];
+    double rest_s;                /* how long the rest test has passed */
+    int64_t rest_n;               /* samples since rest was declared */
+    double t_start_s;
+    int converged;
+    double t_saturated_s;
+    double t_accel_s;             /* the last usable accelerometer sample */
+    int at_rest;
+    /* after the last sample */
+    double up[3];                 /* gravity direction ("up", unit), tilt frame */
+    double rate_rad_s[3];         /* bias-corrected rate, tilt frame */
+    int reason;                   /* TL_VALID, TL_NONFINITE, TL_GYRO_SATURATED, TL_NOT_CONVERGED, TL_ACCEL_UNTRUSTED */
+} tl_fusion;
+
 /* ---- the tick grid and the validity of a tick ---- */
 typedef struct {
     int64_t period_ns;
@@ -152,6 +195,11 @@ typedef struct {
     int have_last_valid;
     double last_valid_pitch_deg;
     double last_valid_roll_deg;
+    /* gyro fusion (docs/design.md §8): per sample when a block carries gyro samples */
+    tl_fusion fusion;
+    int fusion_in_use;            /* this block's ticks come from the fused estimate */
+    int have_fusion_epoch;
+    int64_t fusion_epoch_ns;      /* the fused estimator's clock is seconds since this sample */
 } tl_pipeline;
 
 typedef struct {
@@ -161,6 +209,7 @@ typedef struct {
     const double *temp_c;         /* (n,) or NULL */
     double range_low[3];
     double range_high[3];
+    const double *gyro_rad_s;     /* (n, 3) rad/s, sensor frame, or NULL (accel-only) */
 } tl_block;
 
 typedef struct {
@@ -176,7 +225,7 @@ typedef struct {
     int64_t ticks;
     int64_t filter_inputs;
     int analysis_due;
-    int64_t reason_count[5];
+    int64_t reason_count[8];
 } tl_output;
 
 /* The pipeline */
@@ -197,6 +246,11 @@ void tl_rates_reset(tl_rates *r);
 void tl_rates_step(tl_rates *r, double dt_s, const double *z, int valid, double *rate_frd);
 void tl_follower_reset(tl_follower *f);
 void tl_follower_step(tl_follower *f, const double *x, double *y, int channels);
+void tl_fusion_reset(tl_fusion *f);
+int tl_fusion_step(tl_fusion *f, double t_s, const double *accel_g, const double *gyro_rad_s, int trusted);
+void tl_fusion_transform(tl_fusion *f, const double *matrix);
+void tl_fusion_process(tl_fusion *f, const double *t_s, const double *accel_g, const double *gyro_rad_s,
+                       const int8_t *trusted, int64_t n, double *up, double *rate_rad_s, int8_t *reason);
 
 /* The tilt math on arrays of samples (tiltlink.tilt, tiltlink.calibration) */
 void tl_calibrate(const tl_calibration *calibration, const double *accel_raw, const double *temp_c, int64_t n,

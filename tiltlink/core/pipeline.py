@@ -20,6 +20,7 @@ from tiltlink.config import Config, mount_matrix
 from tiltlink.core import tilt
 from tiltlink.core._kernel import ffi, lib
 from tiltlink.core.design import butterworth_sos, first_order_alpha, group_delay_dc_s, longest_delay_s, sosfilt_zi
+from tiltlink.core.fusion import kernel_settings as fusion_settings
 from tiltlink.core.tracking import FilterTracking, filter_structure
 from tiltlink.core.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
 from tiltlink.samples import REASON_VALID, REASONS, BlockResult, SampleBlock, TickBatch
@@ -89,6 +90,10 @@ class Pipeline:
         s.ticks.origin_ns = epoch_ns or 0  # the tick grid: epoch_ns, or the last tick before an output-rate change
         s.ticks.period_ns = round(1e9 / config.output.rate_hz)
         self._set_tick_settings(config)
+        # Gyro fusion (docs/design.md §8): blocks with gyro samples, unless [gyro] use = "off"
+        self._use_gyro = config.gyro.use == "auto"
+        s.fusion.settings = fusion_settings(config.gyro, self._rotation)[0]
+        lib.tl_fusion_reset(ffi.addressof(s.fusion))
 
     # ------------------------------------------------------------------ streaming
 
@@ -112,6 +117,8 @@ class Pipeline:
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
         b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
         b.range_low, b.range_high = block.range_low.tolist(), block.range_high.tolist()
+        gyro = np.ascontiguousarray(block.gyro_rad_s) if block.gyro_rad_s is not None and self._use_gyro else None
+        b.gyro_rad_s = ffi.NULL if gyro is None else ffi.from_buffer("double[]", gyro)
         tracker = self._tracking.tracker if self._tracking is not None else None
         filter_input = np.empty((n, 3)) if tracker is not None else None
         out.m_tilt, out.filtered = ffi.from_buffer("double[]", m_tilt), ffi.from_buffer("double[]", filtered)

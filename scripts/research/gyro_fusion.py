@@ -7,7 +7,12 @@ angle between the estimate's "up" in the IMU frame and the truth's R(opt_quat)â
 figure is the RMSE over its moving ticks with truth; a group's figure is the mean over its trials
 (BROAD's averaging). Parameters are chosen on half A and checked on half B.
 
-    python scripts/research/gyro_fusion.py [DIR] [--skip-fusion]
+The same trials also go through the real runtime, ``tiltlink.core.pipeline.Pipeline`` with the gyro
+(``pipeline``: default config, [gyro] use = "auto", blocks of 4096 samples as `replay` feeds it),
+scored on its own 50 Hz ticks (the first sample of each tick period), and the kernel's cost per
+sample is measured against accel-only.
+
+    python scripts/research/gyro_fusion.py [DIR] [--skip-fusion] [--pipeline-only]
 """
 
 from __future__ import annotations
@@ -85,6 +90,68 @@ def run_ours(trial: dict) -> tuple[np.ndarray, np.ndarray]:
     return up, valid
 
 
+def run_pipeline(trial: dict, use: str = "auto") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The trial through the runtime Pipeline with its gyro: (tick sample index, up, valid) per tick."""
+    from tiltlink.config import config_from_dict
+    from tiltlink.core.pipeline import Pipeline
+    from tiltlink.samples import SampleBlock
+
+    config = config_from_dict({"calibration": {"offset": [0.0] * 3, "gain": [1.0] * 3}, "gyro": {"use": use}})
+    rate = trial["rate_hz"]
+    t_ns = np.round(np.arange(len(trial["acc"])) * (1e9 / rate)).astype(np.int64)
+    pipeline = Pipeline(config, rate)
+    ticks_t, up, valid = [], [], []
+    for i in range(0, len(t_ns), 4096):
+        part = slice(i, i + 4096)
+        ticks = pipeline.process(SampleBlock(t_ns[part], trial["acc"][part], gyro_rad_s=trial["gyr"][part])).ticks
+        ticks_t.append(ticks.t_mono_ns)
+        up.append(ticks.m_tilt)
+        valid.append(ticks.valid)
+    index = np.round(np.concatenate(ticks_t) * rate / 1e9).astype(int)
+    return index, np.concatenate(up), np.concatenate(valid)
+
+
+def score_ticks(trial: dict, index: np.ndarray, up_est: np.ndarray, valid: np.ndarray) -> dict:
+    """As score(), on ticks taken at the given samples; also the share of moving ticks valid after the first valid."""
+    err = inclination_error_deg(up_est, trial["up"][index])
+    seen = np.isfinite(trial["up"][index, 0])
+    moving = trial["movement"][index] & seen
+    after = np.arange(len(index)) >= np.argmax(valid)
+    return dict(
+        rmse=float(np.sqrt(np.mean(err[moving] ** 2))),
+        valid_moving=float(np.mean(valid[moving & after])),
+        first_valid_s=float(index[np.argmax(valid)] / trial["rate_hz"]),
+    )
+
+
+def kernel_cost_us(trial: dict, block: int, seconds: float = 2.0) -> tuple[float, float]:
+    """Process CPU per sample of the runtime Pipeline, accel-only and fused, in blocks of ``block`` samples."""
+    from tiltlink.config import config_from_dict
+    from tiltlink.core.pipeline import Pipeline
+    from tiltlink.samples import SampleBlock
+
+    config = config_from_dict({"calibration": {"offset": [0.0] * 3, "gain": [1.0] * 3}})
+    rate = trial["rate_hz"]
+    n = len(trial["acc"])
+    t_ns = np.round(np.arange(n) * (1e9 / rate)).astype(np.int64)
+    blocks = [(slice(i, i + block)) for i in range(0, n - block + 1, block)]
+    out = []
+    for gyro in (False, True):
+        made = [SampleBlock(t_ns[p], trial["acc"][p], gyro_rad_s=trial["gyr"][p] if gyro else None) for p in blocks]
+        best = math.inf
+        for _ in range(3):
+            pipeline = Pipeline(config, rate)
+            done, start = 0, time.process_time()
+            for b in made:
+                pipeline.process(b)
+                done += len(b)
+                if time.process_time() - start > seconds:
+                    break
+            best = min(best, (time.process_time() - start) / done * 1e6)
+        out.append(best)
+    return out[0], out[1]
+
+
 def run_vqf(trial: dict) -> np.ndarray:
     from vqf import VQF
 
@@ -148,7 +215,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("directory", nargs="?", default=os.path.join("..", "shared", "data", "broad"))
     parser.add_argument("--skip-fusion", action="store_true", help="leave out imufusion (a slow Python loop)")
+    parser.add_argument("--pipeline-only", action="store_true", help="only the runtime Pipeline and its cost")
     args = parser.parse_args()
+    if args.pipeline_only:
+        return pipeline_main(args.directory)
     estimators = {"ours": None, "vqf": run_vqf, "madgwick": run_madgwick, "complementary": run_complementary}
     if not args.skip_fusion:
         estimators["fusion"] = run_fusion
@@ -188,6 +258,31 @@ def main() -> int:
         print(f"{label:8s}" + "".join(f"{m:15.3f}" for m in means) + f"{valid:12.4f}")
     trial = load_trial(args.directory, HALF_A[0])
     print(f"\ncost of the Python reference: {cost_per_sample_us(trial):.1f} us per sample (process CPU, blocks of 64)")
+    return 0
+
+
+def pipeline_main(directory: str) -> int:
+    """The eight trials through the runtime Pipeline with the gyro, and the kernel's cost per sample."""
+    rows = {}
+    for trial_id in HALF_A + HALF_B:
+        trial = load_trial(directory, trial_id)
+        rows[trial_id] = row = score_ticks(trial, *run_pipeline(trial))
+        print(
+            f"{trial['name']:38s} pipeline {row['rmse']:6.3f} deg | valid moving after the first valid tick "
+            f"{row['valid_moving']:.4f}, first valid {row['first_valid_s']:.2f} s",
+            flush=True,
+        )
+    for label, group in (("half A", HALF_A), ("half B", HALF_B), ("all 8", HALF_A + HALF_B)):
+        mean = np.mean([rows[t]["rmse"] for t in group])
+        valid = min(rows[t]["valid_moving"] for t in group)
+        print(f"{label:8s} mean inclination RMSE {mean:.4f} deg, lowest valid share of moving ticks {valid:.4f}")
+    trial = load_trial(directory, HALF_A[0])
+    for block in (20, 4096):
+        accel_only, fused = kernel_cost_us(trial, block)
+        print(
+            f"Pipeline.process, blocks of {block}: accel-only {accel_only:.3f} us, fused {fused:.3f} us per sample "
+            f"(+{fused - accel_only:.3f} us, {fused / accel_only - 1:+.0%}; process CPU, best of 3)"
+        )
     return 0
 
 

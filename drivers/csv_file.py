@@ -1,7 +1,8 @@
 """The ``csv`` driver: a recorded input CSV (SPEC §7) played as a sensor.
 
-Columns by name from the header: ``time_s,x,y,z`` and optionally ``temp_c`` (other columns are
-ignored, so calibration files with extra columns play too). x, y, z are in the driver unit.
+Columns by name from the header: ``time_s,x,y,z``, optionally ``temp_c`` and optionally
+``gx,gy,gz`` (a gyro, rad/s on the chip's axes; all three or none). Other columns are ignored, so
+calibration files with extra columns play too. x, y, z are in the driver unit.
 Errors name the file and the line: a missing column, a field that is not a number, a row of the
 wrong length, a time that does not increase.
 """
@@ -24,6 +25,7 @@ from tiltlink.errors import InputError
 from tiltlink.samples import SampleBlock
 
 REQUIRED = ("time_s", "x", "y", "z")
+GYRO = ("gx", "gy", "gz")  # optional, rad/s on the chip's axes (docs/design.md §8)
 TIME_LIMIT_S = 9e9  # |time_s| below this: sample times are int64 nanoseconds (292 years)
 CHUNK_CHARS = 1 << 21  # text parsed at once by the vectorised path (~50 000 rows of a typical file)
 
@@ -58,8 +60,10 @@ class CsvSensor(Driver):
         self._file: io.TextIOWrapper | None = None
         self._reader: csv.reader | None = None  # type: ignore[valid-type]
         self._columns: tuple[int, ...] = ()
-        self._temp_column: int | None = None
-        self._pending: list[np.ndarray] = []  # parsed rows (n, 4 or 5) not yet handed out, in order
+        self._names: tuple[str, ...] = REQUIRED  # the columns read, in the order of a parsed row
+        self._temp_column: int | None = None  # temp_c's place in a parsed row
+        self._gyro_column: int | None = None  # gx's place in a parsed row (gy, gz follow)
+        self._pending: list[np.ndarray] = []  # parsed rows (n, len(_names)) not yet handed out, in order
         self._pending_rows = 0
         self._error: InputError | None = None  # the first bad row's error, raised once the rows before it are used
         self._lines_done = 0  # physical lines of the file consumed by the parser so far
@@ -101,8 +105,15 @@ class CsvSensor(Driver):
             raise InputError(
                 f"{self.path}:1: header lacks column(s) {','.join(missing)} (expected {','.join(REQUIRED)}[,temp_c])"
             )
-        self._columns = tuple(names.index(c) for c in REQUIRED)
-        self._temp_column = names.index("temp_c") if "temp_c" in names else None
+        gyro = [c for c in GYRO if c in names]
+        if gyro and len(gyro) < len(GYRO):
+            lacking = ",".join(c for c in GYRO if c not in names)
+            raise InputError(f"{self.path}:1: header has {','.join(gyro)} but lacks {lacking} (a gyro is gx,gy,gz)")
+        read = REQUIRED + (("temp_c",) if "temp_c" in names else ()) + (GYRO if gyro else ())
+        self._names = read
+        self._columns = tuple(names.index(c) for c in read)
+        self._temp_column = read.index("temp_c") if "temp_c" in read else None
+        self._gyro_column = read.index("gx") if gyro else None
         self._width = len(names)
         self._fill(max(self.settings.block_samples, 2))  # two rows at least, for the rate
         if self._error is not None and self._pending_rows < self.settings.block_samples:
@@ -125,7 +136,7 @@ class CsvSensor(Driver):
         return self._eof and self._error is None and not self._pending_rows
 
     def describe(self) -> str:
-        return f"csv {self.path} {self.sample_rate_hz:.6g} Hz"
+        return f"csv {self.path} {self.sample_rate_hz:.6g} Hz" + (" with gyro" if self._gyro_column is not None else "")
 
     def read(self, duration_s: float) -> SampleBlock:
         if self.realtime:
@@ -147,8 +158,10 @@ class CsvSensor(Driver):
         else:
             # Unpaced (replay): the recording's own clock, so output times equal input times.
             t_ns = np.round(data[:, 0] * 1e9).astype(np.int64)
-        temp = data[:, 4] if self._temp_column is not None else None
-        return SampleBlock(t_mono_ns=t_ns, accel_raw=data[:, 1:4], temp_c=temp)
+        temp = data[:, self._temp_column] if self._temp_column is not None else None
+        g = self._gyro_column
+        gyro = data[:, g : g + 3] if g is not None else None
+        return SampleBlock(t_mono_ns=t_ns, accel_raw=data[:, 1:4], temp_c=temp, gyro_rad_s=gyro)
 
     # ------------------------------------------------------------------ parsing
     #
@@ -178,7 +191,7 @@ class CsvSensor(Driver):
             got += len(parts[-1])
         self._pending_rows -= got
         if not parts:
-            return np.zeros((0, 4 + (self._temp_column is not None)))
+            return np.zeros((0, len(self._names)))
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def _read_text(self) -> str:
@@ -203,7 +216,7 @@ class CsvSensor(Driver):
     def _parse_chunk(self) -> np.ndarray:
         text = self._read_text()
         if not text:
-            return np.zeros((0, 4 + (self._temp_column is not None)))
+            return np.zeros((0, len(self._names)))
         if '"' in text:
             # Quoted fields may hold a newline: the csv module row by row from here to the end.
             self._row_mode = True
@@ -241,7 +254,7 @@ class CsvSensor(Driver):
         if not text.endswith("\n"):
             text += "\n"
         width = self._width
-        columns = self._columns + ((self._temp_column,) if self._temp_column is not None else ())
+        columns = self._columns
         if text.isascii():
             fields = _decimal_rows(text.encode("ascii"), width)
             if fields is not None:
@@ -294,12 +307,10 @@ class CsvSensor(Driver):
             self._parse_rows_into(out, count)
         except InputError as exc:
             self._error = exc
-        width = 4 + (self._temp_column is not None)
-        return np.array(out, dtype=np.float64).reshape(-1, width)
+        return np.array(out, dtype=np.float64).reshape(-1, len(self._names))
 
     def _parse_rows_into(self, out: list[tuple[float, ...]], count: int) -> None:
-        columns = self._columns + ((self._temp_column,) if self._temp_column is not None else ())
-        names = REQUIRED + (("temp_c",) if self._temp_column is not None else ())
+        columns, names = self._columns, self._names
         while len(out) < count:
             row = self._next_row()
             if row is None:

@@ -117,6 +117,7 @@ def _rrd_blocks(recording: RrdRecording) -> Iterator[SampleBlock]:
             temp_c=None if recording.temp_c is None else recording.temp_c[part],
             range_low=recording.range_low,
             range_high=recording.range_high,
+            gyro_rad_s=None if recording.gyro_rad_s is None else recording.gyro_rad_s[part],
         )
 
 
@@ -128,6 +129,7 @@ def _recording_of(path: Path, blocks: list[SampleBlock], sample_rate_hz: float) 
         raise InputError(f"{path}: no samples")
     t = np.concatenate([b.t_mono_ns for b in blocks])
     temps = [b.temp_c for b in blocks]
+    gyros = [b.gyro_rad_s for b in blocks]
     return RrdRecording(
         path=path,
         t_mono_ns=t,
@@ -137,6 +139,7 @@ def _recording_of(path: Path, blocks: list[SampleBlock], sample_rate_hz: float) 
         sample_rate_hz=sample_rate_hz,
         range_low=blocks[0].range_low,
         range_high=blocks[0].range_high,
+        gyro_rad_s=None if any(g is None for g in gyros) else np.concatenate(gyros),
     )
 
 

@@ -7,7 +7,8 @@ and writes ``--rrd NEW.rrd`` synchronously (a replay has no real-time path to pr
 What a recording holds (``rerun_log``'s entity paths): ``sensor/raw`` (x, y, z in the driver unit)
 on the timelines ``t`` (duration since the run's epoch) and ``t_mono_ns`` (the exact int64 sample
 times), ``sensor/temp_c`` when the driver has a thermometer, the static ``sensor/info`` (nominal
-sample rate, clipping limits), and the estimate at ``angles/*``, ``health/norm``.
+sample rate, clipping limits), ``sensor/gyro`` (rad/s, chip axes) when the driver has a gyro, and the
+estimate at ``angles/*``, ``health/norm``.
 
 A recording its run did not close (SIGKILL, power loss, a full disk) is read as far as it goes:
 it has no footer (rerun then scans the whole file), and its last message may be cut short, which
@@ -59,6 +60,7 @@ class RrdRecording:
     range_low: np.ndarray
     range_high: np.ndarray
     estimates: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # path -> (t_mono_ns, values)
+    gyro_rad_s: np.ndarray | None = None  # (N, 3) rad/s, chip axes, when every sample has one
 
 
 def _column_values(batch: pa.RecordBatch, name: str) -> np.ndarray:
@@ -165,7 +167,7 @@ def read_rrd(path: str | Path) -> RrdRecording:
         raise InputError(f"{path}: no such recording")
     temporal: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     info: dict[str, np.ndarray] = {}
-    wanted = {"/sensor/raw", "/sensor/temp_c", *("/" + p for p in ESTIMATE_PATHS)}
+    wanted = {"/sensor/raw", "/sensor/temp_c", "/sensor/gyro", *("/" + p for p in ESTIMATE_PATHS)}
     try:
         for chunk in _chunks(path):
             entity = chunk.entity_path
@@ -208,6 +210,12 @@ def read_rrd(path: str | Path) -> RrdRecording:
     temp_c = None
     if temp is not None and len(temp[0]) == len(mono) and np.array_equal(temp[0], mono):
         temp_c = temp[2][:, 0]
+    gyro = gather("sensor/gyro")
+    gyro_rad_s = None
+    if gyro is not None and gyro[2].shape[1] == 3 and np.array_equal(gyro[0], mono):
+        gyro_rad_s = gyro[2]
+    elif gyro is not None:
+        logger.warning("%s: sensor/gyro does not cover every raw sample: replayed without the gyro", path)
     if "sample_rate_hz" in info:
         rate = float(info["sample_rate_hz"][0])
     else:
@@ -230,6 +238,7 @@ def read_rrd(path: str | Path) -> RrdRecording:
         range_low=info.get("range_low", np.full(3, -np.inf)),
         range_high=info.get("range_high", np.full(3, np.inf)),
         estimates=estimates,
+        gyro_rad_s=gyro_rad_s,
     )
 
 
@@ -272,6 +281,11 @@ def write_comparison(path: str | Path, recording: RrdRecording, ticks: TickBatch
         if recording.temp_c is not None:
             rec.send_columns(
                 "sensor/temp_c", indexes(recording.t_mono_ns), rr.Scalars.columns(scalars=recording.temp_c)
+            )
+        if recording.gyro_rad_s is not None:
+            rec.log("sensor/gyro", rr.SeriesLines(names=["x", "y", "z"]), static=True)
+            rec.send_columns(
+                "sensor/gyro", indexes(recording.t_mono_ns), rr.Scalars.columns(scalars=recording.gyro_rad_s)
             )
         rec.log(
             "sensor/info",

@@ -6,7 +6,8 @@ Timelines, on every time-indexed column:
                  recover the samples and their times exactly
 
 Entity paths (fixed: the replay-from-rrd reader relies on them):
-  sensor/raw (x, y, z in the driver unit, float64), sensor/temp_c, accel/tilt, accel/filtered
+  sensor/raw (x, y, z in the driver unit, float64), sensor/temp_c, sensor/gyro (x, y, z rad/s, chip
+  axes, when the driver has a gyro), accel/tilt, accel/filtered
   sensor/info (static: sample_rate_hz, range_low, range_high; see describe_sensor)
   health/norm, health/rejected/<reason> (value |m|), angles/paper/{pitch,roll}_deg,
   angles/mav/{roll,pitch}_deg, rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
@@ -91,6 +92,7 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.Tabs(
                     rrb.TimeSeriesView(origin="sensor/raw", name="raw (driver unit)"),
                     rrb.TimeSeriesView(origin="sensor/temp_c", name="temperature, °C"),
+                    rrb.TimeSeriesView(origin="sensor/gyro", name="gyro, rad/s"),
                 ),
                 rrb.Tabs(
                     rrb.TimeSeriesView(origin="accel/filtered", name="filtered, tilt frame, g"),
@@ -206,6 +208,15 @@ class EntityWriter:
                 rec.log("sensor/temp_c", rr.SeriesLines(names="temperature"), static=True)
                 self._styled.add("sensor/temp_c")
             rec.send_columns("sensor/temp_c", time_indexes(t_temp, e_temp), [scalar_column(temp)])
+        with_gyro = [(r.block, e) for r, e in pending if r.block.gyro_rad_s is not None and len(r.block)]
+        if with_gyro:
+            t_gyro = np.concatenate([b.t_mono_ns for b, _ in with_gyro])
+            e_gyro = np.concatenate([np.full(len(b), e, dtype=np.int64) for b, e in with_gyro])
+            gyro = np.concatenate([b.gyro_rad_s for b, _ in with_gyro])
+            if "sensor/gyro" not in self._styled:  # no entity at all when the driver has no gyro
+                rec.log("sensor/gyro", rr.SeriesLines(names=["x", "y", "z"], colors=RGB), static=True)
+                self._styled.add("sensor/gyro")
+            rec.send_columns("sensor/gyro", time_indexes(t_gyro, e_gyro), [scalar_column(gyro)])
 
     def ticks(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
         ticks = [r.ticks for r, _ in pending]

@@ -92,7 +92,6 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.Tabs(
                     rrb.TimeSeriesView(origin="sensor/raw", name="raw (driver unit)"),
                     rrb.TimeSeriesView(origin="sensor/temp_c", name="temperature, °C"),
-                    rrb.TimeSeriesView(origin="sensor/gyro", name="gyro, rad/s"),
                 ),
                 rrb.Tabs(
                     rrb.TimeSeriesView(origin="accel/filtered", name="filtered, tilt frame, g"),

@@ -317,3 +317,23 @@ def test_gyro_settings_errors_name_the_key(table: dict, message: str) -> None:
 def test_gyro_defaults_are_the_references_tuned_values() -> None:
     assert _reference_settings(GyroSettings()) == ReferenceSettings()
     assert Config().gyro.use == "auto"
+
+
+def test_reconfigure_gyro_use_and_settings() -> None:
+    """[gyro] use switched at run time: off gives the accel-only ticks, auto again starts the fusion afresh."""
+    base = config_from_dict({"calibration": {"offset": [0.0] * 3, "gain": [1.0] * 3}})
+    off = replace(base, gyro={"use": "off"})
+    block, _ = _turn((0.2, 0.1, 0.97), (0.0, 0.0, 0.0), 5.0)
+    third = len(block) // 3
+    pipeline = Pipeline(base, RATE_HZ)
+    first = pipeline.process(_cut(block, 0, third)).ticks
+    assert first.valid[-1]
+    pipeline.reconfigure(off)
+    second = pipeline.process(_cut(block, third, 2 * third)).ticks
+    accel_only = Pipeline(base, RATE_HZ)
+    accel_only.process(dataclasses.replace(_cut(block, 0, third), gyro_rad_s=None))
+    expected = accel_only.process(dataclasses.replace(_cut(block, third, 2 * third), gyro_rad_s=None)).ticks
+    np.testing.assert_array_equal(second.m_tilt, expected.m_tilt)
+    pipeline.reconfigure(replace(off, gyro={"use": "auto", "tau_rest_s": 0.5}))
+    third_ticks = pipeline.process(_cut(block, 2 * third, len(block))).ticks
+    assert third_ticks.reason[0] == "not_converged" and third_ticks.valid[-1]

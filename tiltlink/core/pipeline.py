@@ -260,8 +260,9 @@ class Pipeline:
         sample. The filter state is carried across: a new fixed low-pass starts settled on the
         last output; the tracked filter's changes carry each section's history; a new trim rotates
         every state with the samples, so the output moves by exactly the trim change. A new output
-        rate starts a new tick grid at the last tick. Other settings (calibration constants, mount
-        axes, rates) are taken as they were at start.
+        rate starts a new tick grid at the last tick. New [gyro] settings apply to the fused state as
+        it is (a change of ``use`` starts it afresh). Other settings (calibration constants, mount
+        axes, rates, the initial gyro bias) are taken as they were at start.
         """
         config.check_sample_rate(self.sample_rate_hz)
         old, s = self.config, self._state
@@ -300,6 +301,11 @@ class Pipeline:
             if s.have_last_tick:
                 s.ticks.origin_ns = s.last_tick_ns
                 s.last_tick_index = 0
+        if config.gyro != old.gyro:  # the fused estimator's new settings on its state; a new use starts it afresh
+            s.fusion.settings = fusion_settings(config.gyro, self._rotation)[0]
+            if config.gyro.use != old.gyro.use:
+                self._use_gyro = config.gyro.use == "auto"
+                lib.tl_fusion_reset(ffi.addressof(s.fusion))
         self.config = config
         self._set_tick_settings(config)
 

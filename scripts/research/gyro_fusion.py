@@ -152,6 +152,21 @@ def kernel_cost_us(trial: dict, block: int, seconds: float = 2.0) -> tuple[float
     return out[0], out[1]
 
 
+def stage_cost_us(trial: dict, block: int = 4096, repeat: int = 5) -> float:
+    """Process CPU per sample of the kernel's fusion stage alone (tiltlink.core.fusion), blocks of ``block``."""
+    from tiltlink.core.fusion import GyroFusion as KernelFusion
+
+    t = np.arange(len(trial["acc"])) / trial["rate_hz"]
+    best = math.inf
+    for _ in range(repeat):
+        fusion = KernelFusion()
+        start = time.process_time()
+        for i in range(0, len(t), block):
+            fusion.process(t[i : i + block], trial["acc"][i : i + block], trial["gyr"][i : i + block])
+        best = min(best, (time.process_time() - start) / len(t) * 1e6)
+    return best
+
+
 def run_vqf(trial: dict) -> np.ndarray:
     from vqf import VQF
 
@@ -283,6 +298,7 @@ def pipeline_main(directory: str) -> int:
             f"Pipeline.process, blocks of {block}: accel-only {accel_only:.3f} us, fused {fused:.3f} us per sample "
             f"(+{fused - accel_only:.3f} us, {fused / accel_only - 1:+.0%}; process CPU, best of 3)"
         )
+    print(f"the fusion stage alone (tl_fusion_process), blocks of 4096: {stage_cost_us(trial):.3f} us per sample")
     return 0
 
 

@@ -38,6 +38,8 @@ def replay(
 ) -> PipelineCounters:
     """Runs the pipeline over INPUT (a CSV of SPEC §7, or a tiltlink .rrd) and writes one row per output tick.
 
+    A CSV with ``gx,gy,gz`` columns, or an .rrd with ``sensor/gyro``, is fused with its gyro
+    (docs/design.md §8) unless ``[gyro] use = "off"``.
     From an .rrd the raw samples are taken at their recorded times (``t_mono_ns``) with the
     recorded sample rate and clipping limits, so the same config gives back the recorded estimate
     exactly; ``time_s`` is then the recording's ``t`` timeline. ``rrd_out``: also a Rerun recording

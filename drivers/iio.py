@@ -21,6 +21,10 @@ by the IIO ABI (Documentation/ABI/testing/sysfs-bus-iio), under ``[sensor.iio] r
   whole reads. Times: the timestamp channel (kernel CLOCK_MONOTONIC, the same clock as
   ``time.monotonic_ns``) when there is one; otherwise the sample index at the device's rate mapped
   to the host clock (``timing.ClockMap``).
+* gyro: when the device has all three ``in_anglvel_{x,y,z}`` channels (``_raw`` in sysfs mode,
+  ``scan_elements/in_anglvel_*_en`` in buffered mode), they are read too, ``(raw + offset) * scale``
+  with ``in_anglvel_{x,y,z}_{scale,offset}`` or the shared ``in_anglvel_{scale,offset}``: rad/s,
+  the IIO unit for angular velocity, on the chip's axes (``SampleBlock.gyro_rad_s``).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
 log = logging.getLogger(__name__)
 
 AXES = ("x", "y", "z")
+GYRO_CHANNELS = tuple(f"in_anglvel_{a}" for a in AXES)
 _TYPE = re.compile(r"^(be|le):([su])(\d+)/(\d+)(?:X(\d+))?>>(\d+)$")
 
 
@@ -167,6 +172,7 @@ class IioSensor(Driver):
         self._realtime_to_mono_ns = 0
         self.range_low = np.full(3, -np.inf)
         self.range_high = np.full(3, np.inf)
+        self._has_gyro = False
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -179,6 +185,8 @@ class IioSensor(Driver):
             self._has_temp = (d / "in_temp_raw").exists()
             self._temp_scale = self._number_or(d / "in_temp_scale", 1.0)  # to milli-degC
             self._temp_offset = self._number_or(d / "in_temp_offset", 0.0)
+            self._gyro_scale = np.array([self._channel_number(axis, "scale", 1.0, "anglvel") for axis in AXES])
+            self._gyro_offset = np.array([self._channel_number(axis, "offset", 0.0, "anglvel") for axis in AXES])
             if self.settings.mode == "buffered":
                 self._open_buffered()
             else:
@@ -209,10 +217,10 @@ class IioSensor(Driver):
         listing = ", ".join(f"{name} ({path.name})" for path, name in devices)
         raise DriverError(f"[sensor.iio] device {want!r}: no such IIO accelerometer; found: {listing}")
 
-    def _channel_number(self, axis: str, what: str, default: float) -> float:
+    def _channel_number(self, axis: str, what: str, default: float, kind: str = "accel") -> float:
         d = self.device_dir
         assert d is not None
-        for path in (d / f"in_accel_{axis}_{what}", d / f"in_accel_{what}"):
+        for path in (d / f"in_{kind}_{axis}_{what}", d / f"in_{kind}_{what}"):
             if path.exists():
                 return _read_number(path)
         return default
@@ -249,6 +257,8 @@ class IioSensor(Driver):
         d = self._dir
         self._raw_paths = [d / f"in_accel_{axis}_raw" for axis in AXES]
         self._temp_path = d / "in_temp_raw"
+        self._gyro_paths = [d / f"{c}_raw" for c in GYRO_CHANNELS]
+        self._has_gyro = all(p.exists() for p in self._gyro_paths)
         scan = d / "scan_elements"
         if (scan / "in_accel_x_type").exists():
             self._set_ranges(
@@ -279,8 +289,10 @@ class IioSensor(Driver):
         buffer = "buffer" if (d / "buffer").is_dir() else "buffer0"
         self._write(f"{buffer}/enable", "0")
         channels = [f"in_accel_{a}" for a in AXES]
-        extra = [c for c in ("in_temp", "in_timestamp") if (scan / f"{c}_en").exists()]
-        for entry in sorted(scan.glob("*_en")):  # only ours: a combined IMU has gyro channels too
+        self._has_gyro = all((scan / f"{c}_en").exists() for c in GYRO_CHANNELS)
+        gyro = list(GYRO_CHANNELS) if self._has_gyro else []
+        extra = gyro + [c for c in ("in_temp", "in_timestamp") if (scan / f"{c}_en").exists()]
+        for entry in sorted(scan.glob("*_en")):  # only ours: not a magnetometer, not a lone gyro axis
             self._write(f"scan_elements/{entry.name}", "1" if entry.name[:-3] in channels + extra else "0")
         elements = [
             ScanElement.parse(c, int(_read_text(scan / f"{c}_index")), _read_text(scan / f"{c}_type"))
@@ -351,7 +363,8 @@ class IioSensor(Driver):
 
     def describe(self) -> str:
         where = self.device_dir.name if self.device_dir else "?"
-        return f"iio {where} ({self.device_name}) {self.settings.mode} {self.sample_rate_hz:g} Hz"
+        gyro = " with gyro" if self._has_gyro else ""
+        return f"iio {where} ({self.device_name}) {self.settings.mode} {self.sample_rate_hz:g} Hz{gyro}"
 
     @property
     def _dir(self) -> Path:
@@ -376,7 +389,7 @@ class IioSensor(Driver):
     def _read_sysfs(self, duration_s: float) -> SampleBlock:
         deadline = self._clock_ns() + round(duration_s * 1e9)
         period_ns = round(1e9 / self.sample_rate_hz)
-        times, rows, temps = [], [], []
+        times, rows, temps, gyros = [], [], [], []
         while True:  # polls on the grid in [now, deadline)
             now = self._clock_ns()
             if self._next_poll_ns >= deadline or (now >= deadline and rows):
@@ -389,6 +402,8 @@ class IioSensor(Driver):
                 rows.append([_read_number(p) for p in self._raw_paths])
                 if self._has_temp:
                     temps.append(_read_number(self._temp_path))
+                if self._has_gyro:
+                    gyros.append([_read_number(p) for p in self._gyro_paths])
             except OSError as exc:
                 raise self._gone(exc) from exc
             except ValueError as exc:
@@ -400,8 +415,16 @@ class IioSensor(Driver):
         raw = np.array(rows, dtype=np.float64).reshape(-1, 3)
         t_ns = self._index_times(len(rows), times[-1]) if rows else np.zeros(0, np.int64)
         temp = (np.array(temps) + self._temp_offset) * self._temp_scale / 1000.0 if self._has_temp else None
+        gyro = None
+        if self._has_gyro:
+            gyro = (np.array(gyros, dtype=np.float64).reshape(-1, 3) + self._gyro_offset) * self._gyro_scale
         return SampleBlock(
-            t_ns, (raw + self._offset) * self._scale, temp_c=temp, range_low=self.range_low, range_high=self.range_high
+            t_ns,
+            (raw + self._offset) * self._scale,
+            temp_c=temp,
+            range_low=self.range_low,
+            range_high=self.range_high,
+            gyro_rad_s=gyro,
         )
 
     def _index_times(self, n: int, host_ns: int) -> np.ndarray:
@@ -468,6 +491,10 @@ class IioSensor(Driver):
         temp = None
         if "in_temp" in self._by_name:
             temp = (self._by_name["in_temp"].decode(scans) + self._temp_offset) * self._temp_scale / 1000.0
+        gyro = None
+        if self._has_gyro:
+            gyro = np.column_stack([self._by_name[c].decode(scans) for c in GYRO_CHANNELS]).astype(np.float64)
+            gyro = (gyro + self._gyro_offset) * self._gyro_scale
         return SampleBlock(
             t_ns,
             (raw + self._offset) * self._scale,
@@ -475,6 +502,7 @@ class IioSensor(Driver):
             range_low=self.range_low,
             range_high=self.range_high,
             gaps=gaps,
+            gyro_rad_s=gyro,
         )
 
     def _plausible(self, t_ns: np.ndarray, host_ns: int) -> bool:

@@ -530,3 +530,66 @@ def test_tiltlink_run_survives_the_iio_device_removed_and_back(tmp_path):
         inside = np.array([np.degrees([m.roll, m.pitch]) for t, m in attitude if bounds[k] <= t < bounds[k + 1]])
         assert len(inside), f"no ATTITUDE from device {k}"
         assert np.max(np.abs(inside - expected[k % 2])) < 0.5, k
+
+
+GYRO_SCALE = 0.001064724  # rad/s per LSB, as inv_mpu6050 reports at +-2000 deg/s
+
+
+def test_buffered_mode_reads_the_gyro_of_a_combined_imu(tmp_path):
+    """All three in_anglvel channels: enabled, decoded with their scale (rad/s), on the chip's axes."""
+    types = {
+        "in_accel_x": (0, "be:s16/16>>0"),
+        "in_accel_y": (1, "be:s16/16>>0"),
+        "in_accel_z": (2, "be:s16/16>>0"),
+        "in_anglvel_x": (4, "be:s16/16>>0"),
+        "in_anglvel_y": (5, "be:s16/16>>0"),
+        "in_anglvel_z": (6, "be:s16/16>>0"),
+        "in_timestamp": (7, "le:s64/64>>0"),
+        "in_magn_x": (8, "le:s16/16>>0"),  # not ours: stays disabled
+    }
+    d = make_device(tmp_path, 0, "mpu6050", types)
+    (d / "in_anglvel_scale").write_text(f"{GYRO_SCALE}\n")
+    (d / "in_anglvel_z_offset").write_text("2\n")
+    writer = os.open(tmp_path / "dev" / "iio:device0", os.O_RDWR)
+    rng = np.random.default_rng(3)
+    n = 500
+    elements, scan_bytes = layout([ScanElement.parse(c, i, t) for c, (i, t) in types.items() if "magn" not in c])
+    values = {c: rng.integers(-32768, 32768, n) for c in types if "magn" not in c and c != "in_timestamp"}
+    values["in_timestamp"] = time.monotonic_ns() + 1_000_000 * np.arange(n)
+    try:
+        with IioSensor(IioSettings(root=str(tmp_path), rate_hz=100.0)) as driver:
+            assert driver.describe().endswith("with gyro")
+            for channel in types:
+                want = "0" if "magn" in channel else "1"
+                assert (d / "scan_elements" / f"{channel}_en").read_text() == want, channel
+            os.write(writer, encode_scans(elements, scan_bytes, values, rng))
+            blocks = _read_until(driver, n)
+    finally:
+        os.close(writer)
+    gyro = np.concatenate([b.gyro_rad_s for b in blocks if len(b)])
+    expected = (np.column_stack([values[f"in_anglvel_{a}"] for a in "xyz"]) + [0.0, 0.0, 2.0]) * GYRO_SCALE
+    np.testing.assert_array_equal(gyro, expected)
+    accel = np.concatenate([b.accel_raw for b in blocks if len(b)])
+    np.testing.assert_array_equal(accel, np.column_stack([values[f"in_accel_{a}"] for a in "xyz"]) * SCALE)
+
+
+def test_sysfs_mode_polls_the_gyro_attributes(tmp_path):
+    d = make_device(tmp_path, 0, "bmi160", rate_hz=50.0)
+    for axis, value in zip("xyz", (10, -20, 30)):
+        (d / f"in_anglvel_{axis}_raw").write_text(f"{value}\n")
+    (d / "in_anglvel_scale").write_text(f"{GYRO_SCALE}\n")
+    clock = {"now": 0}
+
+    def sleep(seconds: float) -> None:
+        clock["now"] += round(seconds * 1e9)
+
+    driver = IioSensor(IioSettings(root=str(tmp_path), mode="sysfs"), clock_ns=lambda: clock["now"], sleep=sleep)
+    with driver:
+        block = driver.read(0.1)
+    assert len(block) == 5
+    np.testing.assert_array_equal(
+        block.gyro_rad_s, np.tile([10 * GYRO_SCALE, -20 * GYRO_SCALE, 30 * GYRO_SCALE], (5, 1))
+    )
+    (d / "in_anglvel_z_raw").unlink()  # a lone pair of axes is not a gyro
+    with IioSensor(IioSettings(root=str(tmp_path), mode="sysfs"), clock_ns=lambda: clock["now"], sleep=sleep) as other:
+        assert other.read(0.1).gyro_rad_s is None

@@ -125,6 +125,14 @@ def _read_number(path: Path) -> float:
     return float(_read_text(path))
 
 
+def has_gyro(device_dir: Path) -> bool:
+    """True when the device has all three in_anglvel channels (sysfs attributes or scan elements)."""
+    scan = device_dir / "scan_elements"
+    return all((device_dir / f"{c}_raw").exists() for c in GYRO_CHANNELS) or all(
+        (scan / f"{c}_en").exists() for c in GYRO_CHANNELS
+    )
+
+
 def list_devices(root: str | Path) -> list[tuple[Path, str]]:
     """[(device dir, name)] of IIO accelerometers under root, in index order."""
     base = Path(root) / "sys" / "bus" / "iio" / "devices"

@@ -30,6 +30,9 @@ def _fake_root(tmp_path: Path) -> Path:
     types = {"in_accel_x": (0, "le:s16/16>>0"), "in_accel_y": (1, "le:s16/16>>0"), "in_accel_z": (2, "le:s16/16>>0")}
     make_device(tmp_path, 0, "adxl345", types, rate_hz=800.0)
     make_device(tmp_path, 1, "lis3dh", rate_hz=100.0)
+    imu = make_device(tmp_path, 2, "bmi160", rate_hz=200.0)
+    for axis in "xyz":
+        (imu / f"in_anglvel_{axis}_raw").write_text("0\n")
     return tmp_path
 
 
@@ -49,6 +52,7 @@ def test_tiltlink_sensors_lists_what_the_root_holds(tmp_path):
     assert f"  {root / 'dev' / 'ttyUSB3'}  serial port" in out
     assert "  iio:device0  adxl345, 800 Hz, buffered" in out
     assert "  iio:device1  lis3dh, 100 Hz, sysfs" in out
+    assert "  iio:device2  bmi160, 200 Hz, sysfs, with gyro" in out
     assert 'device = "lis3dh"' in out and 'mode = "sysfs"' in out
     assert f"  {root / 'dev' / 'i2c-1'}  I2C bus (not probed)" in out
     assert out.index("i2c-1") < out.index("i2c-20")

@@ -75,7 +75,7 @@ def _serial_ports(root: Path) -> list[Found]:
 
 
 def _iio_devices(root: Path) -> list[Found]:
-    from tiltlink.drivers.iio import list_devices
+    from tiltlink.drivers.iio import has_gyro, list_devices
 
     found = []
     for path, name in list_devices(root):
@@ -88,7 +88,7 @@ def _iio_devices(root: Path) -> list[Found]:
                 continue
         buffered = (path / "scan_elements").is_dir() and (root / "dev" / path.name).exists()
         mode = "buffered" if buffered else "sysfs"
-        what = f"{name}, {rate or 'rate unknown'}, {mode}"
+        what = f"{name}, {rate or 'rate unknown'}, {mode}" + (", with gyro" if has_gyro(path) else "")
         config = f'[sensor]\ndriver = "iio"\n[sensor.iio]\ndevice = "{name}"\nmode = "{mode}"'
         if root != Path("/"):
             config += f'\nroot = "{root}"'

@@ -56,6 +56,8 @@ def replay(
 ) -> PipelineCounters:
     """Runs the pipeline over INPUT (a CSV of docs/design.md §7, or a tiltlink .rrd) and writes one row per output tick.
 
+    A CSV with ``gx,gy,gz`` columns, or an .rrd with ``sensor/gyro``, is fused with its gyro
+    (docs/design.md §8) unless ``[gyro] use = "off"``.
     From an .rrd the raw samples are taken at their recorded times (``t_mono_ns``) with the
     recorded sample rate and clipping limits, so the same config gives back the recorded estimate
     exactly; ``time_s`` is then the recording's ``t`` timeline. ``rrd_out``: also a Rerun recording
@@ -322,6 +324,7 @@ def _rrd_blocks(recording: RrdRecording) -> Iterator[SampleBlock]:
             temp_c=None if recording.temp_c is None else recording.temp_c[part],
             range_low=recording.range_low,
             range_high=recording.range_high,
+            gyro_rad_s=None if recording.gyro_rad_s is None else recording.gyro_rad_s[part],
         )
 
 
@@ -333,6 +336,7 @@ def _recording_of(path: Path, blocks: list[SampleBlock], sample_rate_hz: float) 
         raise InputError(f"{path}: no samples")
     t = np.concatenate([b.t_mono_ns for b in blocks])
     temps = [b.temp_c for b in blocks]
+    gyros = [b.gyro_rad_s for b in blocks]
     return RrdRecording(
         path=path,
         t_mono_ns=t,
@@ -342,6 +346,7 @@ def _recording_of(path: Path, blocks: list[SampleBlock], sample_rate_hz: float) 
         sample_rate_hz=sample_rate_hz,
         range_low=blocks[0].range_low,
         range_high=blocks[0].range_high,
+        gyro_rad_s=None if any(g is None for g in gyros) else np.concatenate(gyros),
     )
 
 

@@ -43,11 +43,11 @@ def test_names_fit_param_id_and_every_value_matches_the_config() -> None:
 
 def test_accepted_set_replaces_the_config_and_calls_back_once() -> None:
     calls = []
-    table = ParamTable(Config(), 400.0, on_change=lambda config, spec: calls.append((config, spec.name)))
+    table = ParamTable(Config(), 400.0, on_change=lambda config, specs: calls.append((config, [s.name for s in specs])))
     outcome = table.set("TILT_LPF_HZ", float(np.float32(2.2)))
     assert outcome is not None and outcome.accepted and outcome.value == 2.2
     assert table.config.filter.cutoff_hz == 2.2  # float32 noise removed
-    assert [name for _, name in calls] == ["TILT_LPF_HZ"] and calls[0][0] is table.config
+    assert [names for _, names in calls] == [["TILT_LPF_HZ"]] and calls[0][0] is table.config
     table.set("TILT_LPF_HZ", 2.2)  # unchanged: no callback
     assert len(calls) == 1
     outcome = table.set("TILT_SEND_QUAT", 0.0)

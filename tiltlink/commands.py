@@ -1,4 +1,4 @@
-"""MAVLink commands (COMMAND_LONG -> COMMAND_ACK) and the message intervals they set.
+"""MAVLink commands (COMMAND_LONG or COMMAND_INT -> COMMAND_ACK) and the message intervals they set.
 
 Handled (MAVLink common.xml; numbers written here because only ``mavlink_out`` imports pymavlink,
 and tests/test_commands.py checks each against pymavlink's):
@@ -15,11 +15,16 @@ and tests/test_commands.py checks each against pymavlink's):
   TILT_TRIM_* parameters (applied at once, persisted like any parameter set). FAILED when the
   vehicle is not level enough or no data has arrived; any other calibration -> UNSUPPORTED.
 * Any other command: UNSUPPORTED (never ignored: a GCS would otherwise retry until it times out).
+
+Every parameter is checked before use: a message id or interval must be a finite whole number in
+the range of the field it ends up in (a message id is 24 bits, MESSAGE_INTERVAL's message_id 16,
+an interval int32), else DENIED. Nothing a sender puts in a float can raise here.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -45,6 +50,15 @@ MSG_NAMED_VALUE_FLOAT = 251
 TICK_MESSAGES = (MSG_ATTITUDE, MSG_ATTITUDE_QUATERNION, MSG_NAMED_VALUE_FLOAT)
 PREFLIGHT_CALIBRATION_LEVEL = 2  # param5 of MAV_CMD_PREFLIGHT_CALIBRATION: board level calibration
 _TOLERANCE_NS = 1_000_000  # a tick this close to the interval counts as on time (grid jitter)
+MESSAGE_ID_MAX = 2**24 - 1  # MAVLink 2 message ids are 24 bits
+INTERVAL_US_MAX = 2**31 - 1  # MESSAGE_INTERVAL.interval_us is int32
+
+
+def whole_number(value: float, minimum: int, maximum: int) -> int | None:
+    """value as an int when it is a finite whole number in [minimum, maximum]; None otherwise (NaN, inf, 2.5)."""
+    if not math.isfinite(value) or value != math.floor(value) or not minimum <= value <= maximum:
+        return None
+    return int(value)
 
 
 @dataclass
@@ -56,7 +70,7 @@ class MessageIntervals:
 
     def set(self, message_id: int, interval_us: int) -> int:
         """MAV_CMD_SET_MESSAGE_INTERVAL: returns the MAV_RESULT."""
-        if message_id not in TICK_MESSAGES or interval_us < -1:
+        if message_id not in TICK_MESSAGES or not -1 <= interval_us <= INTERVAL_US_MAX:
             return MAV_RESULT_DENIED
         if interval_us == 0:
             self.intervals_us.pop(message_id, None)
@@ -86,9 +100,11 @@ class MessageIntervals:
 
 
 class Commands:
-    """COMMAND_LONG handling: ``handle(command, params)`` returns the MAV_RESULT for the COMMAND_ACK.
+    """COMMAND_LONG and COMMAND_INT handling: ``handle(command, params)`` returns the MAV_RESULT for the COMMAND_ACK.
 
+    params: the seven command parameters as floats (COMMAND_INT's x and y as floats of their int32s).
     request_message(message_id, params) -> MAV_RESULT sends one message now (mavlink_out provides it);
+    it gets params 2-7, already checked for MESSAGE_INTERVAL (param2: a 16-bit message id).
     level_calibration() -> MAV_RESULT runs the level trim (None: not available -> UNSUPPORTED).
     """
 
@@ -103,15 +119,25 @@ class Commands:
         self._level_calibration = level_calibration
 
     def handle(self, command: int, params: Sequence[float]) -> int:
-        p = list(params) + [0.0] * (7 - len(params))
+        p = [float(v) for v in params][:7]
+        p += [0.0] * (7 - len(p))
         if command == MAV_CMD_SET_MESSAGE_INTERVAL:
-            if p[0] != int(p[0]) or p[1] != int(p[1]):
+            message_id = whole_number(p[0], 0, MESSAGE_ID_MAX)
+            interval_us = whole_number(p[1], -1, INTERVAL_US_MAX)
+            if message_id is None or interval_us is None:
+                logger.debug("SET_MESSAGE_INTERVAL %r, %r: not a message id and an interval", p[0], p[1])
                 return MAV_RESULT_DENIED
-            return self.intervals.set(int(p[0]), int(p[1]))
+            return self.intervals.set(message_id, interval_us)
         if command == MAV_CMD_REQUEST_MESSAGE:
-            if p[0] != int(p[0]):
+            message_id = whole_number(p[0], 0, MESSAGE_ID_MAX)
+            if message_id is None:
                 return MAV_RESULT_DENIED
-            return self._request_message(int(p[0]), p[1:])
+            if message_id == MSG_MESSAGE_INTERVAL:
+                of = whole_number(p[1], 0, 2**16 - 1)  # MESSAGE_INTERVAL.message_id is uint16
+                if of is None:
+                    return MAV_RESULT_DENIED
+                return self._request_message(message_id, [float(of), *p[2:]])
+            return self._request_message(message_id, p[1:])
         if command == MAV_CMD_PREFLIGHT_CALIBRATION:
             others = p[:4] + p[5:7]
             if p[4] == PREFLIGHT_CALIBRATION_LEVEL and not any(others) and self._level_calibration is not None:
@@ -133,4 +159,5 @@ __all__ = [
     "MAV_RESULT_UNSUPPORTED",
     "MessageIntervals",
     "TICK_MESSAGES",
+    "whole_number",
 ]

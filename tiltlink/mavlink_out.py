@@ -25,6 +25,12 @@ and this module owns everything after that:
   the wall clock, +1 per message), and a message received counts only when signed with that key,
   newer than its stream's last one (``_SigningMAVLink``); the others are counted in
   ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
+* **No packet stops the loop** (issue 16). poll() handles input for at most ``_POLL_BUDGET_NS``
+  (and ``_MAX_MESSAGES_PER_POLL`` messages); what is left waits in the socket for the next tick
+  (a flood is shed by the kernel, not by the attitude). A handler that raises is logged (one line,
+  at most one per 10 s), counted in ``counters.input_errors`` and answered (COMMAND_ACK FAILED,
+  or the parameter's unchanged PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once
+  (``ParamTable.begin_batch``). A ``udpin:`` port another process has bound is an error, not shared.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.commands import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
     MAV_RESULT_TEMPORARILY_REJECTED,
     MSG_ATTITUDE,
     MSG_ATTITUDE_QUATERNION,
@@ -62,7 +69,7 @@ from tiltlink.commands import (
 )
 from tiltlink.config import MavlinkSettings
 from tiltlink.errors import OutputError
-from tiltlink.params import ParamTable
+from tiltlink.params import LogThrottle, ParamTable
 from tiltlink.samples import TickBatch
 from tiltlink.signing import load_signing_key, signing_timestamp_now
 from tiltlink.vibration import VibrationReport
@@ -86,6 +93,10 @@ _SERIAL_HOLDOFF_S = 1.0  # after a serial write timeout, skip serial writes for 
 _ERROR_LOG_INTERVAL_S = 10.0  # at most one log line per this interval for write/read errors
 _TCP_CONNECT_TIMEOUT_S = 0.2  # a tcp: (client) connect attempt never stalls the main loop longer than this
 _MAX_MESSAGES_PER_POLL = 1000  # poll() stops draining after this many, so a flood cannot stall the loop
+_POLL_BUDGET_NS = 4_000_000  # ... or after this long (a fifth of a 50 Hz tick); the rest waits for the next poll
+_PARAM_REQUEST_KINDS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
+_COMMAND_KINDS = ("COMMAND_LONG", "COMMAND_INT")
+_HANDLED_KINDS = frozenset((*_PARAM_REQUEST_KINDS, *_COMMAND_KINDS))
 
 # Outcomes of one write.
 _SENT = "sent"
@@ -111,6 +122,9 @@ class MavlinkCounters:
     link_down: int = 0  # messages not written because the serial port or TCP peer was gone (reconnecting)
     reconnects: int = 0  # times a lost (or missing at start) serial port or TCP peer was connected again
     signature_rejected: int = 0  # signing on: messages ignored (unsigned, wrong key or replayed)
+    input_errors: int = 0  # received messages whose handler raised (logged, answered FAILED; the loop goes on)
+    params_refused: int = 0  # PARAM_SETs refused (out of range, not a REAL32, not from a GCS, config check)
+    polls_over_budget: int = 0  # polls that stopped at the time or message budget with input still waiting
 
 
 class _Link:
@@ -228,6 +242,32 @@ def _bounded_tcp_class(mavutil: Any) -> type:
             self.port.setsockopt(socket.SOL_TCP, socket.TCP_NODELAY, 1)
 
     return BoundedTcp
+
+
+def _refuse_shared_udp_port(connect: str) -> None:
+    """Raises OutputError if another socket has the ``udpin:``/``udp:`` address bound (issue 16).
+
+    pymavlink binds with SO_REUSEADDR, so a second tiltlink (or anything else binding that way)
+    would share the port without an error, each getting some of the datagrams. A bind without
+    SO_REUSEADDR fails when the address is taken; pymavlink then binds it, and _connect clears
+    SO_REUSEADDR on that socket so that no later one shares it either.
+    """
+    host, sep, port = connect.split(":", 1)[1].rpartition(":")
+    if not sep or not port.isdigit():
+        return  # malformed: pymavlink's own error names it
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, int(port)))
+    except OverflowError:
+        return  # a port beyond 65535: pymavlink's own error names it
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE:
+            return  # not ours to judge (a name that does not resolve...): pymavlink reports it
+        raise OutputError(
+            f"[mavlink] connect = {connect!r}: cannot open: UDP port {port} is already in use by another process"
+        ) from exc
+    finally:
+        probe.close()
 
 
 def _one_line(exc: BaseException) -> str:
@@ -403,6 +443,9 @@ class MavlinkOutput:
         self._tick_period_us = 0
         self._reconnect_at_s = 0.0  # while the link is down: when to try again
         self._reconnect_delay_s = settings.reconnect_min_s
+        self._listed: set[tuple[int, int]] = set()  # sources whose PARAM_REQUEST_LIST this poll answered
+        self._input_log = LogThrottle()  # handler failures
+        self._refused_log = LogThrottle()  # refused PARAM_SETs
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -489,6 +532,8 @@ class MavlinkOutput:
                     connect[4:], source_system=system_id, source_component=component_id, retries=0
                 )
             else:  # retries=0: one TCP connect attempt, not pymavlink's default of 3 with a print and 1 s sleep each
+                if connect.startswith(("udpin:", "udp:")):
+                    _refuse_shared_udp_port(connect)
                 conn = mavutil.mavlink_connection(
                     connect, source_system=system_id, source_component=component_id, retries=0, autoreconnect=False
                 )
@@ -501,6 +546,7 @@ class MavlinkOutput:
             conn.port.write_timeout = self._settings.serial_write_timeout_s
         elif isinstance(conn, mavutil.mavudp) and conn.udp_server:
             kind = "udp_server"
+            conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 0)  # and nobody binds it after us
         elif isinstance(conn, mavutil.mavudp) and not conn.broadcast:
             kind = "udp_client"
             host, port = conn.destination_addr
@@ -581,7 +627,25 @@ class MavlinkOutput:
             link = self._link
             if link is None:
                 return  # pending STATUSTEXTs wait for the link
-        for _ in range(_MAX_MESSAGES_PER_POLL):
+        params = self._params
+        if params is not None:
+            params.begin_batch()  # the poll's parameter sets reach the running process once, at the end
+        self._listed.clear()
+        try:
+            self._drain(link)
+        finally:
+            if params is not None:
+                self._end_batch(params)
+        if self._link is not None:
+            self._flush_statustext()
+
+    def _drain(self, link: _Link) -> None:
+        """Reads and handles messages until none is waiting, or the poll's message or time budget is spent."""
+        deadline_ns = time.monotonic_ns() + _POLL_BUDGET_NS
+        for n in range(_MAX_MESSAGES_PER_POLL + 1):
+            if n == _MAX_MESSAGES_PER_POLL or (n and time.monotonic_ns() >= deadline_ns):
+                self.counters.polls_over_budget += 1  # the rest waits for the next poll (or is shed by the kernel)
+                return
             try:
                 msg = link.recv()
             except OSError as exc:
@@ -589,35 +653,81 @@ class MavlinkOutput:
                 self._log_error("read", _one_line(exc))
                 if self._reconnectable:
                     self._link_lost(_one_line(exc))
-                    return
-                break
+                return
+            except Exception as exc:  # noqa: BLE001 - pymavlink's parser on hostile bytes: never stops the loop
+                self._input_failed(None, exc)
+                continue
             if link.lost:
                 self._link_lost(link.last_error)
                 return
             if msg is None:
-                break
+                return
             self.counters.received += 1
-            if self._signing_key is not None and msg.get_type() == "BAD_DATA" and msg.reason == "Invalid signature":
+            try:
+                self._handle(msg)
+            except Exception as exc:  # noqa: BLE001 - one message's handler must never stop the loop (issue 16)
+                self._input_failed(msg, exc)
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            if self._signing_key is not None and msg.reason == "Invalid signature":
                 self._signature_rejected()
-                continue
-            if msg.get_type() == "HEARTBEAT":
-                if msg.type == mavlink2.MAV_TYPE_GCS:
-                    self._gcs_sources.add((msg.get_srcSystem(), msg.get_srcComponent()))
-                self._on_heartbeat(msg)
-            else:
-                self._dispatch(msg)
-        self._flush_statustext()
+        elif kind == "HEARTBEAT":
+            if msg.type == mavlink2.MAV_TYPE_GCS:
+                self._gcs_sources.add((msg.get_srcSystem(), msg.get_srcComponent()))
+            self._on_heartbeat(msg)
+        elif kind in _HANDLED_KINDS:
+            self._dispatch(msg)
+
+    def _end_batch(self, params: ParamTable) -> None:
+        try:
+            params.end_batch()
+        except Exception as exc:  # noqa: BLE001 - applying a set failed: the table is back as it was
+            self._input_failed(None, exc)
+            for index in range(params.count):  # what every GCS was told is not what runs: correct it
+                self._send_param(index)
+
+    def _input_failed(self, msg: Any | None, exc: Exception) -> None:
+        """A handler (or the parser) raised: logged (one line, rate-limited), counted, answered; never raised."""
+        self.counters.input_errors += 1
+        kind = msg.get_type() if msg is not None else "input"
+        source = f" from {msg.get_srcSystem()}/{msg.get_srcComponent()}" if msg is not None else ""
+        if self._input_log.due():
+            logger.error(
+                "MAVLink %s%s: handling failed, ignored: %s: %s%s",
+                kind,
+                source,
+                type(exc).__name__,
+                _one_line(exc),
+                self._input_log.suffix(),
+            )
+        logger.debug("MAVLink %s%s: handler traceback", kind, source, exc_info=exc)
+        if msg is None:
+            return
+        try:
+            if kind in _COMMAND_KINDS:
+                self._ack(msg, MAV_RESULT_FAILED)
+            elif kind == "PARAM_SET" and self._params is not None:
+                index = self._params.index_of(_param_name(msg.param_id))
+                if index is not None:
+                    self._send_param(index)
+        except Exception as answer_exc:  # noqa: BLE001 - the answer failed too (counted above): nothing more to do
+            logger.debug("MAVLink %s: the answer failed too: %s", kind, _one_line(answer_exc))
 
     # ------------------------------------------------------------------ services (params, commands)
 
     def attach(self, params: ParamTable | None, commands: Commands | None, tick_period_us: int = 0) -> None:
-        """Answers the parameter protocol from params and COMMAND_LONG from commands, in poll()."""
+        """Answers the parameter protocol from params and COMMAND_LONG/COMMAND_INT from commands, in poll()."""
         self._params = params
         self._commands = commands
         self._tick_period_us = tick_period_us
         early, self._early = list(self._early), deque(maxlen=_EARLY_REQUESTS)
         for msg in early:  # late rather than never: a GCS that asked during start-up gets its answer
-            self._dispatch(msg)
+            try:
+                self._dispatch(msg)
+            except Exception as exc:  # noqa: BLE001 - as in poll(): never stops the loop
+                self._input_failed(msg, exc)
 
     def update_settings(self, settings: MavlinkSettings) -> None:
         """Run-time changes (message switches, thresholds); the connection and ids stay as opened."""
@@ -654,13 +764,13 @@ class MavlinkOutput:
         return source[0] == self.system_id or is_gcs
 
     def _dispatch(self, msg: Any) -> None:
-        """Answers the parameter protocol and COMMAND_LONG addressed to us (params: also component 0)."""
+        """Answers the parameter protocol and COMMAND_LONG/COMMAND_INT addressed to us (params: also component 0)."""
         kind = msg.get_type()
-        if kind not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "COMMAND_LONG"):
+        if kind not in _HANDLED_KINDS:
             return
         if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.system_id, self._settings.component_id):
             return  # our own, echoed back by a router
-        is_command = kind == "COMMAND_LONG"
+        is_command = kind in _COMMAND_KINDS
         if not self._addressed_to_us(msg.target_system, msg.target_component, broadcast_component=not is_command):
             return
         if is_command:
@@ -674,6 +784,10 @@ class MavlinkOutput:
             self._early.append(msg)
             return
         if kind == "PARAM_REQUEST_LIST":
+            source = (msg.get_srcSystem(), msg.get_srcComponent())
+            if source in self._listed:
+                return  # asked again within one poll: the list just sent answers both
+            self._listed.add(source)
             for index in range(params.count):
                 self._send_param(index)
             return
@@ -683,17 +797,36 @@ class MavlinkOutput:
         if index is None:
             return  # not ours: with a broadcast target another component may own it
         if kind == "PARAM_SET":
-            name = params.get(index)[0]
-            if self._may_change(msg):
-                params.set(name, float(msg.param_value))
-            else:
-                logger.warning("PARAM_SET %s from system %d refused (not a GCS)", name, msg.get_srcSystem())
+            self._param_set(params, index, msg)
         self._send_param(index)  # PARAM_SET: the value now, changed or (refused) unchanged
 
+    def _param_set(self, params: ParamTable, index: int, msg: Any) -> None:
+        name = params.get(index)[0]
+        if not self._may_change(msg):
+            reason = f"from system {msg.get_srcSystem()}, not a GCS"
+        elif msg.param_type != mavlink2.MAV_PARAM_TYPE_REAL32:  # ours are all REAL32: another type's bytes
+            reason = f"param_type {msg.param_type}, not MAV_PARAM_TYPE_REAL32 ({mavlink2.MAV_PARAM_TYPE_REAL32})"
+        else:
+            outcome = params.set(name, float(msg.param_value))
+            assert outcome is not None  # index came from the table
+            if outcome.accepted:
+                return
+            reason = outcome.reason
+        self.counters.params_refused += 1
+        if self._refused_log.due():
+            logger.warning("PARAM_SET %s = %r refused: %s%s", name, msg.param_value, reason, self._refused_log.suffix())
+
     def _on_command(self, msg: Any) -> None:
+        """COMMAND_LONG or COMMAND_INT (x and y, int32, as param5 and param6) -> COMMAND_ACK."""
         assert self._commands is not None
-        params7 = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        if msg.get_type() == "COMMAND_INT":
+            params7 = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        else:
+            params7 = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         result = self._commands.handle(msg.command, params7) if self._may_change(msg) else MAV_RESULT_DENIED
+        self._ack(msg, result)
+
+    def _ack(self, msg: Any, result: int) -> None:
         _, mav = self._require_open()
         self._send(mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
 

@@ -7,13 +7,19 @@ and then against the whole config (``Config.validate`` and ``check_sample_rate``
 leaves everything unchanged (the caller answers with the unchanged value, as the protocol wants).
 
 No pymavlink here: ``mavlink_out`` encodes and decodes, this module holds the table and the rules.
-Persistence writes accepted values back to the config file with tomlkit, keeping its comments.
+Persistence writes accepted values back to the config file with tomlkit, keeping its comments;
+``Persister`` writes at most once per ``PERSIST_MIN_INTERVAL_S`` and the rest on ``flush()``.
+
+A flood of sets must not rebuild the filters once per set (issue 16): between ``begin_batch()``
+and ``end_batch()`` (one MAVLink poll) each set is checked and answered at once, but the running
+process is told once, at the end, of the parameters whose value changed (the last value wins).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +32,8 @@ from tiltlink.errors import ConfigError, OutputError
 logger = logging.getLogger(__name__)
 
 PARAM_ID_MAX_BYTES = 16  # PARAM_VALUE.param_id is char[16]
+PERSIST_MIN_INTERVAL_S = 2.0  # persisted parameter sets: at most one config file write per this interval
+_LOG_INTERVAL_NS = 10_000_000_000  # accepted changes and failed writes: at most one log line per 10 s
 
 
 @dataclass(frozen=True)
@@ -77,18 +85,42 @@ class SetOutcome:
     reason: str  # why it was refused; "" when accepted
 
 
+class LogThrottle:
+    """At most one log line per interval; the lines held back are counted into the next one."""
+
+    def __init__(self, interval_ns: int = _LOG_INTERVAL_NS) -> None:
+        self._interval_ns = interval_ns
+        self._last_ns: int | None = None
+        self.held = 0  # lines not logged since the last one
+
+    def due(self) -> bool:
+        """Whether a line may be logged now (if not, it is counted in ``held``)."""
+        now = time.monotonic_ns()
+        if self._last_ns is not None and now - self._last_ns < self._interval_ns:
+            self.held += 1
+            return False
+        self._last_ns = now
+        return True
+
+    def suffix(self) -> str:
+        """ " (N more since the last report)" for the line being logged, and resets the count."""
+        held, self.held = self.held, 0
+        return f" ({held} more since the last report)" if held else ""
+
+
 class ParamTable:
     """The parameters over a current Config. ``set`` validates and, if accepted, replaces ``config``.
 
-    ``on_change(config, spec)`` is called after every accepted set that changed a value, so the
-    running process can apply it at once.
+    ``on_change(config, specs)`` is called after an accepted set that changed a value (outside a
+    batch), or once at ``end_batch()`` with every parameter whose value differs from the batch's
+    start, so the running process can apply it at once.
     """
 
     def __init__(
         self,
         config: Config,
         sample_rate_hz: float,
-        on_change: Callable[[Config, ParamSpec], None] | None = None,
+        on_change: Callable[[Config, tuple[ParamSpec, ...]], None] | None = None,
         specs: tuple[ParamSpec, ...] = PARAMS,
     ) -> None:
         for spec in specs:
@@ -99,6 +131,8 @@ class ParamTable:
         self.specs = specs
         self._on_change = on_change
         self._index = {spec.name: i for i, spec in enumerate(specs)}
+        self._batch_start: Config | None = None  # the config at begin_batch(); None outside a batch
+        self._change_log = LogThrottle()
 
     @property
     def count(self) -> int:
@@ -120,23 +154,51 @@ class ParamTable:
         spec = self.specs[index]
         old = as_real32(param_value(spec, self.config))
         reason = self._check(spec, value)
-        if reason:
-            logger.warning("parameter %s = %r refused: %s", spec.name, value, reason)
+        if reason:  # logged by the caller, which knows where the set came from (and rate-limits)
             return SetOutcome(index, old, False, reason)
         new_value = self._coerce(spec, value)
+        if new_value == getattr(getattr(self.config, spec.section), spec.key):
+            return SetOutcome(index, old, True, "")  # unchanged: nothing to check again or apply
         try:
             new_config = replace(self.config, **{spec.section: {spec.key: new_value}})
             new_config.check_sample_rate(self.sample_rate_hz)
         except ConfigError as exc:
-            logger.warning("parameter %s = %r refused: %s", spec.name, value, exc)
             return SetOutcome(index, old, False, str(exc))
-        changed = new_config != self.config
         self.config = new_config
-        if changed:
-            logger.info("parameter %s = %s (%s)", spec.name, new_value, spec.config_key)
-            if self._on_change is not None:
-                self._on_change(new_config, spec)
+        if self._batch_start is None:
+            self._changed((spec,))
         return SetOutcome(index, as_real32(param_value(spec, new_config)), True, "")
+
+    def begin_batch(self) -> None:
+        """From now until end_batch(), accepted sets change ``config`` but call on_change only at the end."""
+        if self._batch_start is None:
+            self._batch_start = self.config
+
+    def end_batch(self) -> None:
+        """Calls on_change once for the parameters that differ from the batch's start (none: no call).
+
+        If on_change raises, ``config`` goes back to what it was at the batch's start (what the
+        running process still has) and the error propagates.
+        """
+        start, self._batch_start = self._batch_start, None
+        if start is None or start is self.config:
+            return
+        specs = tuple(s for s in self.specs if param_value(s, start) != param_value(s, self.config))
+        if not specs:
+            self.config = start  # toggled and back: the very same config the process runs with
+            return
+        try:
+            self._changed(specs)
+        except BaseException:
+            self.config = start
+            raise
+
+    def _changed(self, specs: tuple[ParamSpec, ...]) -> None:
+        if self._change_log.due():
+            changes = ", ".join(f"{s.name} = {param_value(s, self.config):g} ({s.config_key})" for s in specs)
+            logger.info("parameter %s%s", changes, self._change_log.suffix())
+        if self._on_change is not None:
+            self._on_change(self.config, specs)
 
     @staticmethod
     def _check(spec: ParamSpec, value: float) -> str:
@@ -174,9 +236,70 @@ def persist_settings(path: str | Path, changes: Mapping[tuple[str, str], float |
         raise OutputError(f"{path}: cannot write the config file: {exc.strerror or exc}") from exc
 
 
-def config_change(spec: ParamSpec, config: Config) -> dict[tuple[str, str], float | int | bool]:
-    """The one (section, key) -> value a parameter set wrote into config, for persist_settings."""
-    return {(spec.section, spec.key): getattr(getattr(config, spec.section), spec.key)}
+def config_change(specs: tuple[ParamSpec, ...], config: Config) -> dict[tuple[str, str], float | int | bool]:
+    """The (section, key) -> value that parameter sets wrote into config, for persist_settings."""
+    return {(s.section, s.key): getattr(getattr(config, s.section), s.key) for s in specs}
 
 
-__all__ = ["PARAMS", "ParamSpec", "ParamTable", "SetOutcome", "as_real32", "config_change", "persist_settings"]
+class Persister:
+    """Writes parameter changes to the config file at most once per ``min_interval_s``; ``flush()`` writes the rest.
+
+    A flood of sets would otherwise write the file once per set (issue 16). ``note`` keeps the
+    newest value per key; ``write_due`` writes when the interval since the last write has passed
+    (the first change is written at once); ``flush`` (at exit, SIGTERM included) writes what is
+    left, so the file ends with the last accepted values. A failed write is logged (at most once
+    per 10 s) and kept for the next attempt.
+    """
+
+    def __init__(self, path: str | Path, min_interval_s: float = PERSIST_MIN_INTERVAL_S) -> None:
+        self.path = Path(path)
+        self._min_interval_ns = round(min_interval_s * 1e9)
+        self._pending: dict[tuple[str, str], float | int | bool] = {}
+        self._last_write_ns: int | None = None
+        self._error_log = LogThrottle()
+        self.writes = 0  # successful writes of the file
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._pending)
+
+    def note(self, changes: Mapping[tuple[str, str], float | int | bool]) -> None:
+        self._pending.update(changes)
+
+    def write_due(self) -> None:
+        """Writes the pending changes if the last write was at least min_interval_s ago."""
+        if not self._pending:
+            return
+        now = time.monotonic_ns()
+        if self._last_write_ns is not None and now - self._last_write_ns < self._min_interval_ns:
+            return
+        self._write(now)
+
+    def flush(self) -> None:
+        """Writes whatever is pending now (the end of the run)."""
+        if self._pending:
+            self._write(time.monotonic_ns())
+
+    def _write(self, now_ns: int) -> None:
+        self._last_write_ns = now_ns  # a failing disk is retried once per interval, not once per call
+        try:
+            persist_settings(self.path, self._pending)
+        except OutputError as exc:
+            if self._error_log.due():
+                logger.warning("%s%s", exc, self._error_log.suffix())
+            return
+        self._pending = {}
+        self.writes += 1
+
+
+__all__ = [
+    "PARAMS",
+    "LogThrottle",
+    "ParamSpec",
+    "ParamTable",
+    "Persister",
+    "SetOutcome",
+    "as_real32",
+    "config_change",
+    "persist_settings",
+]

@@ -29,10 +29,10 @@ from tiltlink import commands as cmd
 from tiltlink.commands import Commands
 from tiltlink.config import Config, SensorSettings
 from tiltlink.drivers import Driver, DriverError, create_driver
-from tiltlink.errors import ConfigError, InputError, OutputError
+from tiltlink.errors import ConfigError, InputError
 from tiltlink.health import Event, Health
 from tiltlink.mavlink_out import MavlinkOutput
-from tiltlink.params import ParamSpec, ParamTable, config_change, persist_settings
+from tiltlink.params import ParamSpec, ParamTable, Persister, config_change
 from tiltlink.pipeline import Pipeline, PipelineCounters
 from tiltlink.rerun_log import RerunLogger
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
@@ -129,7 +129,7 @@ def run(
                         down_reason = sensor.error
                         summary.sensor_lost += 1
                         _announce(mav, rerun, now, Event("critical", _lost_text(down_reason)))
-                    mav.poll()
+                    _poll(mav, services)
                     continue
                 # Connected (again): a fresh pipeline, settled on its first sample, on the same time_boot epoch.
                 current = services.params.config if services is not None else config
@@ -219,9 +219,11 @@ def run(
                 if gap_event is not None:
                     log.warning("%s", gap_event.text)
                     rerun.event(now, "warning", gap_event.text)
-            mav.poll()
+            _poll(mav, services)
             line.update(now, pipeline, health)
         line.finish()
+        if services is not None:
+            services.close()
         if notifier is not None:
             notifier.stopping()
             notifier.close()
@@ -304,6 +306,13 @@ def frozen_heap() -> Iterator[None]:
 
 
 _DOWN_POLL_S = 0.02  # while the sensor is down, the loop wakes this often (MAVLink poll, heartbeats)
+
+
+def _poll(mav: MavlinkOutput, services: _Services | None) -> None:
+    """MAVLink input (bounded in time, never raises for a packet), then any held-back parameter write."""
+    mav.poll()
+    if services is not None:
+        services.after_poll()
 
 
 def _read_s(settings: SensorSettings, pipeline: Pipeline, last_sample_ns: int | None, rate_hz: float) -> float:
@@ -604,6 +613,7 @@ class _Services:
         self._recent: deque[np.ndarray] = deque()
         self._recent_samples = 0
         self._window = max(1, round(self._LEVEL_WINDOW_S * sample_rate_hz))
+        self._persister = Persister(self._config_path) if self._config_path is not None else None
         self.params = ParamTable(config, sample_rate_hz, on_change=self._apply)
         self.commands = Commands(mav.intervals, mav.request_message, self._level)
         mav.attach(self.params, self.commands, tick_period_us=pipeline.tick_period_ns // 1000)
@@ -626,16 +636,24 @@ class _Services:
         while self._recent and self._recent_samples - len(self._recent[0]) >= self._window:
             self._recent_samples -= len(self._recent.popleft())
 
-    def _apply(self, config: Config, spec: ParamSpec) -> None:
+    def _apply(self, config: Config, specs: tuple[ParamSpec, ...]) -> None:
         self._pipeline.reconfigure(config)
         self._mav.update_settings(config.mavlink)
         self._mav.set_tick_period_us(self._pipeline.tick_period_ns // 1000)
         self._health.settings = config.mavlink
-        if config.mavlink.persist_params and self._config_path is not None:
-            try:
-                persist_settings(self._config_path, config_change(spec, config))
-            except OutputError as exc:
-                log.warning("%s", exc)
+        if self._persister is not None and config.mavlink.persist_params:
+            self._persister.note(config_change(specs, config))
+            self._persister.write_due()
+
+    def after_poll(self) -> None:
+        """Writes persisted parameter sets held back by the rate limit, once it allows."""
+        if self._persister is not None:
+            self._persister.write_due()
+
+    def close(self) -> None:
+        """The end of the run (SIGTERM included): the last accepted parameter values reach the file."""
+        if self._persister is not None:
+            self._persister.flush()
 
     def _level(self) -> int:
         """MAV_CMD_PREFLIGHT_CALIBRATION, board level: the trim that makes the vehicle read level now."""

@@ -89,3 +89,79 @@ class GcsPeer:
                 if predicate(msg):
                     return msg
         return None
+
+
+_ATTITUDE_ID = mavlink2.MAVLINK_MSG_ID_ATTITUDE.to_bytes(3, "little")
+
+
+class AttitudeWatch:
+    """A GCS socket that keeps up with a flood: ATTITUDE arrivals (time, time_boot_ms), the rest parsed on demand.
+
+    tiltlink writes a tick's messages in one datagram, ATTITUDE first; only those datagrams (and
+    HEARTBEATs, to learn tiltlink's port) are parsed by pymavlink while ``parse_all`` is off, so
+    that thousands of PARAM_VALUE/COMMAND_ACK answers a second cannot make the test the bottleneck.
+    """
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.01)
+        self.port = self.sock.getsockname()[1]
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.mav = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        self.peer: tuple[str, int] | None = None
+        self.attitude: list[tuple[float, int]] = []  # (arrival, monotonic s; time_boot_ms)
+        self.other_datagrams = 0
+        self.parse_all = False
+        self.messages: list[Any] = []  # with parse_all: every message but ATTITUDE
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> AttitudeWatch:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def send(self, msg: Any) -> None:
+        assert self.peer is not None, "no datagram from tiltlink yet"
+        self.sock.sendto(msg.pack(self.mav), self.peer)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def pump(self, seconds: float) -> None:
+        """Reads for this long (at least one read)."""
+        end = time.monotonic() + seconds
+        while True:
+            try:
+                data, address = self.sock.recvfrom(65535)
+            except TimeoutError:
+                data = b""
+            now = time.monotonic()
+            if data:
+                self.peer = address
+                self._datagram(data, now)
+            if now >= end:
+                return
+
+    def _datagram(self, data: bytes, now: float) -> None:
+        is_attitude = data[:1] == b"\xfd" and data[7:10] == _ATTITUDE_ID
+        is_heartbeat = data[:1] == b"\xfd" and data[7:10] == b"\0\0\0"
+        if not (is_attitude or is_heartbeat or self.parse_all):
+            self.other_datagrams += 1
+            return
+        for msg in self.parser.parse_buffer(data) or []:
+            kind = msg.get_type()
+            if kind == "ATTITUDE":
+                self.attitude.append((now, msg.time_boot_ms))
+            elif kind != "BAD_DATA" and self.parse_all:
+                self.messages.append(msg)
+
+    def wait_attitude(self, timeout_s: float = 20.0) -> bool:
+        """Pumps until an ATTITUDE has arrived (tiltlink is up and valid) or timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while not self.attitude and time.monotonic() < deadline:
+            self.pump(0.05)
+        return bool(self.attitude)

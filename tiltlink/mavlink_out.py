@@ -26,7 +26,7 @@ and this module owns everything after that:
   newer than its stream's last one (``_SigningMAVLink``); the others are counted in
   ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
 * **No packet stops the loop** (issue 16). poll() handles input for at most ``_POLL_BUDGET_NS``
-  (and ``_MAX_MESSAGES_PER_POLL`` messages); what is left waits in the socket for the next tick
+  (40 % of a tick, 1-8 ms) and ``_MAX_MESSAGES_PER_POLL`` messages; the rest waits in the socket
   (a flood is shed by the kernel, not by the attitude). A handler that raises is logged (one line,
   at most one per 10 s), counted in ``counters.input_errors`` and answered (COMMAND_ACK FAILED,
   or the parameter's unchanged PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once
@@ -93,7 +93,7 @@ _SERIAL_HOLDOFF_S = 1.0  # after a serial write timeout, skip serial writes for 
 _ERROR_LOG_INTERVAL_S = 10.0  # at most one log line per this interval for write/read errors
 _TCP_CONNECT_TIMEOUT_S = 0.2  # a tcp: (client) connect attempt never stalls the main loop longer than this
 _MAX_MESSAGES_PER_POLL = 1000  # poll() stops draining after this many, so a flood cannot stall the loop
-_POLL_BUDGET_NS = 4_000_000  # ... or after this long (a fifth of a 50 Hz tick); the rest waits for the next poll
+_POLL_BUDGET_NS = (1_000_000, 8_000_000)  # ... or after 40 % of a tick period, within these bounds; the rest waits
 _PARAM_REQUEST_KINDS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 _COMMAND_KINDS = ("COMMAND_LONG", "COMMAND_INT")
 _HANDLED_KINDS = frozenset((*_PARAM_REQUEST_KINDS, *_COMMAND_KINDS))
@@ -641,7 +641,8 @@ class MavlinkOutput:
 
     def _drain(self, link: _Link) -> None:
         """Reads and handles messages until none is waiting, or the poll's message or time budget is spent."""
-        deadline_ns = time.monotonic_ns() + _POLL_BUDGET_NS
+        low, high = _POLL_BUDGET_NS
+        deadline_ns = time.monotonic_ns() + min(high, max(low, self._tick_period_us * 400))  # 40 % of a tick
         for n in range(_MAX_MESSAGES_PER_POLL + 1):
             if n == _MAX_MESSAGES_PER_POLL or (n and time.monotonic_ns() >= deadline_ns):
                 self.counters.polls_over_budget += 1  # the rest waits for the next poll (or is shed by the kernel)
@@ -788,8 +789,8 @@ class MavlinkOutput:
             if source in self._listed:
                 return  # asked again within one poll: the list just sent answers both
             self._listed.add(source)
-            for index in range(params.count):
-                self._send_param(index)
+            _, mav = self._require_open()
+            self._send_together([self._param_value(mav, index) for index in range(params.count)])
             return
         index = params.index_of(_param_name(msg.param_id))
         if kind == "PARAM_REQUEST_READ" and msg.param_index >= 0:
@@ -836,14 +837,14 @@ class MavlinkOutput:
             self._send_param(index)
 
     def _send_param(self, index: int) -> None:
-        assert self._params is not None
         _, mav = self._require_open()
+        self._send(self._param_value(mav, index))
+
+    def _param_value(self, mav: mavlink2.MAVLink, index: int) -> Any:
+        assert self._params is not None
         name, value = self._params.get(index)
-        self._send(
-            mav.param_value_encode(
-                name.encode("ascii"), value, mavlink2.MAV_PARAM_TYPE_REAL32, self._params.count, index
-            )
-        )
+        count = self._params.count
+        return mav.param_value_encode(name.encode("ascii"), value, mavlink2.MAV_PARAM_TYPE_REAL32, count, index)
 
     def request_message(self, message_id: int, params: Any = ()) -> int:
         """MAV_CMD_REQUEST_MESSAGE: sends one instance of message_id now; returns the MAV_RESULT."""

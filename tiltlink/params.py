@@ -32,6 +32,7 @@ from tiltlink.errors import ConfigError, OutputError
 logger = logging.getLogger(__name__)
 
 PARAM_ID_MAX_BYTES = 16  # PARAM_VALUE.param_id is char[16]
+_CHECKED_MAX = 16  # configs kept by ParamTable's check cache
 PERSIST_MIN_INTERVAL_S = 2.0  # persisted parameter sets: at most one config file write per this interval
 _LOG_INTERVAL_NS = 10_000_000_000  # accepted changes and failed writes: at most one log line per 10 s
 
@@ -132,6 +133,11 @@ class ParamTable:
         self._on_change = on_change
         self._index = {spec.name: i for i, spec in enumerate(specs)}
         self._batch_start: Config | None = None  # the config at begin_batch(); None outside a batch
+        # Sets already checked: (id of the config set on, name, value) -> the checked config. Configs
+        # are interned (an equal one is replaced by the one kept), so a flood toggling between a few
+        # values is checked once per value, not once per set (a whole-config check is ~0.35 ms).
+        self._checked: dict[tuple[int, str, float | int | bool], Config] = {}
+        self._interned: list[Config] = [config]
         self._change_log = LogThrottle()
 
     @property
@@ -159,15 +165,33 @@ class ParamTable:
         new_value = self._coerce(spec, value)
         if new_value == getattr(getattr(self.config, spec.section), spec.key):
             return SetOutcome(index, old, True, "")  # unchanged: nothing to check again or apply
-        try:
-            new_config = replace(self.config, **{spec.section: {spec.key: new_value}})
-            new_config.check_sample_rate(self.sample_rate_hz)
-        except ConfigError as exc:
-            return SetOutcome(index, old, False, str(exc))
+        key = (id(self.config), spec.name, new_value)
+        new_config = self._checked.get(key)
+        if new_config is None:
+            try:
+                new_config = replace(self.config, **{spec.section: {spec.key: new_value}})
+                new_config.check_sample_rate(self.sample_rate_hz)
+            except ConfigError as exc:
+                return SetOutcome(index, old, False, str(exc))
+            new_config = self._intern(key, new_config)
         self.config = new_config
         if self._batch_start is None:
             self._changed((spec,))
         return SetOutcome(index, as_real32(param_value(spec, new_config)), True, "")
+
+    def _intern(self, key: tuple[int, str, float | int | bool], config: Config) -> Config:
+        """The kept config equal to config (or config, now kept); remembers key -> it. Keys name kept configs only."""
+        if len(self._interned) >= _CHECKED_MAX:  # bounded: start again from the current config
+            self._interned, self._checked = [], {}
+        for kept in (self.config, config):  # the base too (a reverted batch may have left an unkept one)
+            if all(known is not kept for known in self._interned):
+                equal = next((known for known in self._interned if known == kept), None)
+                if kept is config and equal is not None:
+                    config = equal
+                else:
+                    self._interned.append(kept)
+        self._checked[(id(self.config), key[1], key[2])] = config
+        return config
 
     def begin_batch(self) -> None:
         """From now until end_batch(), accepted sets change ``config`` but call on_change only at the end."""

@@ -277,6 +277,13 @@ def run(
         summary.mavlink_not_sent,
         summary.gap_lost_samples,
     )
+    log.info(
+        "MAVLink input: received %d messages; handler errors %d; parameter sets refused %d; polls over budget %d",
+        mc.received,
+        mc.input_errors,
+        mc.params_refused,
+        mc.polls_over_budget,
+    )
     if mc.signature_rejected:
         log.info(
             "MAVLink signing: %d received message(s) ignored in all (unsigned, another key or replayed)",
@@ -654,6 +661,8 @@ class _Services:
         """The end of the run (SIGTERM included): the last accepted parameter values reach the file."""
         if self._persister is not None:
             self._persister.flush()
+            if self._persister.writes:
+                log.info("parameter changes written to %s: %d writes", self._persister.path, self._persister.writes)
 
     def _level(self) -> int:
         """MAV_CMD_PREFLIGHT_CALIBRATION, board level: the trim that makes the vehicle read level now."""

@@ -1,0 +1,261 @@
+"""Hostile MAVLink input against a real `tiltlink run` over real UDP (issue 16): fuzz and floods.
+
+tiltlink reads a static tilt from a CSV in real time (every tick valid) and sends to a GCS socket
+(``AttitudeWatch``); ``mavlink_attacker.py``, another process with only pymavlink, sends fuzzed or
+flooding messages to tiltlink's port. Judged: the process never crashes (exit 0 on SIGTERM, no
+traceback, no handler error in its accounting), every tick's ATTITUDE is published (time_boot_ms
+steps of 20 ms), ATTITUDE arrives at 50 Hz +- 5 % with a bounded largest gap, and afterwards every
+parameter read back (PARAM_REQUEST_LIST) is within its ParamSpec range.
+
+These are behaviour tests under load, not micro-benchmarks. The CI forms are reduced (a few
+thousand messages per type, floods of 2000/s) and, on a shared 2-core machine, allow a looser
+largest gap; ``pytest -m long`` runs the issue's figures (100 000 messages per type; 10 000/s
+floods, no gap over 60 ms).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gcs_peer import AttitudeWatch
+from installed import tiltlink_argv
+from pymavlink.dialects.v20 import common as mavlink2
+
+from tiltlink import tilt
+from tiltlink.params import PARAMS
+
+pytestmark = pytest.mark.slow
+
+ATTACKER = Path(__file__).with_name("mavlink_attacker.py")
+RATE_HZ = 400.0
+TICK_MS = 20  # [output] rate_hz = 50
+HANDLED = ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET", "COMMAND_LONG", "COMMAND_INT", "HEARTBEAT")
+CI_GAP_S = 0.25  # CI: the largest ATTITUDE gap allowed on a shared, noisy machine (the long form: 0.06 s)
+
+
+@dataclass
+class Window:
+    """The ATTITUDE stream heard while one attack was being sent."""
+
+    sent: dict[str, int]
+    start: float
+    end: float
+    arrivals: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    boot_ms: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def rate_hz(self) -> float:
+        return (len(self.arrivals) - 1) / (self.arrivals[-1] - self.arrivals[0])
+
+    @property
+    def largest_gap_s(self) -> float:
+        return float(np.diff(np.concatenate([[self.start], self.arrivals, [self.end]])).max())
+
+    def describe(self) -> str:
+        return (
+            f"sent {self.sent} in {self.end - self.start:.2f} s: ATTITUDE {len(self.arrivals)} at "
+            f"{self.rate_hz:.2f} Hz, largest gap {1000 * self.largest_gap_s:.0f} ms"
+        )
+
+
+class Tiltlink:
+    """`tiltlink run` (CSV, static tilt, real time) sending to an AttitudeWatch; attacks sent to its port."""
+
+    def __init__(self, tmp_path: Path, seconds: float, mavlink: str = "") -> None:
+        self.csv, self.config = tmp_path / "static.csv", tmp_path / "tiltlink.toml"
+        m = tilt.gravity_from_roll_pitch(math.radians(3.0), math.radians(-2.0)).tolist()
+        rows = "".join(f"{i / RATE_HZ:.6f},{m[0]!r},{m[1]!r},{m[2]!r}\n" for i in range(int(seconds * RATE_HZ)))
+        self.csv.write_text("time_s,x,y,z\n" + rows)
+        self.config.write_text(
+            f'[sensor]\ndriver = "csv"\n[sensor.csv]\npath = "{self.csv}"\n'
+            "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
+            '[output]\nrate_hz = 50.0\n[rerun]\nsink = "off"\n[mavlink]\n' + mavlink,
+            encoding="utf-8",
+        )
+        self.watch = AttitudeWatch()
+        argv = tiltlink_argv("run", "--config", str(self.config), "--connect", f"udpout:127.0.0.1:{self.watch.port}")
+        self.proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.stderr = ""
+        assert self.watch.wait_attitude(), "no ATTITUDE from tiltlink"
+        assert self.watch.peer is not None
+
+    def attack(self, kinds: str, count: int, rate_per_s: float, seed: int = 1) -> Window:
+        """Runs the attacker (kinds, count per kind, paced at rate_per_s) while listening; the window it was sent in."""
+        assert self.watch.peer is not None
+        argv = [sys.executable, str(ATTACKER), str(self.watch.peer[1]), str(rate_per_s), kinds, str(count), str(seed)]
+        attacker = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+        while attacker.poll() is None:
+            self.watch.pump(0.05)
+            assert self.proc.poll() is None, self.finish()
+        self.watch.pump(0.1)  # what was on its way
+        out = json.loads(attacker.stdout.read().strip().splitlines()[-1])
+        attacker.stdout.close()
+        window = Window(out["sent"], out["start"], out["end"])
+        heard = np.array(self.watch.attitude)
+        # Each tick once, at its first arrival: a REQUEST_MESSAGE for ATTITUDE sends the last one again.
+        _, first = np.unique(heard[:, 1], return_index=True)
+        heard = heard[np.sort(first)]
+        inside = (heard[:, 0] >= window.start) & (heard[:, 0] <= window.end)
+        window.arrivals, window.boot_ms = heard[inside, 0], heard[inside, 1].astype(np.int64)
+        return window
+
+    def read_parameters(self) -> dict[str, float]:
+        """PARAM_REQUEST_LIST as a GCS, answered in full (retried: a datagram may be lost under load)."""
+        self.watch.parse_all = True
+        values: dict[str, float] = {}
+        for _ in range(5):
+            self.watch.messages.clear()
+            self.watch.send(self.watch.mav.param_request_list_encode(1, 191))
+            self.watch.pump(1.0)
+            values.update({m.param_id: m.param_value for m in self.watch.messages if m.get_type() == "PARAM_VALUE"})
+            if len(values) == len(PARAMS):
+                break
+        self.watch.parse_all = False
+        return values
+
+    def finish(self) -> str:
+        """SIGTERM (once), then the process's stderr."""
+        if self.proc.returncode is None:
+            self.proc.send_signal(signal.SIGTERM)
+            _, self.stderr = self.proc.communicate(timeout=30)
+            self.watch.close()
+        return self.stderr
+
+    def input_accounting(self) -> dict[str, int]:
+        line = re.search(
+            r"MAVLink input: received (\d+) messages; handler errors (\d+); parameter sets refused (\d+); "
+            r"polls over budget (\d+)",
+            self.stderr,
+        )
+        assert line, self.stderr
+        return dict(zip(("received", "errors", "refused", "over_budget"), map(int, line.groups())))
+
+
+def _check_attitude(window: Window, max_gap_s: float) -> None:
+    assert len(window.arrivals) >= 20, window.describe()
+    steps = np.diff(window.boot_ms)
+    assert np.all(steps == TICK_MS), (window.describe(), np.unique(steps))  # every tick published, in order
+    assert 47.5 <= window.rate_hz <= 52.5, window.describe()
+    assert window.largest_gap_s <= max_gap_s, window.describe()
+
+
+def _check_parameters(values: dict[str, float]) -> None:
+    assert set(values) == {p.name for p in PARAMS}, values
+    for spec in PARAMS:
+        value = values[spec.name]
+        assert math.isfinite(value) and spec.minimum <= value <= spec.maximum, (spec.name, value)
+        if spec.kind in (int, bool):
+            assert value == round(value), (spec.name, value)
+    assert values["TILT_SEND_ATT"] == 1.0 and values["TILT_RATE_HZ"] == 50.0  # never sent otherwise (attacker)
+
+
+def _clean_exit(link: Tiltlink) -> dict[str, int]:
+    stderr = link.finish()
+    assert link.proc.returncode == 0, stderr
+    assert "Traceback" not in stderr, stderr
+    accounting = link.input_accounting()
+    assert accounting["errors"] == 0, stderr  # every input was handled, none by the last-resort guard
+    print("tiltlink", accounting)
+    return accounting
+
+
+def _fuzz(tmp_path: Path, count: int, rate_per_s: float, max_gap_s: float) -> None:
+    seconds = 30 + len(HANDLED) * count / rate_per_s + 10  # generation, then sending, then the read-back
+    link = Tiltlink(tmp_path, seconds)
+    try:
+        window = link.attack(",".join(HANDLED), count, rate_per_s)
+        values = link.read_parameters()
+    finally:
+        link.finish()
+    print(window.describe())
+    assert window.sent == dict.fromkeys(HANDLED, count)
+    accounting = _clean_exit(link)
+    # Nearly every message reached tiltlink (the kernel may shed a few while the machine is busy).
+    assert accounting["received"] >= 0.8 * len(HANDLED) * count, accounting
+    _check_attitude(window, max_gap_s)
+    _check_parameters(values)
+
+
+def test_fuzzed_fields_of_every_handled_message_never_crash_or_set_out_of_range(tmp_path: Path) -> None:
+    """2000 fuzzed messages of each handled type, interleaved, at 2000/s (CI form)."""
+    _fuzz(tmp_path, count=2000, rate_per_s=2000.0, max_gap_s=CI_GAP_S)
+
+
+@pytest.mark.long
+def test_fuzzed_fields_long(tmp_path: Path) -> None:
+    """The issue's figure: 100 000 fuzzed messages of each handled type, at 4000/s."""
+    _fuzz(tmp_path, count=100_000, rate_per_s=4000.0, max_gap_s=0.06)
+
+
+def _floods(tmp_path: Path, kinds: list[str], count: int, rate_per_s: float, max_gap_s: float, mavlink: str = ""):
+    link = Tiltlink(tmp_path, 30 + len(kinds) * (count / rate_per_s + 5), mavlink)
+    windows = []
+    try:
+        for i, kind in enumerate(kinds):
+            windows.append(link.attack(kind, count, rate_per_s, seed=10 + i))
+        values = link.read_parameters()
+    finally:
+        link.finish()
+    for window in windows:
+        print(window.describe())
+    accounting = _clean_exit(link)
+    for window in windows:
+        _check_attitude(window, max_gap_s)
+    _check_parameters(values)
+    return link, windows, accounting
+
+
+def test_flood_of_each_handled_type_keeps_attitude_at_50_hz(tmp_path: Path) -> None:
+    """2000 messages/s of each handled type in turn (1 s each), then accepted toggling PARAM_SETs (CI form)."""
+    _floods(tmp_path, [f"FLOOD_{k}" for k in HANDLED] + ["TOGGLE"], 2000, 2000.0, CI_GAP_S)
+
+
+@pytest.mark.long
+def test_flood_of_each_handled_type_long(tmp_path: Path) -> None:
+    """The issue's figures: 10 000 messages/s of each handled type for 10 s each; 50 Hz +- 5 %, no gap over 60 ms."""
+    _floods(tmp_path, [f"FLOOD_{k}" for k in HANDLED] + ["TOGGLE"], 100_000, 10_000.0, 0.06)
+
+
+@pytest.mark.parametrize("rate_per_s", [500.0, 7000.0])
+def test_param_set_flood_with_persist_keeps_attitude_and_writes_the_last_value(tmp_path: Path, rate_per_s) -> None:
+    """Issue 16, defect 2: accepted sets toggling TILT_LPF_HZ at 500/s and 7000/s for 3 s, persist_params on.
+
+    Before: 20 Hz with a 2.5 s gap at 500/s, nothing for 2-3 s at 7000/s (a filter rebuild and a
+    file write per set). After: 50 Hz, one rebuild per poll, one write per 2 s at most, and the
+    set made just before SIGTERM is in the file.
+    """
+    link, windows, _ = _floods(
+        tmp_path, ["TOGGLE"], int(3 * rate_per_s), rate_per_s, CI_GAP_S, mavlink="persist_params = true\n"
+    )
+    text = link.config.read_text(encoding="utf-8")
+    assert re.search(r"cutoff_hz = (5|6)\.0", text), text
+    writes = re.search(r"parameter changes written to .*: (\d+) writes", link.stderr)
+    assert writes and 1 <= int(writes.group(1)) <= 3 / 2 + 3, link.stderr
+
+
+def test_the_set_made_just_before_sigterm_is_persisted(tmp_path: Path) -> None:
+    """persist_params writes at most once per 2 s: a set held back by that limit is written on SIGTERM."""
+    link = Tiltlink(tmp_path, 40, mavlink="persist_params = true\n")
+    try:
+        link.attack("TOGGLE", 200, 1000.0)  # the first set is written at once, the others held back
+        link.watch.parse_all = True
+        link.watch.send(link.watch.mav.param_set_encode(1, 191, b"TILT_LPF_HZ", 7.5, mavlink2.MAV_PARAM_TYPE_REAL32))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not any(
+            m.get_type() == "PARAM_VALUE" and m.param_value == 7.5 for m in link.watch.messages
+        ):
+            link.watch.pump(0.05)
+    finally:
+        stderr = link.finish()
+    assert link.proc.returncode == 0 and "Traceback" not in stderr, stderr
+    assert "cutoff_hz = 7.5" in link.config.read_text(encoding="utf-8")

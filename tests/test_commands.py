@@ -351,3 +351,100 @@ def test_requests_before_the_services_exist_are_answered_when_they_start():
             assert ack.result == mavlink2.MAV_RESULT_UNSUPPORTED
         finally:
             out.close()
+
+
+# ----------------------------------------------------------------------------- hostile commands (issue 16)
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize(
+    ("command", "params"),
+    [
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (NAN, 100_000)),
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (cmd.MSG_ATTITUDE, INF)),
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (-INF, 0)),
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (cmd.MSG_ATTITUDE, 3e9)),  # beyond MESSAGE_INTERVAL's int32
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (cmd.MSG_ATTITUDE, -2)),
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (2.0**24, 0)),  # beyond a 24-bit message id
+        (cmd.MAV_CMD_SET_MESSAGE_INTERVAL, (30.5, 0)),
+        (cmd.MAV_CMD_REQUEST_MESSAGE, (NAN,)),
+        (cmd.MAV_CMD_REQUEST_MESSAGE, (INF,)),
+        (cmd.MAV_CMD_REQUEST_MESSAGE, (-1,)),
+        (cmd.MAV_CMD_REQUEST_MESSAGE, (cmd.MSG_MESSAGE_INTERVAL, -1)),  # MESSAGE_INTERVAL.message_id is uint16
+        (cmd.MAV_CMD_REQUEST_MESSAGE, (cmd.MSG_MESSAGE_INTERVAL, 65536)),
+        (cmd.MAV_CMD_REQUEST_MESSAGE, (cmd.MSG_MESSAGE_INTERVAL, NAN)),
+    ],
+)
+def test_hostile_command_parameters_are_denied(command: int, params: tuple[float, ...]) -> None:
+    asked = []
+    commands = Commands(MessageIntervals(), lambda *a: asked.append(a) or cmd.MAV_RESULT_ACCEPTED)
+    assert commands.handle(command, params) == cmd.MAV_RESULT_DENIED
+    assert asked == [] and commands.intervals.intervals_us == {}
+
+
+def test_issue_16_commands_are_denied_over_udp_and_the_output_goes_on(link) -> None:
+    """Each of these crashed `tiltlink run` (int() of NaN/inf, struct.error packing MESSAGE_INTERVAL)."""
+    gcs, out, _ = link
+    for params in [(cmd.MSG_ATTITUDE, NAN), (NAN, 0), (INF, 0), (-INF, 0)]:
+        assert _command(gcs, out, cmd.MAV_CMD_SET_MESSAGE_INTERVAL, *params).result == mavlink2.MAV_RESULT_DENIED
+    for params in [(NAN,), (INF,), (cmd.MSG_MESSAGE_INTERVAL, -1), (cmd.MSG_MESSAGE_INTERVAL, INF)]:
+        assert _command(gcs, out, cmd.MAV_CMD_REQUEST_MESSAGE, *params).result == mavlink2.MAV_RESULT_DENIED
+    ack = _command(gcs, out, cmd.MAV_CMD_SET_MESSAGE_INTERVAL, cmd.MSG_ATTITUDE, 3e9)
+    assert ack.result == mavlink2.MAV_RESULT_DENIED and out.intervals.intervals_us == {}
+    ack = _command(gcs, out, cmd.MAV_CMD_REQUEST_MESSAGE, cmd.MSG_MESSAGE_INTERVAL, cmd.MSG_ATTITUDE)
+    assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+    interval = gcs.wait_for(lambda m: m.get_type() == "MESSAGE_INTERVAL", out.poll, timeout_s=2.0) or next(
+        m for m in gcs.received if m.get_type() == "MESSAGE_INTERVAL"
+    )
+    assert (interval.message_id, interval.interval_us) == (cmd.MSG_ATTITUDE, 20_000)  # the default: every tick
+    assert out.counters.input_errors == 0
+
+
+def test_a_handler_that_raises_is_logged_once_counted_and_acked_failed(caplog) -> None:
+    """The last-resort guard of poll(): a bug in any handler never stops the loop (issue 16)."""
+
+    def broken_level() -> int:
+        raise ZeroDivisionError("a bug in the level calibration")
+
+    with GcsPeer() as gcs:
+        out = MavlinkOutput(MavlinkSettings(connect=f"udpout:127.0.0.1:{gcs.port}"))
+        out.open()
+        try:
+            out.attach(None, Commands(out.intervals, out.request_message, broken_level), tick_period_us=20_000)
+            out.send_heartbeat(critical=False)
+            assert gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT", out.poll)
+            gcs.heartbeat()
+            with caplog.at_level("ERROR", logger="tiltlink.mavlink_out"):
+                for _ in range(3):
+                    ack = _command(gcs, out, cmd.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 0, 0, 0, 2, 0, 0)
+                    assert ack.result == mavlink2.MAV_RESULT_FAILED
+            errors = [r for r in caplog.records if r.levelname == "ERROR"]
+            assert len(errors) == 1, errors  # rate-limited: one line per 10 s
+            assert "COMMAND_LONG from 255/190" in errors[0].getMessage()
+            assert "ZeroDivisionError: a bug in the level calibration" in errors[0].getMessage()
+            assert "\n" not in errors[0].getMessage()
+            assert out.counters.input_errors == 3
+            # And everything else goes on.
+            ack = _command(gcs, out, cmd.MAV_CMD_SET_MESSAGE_INTERVAL, cmd.MSG_ATTITUDE, 100_000)
+            assert ack.result == mavlink2.MAV_RESULT_ACCEPTED
+        finally:
+            out.close()
+
+
+def test_command_int_is_answered_like_command_long(link) -> None:
+    """A GCS may send COMMAND_INT (x, y: int32 in place of param5, param6); it gets a COMMAND_ACK too."""
+    gcs, out, levels = link
+
+    def command_int(command: int, p1: float = 0, p2: float = 0, x: int = 0, y: int = 0, target=(1, 191)):
+        frame = mavlink2.MAV_FRAME_MISSION
+        gcs.send(gcs.mav.command_int_encode(*target, frame, command, 0, 0, p1, p2, 0, 0, x, y, 0))
+        return gcs.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, out.poll, 5.0)
+
+    assert command_int(cmd.MAV_CMD_SET_MESSAGE_INTERVAL, cmd.MSG_ATTITUDE, 100_000).result == cmd.MAV_RESULT_ACCEPTED
+    assert out.intervals.intervals_us == {cmd.MSG_ATTITUDE: 100_000}
+    assert command_int(cmd.MAV_CMD_SET_MESSAGE_INTERVAL, NAN, 0).result == cmd.MAV_RESULT_DENIED
+    assert command_int(cmd.MAV_CMD_PREFLIGHT_CALIBRATION, x=2).result == cmd.MAV_RESULT_ACCEPTED and levels == [1]
+    assert command_int(cmd.MAV_CMD_PREFLIGHT_CALIBRATION, x=2**31 - 1).result == cmd.MAV_RESULT_UNSUPPORTED
+    assert command_int(mavlink2.MAV_CMD_NAV_TAKEOFF).result == cmd.MAV_RESULT_UNSUPPORTED
+    assert command_int(mavlink2.MAV_CMD_NAV_TAKEOFF, target=(1, 1)) is None  # the autopilot's, not ours

@@ -19,6 +19,7 @@ import json
 import math
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from gcs_peer import AttitudeWatch
+from gcs_peer import AttitudeWatch, free_udp_port
 from installed import tiltlink_argv
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -55,6 +56,9 @@ class Window:
 
     @property
     def rate_hz(self) -> float:
+        """Arrivals per second over the window (the ticks heard in it, counted from the first)."""
+        if len(self.arrivals) < 2:
+            return 0.0
         return (len(self.arrivals) - 1) / (self.arrivals[-1] - self.arrivals[0])
 
     @property
@@ -125,8 +129,9 @@ class Tiltlink:
 
     def finish(self) -> str:
         """SIGTERM (once), then the process's stderr."""
-        if self.proc.returncode is None:
-            self.proc.send_signal(signal.SIGTERM)
+        if self.proc.stderr is not None and not self.proc.stderr.closed:
+            if self.proc.poll() is None:
+                self.proc.send_signal(signal.SIGTERM)
             _, self.stderr = self.proc.communicate(timeout=30)
             self.watch.close()
         return self.stderr
@@ -159,10 +164,14 @@ def _check_parameters(values: dict[str, float]) -> None:
     assert values["TILT_SEND_ATT"] == 1.0 and values["TILT_RATE_HZ"] == 50.0  # never sent otherwise (attacker)
 
 
-def _clean_exit(link: Tiltlink) -> dict[str, int]:
+def _check_exit(link: Tiltlink) -> None:
     stderr = link.finish()
     assert link.proc.returncode == 0, stderr
     assert "Traceback" not in stderr, stderr
+
+
+def _clean_accounting(link: Tiltlink) -> dict[str, int]:
+    stderr = link.finish()
     accounting = link.input_accounting()
     assert accounting["errors"] == 0, stderr  # every input was handled, none by the last-resort guard
     print("tiltlink", accounting)
@@ -179,11 +188,12 @@ def _fuzz(tmp_path: Path, count: int, rate_per_s: float, max_gap_s: float) -> No
         link.finish()
     print(window.describe())
     assert window.sent == dict.fromkeys(HANDLED, count)
-    accounting = _clean_exit(link)
-    # Nearly every message reached tiltlink (the kernel may shed a few while the machine is busy).
-    assert accounting["received"] >= 0.8 * len(HANDLED) * count, accounting
+    _check_exit(link)
     _check_attitude(window, max_gap_s)
     _check_parameters(values)
+    accounting = _clean_accounting(link)
+    # Nearly every message reached tiltlink (the kernel may shed a few while the machine is busy).
+    assert accounting["received"] >= 0.8 * len(HANDLED) * count, accounting
 
 
 def test_fuzzed_fields_of_every_handled_message_never_crash_or_set_out_of_range(tmp_path: Path) -> None:
@@ -208,11 +218,11 @@ def _floods(tmp_path: Path, kinds: list[str], count: int, rate_per_s: float, max
         link.finish()
     for window in windows:
         print(window.describe())
-    accounting = _clean_exit(link)
+    _check_exit(link)
     for window in windows:
         _check_attitude(window, max_gap_s)
     _check_parameters(values)
-    return link, windows, accounting
+    return link, windows, _clean_accounting(link)
 
 
 def test_flood_of_each_handled_type_keeps_attitude_at_50_hz(tmp_path: Path) -> None:
@@ -259,3 +269,31 @@ def test_the_set_made_just_before_sigterm_is_persisted(tmp_path: Path) -> None:
         stderr = link.finish()
     assert link.proc.returncode == 0 and "Traceback" not in stderr, stderr
     assert "cutoff_hz = 7.5" in link.config.read_text(encoding="utf-8")
+
+
+def test_a_second_tiltlink_on_the_same_udpin_port_exits_with_one_line(tmp_path: Path) -> None:
+    """Issue 16, defect 9. Exit 1, as for any MAVLink link that cannot be opened (a busy tcpin: port too)."""
+    port = free_udp_port()
+    config = tmp_path / "tiltlink.toml"
+    config.write_text('[rerun]\nsink = "off"\n', encoding="utf-8")
+    argv = tiltlink_argv("run", "--config", str(config), "--connect", f"udpin:127.0.0.1:{port}")
+    first = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and first.poll() is None:
+            try:  # bound yet? (a bind without SO_REUSEADDR fails once it is)
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+                    probe.bind(("127.0.0.1", port))
+            except OSError:
+                break
+            time.sleep(0.05)
+        second = subprocess.run(argv + ["--duration", "5"], capture_output=True, text=True, timeout=60)
+    finally:
+        first.send_signal(signal.SIGTERM)
+        _, first_err = first.communicate(timeout=30)
+    assert second.returncode == 1, second.stderr
+    assert second.stderr == (
+        f"tiltlink: error: [mavlink] connect = 'udpin:127.0.0.1:{port}': cannot open: UDP port {port} is already "
+        "in use by another process\n"
+    )
+    assert first.returncode == 0, first_err

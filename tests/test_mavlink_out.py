@@ -672,6 +672,33 @@ def test_unopenable_connection_raises_output_error(connect: str, match: str) -> 
         out.send_heartbeat(critical=False)
 
 
+@pytest.mark.parametrize("scheme", ["udpin", "udp"])
+def test_a_udpin_port_is_never_shared(scheme: str) -> None:
+    """Issue 16: pymavlink binds udpin with SO_REUSEADDR, so a second tiltlink shared the port silently."""
+    port = free_port(socket.SOCK_DGRAM)
+    first = MavlinkOutput(settings(f"{scheme}:127.0.0.1:{port}"))
+    first.open()
+    try:
+        for host in ("127.0.0.1", "0.0.0.0"):  # the same address, or every address
+            second = MavlinkOutput(settings(f"{scheme}:{host}:{port}"))
+            with pytest.raises(OutputError) as info:
+                second.open()
+            assert str(info.value) == (
+                f"[mavlink] connect = '{scheme}:{host}:{port}': cannot open: UDP port {port} is already in use "
+                "by another process"
+            )
+        # Nor can anything bind it later the way pymavlink does (with SO_REUSEADDR).
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as later:
+            later.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            with pytest.raises(OSError, match="in use"):
+                later.bind(("127.0.0.1", port))
+    finally:
+        first.close()
+    again = MavlinkOutput(settings(f"{scheme}:127.0.0.1:{port}"))  # free again once closed
+    again.open()
+    again.close()
+
+
 # ----------------------------------------------------------------------------- 8. MAVSDK as an independent peer
 
 

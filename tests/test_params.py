@@ -6,6 +6,7 @@ import contextlib
 import dataclasses
 import json
 import re
+import socket
 import subprocess
 import sys
 import time
@@ -21,7 +22,7 @@ from tiltlink import tilt
 from tiltlink.config import Config, MavlinkSettings, load_config, replace
 from tiltlink.errors import OutputError
 from tiltlink.mavlink_out import MavlinkOutput
-from tiltlink.params import PARAMS, ParamTable, persist_settings
+from tiltlink.params import PARAMS, ParamTable, Persister, persist_settings
 from tiltlink.replay import replay
 
 TILTLINK = Path(sys.executable).with_name("tiltlink")
@@ -84,6 +85,58 @@ def test_unknown_name_is_none() -> None:
     assert ParamTable(Config(), 400.0).set("TILT_NOPE", 1.0) is None
 
 
+def test_sets_in_a_batch_are_answered_one_by_one_and_applied_once() -> None:
+    """Issue 16: a flood of sets rebuilds the filters once per poll (the last value wins), not once per set."""
+    calls = []
+    table = ParamTable(Config(), 400.0, on_change=lambda config, specs: calls.append((config, specs)))
+    table.begin_batch()
+    for i in range(200):
+        outcome = table.set("TILT_LPF_HZ", 6.0 if i % 2 else 7.0)
+        assert outcome.accepted and outcome.value == (6.0 if i % 2 else 7.0)  # each set sees its own value
+    assert table.set("TILT_TRIM_ROLL", 99.0).accepted is False  # refused sets change nothing
+    assert table.set("TILT_SEND_QUAT", 0.0).accepted
+    assert calls == []
+    table.end_batch()
+    assert len(calls) == 1 and calls[0][0] is table.config
+    assert [s.name for s in calls[0][1]] == ["TILT_LPF_HZ", "TILT_SEND_QUAT"]
+    assert table.config.filter.cutoff_hz == 6.0 and table.config.mavlink.send_quaternion is False
+    # Toggled and back within a batch: nothing to apply, and the config is the very one the process runs.
+    before = table.config
+    table.begin_batch()
+    for value in (1.0, 2.0, 6.0):
+        table.set("TILT_LPF_HZ", value)
+    table.end_batch()
+    assert len(calls) == 1 and table.config is before
+
+
+def test_the_check_cache_still_refuses_what_the_config_refuses() -> None:
+    """Toggling between checked values skips the whole-config check; a new value is checked in full."""
+    table = ParamTable(Config(), 100.0)  # a 100 Hz sensor: cutoffs at or above 50 Hz are refused (Nyquist)
+    for i in range(50):
+        assert table.set("TILT_LPF_HZ", 5.0 + i % 3).accepted
+    assert not table.set("TILT_LPF_HZ", 60.0).accepted and table.config.filter.cutoff_hz == 6.0
+    assert not table.set("TILT_RATE_HZ", 200.0).accepted  # above the sensor rate
+    for i in range(100):  # beyond the cache's size: it starts again, still right
+        assert table.set("TILT_TRIM_ROLL", float(i % 40)).accepted
+        assert table.config.mount.trim_roll_deg == float(i % 40)
+    assert table.config.filter.cutoff_hz == 6.0 and table.config == replace(
+        Config(), filter={"cutoff_hz": 6.0}, mount={"trim_roll_deg": 19.0}
+    )
+
+
+def test_a_failing_apply_puts_the_table_back_and_re_raises() -> None:
+    def broken(config, specs):
+        raise RuntimeError("the pipeline refused it")
+
+    table = ParamTable(Config(), 400.0, on_change=broken)
+    before = table.config
+    table.begin_batch()
+    assert table.set("TILT_LPF_HZ", 2.0).accepted
+    with pytest.raises(RuntimeError, match="refused"):
+        table.end_batch()
+    assert table.config is before
+
+
 # ----------------------------------------------------------------------------- persistence
 
 
@@ -103,6 +156,43 @@ def test_persist_error_names_the_file(tmp_path: Path) -> None:
     path.write_text("[filter\n", encoding="utf-8")
     with pytest.raises(OutputError, match=r"bad.toml: cannot update the config file"):
         persist_settings(path, {("filter", "cutoff_hz"): 2.5})
+
+
+def test_persister_writes_at_most_once_per_interval_and_flushes_the_rest(tmp_path: Path) -> None:
+    path = tmp_path / "my.toml"
+    path.write_text("[filter]\ncutoff_hz = 5.0  # the cutoff\n", encoding="utf-8")
+    persister = Persister(path, min_interval_s=3600.0)
+    persister.note({("filter", "cutoff_hz"): 2.5})
+    persister.write_due()  # the first change: at once
+    assert persister.writes == 1 and load_config(path).filter.cutoff_hz == 2.5
+    for value in (3.0, 3.5, 4.0):
+        persister.note({("filter", "cutoff_hz"): value})
+        persister.write_due()  # held back: an hour has not passed
+    persister.note({("mount", "trim_roll_deg"): 1.5})
+    persister.write_due()
+    assert persister.writes == 1 and persister.pending and load_config(path).filter.cutoff_hz == 2.5
+    persister.flush()  # the end of the run: the newest value of each key
+    assert persister.writes == 2 and not persister.pending
+    assert load_config(path).filter.cutoff_hz == 4.0 and load_config(path).mount.trim_roll_deg == 1.5
+    assert "# the cutoff" in path.read_text(encoding="utf-8")
+    persister.flush()  # nothing pending: no write
+    assert persister.writes == 2
+
+
+def test_persister_keeps_what_it_could_not_write(tmp_path: Path, caplog) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text("[filter\n", encoding="utf-8")
+    persister = Persister(path, min_interval_s=0.0)
+    with caplog.at_level("WARNING", logger="tiltlink.params"):
+        for _ in range(5):
+            persister.note({("filter", "cutoff_hz"): 2.5})
+            persister.write_due()
+    assert persister.writes == 0 and persister.pending
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "bad.toml: cannot update the config file" in warnings[0]  # rate-limited
+    path.write_text("[filter]\ncutoff_hz = 5.0\n", encoding="utf-8")
+    persister.flush()
+    assert persister.writes == 1 and load_config(path).filter.cutoff_hz == 2.5
 
 
 # ----------------------------------------------------------------------------- pymavlink as a GCS
@@ -303,3 +393,91 @@ def test_mavsdk_param_client_reads_and_sets_the_cutoff_of_a_running_tiltlink(tmp
     rise_live = _rise_time_s(ms / 1000, np.degrees(roll_rad))
     # A 2nd-order Butterworth rises 10-90 % in about 0.34/fc: ~0.34 s at 1 Hz (~0.07 s at 5 Hz).
     assert 0.25 < rise_live < 0.45, rise_live
+
+
+# ----------------------------------------------------------------------------- floods through poll() (issue 16)
+
+
+def _queue_sets(gcs: GcsPeer, n: int, values: tuple[float, ...] = (6.0, 7.0)) -> None:
+    for i in range(n):
+        gcs.send(
+            gcs.mav.param_set_encode(1, 191, b"TILT_LPF_HZ", values[i % len(values)], mavlink2.MAV_PARAM_TYPE_REAL32)
+        )
+
+
+def test_a_poll_applies_its_sets_once_and_answers_each() -> None:
+    calls = []
+    table = ParamTable(Config(), 400.0, on_change=lambda config, specs: calls.append(config.filter.cutoff_hz))
+    with GcsPeer() as gcs:
+        gcs.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        out = _serve(table, gcs)
+        out.set_tick_period_us(20_000)
+        try:
+            _queue_sets(gcs, 40)  # all waiting in tiltlink's socket (sendto on 127.0.0.1 delivers at once)
+            polls = 0
+            while out.counters.received < 40 and polls < 1000:
+                out.poll()
+                polls += 1
+            assert out.counters.received == 40
+            assert len(calls) <= polls < 40 and calls[-1] == 7.0  # at most one rebuild per poll, the last value
+            gcs.wait_for(lambda m: False, timeout_s=0.3)
+            values = [m.param_value for m in gcs.received if m.get_type() == "PARAM_VALUE"]
+            assert values == [6.0, 7.0] * 20  # each set answered with the value it left
+        finally:
+            out.close()
+
+
+def test_a_poll_stops_at_its_time_budget_and_the_rest_waits() -> None:
+    """The 1000-message cap did not bound time; the budget (1 ms before the services know the tick) does."""
+    table = ParamTable(Config(), 400.0)
+    with GcsPeer() as gcs:
+        out = _serve(table, gcs)
+        try:
+            out._tick_period_us = 0  # noqa: SLF001 - the smallest budget, so the test needs few datagrams
+            _queue_sets(gcs, 1500, values=(6.0, 7.0, 8.0))
+            out.poll()
+            first = out.counters.received
+            assert 0 < first < 1000 and out.counters.polls_over_budget == 1  # 1000 took tens of ms
+            for _ in range(100):
+                out.poll()
+            assert out.counters.received > first  # the rest was waiting (what the socket buffer held)
+        finally:
+            out.close()
+
+
+def test_a_failing_apply_in_a_poll_is_counted_and_every_gcs_is_told_the_unchanged_values(caplog) -> None:
+    def broken(config, specs):
+        raise RuntimeError("the pipeline refused it")
+
+    table = ParamTable(Config(), 400.0, on_change=broken)
+    with GcsPeer() as gcs:
+        out = _serve(table, gcs)
+        try:
+            with caplog.at_level("ERROR", logger="tiltlink.mavlink_out"):
+                _queue_sets(gcs, 1)
+                for _ in range(1000):
+                    out.poll()
+                    if out.counters.received:
+                        break
+            assert out.counters.input_errors == 1 and table.config.filter.cutoff_hz == 5.0
+            assert len([r for r in caplog.records if r.levelname == "ERROR"]) == 1
+            gcs.wait_for(lambda m: False, timeout_s=0.3)
+            values = [(m.param_id, m.param_value) for m in gcs.received if m.get_type() == "PARAM_VALUE"]
+            assert values[0] == ("TILT_LPF_HZ", 6.0)  # the answer to the set...
+            truth = {name: float(np.float32(v)) for name, v in (table.get(i) for i in range(table.count))}
+            assert dict(values[1:]) == truth and len(values) == 1 + table.count  # ... then what runs
+        finally:
+            out.close()
+
+
+def test_param_set_of_another_type_than_real32_is_refused() -> None:
+    table = ParamTable(Config(), 400.0)
+    with GcsPeer() as gcs:
+        out = _serve(table, gcs)
+        try:
+            gcs.send(gcs.mav.param_set_encode(1, 191, b"TILT_LPF_ORDER", 4.0, mavlink2.MAV_PARAM_TYPE_INT32))
+            m = gcs.wait_for(lambda m: m.get_type() == "PARAM_VALUE", out.poll)
+            assert (m.param_id, m.param_value) == ("TILT_LPF_ORDER", 2.0) and table.config.filter.order == 2
+            assert out.counters.params_refused == 1
+        finally:
+            out.close()

@@ -10,7 +10,7 @@ own socket, so the sender does not share a GIL with the test's receiver:
 
     python mavlink_attacker.py PORT RATE_PER_S KIND[,KIND...] COUNT_PER_KIND SEED
 
-KIND is one of KINDS (fuzzed, interleaved with the other KINDs given), ``FLOOD_<KIND>`` (a pool of
+KIND is one of KINDS or OTHER (fuzzed, interleaved with the other KINDs given), ``FLOOD_<KIND>`` (a pool of
 fuzzed packets of one type, cycled) or ``TOGGLE`` (accepted sets alternating TILT_LPF_HZ 5 and 6).
 It prints one JSON line, ``{"sent": {kind: n}, "start": t0, "end": t1}`` (time.monotonic() when
 the first was sent and after the last).
@@ -30,6 +30,11 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 KINDS = ("PARAM_REQUEST_READ", "PARAM_REQUEST_LIST", "PARAM_SET", "COMMAND_LONG", "COMMAND_INT", "HEARTBEAT")
+# Not handled by tiltlink, fuzzed too ("OTHER"): every other message of the common dialect (SETUP_SIGNING,
+# EXTENDED_SYS_STATE, COMMAND_ACK, PARAM_VALUE, ...) with random fields, so one handled later is covered.
+OTHER = tuple(
+    cls for _, cls in sorted(mavlink2.mavlink_map.items()) if cls.msgname not in KINDS and cls.msgname != "BAD_DATA"
+)
 TILTLINK = (1, 191)  # tiltlink's system (adopted from the primer HEARTBEAT) and component
 NAMES = (
     "TILT_LPF_HZ",
@@ -82,7 +87,9 @@ _INT_RANGES = {
     "int16_t": (-32768, 32767),
     "int32_t": (-(2**31), 2**31 - 1),
 }
-_INT_RANGES["uint32_t"] = (0, 2**32 - 1)
+_INT_RANGES.update(
+    {"int8_t": (-128, 127), "uint32_t": (0, 2**32 - 1), "int64_t": (-(2**63), 2**63 - 1), "uint64_t": (0, 2**64 - 1)}
+)
 
 
 class Fuzzer:
@@ -109,7 +116,7 @@ class Fuzzer:
         r = self.rng.random()
         if r < 0.4:
             return self.pick((lo, hi, 0, 1, -1 if lo < 0 else hi - 1))
-        return int(self.rng.integers(lo, hi, endpoint=True))
+        return lo + int(self.rng.integers(0, 2**63)) % (hi - lo + 1)  # uint64 too
 
     def target(self) -> tuple[int, int]:
         """Mostly tiltlink (so the handlers run), else broadcast, the autopilot, another system, random."""
@@ -151,6 +158,26 @@ class Fuzzer:
         if command == 241 and self.chance(0.4):
             return 2.0 if i == 4 else 0.0  # a valid level calibration now and then
         return self.float32()
+
+
+def _any_message(fuzz: Fuzzer, mav: mavlink2.MAVLink):
+    """A message of any type of OTHER, every field random (its type's extremes, NaN...), arrays and strings too."""
+    cls = fuzz.pick(OTHER)
+    args = []
+    for i, c_type in enumerate(cls.fieldtypes):
+        length = cls.array_lengths[cls.orders[i]]
+        if c_type == "char":
+            args.append(bytes(fuzz.rng.integers(0, 256, int(fuzz.rng.integers(0, max(length, 1) + 1)), dtype=np.uint8)))
+            continue
+        is_float = c_type in ("float", "double")
+        if not length:
+            args.append(fuzz.float32() if is_float else fuzz.integer(c_type))
+        elif is_float:  # random bit patterns: NaNs, infinities, subnormals, extremes among them
+            args.append(list(struct.unpack(f"<{length}f", fuzz.rng.bytes(4 * length))))
+        else:
+            lo, hi = _INT_RANGES[c_type]
+            args.append([lo + int(v) % (hi - lo + 1) for v in fuzz.rng.integers(0, 2**63, length)])
+    return cls(*args)
 
 
 def _keeps_attitude_value(name: bytes, value: float) -> float:
@@ -195,6 +222,8 @@ def build(kind: str, fuzz: Fuzzer, mav: mavlink2.MAVLink):
             *fuzz.target(), fuzz.integer("uint8_t"), command, *(fuzz.integer("uint8_t") for _ in range(2)),
             *p[:4], x, y, p[6],
         )  # fmt: skip
+    if kind == "OTHER":
+        return _any_message(fuzz, mav)
     if kind == "HEARTBEAT":
         gcs = mavlink2.MAV_TYPE_GCS
         return mav.heartbeat_encode(

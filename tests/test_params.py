@@ -433,7 +433,6 @@ def test_a_poll_stops_at_its_time_budget_and_the_rest_waits() -> None:
     with GcsPeer() as gcs:
         out = _serve(table, gcs)
         try:
-            out._tick_period_us = 0  # noqa: SLF001 - the smallest budget, so the test needs few datagrams
             _queue_sets(gcs, 1500, values=(6.0, 7.0, 8.0))
             out.poll()
             first = out.counters.received

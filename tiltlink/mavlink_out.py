@@ -26,7 +26,7 @@ and this module owns everything after that:
   newer than its stream's last one (``_SigningMAVLink``); the others are counted in
   ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
 * **No packet stops the loop** (issue 16). poll() handles input for at most ``_POLL_BUDGET_NS``
-  (40 % of a tick, 1-8 ms) and ``_MAX_MESSAGES_PER_POLL`` messages; the rest waits in the socket
+  (20 % of a tick, 1-4 ms) and ``_MAX_MESSAGES_PER_POLL`` messages; the rest waits in the socket
   (a flood is shed by the kernel, not by the attitude). A handler that raises is logged (one line,
   at most one per 10 s), counted in ``counters.input_errors`` and answered (COMMAND_ACK FAILED,
   or the parameter's unchanged PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once
@@ -93,7 +93,7 @@ _SERIAL_HOLDOFF_S = 1.0  # after a serial write timeout, skip serial writes for 
 _ERROR_LOG_INTERVAL_S = 10.0  # at most one log line per this interval for write/read errors
 _TCP_CONNECT_TIMEOUT_S = 0.2  # a tcp: (client) connect attempt never stalls the main loop longer than this
 _MAX_MESSAGES_PER_POLL = 1000  # poll() stops draining after this many, so a flood cannot stall the loop
-_POLL_BUDGET_NS = (1_000_000, 8_000_000)  # ... or after 40 % of a tick period, within these bounds; the rest waits
+_POLL_BUDGET_NS = (1_000_000, 4_000_000)  # ... or after 20 % of a tick period, within these bounds; the rest waits
 _PARAM_REQUEST_KINDS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 _COMMAND_KINDS = ("COMMAND_LONG", "COMMAND_INT")
 _HANDLED_KINDS = frozenset((*_PARAM_REQUEST_KINDS, *_COMMAND_KINDS))
@@ -642,7 +642,7 @@ class MavlinkOutput:
     def _drain(self, link: _Link) -> None:
         """Reads and handles messages until none is waiting, or the poll's message or time budget is spent."""
         low, high = _POLL_BUDGET_NS
-        deadline_ns = time.monotonic_ns() + min(high, max(low, self._tick_period_us * 400))  # 40 % of a tick
+        deadline_ns = time.monotonic_ns() + min(high, max(low, self._tick_period_us * 200))  # 20 % of a tick
         for n in range(_MAX_MESSAGES_PER_POLL + 1):
             if n == _MAX_MESSAGES_PER_POLL or (n and time.monotonic_ns() >= deadline_ns):
                 self.counters.polls_over_budget += 1  # the rest waits for the next poll (or is shed by the kernel)
@@ -655,7 +655,7 @@ class MavlinkOutput:
                 if self._reconnectable:
                     self._link_lost(_one_line(exc))
                 return
-            except Exception as exc:  # noqa: BLE001 - pymavlink's parser on hostile bytes: never stops the loop
+            except Exception as exc:  # pymavlink's parser on hostile bytes: never stops the loop
                 self._input_failed(None, exc)
                 continue
             if link.lost:
@@ -666,7 +666,7 @@ class MavlinkOutput:
             self.counters.received += 1
             try:
                 self._handle(msg)
-            except Exception as exc:  # noqa: BLE001 - one message's handler must never stop the loop (issue 16)
+            except Exception as exc:  # one message's handler must never stop the loop (issue 16)
                 self._input_failed(msg, exc)
 
     def _handle(self, msg: Any) -> None:
@@ -684,7 +684,7 @@ class MavlinkOutput:
     def _end_batch(self, params: ParamTable) -> None:
         try:
             params.end_batch()
-        except Exception as exc:  # noqa: BLE001 - applying a set failed: the table is back as it was
+        except Exception as exc:  # applying a set failed: the table is back as it was
             self._input_failed(None, exc)
             for index in range(params.count):  # what every GCS was told is not what runs: correct it
                 self._send_param(index)
@@ -713,7 +713,7 @@ class MavlinkOutput:
                 index = self._params.index_of(_param_name(msg.param_id))
                 if index is not None:
                     self._send_param(index)
-        except Exception as answer_exc:  # noqa: BLE001 - the answer failed too (counted above): nothing more to do
+        except Exception as answer_exc:  # the answer failed too (counted above): nothing more to do
             logger.debug("MAVLink %s: the answer failed too: %s", kind, _one_line(answer_exc))
 
     # ------------------------------------------------------------------ services (params, commands)
@@ -727,7 +727,7 @@ class MavlinkOutput:
         for msg in early:  # late rather than never: a GCS that asked during start-up gets its answer
             try:
                 self._dispatch(msg)
-            except Exception as exc:  # noqa: BLE001 - as in poll(): never stops the loop
+            except Exception as exc:  # as in poll(): never stops the loop
                 self._input_failed(msg, exc)
 
     def update_settings(self, settings: MavlinkSettings) -> None:

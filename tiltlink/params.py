@@ -165,22 +165,24 @@ class ParamTable:
         new_value = self._coerce(spec, value)
         if new_value == getattr(getattr(self.config, spec.section), spec.key):
             return SetOutcome(index, old, True, "")  # unchanged: nothing to check again or apply
-        key = (id(self.config), spec.name, new_value)
-        new_config = self._checked.get(key)
+        new_config = self._checked.get((id(self.config), spec.name, new_value))
         if new_config is None:
             try:
                 new_config = replace(self.config, **{spec.section: {spec.key: new_value}})
                 new_config.check_sample_rate(self.sample_rate_hz)
             except ConfigError as exc:
                 return SetOutcome(index, old, False, str(exc))
-            new_config = self._intern(key, new_config)
+            new_config = self._remember(spec.name, new_value, new_config)
         self.config = new_config
         if self._batch_start is None:
             self._changed((spec,))
         return SetOutcome(index, as_real32(param_value(spec, new_config)), True, "")
 
-    def _intern(self, key: tuple[int, str, float | int | bool], config: Config) -> Config:
-        """The kept config equal to config (or config, now kept); remembers key -> it. Keys name kept configs only."""
+    def _remember(self, name: str, value: float | int | bool, config: Config) -> Config:
+        """Remembers that setting name to value on ``config`` gives config (or the kept one equal to it, returned).
+
+        Keys name kept configs only (by id), so no id in them can be reused by another object.
+        """
         if len(self._interned) >= _CHECKED_MAX:  # bounded: start again from the current config
             self._interned, self._checked = [], {}
         for kept in (self.config, config):  # the base too (a reverted batch may have left an unkept one)
@@ -190,7 +192,7 @@ class ParamTable:
                     config = equal
                 else:
                     self._interned.append(kept)
-        self._checked[(id(self.config), key[1], key[2])] = config
+        self._checked[(id(self.config), name, value)] = config
         return config
 
     def begin_batch(self) -> None:

@@ -90,7 +90,7 @@ def run(
     pipeline: Pipeline | None = None
     finished: list[PipelineCounters] = []  # the pipelines of earlier sensor connections
     notifier = SystemdNotifier.from_environment()  # under systemd: READY=1, WATCHDOG=1 from this loop
-    with mav, rerun, sensor, frozen_heap():
+    with mav, rerun, sensor, frozen_heap(), contextlib.ExitStack() as at_exit:
         summary.rrd_path = rerun.path
         health = Health(config.mavlink, start_ns)
         services: _Services | None = None
@@ -158,6 +158,7 @@ def run(
                 watch = SensorWatch(current.sensor, driver.sample_rate_hz, paced=_paced(current), live=live)
                 if services is None:
                     services = _Services(config, config_path, driver.sample_rate_hz, pipeline, mav, rerun, health)
+                    at_exit.callback(services.close)  # persisted parameters written, however the loop ends
                     _announce(mav, rerun, now, Event("info", f"tiltlink started: {driver.describe()}"))
                     log.info(
                         "reading %s; MAVLink %s as component %d; Rerun %s",
@@ -222,8 +223,6 @@ def run(
             _poll(mav, services)
             line.update(now, pipeline, health)
         line.finish()
-        if services is not None:
-            services.close()
         if notifier is not None:
             notifier.stopping()
             notifier.close()

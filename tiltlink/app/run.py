@@ -32,11 +32,11 @@ from tiltlink.app.stream_checks import SensorWatch
 from tiltlink.config import Config, SensorSettings, check_connect_target, check_regular_file
 from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers import Driver, DriverError, create_driver
-from tiltlink.errors import ConfigError, InputError, OutputError
+from tiltlink.errors import ConfigError, InputError
 from tiltlink.mavlink import commands as cmd
 from tiltlink.mavlink.commands import Commands
 from tiltlink.mavlink.output import MavlinkOutput
-from tiltlink.mavlink.params import ParamSpec, ParamTable, config_change, persist_settings
+from tiltlink.mavlink.params import ParamSpec, ParamTable, Persister, config_change
 from tiltlink.rerun.logger import RerunLogger
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
 
@@ -95,7 +95,7 @@ def run(
     pipeline: Pipeline | None = None
     finished: list[PipelineCounters] = []  # the pipelines of earlier sensor connections
     notifier = SystemdNotifier.from_environment()  # under systemd: READY=1, WATCHDOG=1 from this loop
-    with mav, rerun, sensor, frozen_heap():
+    with mav, rerun, sensor, frozen_heap(), contextlib.ExitStack() as at_exit:
         try:  # a rate known only once the sensor is open: checked before anything is sent
             _check_rate(config, config_path, sensor.first_rate_hz(_first_open_wait_s(config), stop))
         except ConfigError:
@@ -139,7 +139,7 @@ def run(
                         down_reason = sensor.error
                         summary.sensor_lost += 1
                         _announce(mav, rerun, now, Event("critical", _lost_text(down_reason)), down_reason)
-                    mav.poll()
+                    _poll(mav, services)
                     continue
                 # Connected (again): a fresh pipeline, settled on its first sample, on the same time_boot epoch.
                 current = services.params.config if services is not None else config
@@ -168,6 +168,7 @@ def run(
                 watch = SensorWatch(current.sensor, driver.sample_rate_hz, paced=_paced(current), live=live)
                 if services is None:
                     services = _Services(config, config_path, driver.sample_rate_hz, pipeline, mav, rerun, health)
+                    at_exit.callback(services.close)  # persisted parameters written, however the loop ends
                     _announce(mav, rerun, now, Event("info", f"tiltlink started: {driver.describe()}"))
                     log.info(
                         "reading %s; MAVLink %s as component %d; Rerun %s",
@@ -229,7 +230,7 @@ def run(
                 if gap_event is not None:
                     log.warning("%s", gap_event.text)
                     rerun.event(now, "warning", gap_event.text)
-            mav.poll()
+            _poll(mav, services)
             line.update(now, pipeline, health)
         line.finish()
         if notifier is not None:
@@ -284,6 +285,13 @@ def run(
         summary.mavlink_sent,
         summary.mavlink_not_sent,
         summary.gap_lost_samples,
+    )
+    log.info(
+        "MAVLink input: received %d messages; handler errors %d; parameter sets refused %d; polls over budget %d",
+        mc.received,
+        mc.input_errors,
+        mc.params_refused,
+        mc.polls_over_budget,
     )
     if mc.signature_rejected:
         log.info(
@@ -346,6 +354,13 @@ def _first_open_wait_s(config: Config) -> float:
 
 _FIRST_OPEN_WAIT_S = 3.0  # beyond this the run starts without the sensor (reported down, retried)
 _DOWN_POLL_S = 0.02  # while the sensor is down, the loop wakes this often (MAVLink poll, heartbeats)
+
+
+def _poll(mav: MavlinkOutput, services: _Services | None) -> None:
+    """MAVLink input (bounded in time, never raises for a packet), then any held-back parameter write."""
+    mav.poll()
+    if services is not None:
+        services.after_poll()
 
 
 def _read_s(settings: SensorSettings, pipeline: Pipeline, last_sample_ns: int | None, rate_hz: float) -> float:
@@ -677,6 +692,7 @@ class _Services:
         self._recent: deque[np.ndarray] = deque()
         self._recent_samples = 0
         self._window = max(1, round(self._LEVEL_WINDOW_S * sample_rate_hz))
+        self._persister = Persister(self._config_path) if self._config_path is not None else None
         self.params = ParamTable(config, sample_rate_hz, on_change=self._apply)
         self.commands = Commands(mav.intervals, mav.request_message, self._level)
         mav.attach(self.params, self.commands, tick_period_us=pipeline.tick_period_ns // 1000)
@@ -699,16 +715,26 @@ class _Services:
         while self._recent and self._recent_samples - len(self._recent[0]) >= self._window:
             self._recent_samples -= len(self._recent.popleft())
 
-    def _apply(self, config: Config, spec: ParamSpec) -> None:
+    def _apply(self, config: Config, specs: tuple[ParamSpec, ...]) -> None:
         self._pipeline.reconfigure(config)
         self._mav.update_settings(config.mavlink)
         self._mav.set_tick_period_us(self._pipeline.tick_period_ns // 1000)
         self._health.settings = config.mavlink
-        if config.mavlink.persist_params and self._config_path is not None:
-            try:
-                persist_settings(self._config_path, config_change(spec, config))
-            except OutputError as exc:
-                log.warning("%s", exc)
+        if self._persister is not None and config.mavlink.persist_params:
+            self._persister.note(config_change(specs, config))
+            self._persister.write_due()
+
+    def after_poll(self) -> None:
+        """Writes persisted parameter sets held back by the rate limit, once it allows."""
+        if self._persister is not None:
+            self._persister.write_due()
+
+    def close(self) -> None:
+        """The end of the run (SIGTERM included): the last accepted parameter values reach the file."""
+        if self._persister is not None:
+            self._persister.flush()
+            if self._persister.writes:
+                log.info("parameter changes written to %s: %d writes", self._persister.path, self._persister.writes)
 
     def _level(self) -> int:
         """MAV_CMD_PREFLIGHT_CALIBRATION, board level: the trim that makes the vehicle read level now."""

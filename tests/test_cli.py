@@ -115,10 +115,13 @@ def test_replay_writes_the_output_csv(tmp_path, capsys):
     assert len(lines) == 1 + 200
     rows = [dict(zip(header, line.split(","))) for line in lines[1:]]
     assert float(rows[0]["time_s"]) == 0.0 and float(rows[1]["time_s"]) == 0.02
-    # The filter starts settled on the first raw sample, which carries up to ~2 g of vibration:
-    # eq. 13 rejects the ticks until it has averaged that out (about 80 ms), then all are valid.
-    assert {r["reason"] for r in rows[:3]} == {"norm_high"} and rows[0]["valid"] == "0"
-    level = rows[10:100]  # the first hold is level
+    # The first tick comes before the filter's first sample (the start-up median of 5 samples): "starting".
+    # The start carries up to ~2 g of vibration: eq. 13 rejects the next ticks until the filter has
+    # averaged that out, then "starting" until the motion gate's 1 s window is full, then all are valid.
+    assert rows[0]["reason"] == "starting" and rows[0]["valid"] == "0"
+    assert {r["reason"] for r in rows[1:3]} == {"norm_high"}
+    assert {r["reason"] for r in rows[3:51]} <= {"norm_high", "starting"}
+    level = rows[51:100]  # the first hold is level
     assert all(r["valid"] == "1" and r["reason"] == "" for r in level)
     assert all(abs(float(r["pitch_deg"])) < 1 and abs(float(r["norm"]) - 1) < 0.03 for r in level)
 

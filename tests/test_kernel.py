@@ -61,6 +61,12 @@ def _compare(got: list, expected: list) -> None:
         b = np.concatenate([getattr(r.ticks, f.name) for r in expected])
         if a.dtype == object or a.dtype == bool or a.dtype == np.int64:
             assert a.tolist() == b.tolist(), f.name
+        elif f.name == "motion_deg":
+            # what the window's sum gives, 1 - |mean u|^2 = sin^2(motion): the kernel's running sum and the
+            # reference's full sums agree to rounding there; the arcsin(sqrt()) near 0 magnifies it
+            np.testing.assert_array_equal(np.isnan(a), np.isnan(b), f.name)
+            spread_a, spread_b = np.sin(np.radians(a)) ** 2, np.sin(np.radians(b)) ** 2
+            np.testing.assert_allclose(spread_a, spread_b, rtol=0, atol=1e-12, err_msg=f.name)
         else:
             # rates: filterpy's 6 x 6 matrix products round differently from the per-axis 2 x 2 form
             np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12 if "deg" not in f.name else 1e-10, err_msg=f.name)
@@ -78,10 +84,14 @@ def test_kernel_equals_the_reference_on_random_splits_and_reconfigures(filter_ki
         filter={**_FILTERS[filter_kind], "cutoff_hz": 7.0, "lag_rate_smoothing_hz": 2.0},
         calibration={"delta_u": 0.08},
         output={"rate_hz": 40.0},
+        validity={"motion_window_s": 0.25, "motion_max_deg": 1.0},  # a shorter window keeps its samples
     )
     kinds = {"fixed": {}, "tracked": _FILTERS["notch-only"]}
-    other = replace(later, filter=kinds["tracked" if filter_kind == "fixed" else "fixed"])
-    changes = {2000: later, 4000: other}
+    other = replace(
+        later, filter=kinds["tracked" if filter_kind == "fixed" else "fixed"], validity={"motion_window_s": 0.6}
+    )
+    off = replace(other, validity={"motion_gate": False, "motion_window_s": 0.6})
+    changes = {2000: later, 4000: other, 5200: off}
     rng = np.random.default_rng(seed)
     bounds = [0]
     while bounds[-1] < n:
@@ -93,7 +103,7 @@ def test_kernel_equals_the_reference_on_random_splits_and_reconfigures(filter_ki
     _compare(got, expected)
     assert vars(kernel.counters) == vars(reference.counters)
     reasons = set(np.concatenate([r.ticks.reason for r in got]))
-    assert {"nonfinite", "clipped", ""} <= reasons
+    assert {"nonfinite", "clipped", "starting", "moving", ""} <= reasons
     k, r = kernel.vibration_report(), reference.vibration_report()
     for f in dataclasses.fields(k):
         np.testing.assert_allclose(getattr(k, f.name), getattr(r, f.name), rtol=1e-12, atol=1e-12, err_msg=f.name)
@@ -128,3 +138,67 @@ def test_kernel_equals_the_reference_with_the_full_calibration_model() -> None:
         ]
 
     _compare(run(Pipeline, [0, 5, 250, 251, 700, n]), run(ReferencePipeline, [0, n]))
+
+
+def test_the_gate_running_sum_agrees_with_full_sums_over_a_long_stream() -> None:
+    """kernel.c's running sum (recomputed every window) against the reference's sum of each window."""
+    from reference.motion_gate import MotionGate, MotionGateSettings
+
+    from tiltlink.core._kernel import ffi, lib
+
+    rng = np.random.default_rng(18)
+    n_samples, window = 100_000, 500
+    m = np.array([0.3, -0.2, 0.93]) + np.cumsum(rng.normal(0.0, 0.002, (n_samples, 3)), axis=0) * 0.01
+    m += rng.normal(0.0, 0.01, (n_samples, 3))
+    m[[5000, 5001, 60_000]] = np.nan
+    expected = MotionGate(MotionGateSettings(window_s=window / 1000.0), 1000.0).process(m)
+    gate = ffi.new("tl_motion *")
+    ring = ffi.new("double[]", 3 * window)
+    gate.ring, gate.capacity, gate.settings.window = ring, window, window
+    lib.tl_motion_reset(gate)
+    rows = np.ascontiguousarray(m)
+    got = np.empty(n_samples)
+    for j in range(n_samples):
+        lib.tl_motion_step(gate, ffi.from_buffer("double[]", rows[j]))
+        got[j] = lib.tl_motion_deg(gate)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
+    spread_got, spread_expected = np.sin(np.radians(got)) ** 2, np.sin(np.radians(expected)) ** 2
+    np.testing.assert_allclose(spread_got, spread_expected, rtol=0, atol=1e-12)
+
+
+def _turning(rate_deg_s: float, norm: float) -> tuple[Config, SampleBlock]:
+    """At rest for 2 s, then gravity turning about x at rate_deg_s for 2 s, |m| = norm throughout (500 Hz)."""
+    from scipy.spatial.transform import Rotation
+
+    config = replace(Config(), calibration={"offset": [0.0, 0.0, 0.0], "gain": [1.0, 1.0, 1.0]})
+    t_s = np.arange(2000) / 500.0
+    angle = rate_deg_s * np.clip(t_s - 2.0, 0.0, None)
+    m = Rotation.from_euler("x", angle[:, None], degrees=True).apply([0.0, 0.0, norm])
+    return config, SampleBlock(np.round(t_s * 1e9).astype(np.int64), m)
+
+
+def test_a_turn_that_keeps_the_norm_is_moving_and_eq13_keeps_precedence() -> None:
+    config, block = _turning(30.0, 1.0)  # 30 deg/s over 1 s: about 8.7 deg RMS about the mean
+    ticks = Pipeline(config, 500.0).process(block).ticks
+    t_s = (ticks.t_mono_ns - ticks.t_mono_ns[0]) / 1e9
+    assert set(ticks.reason[t_s < 1.0]) == {"starting"}
+    assert set(ticks.reason[(t_s > 1.05) & (t_s < 2.0)]) == {""}
+    turning = t_s > 2.6  # the turn fills most of the window
+    assert set(ticks.reason[turning]) == {"moving"}
+    np.testing.assert_allclose(ticks.motion_deg[t_s > 3.1], 30.0 / np.sqrt(12), rtol=2e-3)
+    ungated = Pipeline(replace(config, validity={"motion_gate": False}), 500.0).process(block).ticks
+    assert ungated.valid[t_s > 0.01].all()
+    np.testing.assert_array_equal(ungated.motion_deg, ticks.motion_deg)  # the statistic is kept when off
+    _, heavy = _turning(30.0, 1.1)
+    assert set(Pipeline(config, 500.0).process(heavy).ticks.reason[turning]) == {"norm_high"}
+
+
+def test_the_gate_settings_apply_at_run_time() -> None:
+    config, block = _turning(30.0, 1.0)
+    pipeline = Pipeline(config, 500.0)
+    first = pipeline.process(SampleBlock(block.t_mono_ns[:1500], block.accel_raw[:1500])).ticks
+    assert first.reason[-1] == "moving"
+    pipeline.reconfigure(replace(config, validity={"motion_max_deg": 12.0}))
+    rest = pipeline.process(SampleBlock(block.t_mono_ns[1500:], block.accel_raw[1500:])).ticks
+    assert rest.valid.all()
+    assert pipeline.counters.rejected["moving"] == int((first.reason == "moving").sum())

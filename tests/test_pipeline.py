@@ -52,7 +52,9 @@ def test_holds_without_vibration_or_external_acceleration_within_0p1_deg():
     _, t = _run(config, sim, 240)
     hold = sim.in_hold(t["t_s"]) & t["valid"]
     err = _tilt_error_deg(t["m_tilt"][hold], sim.truth_gravity_tilt(t["t_s"][hold]))
-    assert t["valid"][1:].all() and not t["valid"][0]  # the first tick comes before the start-up median (5 samples)
+    # The first tick comes before the start-up median (5 samples), the next 50 before the motion gate's
+    # 1 s window is full (sample 403): all "starting"; the sim's slow rotations pass the gate.
+    assert set(t["reason"][:51]) == {"starting"} and t["valid"][51:].all()
     assert np.sqrt(np.mean(err**2)) <= 0.1
 
 
@@ -121,10 +123,13 @@ def test_nonfinite_samples_never_poison_the_filter():
     ticks = result.ticks
     assert np.all(np.isfinite(result.filtered_tilt_g[4:]))  # the filter starts at the 5th sample (start-up)
     bad = ticks.reason == "nonfinite"
-    # Samples 100 and 401 fall in the windows of ticks 13 (samples 97..104) and 51 (401..408); tick 0 is
-    # before the filter started.
-    assert np.flatnonzero(bad).tolist() == [0, 13, 51]
-    assert ticks.valid[~bad].all()
+    # Samples 100 and 401 fall in the windows of ticks 13 (samples 97..104) and 51 (401..408); ticks 0..50
+    # are "starting" (before the filter started, then the motion gate's window filling: the held samples
+    # keep it filling through sample 100).
+    assert np.flatnonzero(bad).tolist() == [13, 51]
+    starting = ticks.reason == "starting"
+    assert np.flatnonzero(starting).tolist() == [i for i in range(51) if i != 13]
+    assert ticks.valid[~bad & ~starting].all()
 
 
 def test_nonfinite_before_the_first_good_sample():
@@ -134,8 +139,10 @@ def test_nonfinite_before_the_first_good_sample():
     u = np.tile(np.array(config.calibration.offset) + [0, 0, config.calibration.gain[2]], (40, 1))
     u[:10] = np.nan
     ticks = pipeline.process(SampleBlock(t, u)).ticks
-    # Ticks at samples 0, 8, 16 (window 9..16 holds the last NaN), 24, 32.
-    assert ticks.reason.tolist() == ["nonfinite", "nonfinite", "nonfinite", "", ""]
+    # Ticks at samples 0, 8, 16 (window 9..16 holds the last NaN), 24, 32; then the motion gate's window fills.
+    assert ticks.reason.tolist() == ["nonfinite", "nonfinite", "nonfinite", "starting", "starting"]
+    ungated = Pipeline(replace(config, validity={"motion_gate": False}), 400)
+    assert ungated.process(SampleBlock(t, u)).ticks.reason.tolist() == ["nonfinite", "nonfinite", "nonfinite", "", ""]
 
 
 def test_clipped_samples_reject_ticks_until_the_filter_settles():
@@ -399,4 +406,6 @@ def test_a_fresh_pipeline_is_not_decided_by_its_first_sample():
         valid = np.concatenate([b.valid for b in ticks])
         pitch = np.concatenate([b.pitch_deg for b in ticks])
         assert np.max(np.abs(pitch[valid] - expected_pitch_deg)) < 0.1, sizes  # was 5.96 deg off, 5 ticks > 0.5 deg
-        assert not valid[0] and valid[1:].all()  # the first tick precedes the filter's start
+        reason = np.concatenate([b.reason for b in ticks])
+        # the first tick precedes the filter's start, the next 50 the motion gate's full window (sample 1003)
+        assert set(reason[:51]) == {"starting"} and valid[51:].all()

@@ -501,6 +501,26 @@ class RatesSettings:
         _check(self.measurement_noise > 0, f"{key}.measurement_noise", self.measurement_noise, "must be > 0")
 
 
+@dataclass(frozen=True)
+class ValiditySettings:
+    """Checks beyond eq. 13 (docs/design.md §3): the motion gate (reason ``moving``)."""
+
+    motion_gate: bool = True  # a tick is valid only if the specific force's direction has been steady
+    motion_window_s: float = 1.0  # ... over this long, s
+    motion_max_deg: float = 4.0  # ... wandering less than this (RMS about its mean direction), degrees
+
+    def validate(self, key: str) -> None:
+        _check(
+            0.05 <= self.motion_window_s <= 10,
+            f"{key}.motion_window_s",
+            self.motion_window_s,
+            "must be in [0.05, 10] s",
+        )
+        _check(
+            0 < self.motion_max_deg <= 90, f"{key}.motion_max_deg", self.motion_max_deg, "must be in (0, 90] degrees"
+        )
+
+
 # ----------------------------------------------------------------------------- outputs
 
 
@@ -604,6 +624,7 @@ class Config:
     filter: FilterSettings = field(default_factory=FilterSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     rates: RatesSettings = field(default_factory=RatesSettings)
+    validity: ValiditySettings = field(default_factory=ValiditySettings)
     mavlink: MavlinkSettings = field(default_factory=MavlinkSettings)
     rerun: RerunSettings = field(default_factory=RerunSettings)
 

@@ -10,13 +10,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Validity reasons (SPEC §3), in the order they are checked. The empty string means valid.
+# Validity reasons (docs/design.md §3). The empty string means valid.
 REASON_VALID = ""
 REASON_NONFINITE = "nonfinite"
 REASON_CLIPPED = "clipped"
 REASON_NORM_LOW = "norm_low"
 REASON_NORM_HIGH = "norm_high"
-REASONS = (REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH)
+REASON_STARTING = "starting"  # no filtered sample yet (start-up), or the motion gate's window not yet full
+REASON_MOVING = "moving"  # the motion gate (beyond the paper): the specific force's direction was not steady
+# kernel.h's codes 1.. (not the precedence, which is docs/design.md §3's)
+REASONS = (REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH, REASON_STARTING, REASON_MOVING)
 
 # Gap kinds a driver reports (samples the sensor made that never reached tiltlink).
 GAP_LOST_FRAMES = "lost_frames"  # serial: sequence counter skipped (noise, bad CRC, dropped bytes)
@@ -96,6 +99,7 @@ class TickBatch:
       norm (K,)                   |m| (eq. 13)
       valid (K,) bool
       reason (K,) str             "" when valid, otherwise one of REASONS
+      motion_deg (K,)             the motion gate's statistic (NaN: its window not full); NaN when not given
     """
 
     t_mono_ns: np.ndarray
@@ -109,6 +113,11 @@ class TickBatch:
     norm: np.ndarray
     valid: np.ndarray
     reason: np.ndarray
+    motion_deg: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.motion_deg is None:
+            object.__setattr__(self, "motion_deg", np.full(self.t_mono_ns.shape[0], np.nan))
 
     def __len__(self) -> int:
         return int(self.t_mono_ns.shape[0])

@@ -19,6 +19,7 @@ import numpy as np
 
 from reference import kernels, tilt
 from reference.filters import LowPass, group_delay_dc_s
+from reference.motion_gate import MotionGate, MotionGateSettings
 from reference.notch import TrackedFilter
 from reference.rates import FilterpyRateEstimator as RateEstimator
 from reference.vibration import VibeLevel, VibrationReport
@@ -26,9 +27,11 @@ from tiltlink.calibration import CalibrationModel
 from tiltlink.config import Config, FilterSettings, mount_matrix
 from tiltlink.samples import (
     REASON_CLIPPED,
+    REASON_MOVING,
     REASON_NONFINITE,
     REASON_NORM_HIGH,
     REASON_NORM_LOW,
+    REASON_STARTING,
     REASON_VALID,
     BlockResult,
     SampleBlock,
@@ -38,8 +41,11 @@ from tiltlink.samples import (
 _NEVER = np.iinfo(np.int64).min // 2
 _NO_CONTEXT = contextlib.nullcontext()
 # Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
-_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH = range(5)
-_REASON_OF_CODE = np.array([REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH], object)
+_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH, _CODE_STARTING, _CODE_MOVING = range(7)
+_REASON_OF_CODE = np.array(
+    [REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH, REASON_STARTING, REASON_MOVING],
+    object,
+)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -112,6 +118,8 @@ class Pipeline:
         self._last_nonfinite_ns = _NEVER
         self._last_clip_ns = _NEVER
         self._start_run: list[np.ndarray] | None = []  # the first finite tilt samples; None once the filter started
+        self._gate = MotionGate(_gate_settings(config), sample_rate_hz)  # the motion gate (beyond the paper)
+        self._gate_filled = False  # its window has been full once
 
     def process(self, block: SampleBlock) -> BlockResult:
         n = len(block)
@@ -134,6 +142,7 @@ class Pipeline:
         all_finite = bool(np.isfinite(rows.min()) and np.isfinite(rows.max()))
         delay_rows: np.ndarray | None = None  # per-sample filter delay (the tracked filter's changes)
         filtered_rows: np.ndarray | None = None  # (3, N) when the fixed low-pass filtered the whole block
+        started = np.ones(n, dtype=bool)  # the samples the filter took (a filtered value)
         if all_finite and not starting:  # what _hold_nonfinite does for an all-finite block
             self._hold = rows[:, -1].copy()
             if tracked:
@@ -171,7 +180,11 @@ class Pipeline:
         last_clip = self._running_last(t, None if inside else block.clipped(), "_last_clip_ns", at)
         delay_s = delay_rows[at] if delay_rows is not None else np.full(at.shape, self.group_delay_s)
         m_at = filtered_rows[:, at] if filtered_rows is not None else np.ascontiguousarray(filtered[at].T)
-        ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s)
+        motion = self._gate.process(filtered)
+        gate_full = self._gate_filled | (np.cumsum(np.isfinite(motion)) > 0)
+        self._gate_filled = bool(gate_full[-1])
+        gate = (motion[at], started[at], gate_full[at])
+        ticks = self._ticks(t[at], m_at, last_nonfinite, last_clip, delay_s, gate)
         return BlockResult(block, m_tilt, filtered, ticks)
 
     def _start_filter(self, m_tilt: np.ndarray, finite: np.ndarray) -> np.ndarray:
@@ -280,6 +293,7 @@ class Pipeline:
                 self._hold = change @ self._hold
             if self._start_run is not None:
                 self._start_run = [change @ v for v in self._start_run]
+            self._gate._history = self._gate._history @ change.T  # the stored directions turn with the samples
             self._rotation = rotation
         if config.filter != old.filter:
             if not config.filter.adaptive and isinstance(self._lowpass, LowPass):
@@ -302,7 +316,15 @@ class Pipeline:
                 self._last_tick_index = 0
         self._clip_holdoff_ns = self.tick_period_ns + round(2e9 * _longest_delay_s(config, self.sample_rate_hz))
         self._delta_u = config.calibration.delta_u
+        self._reconfigure_gate(config)
         self.config = config
+
+    def _reconfigure_gate(self, config: Config) -> None:
+        """[validity]: a new window keeps the last (old window - 1) samples, NaN before them."""
+        history = self._gate._history
+        self._gate = MotionGate(_gate_settings(config), self.sample_rate_hz)
+        keep = min(len(history), len(self._gate._history))
+        self._gate._history[len(self._gate._history) - keep :] = history[len(history) - keep :]
 
     def enable_vibration_report(self) -> None:
         """Computes the VIBE level from the next sample on also with the fixed low-pass (some CPU per sample)."""
@@ -405,9 +427,19 @@ class Pipeline:
         return last[at]
 
     def _ticks(
-        self, t: np.ndarray, m_rows: np.ndarray, last_nonfinite: np.ndarray, last_clip: np.ndarray, delay_s: np.ndarray
+        self,
+        t: np.ndarray,
+        m_rows: np.ndarray,
+        last_nonfinite: np.ndarray,
+        last_clip: np.ndarray,
+        delay_s: np.ndarray,
+        gate: tuple[np.ndarray, np.ndarray, np.ndarray],
     ) -> TickBatch:
-        """The output ticks from the filtered samples they were taken at, ``m_rows`` (3, K) C-contiguous."""
+        """The output ticks from the filtered samples they were taken at, ``m_rows`` (3, K) C-contiguous.
+
+        ``gate``: at the tick samples, the motion statistic, whether the filter has started, whether the
+        gate's window has been full once.
+        """
         k = t.shape[0]
         if k == 0:
             return _empty_ticks()
@@ -427,7 +459,17 @@ class Pipeline:
         if first:
             window_start[0] = t[0] - 1
         code[(t - last_clip < self._clip_holdoff_ns) & (code != _CODE_NONFINITE)] = _CODE_CLIPPED
-        code[last_nonfinite > window_start] = _CODE_NONFINITE
+        raw_nonfinite = last_nonfinite > window_start
+        code[raw_nonfinite] = _CODE_NONFINITE
+        # kernel.c motion_gate_reason: nonfinite > starting (no filtered sample) > clipped > eq. 13 >
+        # starting (the gate's window not yet full) > moving
+        motion_deg, started, filled = gate
+        code[~raw_nonfinite & ~started] = _CODE_STARTING
+        if self.config.validity.motion_gate:
+            open_ = code == _CODE_VALID
+            code[open_ & ~filled] = _CODE_STARTING
+            with np.errstate(invalid="ignore"):
+                code[open_ & filled & ~self._gate.steady(motion_deg)] = _CODE_MOVING
         reason = _REASON_OF_CODE[code]
         valid = code == _CODE_VALID
 
@@ -461,7 +503,13 @@ class Pipeline:
             norm=norm,
             valid=valid,
             reason=reason,
+            motion_deg=motion_deg,
         )
+
+
+def _gate_settings(config: Config) -> MotionGateSettings:
+    v = config.validity
+    return MotionGateSettings(enabled=v.motion_gate, window_s=v.motion_window_s, max_deg=v.motion_max_deg)
 
 
 def predict_forward(

@@ -310,6 +310,82 @@ void tl_follower_step(tl_follower *f, const double *x, double *y, int channels) 
     }
 }
 
+/* ================================================================ the motion gate (beyond the paper) */
+
+void tl_motion_reset(tl_motion *g) {
+    g->head = g->finite_run = g->since_resum = 0;
+    g->filled = 0;
+    g->sum[0] = g->sum[1] = g->sum[2] = 0.0;
+    if (g->ring != NULL) memset(g->ring, 0, (size_t)g->capacity * 3 * sizeof g->ring[0]);
+}
+
+/** @brief The window's sum recomputed from the ring, oldest first (bounds the running sum's drift). */
+static void motion_resum(tl_motion *g) {
+    int64_t n = g->settings.window, cap = g->capacity;
+    g->sum[0] = g->sum[1] = g->sum[2] = 0.0;
+    for (int64_t k = n; k >= 1; k--) {
+        const double *v = g->ring + 3 * ((g->head - k + cap) % cap);
+        for (int i = 0; i < 3; i++) g->sum[i] += v[i];
+    }
+    g->since_resum = 0;
+}
+
+void tl_motion_step(tl_motion *g, const double *filtered) {
+    if (g->ring == NULL) return;
+    double norm = norm3(filtered), u[3] = {filtered[0] / norm, filtered[1] / norm, filtered[2] / norm};
+    if (finite3(u)) {
+        g->finite_run++;
+    } else {
+        u[0] = u[1] = u[2] = 0.0;
+        g->finite_run = 0;
+    }
+    int64_t n = g->settings.window, cap = g->capacity;
+    double *slot = g->ring + 3 * g->head, *leaving = g->ring + 3 * ((g->head - n + cap) % cap);
+    for (int i = 0; i < 3; i++) {
+        double out = leaving[i]; /* read before the write: with capacity == n it is the same slot */
+        slot[i] = u[i];
+        g->sum[i] += u[i] - out;
+    }
+    g->head = (g->head + 1) % cap;
+    if (++g->since_resum >= n) motion_resum(g);
+    if (g->finite_run >= n) g->filled = 1;
+}
+
+double tl_motion_deg(const tl_motion *g) {
+    /* degrees(arcsin(sqrt(1 - |mean u|^2))): the RMS angle about the mean direction (NaN: window not full) */
+    int64_t n = g->settings.window;
+    if (g->ring == NULL || g->finite_run < n) return NAN;
+    double mean[3] = {g->sum[0] / (double)n, g->sum[1] / (double)n, g->sum[2] / (double)n};
+    double spread = 1.0 - (mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]);
+    spread = spread < 0.0 ? 0.0 : (spread > 1.0 ? 1.0 : spread);
+    return asin(sqrt(spread)) * TL_DEG_PER_RAD;
+}
+
+void tl_motion_resize(tl_motion *g, double *ring, int64_t capacity, int64_t window) {
+    /* A new window keeps the last (old window - 1) samples, as the reference's history does; a bigger
+     * ring (zeroed, capacity >= window) takes them over. */
+    int64_t keep = g->settings.window - 1;
+    if (g->finite_run > keep) g->finite_run = keep;
+    if (ring != g->ring) {
+        int64_t cap = g->capacity;
+        if (keep > capacity) keep = capacity;
+        for (int64_t k = 0; k < keep; k++)
+            memcpy(ring + 3 * k, g->ring + 3 * ((g->head - keep + k + cap) % cap), 3 * sizeof ring[0]);
+        g->ring = ring;
+        g->capacity = capacity;
+        g->head = keep % capacity;
+    }
+    g->settings.window = window;
+    motion_resum(g);
+}
+
+void tl_motion_transform(tl_motion *g, const double *matrix) {
+    /* A new trim: the stored directions turn with the samples (zeros stay zeros). */
+    if (g->ring == NULL) return;
+    for (int64_t k = 0; k < g->capacity; k++) map3(matrix, g->ring + 3 * k);
+    motion_resum(g);
+}
+
 /* ================================================================ the pipeline */
 
 #define TL_NEVER (INT64_MIN / 2)
@@ -334,6 +410,7 @@ void tl_pipeline_reset(tl_pipeline *p) {
     p->have_last_valid = 0;
     p->clip_total = 0;
     for (int i = 0; i < 3; i++) p->clip_count[i] = 0;
+    tl_motion_reset(&p->motion);
 }
 
 static inline int64_t floor_div(int64_t a, int64_t b) {
@@ -359,6 +436,19 @@ static int tick_reason(const tl_pipeline *p, const double *m, double norm, int64
     return reason;
 }
 
+/** @brief After eq. 13 and the holdoffs: `starting` and the motion gate's `moving` (docs/design.md §3).
+ *
+ * Precedence: nonfinite (a raw sample since the previous tick) > starting (no filtered sample yet) >
+ * clipped > norm_low, norm_high > starting (gate on, its window not yet full once) > moving > valid. */
+static int motion_gate_reason(const tl_pipeline *p, int reason, double motion_deg, int64_t window_start) {
+    const tl_motion *g = &p->motion;
+    if (p->last_nonfinite_ns > window_start) return reason;
+    if (!p->filter_started) return TL_STARTING;
+    if (reason != TL_VALID || !g->settings.enabled) return reason;
+    if (!g->filled) return TL_STARTING;
+    return motion_deg < g->settings.max_deg ? TL_VALID : TL_MOVING;
+}
+
 /** @brief Lag compensation's settling: 1 for a valid tick after lag.settle_ns of valid ticks, else 0. */
 static double valid_long_enough(tl_pipeline *p, int valid, int64_t t) {
     if (!p->have_last_invalid) {
@@ -375,7 +465,9 @@ static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_
     int64_t previous = first ? t : p->last_tick_ns, window_start = first ? t - 1 : previous;
     double *row = out->tick_float + out->ticks * TL_TICK_FLOATS, m[3] = {filtered[0], filtered[1], filtered[2]};
     double norm = norm3(m);
-    int reason = tick_reason(p, m, norm, t, window_start), valid = reason == TL_VALID;
+    double motion_deg = tl_motion_deg(&p->motion);
+    int reason = motion_gate_reason(p, tick_reason(p, m, norm, t, window_start), motion_deg, window_start);
+    int valid = reason == TL_VALID;
     double *rate = row + TL_TICK_RATE;
     tl_rates_step(&p->rates, (double)(t - previous) / 1e9, m, valid, rate);
     if (p->lag.enabled) {
@@ -398,6 +490,7 @@ static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_
     }
     out->tick_t_ns[out->ticks] = t;
     out->tick_reason[out->ticks] = (int8_t)reason;
+    if (out->tick_motion_deg != NULL) out->tick_motion_deg[out->ticks] = motion_deg;
     out->reason_count[reason]++;
     out->ticks++;
 }
@@ -484,6 +577,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
         } else {
             filtered[0] = filtered[1] = filtered[2] = NAN;
         }
+        tl_motion_step(&p->motion, filtered);
         int64_t index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
         if (index > p->last_tick_index && out->ticks < out->max_ticks) {
             p->last_tick_index = index;
@@ -515,6 +609,7 @@ void tl_pipeline_transform(tl_pipeline *p, const double *matrix) {
     }
     if (p->have_hold) map3(matrix, p->hold);
     for (int k = 0; k < p->start_count && !p->filter_started; k++) map3(matrix, p->start_run[k]);
+    tl_motion_transform(&p->motion, matrix);
 }
 
 /* ================================================================ the tilt math on arrays */

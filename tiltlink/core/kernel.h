@@ -18,7 +18,9 @@ enum {
     TL_CLIPPED = 2,
     TL_NORM_LOW = 3,
     TL_NORM_HIGH = 4,
-    TL_REASONS = 5
+    TL_STARTING = 5,        /* no filtered sample yet (the start-up rule), or the motion window not yet full */
+    TL_MOVING = 6,          /* the motion gate (beyond the paper, docs/design.md §3) */
+    TL_REASONS = 7
 };
 
 /* Columns of a tick row (tl_output.tick_float). */
@@ -108,6 +110,27 @@ typedef struct {
     int64_t settle_ns;            /* valid ticks this long before predicting */
 } tl_lag_settings;
 
+/* ---- the motion gate (beyond the paper, docs/design.md §3): the spread of the filtered unit vectors ----
+ * u = m / |m| of each filtered sample goes into a ring; the window's sum is kept running and
+ * recomputed from the ring every `window` samples (no drift over hours). Non-finite u is stored as 0
+ * and closes the window until `window` finite samples follow. The ring is the caller's memory. */
+typedef struct {
+    int enabled;                  /* 0: the statistic is kept, the gate never rejects */
+    int64_t window;               /* n = round(motion_window_s fs), 1..capacity */
+    double max_deg;               /* a tick is `moving` unless motion_deg < max_deg */
+} tl_motion_settings;
+
+typedef struct {
+    tl_motion_settings settings;
+    double *ring;                 /* (capacity, 3) unit vectors */
+    int64_t capacity;
+    int64_t head;                 /* the next slot written */
+    int64_t finite_run;           /* finite samples since the last non-finite one (or the reset) */
+    int64_t since_resum;
+    int filled;                   /* the window has been full of finite samples since the reset */
+    double sum[3];                /* the sum of the window's last `window` ring entries */
+} tl_motion;
+
 /* ---- the tick grid and the validity of a tick ---- */
 typedef struct {
     int64_t period_ns;
@@ -152,6 +175,7 @@ typedef struct {
     int have_last_valid;
     double last_valid_pitch_deg;
     double last_valid_roll_deg;
+    tl_motion motion;             /* the motion gate (beyond the paper) */
 } tl_pipeline;
 
 typedef struct {
@@ -176,7 +200,8 @@ typedef struct {
     int64_t ticks;
     int64_t filter_inputs;
     int analysis_due;
-    int64_t reason_count[5];
+    int64_t reason_count[7];
+    double *tick_motion_deg;      /* (max_ticks,) the motion gate's statistic at each tick, or NULL */
 } tl_output;
 
 /* The pipeline */
@@ -197,6 +222,11 @@ void tl_rates_reset(tl_rates *r);
 void tl_rates_step(tl_rates *r, double dt_s, const double *z, int valid, double *rate_frd);
 void tl_follower_reset(tl_follower *f);
 void tl_follower_step(tl_follower *f, const double *x, double *y, int channels);
+void tl_motion_reset(tl_motion *g);
+void tl_motion_step(tl_motion *g, const double *filtered);
+double tl_motion_deg(const tl_motion *g);
+void tl_motion_resize(tl_motion *g, double *ring, int64_t capacity, int64_t window);
+void tl_motion_transform(tl_motion *g, const double *matrix);
 
 /* The tilt math on arrays of samples (tiltlink.tilt, tiltlink.calibration) */
 void tl_calibrate(const tl_calibration *calibration, const double *accel_raw, const double *temp_c, int64_t n,

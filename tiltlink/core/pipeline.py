@@ -89,6 +89,8 @@ class Pipeline:
         s.ticks.origin_ns = epoch_ns or 0  # the tick grid: epoch_ns, or the last tick before an output-rate change
         s.ticks.period_ns = round(1e9 / config.output.rate_hz)
         self._set_tick_settings(config)
+        self._motion_ring = None  # the motion gate's ring: memory the kernel's tl_motion points into
+        self._set_motion_gate(config)
 
     # ------------------------------------------------------------------ streaming
 
@@ -109,6 +111,7 @@ class Pipeline:
         k_max = lib.tl_pipeline_tick_bound(s, t_c, n)
         m_tilt, filtered = np.empty((n, 3)), np.empty((n, 3))
         tick_t, tick_code, tick_float = np.empty(k_max, np.int64), np.empty(k_max, np.int8), np.empty((k_max, 15))
+        tick_motion = np.empty(k_max)
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
         b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
         b.range_low, b.range_high = block.range_low.tolist(), block.range_high.tolist()
@@ -118,6 +121,7 @@ class Pipeline:
         out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
         out.tick_t_ns, out.tick_reason = ffi.from_buffer("int64_t[]", tick_t), ffi.from_buffer("int8_t[]", tick_code)
         out.tick_float, out.max_ticks = ffi.from_buffer("double[]", tick_float), k_max
+        out.tick_motion_deg = ffi.from_buffer("double[]", tick_motion)
         out.ticks = out.filter_inputs = 0
         out.reason_count = [0] * lib.TL_REASONS
         fed = 0
@@ -129,10 +133,12 @@ class Pipeline:
             lib.tl_pipeline_process(s, b, out.consumed, out)
         if filter_input is not None:
             self._feed_tracker(filter_input, fed)
-        ticks = self._tick_batch(tick_t, tick_code, tick_float)
+        ticks = self._tick_batch(tick_t, tick_code, tick_float, tick_motion)
         return BlockResult(block, m_tilt, filtered, ticks)
 
-    def _tick_batch(self, tick_t: np.ndarray, tick_code: np.ndarray, tick_float: np.ndarray) -> TickBatch:
+    def _tick_batch(
+        self, tick_t: np.ndarray, tick_code: np.ndarray, tick_float: np.ndarray, tick_motion: np.ndarray
+    ) -> TickBatch:
         out, c = self._out, self.counters
         k = out.ticks
         if k == 0:
@@ -162,6 +168,7 @@ class Pipeline:
             norm=v[:, 14],
             valid=valid,
             reason=reason,
+            motion_deg=tick_motion[:k],
         )
 
     def _feed_tracker(self, filter_input: np.ndarray, fed: int) -> int:
@@ -249,7 +256,7 @@ class Pipeline:
         """Applies run-time changes (MAVLink parameters) without a restart and without a jump in the output.
 
         Changes to [filter] (cutoff, order, notches, adaptive cutoff, lag compensation),
-        [calibration].delta_u, [output].rate_hz and the [mount] trim take effect from the next
+        [calibration].delta_u, [output].rate_hz, [validity] and the [mount] trim take effect from the next
         sample. The filter state is carried across: a new fixed low-pass starts settled on the
         last output; the tracked filter's changes carry each section's history; a new trim rotates
         every state with the samples, so the output moves by exactly the trim change. A new output
@@ -295,6 +302,7 @@ class Pipeline:
                 s.last_tick_index = 0
         self.config = config
         self._set_tick_settings(config)
+        self._set_motion_gate(config)
 
     def _new_filter(self, config: Config) -> None:
         """The fixed low-pass, or the tracked filter when notches or the adaptive cutoff are on; not started."""
@@ -317,6 +325,23 @@ class Pipeline:
             s.notched_vibe.enabled = 0
             s.analysis_hop = s.analysis_first = 0
             s.delay_s = group_delay_dc_s(f, fs)
+
+    def _set_motion_gate(self, config: Config) -> None:
+        """[validity]: the motion gate's settings; a new window keeps the samples the gate holds (kernel.c)."""
+        g, v = self._state.motion, config.validity
+        window = max(1, round(v.motion_window_s * self.sample_rate_hz))
+        g.settings.enabled = bool(v.motion_gate)
+        g.settings.max_deg = v.motion_max_deg
+        if self._motion_ring is None:  # a new pipeline
+            self._motion_ring = ffi.new("double[]", 3 * window)
+            g.ring, g.capacity, g.settings.window = self._motion_ring, window, window
+            lib.tl_motion_reset(ffi.addressof(g))
+        elif window != g.settings.window:
+            old_ring = self._motion_ring  # alive until the kernel has copied from it
+            if window > g.capacity:
+                self._motion_ring = ffi.new("double[]", 3 * window)
+            lib.tl_motion_resize(ffi.addressof(g), self._motion_ring, len(self._motion_ring) // 3, window)
+            del old_ring
 
     def _set_tick_settings(self, config: Config) -> None:
         """eq. 13's delta_u, the clip holdoff and lag compensation (they follow the tick period)."""

@@ -56,6 +56,9 @@ PARAMS: tuple[ParamSpec, ...] = (
     ParamSpec("TILT_TRIM_ROLL", "mount", "trim_roll_deg", -45.0, 45.0, float, "mount level trim, roll, deg"),
     ParamSpec("TILT_TRIM_PITCH", "mount", "trim_pitch_deg", -45.0, 45.0, float, "mount level trim, pitch, deg"),
     ParamSpec("TILT_REJ_WARN", "mavlink", "reject_warn_percent", 1.0, 100.0, float, "rejection warning threshold, %"),
+    ParamSpec("TILT_MOT_GATE", "validity", "motion_gate", 0, 1, bool, "motion gate on (1) or off (0)"),
+    ParamSpec("TILT_MOT_WIN", "validity", "motion_window_s", 0.05, 10.0, float, "motion gate window, s"),
+    ParamSpec("TILT_MOT_DEG", "validity", "motion_max_deg", 0.1, 90.0, float, "motion gate: max RMS wander, deg"),
 )
 
 

@@ -6,7 +6,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+from reference.motion_gate import MotionGate, MotionGateSettings
 from reference.pipeline import Pipeline as ReferencePipeline
+from scipy.spatial.transform import Rotation
+from tiltlink.core._kernel import ffi, lib
 from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, replace
@@ -142,10 +145,6 @@ def test_kernel_equals_the_reference_with_the_full_calibration_model() -> None:
 
 def test_the_gate_running_sum_agrees_with_full_sums_over_a_long_stream() -> None:
     """kernel.c's running sum (recomputed every window) against the reference's sum of each window."""
-    from reference.motion_gate import MotionGate, MotionGateSettings
-
-    from tiltlink.core._kernel import ffi, lib
-
     rng = np.random.default_rng(18)
     n_samples, window = 100_000, 500
     m = np.array([0.3, -0.2, 0.93]) + np.cumsum(rng.normal(0.0, 0.002, (n_samples, 3)), axis=0) * 0.01
@@ -168,8 +167,6 @@ def test_the_gate_running_sum_agrees_with_full_sums_over_a_long_stream() -> None
 
 def _turning(rate_deg_s: float, norm: float) -> tuple[Config, SampleBlock]:
     """At rest for 2 s, then gravity turning about x at rate_deg_s for 2 s, |m| = norm throughout (500 Hz)."""
-    from scipy.spatial.transform import Rotation
-
     config = replace(Config(), calibration={"offset": [0.0, 0.0, 0.0], "gain": [1.0, 1.0, 1.0]})
     t_s = np.arange(2000) / 500.0
     angle = rate_deg_s * np.clip(t_s - 2.0, 0.0, None)

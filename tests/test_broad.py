@@ -40,7 +40,8 @@ def test_truth_up_from_the_quaternion():
 
 def test_pipeline_and_script_on_the_slices_give_the_same_figures_every_run():
     rotation = broad.read_broad(ROTATION)
-    run = broad.run_pipeline(rotation)
+    eq13_only = broad.broad_config({"validity": {"motion_gate": False}})
+    run = broad.run_pipeline(rotation, eq13_only)
     assert len(run.sample_index) == 500  # 10 s of 50 Hz ticks
     assert run.filtered.shape == (2857, 3)
     moving, rest = broad.score(rotation, run).phase(True), broad.score(rotation, run).phase(False)
@@ -53,9 +54,25 @@ def test_pipeline_and_script_on_the_slices_give_the_same_figures_every_run():
     assert script.phase(True).rmse_deg == pytest.approx(3.1900, abs=1e-4)
 
     translation = broad.read_broad(TRANSLATION)
-    moving = broad.score(translation, broad.run_pipeline(translation)).phase(True)
+    moving = broad.score(translation, broad.run_pipeline(translation, eq13_only)).phase(True)
     assert (moving.ticks, moving.valid) == (185, 24)
     assert moving.rmse_deg == pytest.approx(45.84, abs=0.01)  # eq. 13 passes ticks that are far off
+
+
+def test_the_motion_gate_on_the_slices():
+    """The defaults (the gate on): far fewer moving ticks valid, and those close to the truth."""
+    rotation = broad.read_broad(ROTATION)
+    scored = broad.score(rotation, broad.run_pipeline(rotation))
+    moving, rest = scored.phase(True), scored.phase(False)
+    # at rest: the first second is "starting" (the gate's window filling) and the gate stays shut for
+    # about its window after the motion
+    assert (moving.ticks, moving.valid, rest.ticks, rest.valid) == (296, 54, 203, 153)
+    assert moving.rmse_deg == pytest.approx(1.8119, abs=1e-4) and moving.far_off_share == 0.0  # eq. 13: 3.04°
+    assert rest.rmse_deg == pytest.approx(0.2155, abs=1e-4)
+    translation = broad.read_broad(TRANSLATION)
+    moving = broad.score(translation, broad.run_pipeline(translation)).phase(True)
+    assert (moving.ticks, moving.valid) == (185, 19)
+    assert moving.rmse_deg == pytest.approx(2.353, abs=1e-3)  # eq. 13 alone: 45.84°
 
 
 def test_scorer_on_synthetic_ticks_with_a_known_error():
@@ -113,3 +130,39 @@ def test_bad_files_are_named(tmp_path):
         f.attrs["sampling_rate"] = 100.0
     with pytest.raises(InputError, match=r"short\.hdf5: imu_acc \(3, 3\), opt_quat \(2, 4\) and movement \(3,\)"):
         broad.read_broad(tmp_path / "short.hdf5")
+
+
+def test_bench_broad_prints_and_writes_the_tables_beside_the_script(tmp_path, capsys):
+    import shutil
+
+    from tiltlink.app.cli import main
+
+    data = tmp_path / "broad"
+    data.mkdir()
+    shutil.copy(Path(__file__).parent / "data" / "broad" / "16_undisturbed_fast_translation_B_31-39s.hdf5", data)
+    out = tmp_path / "out"
+    (out).mkdir()
+    (out / "report.md").write_text("# tiltlink bench\n\n## Accuracy\n\nkept\n", encoding="utf-8")
+    assert main(["bench", "--broad", str(data), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "16 tiltlink" in printed and "16 the script" in printed and "half A tiltlink" in printed
+    assert "targets (pooled 1 trials, defaults):" in printed
+    assert "moving: RMSE of valid ticks <= 3°" in printed
+    report = (out / "report.md").read_text(encoding="utf-8")
+    assert "## Accuracy\n\nkept" in report  # the rest of an earlier report stays
+    section = report[report.index("## Real recordings (BROAD)") :]
+    assert "| 16_undisturbed_fast_translation_B_31-39s | tiltlink |" in section
+    assert "| tiltlink, motion_max_deg | 8 |" in section and "| the script, |a| gate | 0.05 |" in section
+    for name in ("broad_error_over_time.png", "broad_availability_vs_rmse.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"]({name})" in section
+    # a second run replaces the section, not appends it
+    assert main(["bench", "--broad", str(data), "--out", str(out)]) == 0
+    assert (out / "report.md").read_text(encoding="utf-8").count("## Real recordings (BROAD)") == 1
+
+
+def test_bench_broad_on_a_folder_without_trials_is_one_line(tmp_path, capsys):
+    from tiltlink.app.cli import main
+
+    assert main(["bench", "--broad", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--broad {tmp_path}: no BROAD trials (*.hdf5) there" in err[0]

@@ -73,6 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="accuracy against two baselines, throughput, streaming cost; writes report.md")
     bench.add_argument("--quick", action="store_true", help="short scenarios and runs (under a minute, for CI)")
     bench.add_argument("--out", metavar="DIR", default="bench", help="folder for report.md and plots (default: bench)")
+    bench.add_argument("--broad", metavar="DIR", help="only the BROAD recordings of DIR (*.hdf5), beside the script")
     sensors = sub.add_parser("sensors", help="list the serial ports, IIO accelerometers and I2C chips found here")
     sensors.add_argument("--root", metavar="DIR", default="/", help="device root (default: /)")
     sensors.add_argument("--no-probe", action="store_true", help="do not read id registers on the I2C buses")
@@ -182,10 +183,15 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 def _bench(args: argparse.Namespace) -> int:
     from tiltlink.bench.report import bench, missing_extra
 
-    missing = missing_extra()
+    missing = missing_extra(("h5py", "matplotlib") if args.broad is not None else ("ahrs", "matplotlib"))
     if missing:
         _error(f"bench needs the bench extra ({', '.join(missing)} not installed): pip install 'tiltlink[bench]'")
         return EXIT_USAGE
+    if args.broad is not None:
+        from tiltlink.bench.broad_report import bench_broad
+
+        bench_broad(args.broad, args.out, stream=sys.stdout)
+        return EXIT_OK
     bench(args.out, quick=args.quick, stream=sys.stdout)
     return EXIT_OK
 

@@ -71,12 +71,12 @@ class BenchReport:
     config_throughput: dict[str, float] = field(default_factory=dict)  # configuration -> samples/s
 
 
-def missing_extra() -> list[str]:
-    """The packages of the ``bench`` extra that cannot be found (without importing them)."""
+def missing_extra(names: tuple[str, ...] = ("ahrs", "matplotlib")) -> list[str]:
+    """The packages of the ``bench`` extra (those named) that cannot be found (without importing them)."""
     import importlib.util
 
     missing = []
-    for name in ("ahrs", "matplotlib"):
+    for name in names:
         try:
             found = importlib.util.find_spec(name) is not None
         except ImportError:  # a finder that refuses it

@@ -84,7 +84,8 @@ def test_same_config_gives_the_recorded_estimate_back_exactly(recording, tmp_pat
     rows = read_csv(out)
     t_ns = np.round(rows["time_s"] * 1e9).astype(np.int64)
     valid = rows["valid"] == 1
-    assert valid.sum() > 0.7 * RUN_S * 50 and (~valid).sum() > 0  # the sim's first external acceleration
+    # the first second is "starting" (the motion gate's window filling), then the sim's first external acceleration
+    assert valid.sum() > 0.5 * RUN_S * 50 and (~valid).sum() > 0
     for entity, column in (
         ("angles/paper/pitch_deg", "pitch_deg"),
         ("angles/paper/roll_deg", "roll_deg"),

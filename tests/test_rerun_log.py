@@ -24,7 +24,15 @@ from tiltlink.config import RerunSettings
 from tiltlink.errors import OutputError
 from tiltlink.rerun import logger as rerun_log
 from tiltlink.rerun.logger import RerunLogger
-from tiltlink.samples import REASON_CLIPPED, REASON_NORM_HIGH, REASON_NORM_LOW, BlockResult, SampleBlock, TickBatch
+from tiltlink.samples import (
+    REASON_CLIPPED,
+    REASON_MOVING,
+    REASON_NORM_HIGH,
+    REASON_NORM_LOW,
+    BlockResult,
+    SampleBlock,
+    TickBatch,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 RATE_HZ = 400.0
@@ -39,7 +47,7 @@ def make_result(rng: np.random.Generator, t0_ns: int, n: int = 40, every: int = 
     block = SampleBlock(t, raw, temp_c=rng.normal(25.0, 0.5, n) if temp else None)
     tick_t = t[::every]
     k = len(tick_t)
-    reason = rng.choice(["", "", "", REASON_NORM_LOW, REASON_NORM_HIGH, REASON_CLIPPED], k)
+    reason = rng.choice(["", "", "", REASON_NORM_LOW, REASON_NORM_HIGH, REASON_CLIPPED, REASON_MOVING], k)
     q = rng.normal(size=(k, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     m = rng.normal([0, 0, 1], 0.1, (k, 3))
@@ -55,6 +63,7 @@ def make_result(rng: np.random.Generator, t0_ns: int, n: int = 40, every: int = 
         norm=np.linalg.norm(m, axis=1),
         valid=reason == "",
         reason=reason,
+        motion_deg=np.where(np.arange(k) % 3 == 0, np.nan, rng.uniform(0.0, 8.0, k)),
     )
     return BlockResult(block, raw / 3.0, raw / 3.1, ticks)
 
@@ -174,7 +183,7 @@ def test_rejected_ticks_are_under_their_reason(recording: tuple[RerunLogger, Pat
     reason = np.concatenate([r.ticks.reason for r in results])
     norm = np.concatenate([r.ticks.norm for r in results])
     present = sorted(set(reason) - {""})
-    assert present == sorted([REASON_CLIPPED, REASON_NORM_HIGH, REASON_NORM_LOW])
+    assert present == sorted([REASON_CLIPPED, REASON_MOVING, REASON_NORM_HIGH, REASON_NORM_LOW])
     for name in present:
         got = read_entity(path, f"health/rejected/{name}")
         np.testing.assert_array_equal(got["t_mono_ns"], ticks_t[reason == name], err_msg=name)
@@ -187,6 +196,24 @@ def test_rejected_ticks_are_under_their_reason(recording: tuple[RerunLogger, Pat
         if c.entity_path == f"/health/rejected/{present[0]}" and c.is_static
     ]
     assert styles and styles[0].column("SeriesPoints:names").to_pylist() == [[present[0]]]
+
+
+def test_rejected_counts_by_reason_and_the_motion_statistic(
+    recording: tuple[RerunLogger, Path, list[BlockResult]],
+) -> None:
+    _, path, results = recording
+    ticks_t = np.concatenate([r.ticks.t_mono_ns for r in results])
+    reason = np.concatenate([r.ticks.reason for r in results])
+    motion = np.concatenate([r.ticks.motion_deg for r in results])
+    for name in sorted(set(reason) - {""}):
+        got = read_entity(path, f"health/rejected_count/{name}")
+        np.testing.assert_array_equal(got["t_mono_ns"], ticks_t[reason == name], err_msg=name)
+        np.testing.assert_array_equal(got["values"][:, 0], np.arange(1, int((reason == name).sum()) + 1), err_msg=name)
+    got = read_entity(path, "health/motion_deg")
+    known = np.isfinite(motion)
+    assert 0 < known.sum() < len(motion)
+    np.testing.assert_array_equal(got["t_mono_ns"], ticks_t[known])
+    np.testing.assert_array_equal(got["values"][:, 0], motion[known])
 
 
 def test_orientation_is_decimated_and_in_xyzw_order(recording: tuple[RerunLogger, Path, list[BlockResult]]) -> None:
@@ -225,7 +252,7 @@ def test_events_static_geometry_and_blueprint(recording: tuple[RerunLogger, Path
         batch = chunk.to_record_batch()
         if "ViewBlueprint:class_identifier" in batch.schema.names:
             views += [v[0] for v in batch.column("ViewBlueprint:class_identifier").to_pylist() if v]
-    assert sorted(views) == ["3D", "TextLog"] + ["TimeSeries"] * 7
+    assert sorted(views) == ["3D", "TextLog"] + ["TimeSeries"] * 9
 
 
 def test_rrd_verify_passes_after_close(recording: tuple[RerunLogger, Path, list[BlockResult]]) -> None:

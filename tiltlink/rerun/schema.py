@@ -8,7 +8,8 @@ Timelines, on every time-indexed column:
 Entity paths (fixed: the replay-from-rrd reader relies on them):
   sensor/raw (x, y, z in the driver unit, float64), sensor/temp_c, accel/tilt, accel/filtered
   sensor/info (static: sample_rate_hz, range_low, range_high; see describe_sensor)
-  health/norm, health/rejected/<reason> (value |m|), angles/paper/{pitch,roll}_deg,
+  health/norm, health/rejected/<reason> (value |m|), health/rejected_count/<reason> (ticks so far),
+  health/motion_deg (the motion gate's statistic, docs/design.md §3), angles/paper/{pitch,roll}_deg,
   angles/mav/{roll,pitch}_deg, rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
   world/sensor/gravity (Arrows3D), events (TextLog)
 
@@ -97,7 +98,13 @@ def default_blueprint() -> rrb.Blueprint:
                     rrb.TimeSeriesView(origin="accel/tilt", name="before the low-pass, g"),
                 ),
                 rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3) vs MAVLink, deg"),
-                rrb.TimeSeriesView(origin="health", name="|m| and rejected ticks"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(
+                        origin="health", contents=["health/norm", "health/rejected/**"], name="|m| and rejected ticks"
+                    ),
+                    rrb.TimeSeriesView(origin="health/rejected_count", name="rejected ticks by reason"),
+                    rrb.TimeSeriesView(origin="health/motion_deg", name="motion gate: direction wander, deg"),
+                ),
                 rrb.TimeSeriesView(origin="rates", name="rates, deg/s"),
             ),
             rrb.Vertical(
@@ -117,6 +124,7 @@ def log_static(rec: rr.RecordingStream) -> None:
         rec.log(path, xyz, static=True)
     styles = {
         "health/norm": "|m|",
+        "health/motion_deg": "direction wander (RMS), deg",
         "angles/paper/pitch_deg": "paper pitch (α3)",
         "angles/paper/roll_deg": "paper roll (β3)",
         "angles/mav/pitch_deg": "MAVLink pitch",
@@ -161,6 +169,7 @@ class EntityWriter:
         self.epoch_ns: int | None = None  # the run's epoch (the last block's), for events
         self._orientation_bucket = -1
         self._styled: set[str] = set()  # entities whose static style is logged on their first data
+        self._rejected_count: dict[str, int] = {}  # reason -> rejected ticks so far (the whole run)
 
     def new_segment(self) -> None:
         """Per-entity styles are static data of each segment: log them again in the next one."""
@@ -223,6 +232,12 @@ class EntityWriter:
         reason = cat("reason").astype(str)
 
         rec.send_columns("health/norm", time_indexes(t_mono, epoch), [scalar_column(norm)])
+        motion = cat("motion_deg").astype(np.float64)
+        known = np.isfinite(motion)
+        if known.any():
+            rec.send_columns(
+                "health/motion_deg", time_indexes(t_mono[known], epoch[known]), [scalar_column(motion[known])]
+            )
         if np.any(valid):
             at_valid = time_indexes(t_mono[valid], epoch[valid])  # one index for the six series of valid ticks
             rates = np.degrees(cat("rate_frd_rad_s", 3).astype(np.float64)[valid])
@@ -243,6 +258,14 @@ class EntityWriter:
                 rec.log(path, rr.SeriesPoints(names=label, markers="cross", marker_sizes=4.0), static=True)
                 self._styled.add(path)
             rec.send_columns(path, time_indexes(t_mono[rows], epoch[rows]), [scalar_column(norm[rows])])
+            before = self._rejected_count.get(label, 0)
+            counts = before + np.arange(1, int(rows.sum()) + 1, dtype=np.float64)
+            self._rejected_count[label] = int(counts[-1])
+            count_path = f"health/rejected_count/{label}"
+            if count_path not in self._styled:
+                rec.log(count_path, rr.SeriesLines(names=label), static=True)
+                self._styled.add(count_path)
+            rec.send_columns(count_path, time_indexes(t_mono[rows], epoch[rows]), [scalar_column(counts)])
         self._orientation(rec, t_mono, epoch, valid, cat("quaternion", 4), cat("m_tilt", 3))
 
     def _orientation(

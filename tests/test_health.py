@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from tiltlink.app.health import Health
@@ -92,3 +94,26 @@ def test_rejected_share_is_the_share_of_the_ticks_inside_the_window():
         ticks = sum(k for k, _ in inside)
         expected = 100.0 * sum(r for _, r in inside) / ticks if ticks else 0.0
         assert health.rejected_percent() == expected
+
+
+def test_the_warning_and_the_status_line_name_the_dominant_reason(caplog):
+    from tiltlink.app.run import _StatusLine
+    from tiltlink.config import Config
+    from tiltlink.core.pipeline import Pipeline
+
+    health = Health(MavlinkSettings(reject_warn_percent=20.0, reject_window_s=5.0), start_ns=0)
+    assert health.dominant_reason() == ""
+    events = []
+    for i in range(1, 60):
+        ticks = _ticks([True, False, False], "moving")
+        if i % 3 == 0:
+            ticks = _ticks([True, False], "norm_low")
+        events += health.update(ticks, i * S // 10)
+    assert health.dominant_reason() == "moving"
+    assert [e.text for e in events] == ["rejecting 63% (moving)"]
+    status = _StatusLine(None, None)  # not a terminal: a log line a minute, from the second one on
+    pipeline = Pipeline(Config(), 400.0)
+    with caplog.at_level("INFO", logger="tiltlink.app.run"):
+        status.update(0, pipeline, health)
+        status.update(61 * S, pipeline, health)
+    assert re.search(r"rejected +\d+\.\d% \(moving\)  log off", caplog.text), caplog.text

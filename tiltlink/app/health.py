@@ -43,6 +43,11 @@ class Health:
         ticks = self._window_ticks
         return 100.0 * self._window_rejected / ticks if ticks else 0.0
 
+    def dominant_reason(self) -> str:
+        """The most frequent rejection reason over the window ("" when nothing was rejected)."""
+        reasons = sum((c for c in self._window_reasons if c is not None), Counter())
+        return reasons.most_common(1)[0][0] if reasons else ""
+
     def update(self, ticks: TickBatch, now_ns: int) -> list[Event]:
         events: list[Event] = []
         k = len(ticks)
@@ -67,8 +72,7 @@ class Health:
         filled = bool(self._window) and now_ns - self._start_ns >= self._window_ns // 2
         if not self._rejecting and filled and share > threshold:
             self._rejecting = True
-            reasons = sum((c for c in self._window_reasons if c is not None), Counter())
-            top = reasons.most_common(1)[0][0] if reasons else "?"
+            top = self.dominant_reason() or "?"
             events.append(Event("warning", f"rejecting {share:.0f}% ({top})"))
         elif self._rejecting and share < threshold / 2:  # hysteresis: no flapping at the threshold
             self._rejecting = False

@@ -261,7 +261,7 @@ def run(
     )
     log.info(
         "accounting: read %d samples = Rerun logged %d + dropped %d (queue peak %d of %d); "
-        "%d ticks = accepted %d + rejected %d; published %d; MAVLink sent %d, not sent %d; gap-lost %d samples",
+        "%d ticks = accepted %d + rejected %d%s; published %d; MAVLink sent %d, not sent %d; gap-lost %d samples",
         c.samples,
         summary.rerun_logged,
         summary.rerun_dropped,
@@ -270,6 +270,7 @@ def run(
         c.ticks,
         c.valid,
         c.rejected_total,
+        f" ({', '.join(f'{reason} {n}' for reason, n in c.rejected.most_common())})" if c.rejected else "",
         summary.published_ticks,
         summary.mavlink_sent,
         summary.mavlink_not_sent,
@@ -561,9 +562,10 @@ class _StatusLine:
         last = pipeline.last_valid_tick
         if last is not None:
             pitch, roll = last
+        top = health.dominant_reason()
         text = (
             f"{rate:7.1f} Hz  pitch {pitch:+7.2f}°  roll {roll:+7.2f}°  "
-            f"rejected {health.rejected_percent():5.1f}%  log {self._rrd}"
+            f"rejected {health.rejected_percent():5.1f}%{f' ({top})' if top else ''}  log {self._rrd}"
         )
         if self._stream is not None:
             self._stream.write("\r\x1b[K" + text)

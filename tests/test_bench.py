@@ -79,8 +79,13 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     keys = [s.key for s in scenarios.scenarios(scenarios.Plan.make(True))[0]]
     assert [row[0] for row in accuracy] == [k for k in keys for _ in scenarios.ESTIMATORS]
     for row in accuracy:
-        rms, p95, available, false_accepts = (_number(c) for c in row[2:])
-        assert rms >= 0 and p95 >= 0 and 0 <= available <= 100 and 0 <= false_accepts <= 100
+        available = _number(row[4])
+        assert 0 <= available <= 100
+        if available == 0:  # the motion gate closes every tick of a steady 30 deg/s turn: nothing to score
+            assert row[2:4] == ["n/a", "n/a"] and row[5] == "n/a" and row[1] == "tiltlink", row
+            continue
+        rms, p95, false_accepts = _number(row[2]), _number(row[3]), _number(row[5])
+        assert rms >= 0 and p95 >= 0 and 0 <= false_accepts <= 100
     rows = {(r[0], r[1]): r for r in accuracy}
     # the property the whole project exists for: filtering beats raw per-sample tilt under vibration
     assert _number(rows["vibration_3g", "tiltlink"][2]) < _number(rows["vibration_3g", "ahrs Tilt (a)"][2])

@@ -73,7 +73,7 @@ def test_disabled_is_always_open():
 
 def test_on_a_broad_translation_the_gate_rejects_what_eq13_accepts():
     trial = broad.read_broad(SLICE)
-    run = broad.run_pipeline(trial)
+    run = broad.run_pipeline(trial, broad.broad_config({"validity": {"motion_gate": False}}))  # eq. 13 alone
     gate = MotionGate(MotionGateSettings(), trial.sample_rate_hz)
     gated = run.valid & gate.steady(gate.process(run.filtered))[run.sample_index]
     before, after = broad.score(trial, run).phase(True), broad.score(trial, run, gated).phase(True)
@@ -81,3 +81,5 @@ def test_on_a_broad_translation_the_gate_rejects_what_eq13_accepts():
     assert after.valid == 19 and after.rmse_deg < 2.5
     rest = broad.score(trial, run, gated).phase(False)
     assert rest.valid_share > 0.75 and rest.rmse_deg < 0.25  # the first second fills the window
+    # the kernel's gate (the defaults) passes exactly these ticks
+    np.testing.assert_array_equal(broad.run_pipeline(trial).valid, gated)

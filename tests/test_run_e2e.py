@@ -141,7 +141,7 @@ def test_attitude_at_50hz_except_rejected_ticks(runs):
     att = listener.messages["ATTITUDE"]
     quat = listener.messages["ATTITUDE_QUATERNION"]
     t_ms = np.array([m.time_boot_ms for m in att])
-    assert len(att) > 300
+    assert len(att) > 250  # 500 ticks less the first second (starting: the motion gate's window) and the pushes
     assert np.all(np.diff(t_ms) > 0) and np.all(t_ms % 20 == 0)  # ticks on the 50 Hz grid
     assert [m.time_boot_ms for m in quat] == t_ms.tolist()
     # Exactly the valid ticks of the same sim, computed here, over the span that was received.
@@ -153,7 +153,7 @@ def test_attitude_at_50hz_except_rejected_ticks(runs):
     assert (~valid[in_span]).sum() >= 25  # the default sim's first external acceleration is in the run
     # The grid spans the run: 50 Hz of sample time, delivered at 50 Hz of wall time.
     ticks_in_span = (t_ms[-1] - t_ms[0]) / 20 + 1
-    assert ticks_in_span >= 0.9 * RUN_S * 50
+    assert ticks_in_span >= 0.9 * (RUN_S - 1.0) * 50  # the first second is starting (the motion gate)
     arrived = np.array(listener.received_at["ATTITUDE"])
     wall_rate = (ticks_in_span - 1) / (arrived[-1] - arrived[0])
     assert wall_rate == pytest.approx(50.0, rel=0.05)
@@ -243,7 +243,7 @@ def test_replay_gives_the_same_angles_as_the_live_run(runs, tmp_path):
     rows = np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding="utf-8")
     replayed = {round(float(r["time_s"]) * 1000): r for r in rows}
     att = listener.messages["ATTITUDE"]
-    assert len(att) > 300
+    assert len(att) > 250  # the first second is starting (the motion gate's window filling)
     for m in att:
         r = replayed[m.time_boot_ms]
         assert r["valid"] == 1

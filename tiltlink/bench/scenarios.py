@@ -354,8 +354,16 @@ def _run_configuration(
     mask: np.ndarray,
     t_s: np.ndarray,
 ) -> ConfigScored:
-    """The pipeline with other [filter] settings over the same samples, scored like the main run."""
-    config = dataclasses.replace(config, filter=dataclasses.replace(config.filter, **overrides))
+    """The pipeline with other [filter] settings over the same samples, scored like the main run.
+
+    The motion gate is off here: this compares filters (their lag while turning), and the gate would
+    close every tick of a steady 30 deg/s turn. The tiltlink row of each scenario keeps the defaults.
+    """
+    config = dataclasses.replace(
+        config,
+        filter=dataclasses.replace(config.filter, **overrides),
+        validity=dataclasses.replace(config.validity, motion_gate=False),
+    )
     pipeline = Pipeline(config, sim.sample_rate_hz)
     tick_m, tick_valid, delays, cutoffs, m_in, m_out = [], [], [], [], [], []
     step = int(sim.sample_rate_hz)  # 1 s pieces: delay and cutoff sampled each second

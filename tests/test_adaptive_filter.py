@@ -32,6 +32,8 @@ def _sweep_config(**filter_changes: object) -> Config:
                 }
             },
             "filter": {"notch": True, "adaptive_cutoff": True, **filter_changes},
+            # the filters' lag in a steady 30 deg/s turn: the motion gate would reject every tick of it
+            "validity": {"motion_gate": False},
         }
     )
 

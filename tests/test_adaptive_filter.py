@@ -32,6 +32,8 @@ def _sweep_config(**filter_changes: object) -> Config:
                 }
             },
             "filter": {"notch": True, "adaptive_cutoff": True, **filter_changes},
+            # the filters' lag in a steady 30 deg/s turn: the motion gate would reject every tick of it
+            "validity": {"motion_gate": False},
         }
     )
 
@@ -271,7 +273,9 @@ def test_reconfigure_between_filters_without_a_jump(start: dict, end: dict) -> N
 def test_filter_settings_errors_name_the_key() -> None:
     with pytest.raises(ConfigError, match=r"\[filter\]\.fft_length = 100: must be a power of 2 in 32\.\.1024"):
         config_from_dict({"filter": {"fft_length": 100}})
-    with pytest.raises(ConfigError, match=r"\[filter\]\.cutoff_floor_hz = 30\.0: must be > 0 Hz and <= cutoff_ceiling"):
+    with pytest.raises(
+        ConfigError, match=r"\[filter\]\.cutoff_floor_hz = 30\.0: must be >= 0\.1 Hz and <= cutoff_ceiling"
+    ):
         config_from_dict({"filter": {"cutoff_floor_hz": 30.0}})
     with pytest.raises(ConfigError, match=r"\[filter\]\.notch_bandwidth_ratio = 1\.5"):
         config_from_dict({"filter": {"notch_bandwidth_ratio": 1.5}})

@@ -771,9 +771,9 @@ def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite
     """A bridge printing a failed reading (printf's nan/inf, or an overflowing 1e999): the ascii
     parser keeps them as non-finite samples (not bad lines: the sample existed), the CSV reader
     takes them in x/y/z, and the pipeline never publishes a tick whose window holds one."""
-    from tiltlink.config import Config
+    from tiltlink.config import config_from_dict
     from tiltlink.core.pipeline import Pipeline
-    from tiltlink.samples import REASON_NONFINITE, SampleBlock
+    from tiltlink.samples import REASON_NONFINITE, REASON_STARTING, SampleBlock
 
     lines = [b"%d,0,0,4096\n" % (1000 * i) for i in range(400)]
     lines[200] = b"200000,nan,0,4096\n"
@@ -782,7 +782,7 @@ def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite
     d = decode_ascii(b"".join(lines), ("t_us", "x", "y", "z"))
     assert d.bad_lines == 0 and len(d.raw) == 400
     assert np.isnan(d.raw[200, 0]) and d.raw[250, 1] == -np.inf and d.raw[300, 2] == np.inf
-    config = Config()
+    config = config_from_dict({"validity": {"motion_gate": False}})  # its 1 s window would hold the whole stream
     pipeline = Pipeline(config, 1000.0)
     t_ns = d.t_us * 1000
     cal = config.calibration
@@ -790,9 +790,11 @@ def test_nan_and_inf_from_the_wire_are_samples_the_pipeline_rejects_as_nonfinite
     result = pipeline.process(SampleBlock(t_ns, u_volts))
     ticks = result.ticks
     # Each bad sample spoils exactly the tick whose window (the previous tick, this tick] holds it.
-    assert (ticks.t_mono_ns[~ticks.valid] // 1_000_000).tolist() == [200, 260, 300]
-    assert set(ticks.reason[~ticks.valid]) == {REASON_NONFINITE}
-    assert np.isfinite(result.filtered_tilt_g).all()  # held out of the filter: its state stays finite
+    # (The first tick comes before the filter has its first sample: starting.)
+    assert (ticks.t_mono_ns[~ticks.valid] // 1_000_000).tolist() == [0, 200, 260, 300]
+    assert ticks.reason[~ticks.valid].tolist() == [REASON_STARTING, *[REASON_NONFINITE] * 3]
+    assert np.isfinite(result.filtered_tilt_g[4:]).all()  # held out of the filter: its state stays finite (from
+    # the 5th sample on: the start-up rule filters from the median of the first five)
 
     # Published: the valid ticks only, every field finite (pymavlink decodes what went on the wire).
     import socket

@@ -182,7 +182,7 @@ def test_without_gyro_samples_or_with_use_off_the_ticks_are_accel_only_bit_for_b
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
     assert not np.array_equal(a["m_tilt"], c["m_tilt"])
-    assert set(a["reason"]) <= {"", "nonfinite", "clipped", "norm_low", "norm_high"}
+    assert set(a["reason"]) <= {"", "nonfinite", "clipped", "norm_low", "norm_high", "starting", "moving"}
     for x, y in zip(plain, fused):  # the per-sample outputs do not depend on the gyro
         np.testing.assert_array_equal(x.filtered_tilt_g, y.filtered_tilt_g)
 
@@ -294,12 +294,12 @@ def test_initial_bias_is_on_the_chip_axes() -> None:
         ({"use": "on"}, "[gyro].use = 'on': must be one of auto, off"),
         ({"stages": 0}, "[gyro].stages = 0: must be in 1..8"),
         ({"stages": 9}, "[gyro].stages = 9: must be in 1..8"),
-        ({"tau_s": 0}, "[gyro].tau_s = 0.0: must be > 0 s"),
-        ({"gyro_hold_s": -1}, "[gyro].gyro_hold_s = -1.0: must be > 0 s"),
-        ({"gyro_range_deg_s": 0}, "[gyro].gyro_range_deg_s = 0.0: must be > 0 deg/s"),
-        ({"rest_accel_g": 0}, "[gyro].rest_accel_g = 0.0: must be > 0 g"),
-        ({"bias_tau_motion_s": -1}, "[gyro].bias_tau_motion_s = -1.0: must be >= 0 s"),
-        ({"bias_motion_max_rate_rad_s": -0.5}, "[gyro].bias_motion_max_rate_rad_s = -0.5: must be >= 0 rad/s"),
+        ({"tau_s": 0}, "[gyro].tau_s = 0.0: must be in [0.01, 1000] s"),
+        ({"gyro_hold_s": -1}, "[gyro].gyro_hold_s = -1.0: must be in [0.01, 3600] s"),
+        ({"gyro_range_deg_s": 0}, "[gyro].gyro_range_deg_s = 0.0: must be in [1, 10000] deg/s"),
+        ({"rest_accel_g": 0}, "[gyro].rest_accel_g = 0.0: must be in [0.001, 1] g"),
+        ({"bias_tau_motion_s": -1}, "[gyro].bias_tau_motion_s = -1.0: must be 0 (off) or in [0.1, 100000] s"),
+        ({"bias_motion_max_rate_rad_s": -0.5}, "[gyro].bias_motion_max_rate_rad_s = -0.5: must be in [0, 100] rad/s"),
         ({"initial_bias_rad_s": [0.0, 0.0]}, "[gyro].initial_bias_rad_s = [0.0, 0.0]: must be a list of 3 numbers"),
         (
             {"initial_bias_rad_s": [0.0, 40.0, 0.0]},

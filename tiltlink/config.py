@@ -755,28 +755,47 @@ class GyroSettings:
     def validate(self, key: str) -> None:
         _check(self.use in ("auto", "off"), f"{key}.use", self.use, "must be one of auto, off")
         _check(1 <= self.stages <= 8, f"{key}.stages", self.stages, "must be in 1..8")
-        for name in ("tau_s", "tau_rest_s", "rest_filter_tau_s", "bias_tau_rest_s", "gyro_hold_s"):
-            value = getattr(self, name)
-            _check(value > 0, f"{key}.{name}", value, "must be > 0 s")
-        for name in ("rest_gyro_deg_s", "gyro_range_deg_s"):
-            value = getattr(self, name)
-            _check(value > 0, f"{key}.{name}", value, "must be > 0 deg/s")
-        _check(self.rest_accel_g > 0, f"{key}.rest_accel_g", self.rest_accel_g, "must be > 0 g")
-        _check(self.accel_range_g > 0, f"{key}.accel_range_g", self.accel_range_g, "must be > 0 g")
-        for name in ("rest_min_s", "settle_s", "bias_tau_motion_s"):
-            value = getattr(self, name)
-            _check(value >= 0, f"{key}.{name}", value, "must be >= 0 s")
-        _check(
-            self.bias_motion_max_rate_rad_s >= 0,
-            f"{key}.bias_motion_max_rate_rad_s",
-            self.bias_motion_max_rate_rad_s,
-            "must be >= 0 rad/s",
-        )
+        for name, lo, hi in (
+            ("tau_s", 0.01, 1000),
+            ("tau_rest_s", 0.01, 1000),
+            ("rest_filter_tau_s", 0.01, 100),
+            ("bias_tau_rest_s", 0.01, 1e4),
+            ("gyro_hold_s", 0.01, 3600),
+            ("rest_min_s", 0, 600),
+            ("settle_s", 0, 3600),
+        ):
+            _check_in(f"{key}.{name}", getattr(self, name), lo, hi, "s")
+        _check_in(f"{key}.bias_tau_motion_s", self.bias_tau_motion_s, 0.1, 1e5, "s", off=True)
+        _check_in(f"{key}.rest_gyro_deg_s", self.rest_gyro_deg_s, 0.01, 100, "deg/s")
+        _check_in(f"{key}.gyro_range_deg_s", self.gyro_range_deg_s, 1, 10_000, "deg/s")
+        _check_in(f"{key}.rest_accel_g", self.rest_accel_g, 0.001, 1, "g")
+        _check_in(f"{key}.accel_range_g", self.accel_range_g, 1, 1000, "g")
+        _check_in(f"{key}.bias_motion_max_rate_rad_s", self.bias_motion_max_rate_rad_s, 0, 100, "rad/s")
         _check(
             all(abs(b) < math.radians(self.gyro_range_deg_s) for b in self.initial_bias_rad_s),
             f"{key}.initial_bias_rad_s",
             list(self.initial_bias_rad_s),
             "must be below the gyro's full scale (gyro_range_deg_s) on every axis",
+        )
+
+
+@dataclass(frozen=True)
+class ValiditySettings:
+    """Checks beyond eq. 13 (docs/design.md §3): the motion gate (reason ``moving``)."""
+
+    motion_gate: bool = True  # a tick is valid only if the specific force's direction has been steady
+    motion_window_s: float = 1.0  # ... over this long, s
+    motion_max_deg: float = 4.0  # ... wandering less than this (RMS about its mean direction), degrees
+
+    def validate(self, key: str) -> None:
+        _check(
+            0.05 <= self.motion_window_s <= 10,
+            f"{key}.motion_window_s",
+            self.motion_window_s,
+            "must be in [0.05, 10] s",
+        )
+        _check(
+            0 < self.motion_max_deg <= 90, f"{key}.motion_max_deg", self.motion_max_deg, "must be in (0, 90] degrees"
         )
 
 
@@ -894,6 +913,7 @@ class Config:
     output: OutputSettings = field(default_factory=OutputSettings)
     rates: RatesSettings = field(default_factory=RatesSettings)
     gyro: GyroSettings = field(default_factory=GyroSettings)
+    validity: ValiditySettings = field(default_factory=ValiditySettings)
     mavlink: MavlinkSettings = field(default_factory=MavlinkSettings)
     rerun: RerunSettings = field(default_factory=RerunSettings)
     crosscheck: CrosscheckSettings = field(default_factory=CrosscheckSettings)

@@ -10,21 +10,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Validity reasons (docs/design.md §3), in the order they are checked. The empty string means valid.
+# Validity reasons (docs/design.md §3). The empty string means valid.
 REASON_VALID = ""
 REASON_NONFINITE = "nonfinite"
 REASON_CLIPPED = "clipped"
 REASON_NORM_LOW = "norm_low"
 REASON_NORM_HIGH = "norm_high"
+REASON_STARTING = "starting"  # no filtered sample yet (start-up), or the motion gate's window not yet full
+REASON_MOVING = "moving"  # the motion gate (beyond the paper): the specific force's direction was not steady
 # The fused estimator's own (docs/design.md §8), used instead of the above when the block has gyro samples
 REASON_GYRO_SATURATED = "gyro_saturated"  # the gyro reached its full scale (settle_s since)
 REASON_NOT_CONVERGED = "not_converged"  # no rest seen yet and not settle_s since start
 REASON_ACCEL_UNTRUSTED = "accel_untrusted"  # no usable accelerometer sample for longer than gyro_hold_s
+# kernel.h's codes 1.. in order (not the precedence, which is docs/design.md §3's)
 REASONS = (
     REASON_NONFINITE,
     REASON_CLIPPED,
     REASON_NORM_LOW,
     REASON_NORM_HIGH,
+    REASON_STARTING,
+    REASON_MOVING,
     REASON_GYRO_SATURATED,
     REASON_NOT_CONVERGED,
     REASON_ACCEL_UNTRUSTED,
@@ -117,6 +122,7 @@ class TickBatch:
       norm (K,)                   |m| of the filtered specific force (eq. 13), also with a gyro
       valid (K,) bool
       reason (K,) str             "" when valid, otherwise one of REASONS
+      motion_deg (K,)             the motion gate's statistic (NaN: its window not full); NaN when not given
     """
 
     t_mono_ns: np.ndarray
@@ -130,6 +136,11 @@ class TickBatch:
     norm: np.ndarray
     valid: np.ndarray
     reason: np.ndarray
+    motion_deg: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.motion_deg is None:
+            object.__setattr__(self, "motion_deg", np.full(self.t_mono_ns.shape[0], np.nan))
 
     def __len__(self) -> int:
         return int(self.t_mono_ns.shape[0])

@@ -272,7 +272,7 @@ def run(
     )
     log.info(
         "accounting: read %d samples = Rerun logged %d + dropped %d (queue peak %d of %d); "
-        "%d ticks = accepted %d + rejected %d; published %d; MAVLink sent %d, not sent %d; gap-lost %d samples",
+        "%d ticks = accepted %d + rejected %d%s; published %d; MAVLink sent %d, not sent %d; gap-lost %d samples",
         c.samples,
         summary.rerun_logged,
         summary.rerun_dropped,
@@ -281,6 +281,7 @@ def run(
         c.ticks,
         c.valid,
         c.rejected_total,
+        f" ({', '.join(f'{reason} {n}' for reason, n in c.rejected.most_common())})" if c.rejected else "",
         summary.published_ticks,
         summary.mavlink_sent,
         summary.mavlink_not_sent,
@@ -636,7 +637,11 @@ class _StatusLine:
         have_rate = self._last_ns is not None and now_ns > self._last_ns
         rate = (c.samples - self._last_samples) * 1e9 / (now_ns - self._last_ns) if have_rate else 0.0
         self._last_samples, self._last_ns = c.samples, now_ns
-        text = f"{rate:7.1f} Hz  {self._angles(pipeline)}  rejected {health.rejected_percent():5.1f}%  log {self._rrd}"
+        top = health.dominant_reason()
+        text = (
+            f"{rate:7.1f} Hz  {self._angles(pipeline)}  "
+            f"rejected {health.rejected_percent():5.1f}%{f' ({top})' if top else ''}  log {self._rrd}"
+        )
         if self._stream is not None:
             self._stream.write("\r\x1b[K" + text)
             self._stream.flush()

@@ -18,10 +18,12 @@ enum {
     TL_CLIPPED = 2,
     TL_NORM_LOW = 3,
     TL_NORM_HIGH = 4,
-    TL_GYRO_SATURATED = 5,  /* the fused estimator (tl_fusion): the gyro reached its full scale */
-    TL_NOT_CONVERGED = 6,   /* ... no rest seen yet and not settle_s since start */
-    TL_ACCEL_UNTRUSTED = 7, /* ... no usable accelerometer sample for longer than gyro_hold_s */
-    TL_REASONS = 8
+    TL_STARTING = 5,        /* no filtered sample yet (the start-up rule), or the motion window not yet full */
+    TL_MOVING = 6,          /* the motion gate (beyond the paper, docs/design.md §3) */
+    TL_GYRO_SATURATED = 7,  /* the fused estimator (tl_fusion): the gyro reached its full scale */
+    TL_NOT_CONVERGED = 8,   /* ... no rest seen yet and not settle_s since start */
+    TL_ACCEL_UNTRUSTED = 9, /* ... no usable accelerometer sample for longer than gyro_hold_s */
+    TL_REASONS = 10
 };
 
 /* Columns of a tick row (tl_output.tick_float). */
@@ -150,6 +152,26 @@ typedef struct {
     double rate_rad_s[3];         /* bias-corrected rate, tilt frame */
     int reason;                   /* TL_VALID, TL_NONFINITE, TL_GYRO_SATURATED, TL_NOT_CONVERGED, TL_ACCEL_UNTRUSTED */
 } tl_fusion;
+/* ---- the motion gate (beyond the paper, docs/design.md §3): the spread of the filtered unit vectors ----
+ * u = m / |m| of each filtered sample goes into a ring; the window's sum is kept running and
+ * recomputed from the ring every `window` samples (no drift over hours). Non-finite u is stored as 0
+ * and closes the window until `window` finite samples follow. The ring is the caller's memory. */
+typedef struct {
+    int enabled;                  /* 0: the statistic is kept, the gate never rejects */
+    int64_t window;               /* n = round(motion_window_s fs), 1..capacity */
+    double max_deg;               /* a tick is `moving` unless motion_deg < max_deg */
+} tl_motion_settings;
+
+typedef struct {
+    tl_motion_settings settings;
+    double *ring;                 /* (capacity, 3) unit vectors */
+    int64_t capacity;
+    int64_t head;                 /* the next slot written */
+    int64_t finite_run;           /* finite samples since the last non-finite one (or the reset) */
+    int64_t since_resum;
+    int filled;                   /* the window has been full of finite samples since the reset */
+    double sum[3];                /* the sum of the window's last `window` ring entries */
+} tl_motion;
 
 /* ---- the tick grid and the validity of a tick ---- */
 typedef struct {
@@ -200,6 +222,7 @@ typedef struct {
     int fusion_in_use;            /* this block's ticks come from the fused estimate */
     int have_fusion_epoch;
     int64_t fusion_epoch_ns;      /* the fused estimator's clock is seconds since this sample */
+    tl_motion motion;             /* the motion gate (beyond the paper) */
 } tl_pipeline;
 
 typedef struct {
@@ -225,7 +248,8 @@ typedef struct {
     int64_t ticks;
     int64_t filter_inputs;
     int analysis_due;
-    int64_t reason_count[8];
+    int64_t reason_count[10];     /* TL_REASONS */
+    double *tick_motion_deg;      /* (max_ticks,) the motion gate's statistic at each tick, or NULL */
 } tl_output;
 
 /* The pipeline */
@@ -251,6 +275,11 @@ int tl_fusion_step(tl_fusion *f, double t_s, const double *accel_g, const double
 void tl_fusion_transform(tl_fusion *f, const double *matrix);
 void tl_fusion_process(tl_fusion *f, const double *t_s, const double *accel_g, const double *gyro_rad_s,
                        const int8_t *trusted, int64_t n, double *up, double *rate_rad_s, int8_t *reason);
+void tl_motion_reset(tl_motion *g);
+void tl_motion_step(tl_motion *g, const double *filtered);
+double tl_motion_deg(const tl_motion *g);
+void tl_motion_resize(tl_motion *g, double *ring, int64_t capacity, int64_t window);
+void tl_motion_transform(tl_motion *g, const double *matrix);
 
 /* The tilt math on arrays of samples (tiltlink.tilt, tiltlink.calibration) */
 void tl_calibrate(const tl_calibration *calibration, const double *accel_raw, const double *temp_c, int64_t n,

@@ -157,8 +157,9 @@ class ReplugPlayer(threading.Thread):
 
     Every write is a random piece of the stream (cut anywhere, inside lines too), so tiltlink opens
     the port in the middle of a line as often as not. Every ``session_s`` the pty is closed (the
-    port hangs up) and a new one is made and linked at ``link`` (as udev does for a USB bridge);
-    the bridge streams on into it at once. ``replugs`` counts the replugs done.
+    port hangs up), the link is gone for ``down_s`` (the cable is out: nothing is sent, the samples
+    of that time are never taken), then a new pty is made and linked at ``link`` (as udev does for a
+    USB bridge) and the bridge streams on into it. ``replugs`` counts the replugs done.
     """
 
     def __init__(
@@ -168,6 +169,7 @@ class ReplugPlayer(threading.Thread):
         *,
         replugs: int,
         session_s: float = 0.7,
+        down_s: float = 0.0,
         rate_hz: float = 1000.0,
         noise_g: float = 0.001,
         seed: int = 16,
@@ -177,6 +179,7 @@ class ReplugPlayer(threading.Thread):
         self.m_sensor = np.asarray(m_sensor, dtype=np.float64)
         self.target = replugs
         self.session_s = session_s
+        self.down_s = down_s
         self.rate_hz = rate_hz
         self.noise_g = noise_g
         self.rng = np.random.default_rng(seed)
@@ -209,8 +212,17 @@ class ReplugPlayer(threading.Thread):
                 if self.replugs >= self.target:
                     break
                 old = self.pty
-                self.pty = self._plug()
-                old.close()  # the cable comes out: the open port hangs up
+                if self.down_s > 0:
+                    os.unlink(self.link)
+                    old.close()  # the cable comes out: the open port hangs up, and the port is gone
+                    self.stop.wait(self.down_s)
+                    self.pty = self._plug()
+                    pending = b""  # what the bridge had not sent when it lost power
+                    now = time.monotonic()
+                    t0 = now - seq / self.rate_hz  # the samples of the down time are never taken
+                else:
+                    self.pty = self._plug()
+                    old.close()  # the cable comes out: the open port hangs up
                 self.replugs += 1
                 session_end = now + self.session_s
             due = int((now - t0) * self.rate_hz) + 1

@@ -539,12 +539,15 @@ def test_binary_rate_probe_refuses_a_t_us_that_does_not_advance(pty_pair):
     assert "\n" not in message
 
 
-def _replug_run(tmp_path: Path, replugs: int) -> dict:
-    """`tiltlink run` on an ascii bridge (x,y,z, no t_us) written in random splits and replugged ``replugs`` times."""
+def _replug_run(tmp_path: Path, replugs: int, down_s: float = 0.0) -> dict:
+    """`tiltlink run` on an ascii bridge (x,y,z, no t_us) written in random splits and replugged ``replugs`` times.
+
+    ``down_s``: how long the bridge is unplugged each time (its port gone, no samples taken).
+    """
     roll_deg, pitch_deg = 1.5, -3.0  # a small x: the tail of a cut line is a plausible sample (|m| ~ 1)
     m_tilt = gravity_from_roll_pitch(np.radians(roll_deg), np.radians(pitch_deg))
     link = str(tmp_path / "ttyBRIDGE")
-    player = ReplugPlayer(link, m_tilt, replugs=replugs)
+    player = ReplugPlayer(link, m_tilt, replugs=replugs, down_s=down_s)
     cfg = tmp_path / "replug.toml"
     cfg.write_text(
         '[sensor]\ndriver = "serial"\nreconnect_min_s = 0.05\nreconnect_max_s = 0.2\n'
@@ -555,7 +558,7 @@ def _replug_run(tmp_path: Path, replugs: int) -> dict:
     )
     listener = Listener()
     player.start()
-    duration_s = replugs * player.session_s + 3.0
+    duration_s = replugs * (player.session_s + down_s) + 3.0
     proc = subprocess.Popen(
         _tiltlink(
             "run", "--config", str(cfg), "--duration", str(duration_s), "--connect", f"udpout:127.0.0.1:{listener.port}"
@@ -580,7 +583,17 @@ def _replug_run(tmp_path: Path, replugs: int) -> dict:
     roll_rad, pitch_rad = mav_roll_pitch_rad(m_tilt)
     error_deg = np.degrees(np.array([max(abs(a.roll - roll_rad), abs(a.pitch - pitch_rad)) for a in att]))
     t_ms = np.array([a.time_boot_ms for a in att], dtype=np.int64)
-    return dict(player=player, code=proc.returncode, err=err, error_deg=error_deg, t_ms=t_ms, att=att)
+    received_s = np.array(listener.received_at["ATTITUDE"])
+    return dict(
+        player=player,
+        down_s=down_s,
+        code=proc.returncode,
+        err=err,
+        error_deg=error_deg,
+        t_ms=t_ms,
+        received_s=received_s,
+        att=att,
+    )
 
 
 def _check_replug_run(run: dict, replugs: int) -> None:
@@ -598,6 +611,19 @@ def _check_replug_run(run: dict, replugs: int) -> None:
     # where the sensor was down (one per replug, a rare UDP drop aside) - never a clock running ahead.
     assert np.all(t_ms % 20 <= 2)
     assert np.sum(step_ms > 21) <= replugs + 2
+    # time_boot_ms follows the host clock (the listener's time.monotonic is tiltlink's clock): a tick is
+    # heard after its sample, by the processing time, or by up to probe_s for the samples of a reopened
+    # port's rate probe. Over the run, time_boot_ms advances as the host clock does, down times included.
+    boot_s = (t_ms - t_ms[0]) / 1e3
+    heard_s = run["received_s"] - run["received_s"][0]
+    span_s = heard_s[-1]
+    assert np.all(boot_s <= heard_s + 0.5)  # never ahead of the wall clock (the first tick may be heard late)
+    assert abs(boot_s[-1] - span_s) < 0.1 * span_s, (boot_s[-1], span_s)
+    assert np.ptp(heard_s - boot_s) < 0.1 * span_s, np.ptp(heard_s - boot_s)
+    if run["down_s"] > 0:  # after a down time of D, the next tick's time_boot_ms is about D later
+        seen = len(re.findall(r"sensor back:", err))  # replugs before tiltlink opened the port are not seen
+        longest_ms = np.sort(step_ms)[-seen:]
+        assert np.all(longest_ms >= 1e3 * run["down_s"]), longest_ms
 
 
 @pytest.mark.slow
@@ -605,6 +631,13 @@ def _check_replug_run(run: dict, replugs: int) -> None:
 def test_tiltlink_run_across_replugs_of_an_ascii_bridge_written_in_random_splits(tmp_path):
     """Issue 16: 10 replugs of a bridge written in random pieces (most writes end inside a line)."""
     _check_replug_run(_replug_run(tmp_path, 10), 10)
+
+
+@pytest.mark.slow
+@pytest.mark.flaky(reruns=2)
+def test_tiltlink_run_across_replugs_time_boot_ms_follows_the_host_clock_through_down_times(tmp_path):
+    """Issue 17: 6 replugs with the bridge unplugged 0.3 s each time: time_boot_ms steps by the down time."""
+    _check_replug_run(_replug_run(tmp_path, 6, down_s=0.3), 6)
 
 
 @pytest.mark.long

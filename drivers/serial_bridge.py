@@ -13,6 +13,12 @@ x, y, z are multiplied by ``scale`` into the driver unit. Times: the device's ``
 the host's monotonic clock with drift correction (``timing.ClockMap``); without ``t_us``, the
 sample index at the nominal rate, mapped the same way (de-jittered host time). Lost frames
 (the sequence counter skipped) and bad lines become ``Gap`` events on the block.
+
+Reading wakes once per read in the steady state: once the rate and the last sample's time are
+known, ``read(duration_s)`` sleeps until the read's last sample is due (plus a margin for the
+bridge's transfer bursts), takes everything waiting in one go and decodes it once; only a short
+read waits again, for the next bytes, and for at most ``duration_s`` more (a bridge that stopped
+still raises after ``timeout_s``, an unplugged one at the next read).
 """
 
 from __future__ import annotations
@@ -44,6 +50,14 @@ _T_US_MODULUS = 1 << 32
 # t_us stepping forward by more than the host time since the previous read plus this is a clock jump
 # (no sample can be taken later than it is read); it covers the last sample's transfer delay.
 CLOCK_JUMP_MARGIN_S = 0.1
+# How long after a read's last sample is due the driver reads: the bridge's bursts (USB CDC every
+# ~2 ms, an FTDI latency timer up to 16 ms) and scheduling. It grows by READ_MARGIN_STEP_S after a
+# short read and shrinks by 0.5 % after a full one, so that short reads stay rare; it is never more
+# than half the read, so a tick's sample is handed out within a tick of its time.
+READ_MARGIN_MIN_S = 0.001
+READ_MARGIN_START_S = 0.003
+READ_MARGIN_STEP_S = 0.001
+READ_MARGIN_MAX_S = 0.02
 
 
 def _crc_table() -> np.ndarray:
@@ -304,6 +318,13 @@ class SerialSensor(Driver):
         self.clock_jumps = 0  # t_us jumped (back with the sequence counter going on, or forward): resynced
         self.resync_bytes = 0  # ascii: bytes skipped up to a line end after open or a resync (a cut line)
         self._last_read_ns: int | None = None  # host time of the previous read with device times
+        self._last_sample_ns: int | None = None  # host time of the newest sample handed out
+        self._margin_s = READ_MARGIN_START_S
+        # Wake-up accounting (tests count these, not time): blocking waits (a sleep or a select with a
+        # timeout) and reads from the port; reads that found fewer samples than asked for when due.
+        self.waits = 0
+        self.port_reads = 0
+        self.short_reads = 0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -413,7 +434,43 @@ class SerialSensor(Driver):
         if self._pending:
             blocks, self._pending = self._pending, []
             return _concat(blocks, self._range)
-        return self._read_block(duration_s)
+        if self._last_sample_ns is None or self.sample_rate_hz <= 0:
+            return self._read_block(duration_s)
+        return self._read_when_due(duration_s)
+
+    def _read_when_due(self, duration_s: float) -> SampleBlock:
+        """The next ``duration_s`` of samples: one sleep until the last is due, one read of what is waiting.
+
+        Short (the bridge's burst is late): waits on the port for the rest, at most ``duration_s``
+        more, and reads again; what it has then is returned (empty blocks raise after timeout_s).
+        """
+        want = max(1, round(duration_s * self.sample_rate_hz))
+        margin_s = min(self._margin_s, max(READ_MARGIN_MIN_S, 0.5 * duration_s))
+        due_ns = self._last_sample_ns + round((want / self.sample_rate_hz + margin_s) * 1e9)
+        now_ns = self._clock_ns()
+        give_up_ns = max(due_ns, now_ns) + round(duration_s * 1e9)
+        if due_ns > now_ns:
+            self.waits += 1
+            time.sleep((due_ns - now_ns) / 1e9)
+        chunks = [self._buffer]
+        binary = self.settings.format == "binary"
+        got = self._buffer.count(SYNC) if binary else 0  # a frame begun in the last read ends in this one
+        while True:
+            data = self._read_waiting()
+            chunks.append(data)
+            got += data.count(SYNC) if binary else data.count(b"\n")
+            if got >= want:
+                break
+            now_ns = self._clock_ns()
+            if now_ns >= give_up_ns:
+                break
+            if len(chunks) == 2:  # the first read after the sleep was short
+                self.short_reads += 1
+                self._margin_s = min(self._margin_s + READ_MARGIN_STEP_S, READ_MARGIN_MAX_S)
+            self._wait_readable((give_up_ns - now_ns) / 1e9)
+        if got >= want and len(chunks) == 2:
+            self._margin_s = max(self._margin_s * 0.995, READ_MARGIN_MIN_S)
+        return self._finish_read(b"".join(chunks), allow_empty=False)
 
     def _read_block(self, duration_s: float, allow_empty: bool = False) -> SampleBlock:
         deadline = self._clock_ns() + round(duration_s * 1e9)
@@ -423,11 +480,14 @@ class SerialSensor(Driver):
             if remaining_s <= 0:
                 break
             chunks.append(self._wait_and_read(remaining_s))
+        return self._finish_read(b"".join(chunks), allow_empty)
+
+    def _finish_read(self, data: bytes, allow_empty: bool) -> SampleBlock:
         host_ns = self._clock_ns()
-        data = b"".join(chunks)
         block = self._decode(data, host_ns)
         if len(block):
             self._last_data_ns = host_ns
+            self._last_sample_ns = int(block.t_mono_ns[-1])
         elif not allow_empty and (host_ns - self._last_data_ns) / 1e9 > self.settings.timeout_s:
             raise DriverError(
                 f"serial port {self.port}: no valid sample for {self.settings.timeout_s:g} s "
@@ -436,12 +496,24 @@ class SerialSensor(Driver):
         return block
 
     def _wait_and_read(self, timeout_s: float) -> bytes:
-        ser = self._serial
+        """Waits up to ``timeout_s`` for bytes and reads what is there (b"" on timeout)."""
+        if not self._wait_readable(timeout_s):
+            return b""
+        return self._read_waiting()
+
+    def _wait_readable(self, timeout_s: float) -> bool:
+        self.waits += 1
         try:
-            fd = ser.fileno()
-            ready, _, _ = select.select([fd], [], [], timeout_s)
-            if not ready:
-                return b""
+            ready, _, _ = select.select([self._serial.fileno()], [], [], timeout_s)
+        except (OSError, ValueError, TypeError) as exc:  # a closed port
+            raise DriverError(f"serial port {self.port}: device gone: {_reason(exc)}") from exc
+        return bool(ready)
+
+    def _read_waiting(self) -> bytes:
+        """Everything the port holds now, without waiting (a hung-up port raises DriverError)."""
+        ser = self._serial
+        self.port_reads += 1
+        try:  # pyserial with timeout=0: b"" when nothing is waiting, SerialException when hung up
             return bytes(ser.read(max(1, ser.in_waiting)))
         except (OSError, ValueError, TypeError) as exc:  # SerialException (disconnect), EIO, closed port
             raise DriverError(f"serial port {self.port}: device gone: {_reason(exc)}") from exc

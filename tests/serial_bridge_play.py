@@ -78,6 +78,7 @@ class BridgePlayer(threading.Thread):
         self.corrupted: list[int] = []  # seq of frames sent with a bad CRC
         self.dropped_bytes = 0  # bytes a full pty buffer refused
         self.first_write_s: float | None = None
+        self.samples_written = 0  # samples handed to the pty so far (in order: seq < samples_written)
 
     def counts(self, n: int) -> np.ndarray:
         g = self.m_sensor + self.rng.normal(0.0, self.noise_g, (n, 3))
@@ -135,6 +136,7 @@ class BridgePlayer(threading.Thread):
             )
             seq += n
             self._write(data)
+            self.samples_written = seq
             wait = t0 + seq * period - time.monotonic()
             if wait > 0:
                 time.sleep(wait)

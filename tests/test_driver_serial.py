@@ -271,6 +271,54 @@ def test_a_bridge_that_restarts_is_a_gap_and_its_clock_is_mapped_afresh(pty_pair
     assert gaps[0].t_mono_ns == t[700]
 
 
+class _CountingSerial(_SignallingSerial):
+    """... that also counts the reads of the port (pyserial's, below the driver)."""
+
+    reads = 0
+
+    def read(self, size: int = 1) -> bytes:
+        type(self).reads += 1
+        return super().read(size)
+
+
+# The 1 kHz bridge is a Python thread; the bench's feed process (tiltlink.bench.pty_feed) covers 3.2 kHz.
+@pytest.mark.flaky(reruns=2)
+@pytest.mark.parametrize("fmt", ["ascii", "binary"])
+def test_a_read_of_a_tick_wakes_once_and_hands_out_every_sample_within_a_tick(pty_pair, fmt):
+    """Issue 17: a 1 kHz bridge sending 2 ms bursts, read up to each 50 Hz tick's sample as `tiltlink run` reads."""
+    _CountingSerial.opened = threading.Event()
+    _CountingSerial.reads = 0
+    rate_hz, burst, per_tick = 1000.0, 2, 20
+    player = BridgePlayer(
+        pty_pair.master, np.array([0, 0, 1.0]), fmt=fmt, chunk=burst, seconds=3.0, temp_c=None,
+        start=_CountingSerial.opened,
+    )  # fmt: skip
+    settings = SerialSettings(port=pty_pair.path, format=fmt, scale=1 / COUNTS_PER_G, rate_hz=rate_hz, probe_s=0.2)
+    driver = SerialSensor(settings, serial_factory=lambda port, baud: _CountingSerial(port, baud, timeout=0))
+    player.start()
+    with driver:
+        delivered = heard = len(driver.read(0.02))  # what the rate probe heard
+        before = (driver.waits, driver.port_reads, _CountingSerial.reads)
+        reads = behind = 0
+        while player.is_alive():
+            wanted = per_tick - delivered % per_tick  # up to the next tick's sample (_read_s, align_reads)
+            delivered += len(driver.read(wanted / rate_hz))
+            reads += 1
+            # Every sample written a tick before the read returned has been handed out (by sequence:
+            # the player's count of the samples it has written, taken after the read returned).
+            behind = max(behind, player.samples_written - per_tick - burst - delivered)
+        after = (driver.waits, driver.port_reads, _CountingSerial.reads)
+    waits, port_reads, serial_reads = (a - b for a, b in zip(after, before))
+
+    assert reads > 50 and delivered > 2000
+    assert behind <= per_tick  # a generous bound: one more tick (a loaded machine)
+    # One sleep and one read of the port per tick, a rare short read aside (a burst later than the
+    # margin); a reader woken by every 2 ms burst shows 10 of each per tick.
+    ticks = (delivered - heard) / per_tick
+    assert waits <= 1.3 * ticks, (waits, ticks, driver.short_reads)
+    assert port_reads <= 1.3 * ticks and serial_reads <= 1.3 * ticks, (port_reads, serial_reads, ticks)
+
+
 def test_clipping_range_is_raw_limits_times_scale():
     driver = SerialSensor(SerialSettings(port="x", scale=-0.5, raw_min=0, raw_max=1023))
     np.testing.assert_array_equal(driver._range[0], -511.5)
@@ -621,9 +669,9 @@ def _check_replug_run(run: dict, replugs: int) -> None:
     assert abs(boot_s[-1] - span_s) < 0.1 * span_s, (boot_s[-1], span_s)
     assert np.ptp(heard_s - boot_s) < 0.1 * span_s, np.ptp(heard_s - boot_s)
     if run["down_s"] > 0:  # after a down time of D, the next tick's time_boot_ms is about D later
+        # Each reconnect seen steps by the down time at least (the last one may have sent nothing yet).
         seen = len(re.findall(r"sensor back:", err))  # replugs before tiltlink opened the port are not seen
-        longest_ms = np.sort(step_ms)[-seen:]
-        assert np.all(longest_ms >= 1e3 * run["down_s"]), longest_ms
+        assert np.sum(step_ms >= 1e3 * run["down_s"]) >= seen - 1, (seen, np.sort(step_ms)[-seen:])
 
 
 @pytest.mark.slow

@@ -22,6 +22,11 @@ from tiltlink.samples import GAP_FIFO_OVERRUN, Gap, SampleBlock
 
 log = logging.getLogger(__name__)
 
+# A read sleeps until the FIFO holds what it asks for, but never past this fraction of the FIFO
+# (the host's wake-up is late by scheduling; a full FIFO overruns).
+FIFO_FILL = 0.75
+POLL_MARGIN_S = 0.0003  # after the last sample is due (plus half a sample period): the bus transfer
+
 # (id register, value, chip) for chips found at the addresses tiltlink's drivers use. Sources:
 # ADXL345/343 DEVID 0x00 = 0xE5, ADXL346 0xE6 (Analog Devices data sheets); MPU-6050 WHO_AM_I
 # 0x75 = 0x68, MPU-6500 0x70, MPU-9250 0x71, MPU-9255 0x73, ICM-20602 0x12, ICM-20608 0xAF,
@@ -134,6 +139,11 @@ class FifoChipDriver(Driver):
     overrun (the FIFO overflowed before it was read) is a ``fifo_overrun`` gap whose size is
     estimated from that clock.
 
+    A read sleeps until the FIFO holds the samples asked for (from the rate and the newest
+    sample's time), then reads the FIFO in one burst: one wake-up per read, or one per
+    ``FIFO_FILL`` of the FIFO when a read asks for more than that (an ADXL345 at 3200 Hz holds
+    10 ms). A poll that comes up short sleeps until the missing samples are due.
+
     Subclasses set ``name``, ``chip``, ``fifo_depth`` and implement ``_configure()`` (returns
     the sample rate), ``_poll()`` (one status read and the FIFO burst) and ``_standby()``.
     """
@@ -162,6 +172,11 @@ class FifoChipDriver(Driver):
         self._index = 0
         self._last_count = 0
         self._identified = False
+        self._last_sample_ns: int | None = None  # host time of the newest sample read
+        self._last_poll_ns = 0  # host time of the last status read
+        self._lag_ns = 0  # ... minus the newest sample's time then
+        self.waits = 0  # sleeps (wake-ups), counted for the tests
+        self.polls = 0  # status reads + FIFO bursts
         self.lost_samples = 0
         self.overruns = 0
         self.range_low = np.full(3, -np.inf)
@@ -177,7 +192,7 @@ class FifoChipDriver(Driver):
         except BaseException:
             self.close()
             raise
-        self._poll_s = min(0.02, self.fifo_depth / self.sample_rate_hz / 8)
+        self._fill_levels = max(1, int(self.fifo_depth * FIFO_FILL))
 
     def close(self) -> None:
         if self._bus is None:
@@ -197,16 +212,33 @@ class FifoChipDriver(Driver):
         return f"{self.name} /dev/i2c-{self.bus_number} 0x{self.address:02X} {self.sample_rate_hz:g} Hz"
 
     def read(self, duration_s: float) -> SampleBlock:
-        deadline = self._clock_ns() + round(duration_s * 1e9)
+        """The samples made until ``duration_s`` after the newest one read (or from now, at first).
+
+        Sleeps until the FIFO holds them: the target on the samples' (mapped) clock plus how far
+        the host was ahead of it at the last poll (the transfer, the clock map's settling), or
+        until the FIFO is ``FIFO_FILL`` full if that comes first; then one status read and burst.
+        """
+        period_ns = round(1e9 / self.sample_rate_hz)
+        margin_ns = period_ns // 2 + round(POLL_MARGIN_S * 1e9)
+        fill_ns = self._fill_levels * period_ns
+        start_ns = self._clock_ns()
+        target_ns = (self._last_sample_ns or start_ns) + round(duration_s * 1e9)
+        give_up_ns = start_ns + 2 * round(duration_s * 1e9) + margin_ns  # a chip that stopped: an empty block
         parts: list[tuple[np.ndarray, np.ndarray, np.ndarray | None, list[Gap]]] = []
         while True:
             now = self._clock_ns()
-            if now < deadline and self._last_count < self.fifo_depth // 2:  # else read again at once
-                self._sleep(min(self._poll_s, (deadline - now) / 1e9))
+            if self._last_sample_ns is None:
+                due_ns = min(target_ns, now + fill_ns)
+            else:
+                due_ns = min(target_ns + self._lag_ns, self._last_poll_ns + fill_ns) + margin_ns
+                due_ns = max(due_ns, self._last_poll_ns + period_ns)  # at least one new sample
+            if due_ns > now:
+                self.waits += 1
+                self._sleep((due_ns - now) / 1e9)
             part = self._poll_once()
             parts.append(part)
-            self._last_count = len(part[0])
-            if self._clock_ns() >= deadline:
+            newest = self._last_sample_ns
+            if (newest is not None and newest >= target_ns - period_ns // 2) or self._clock_ns() >= give_up_ns:
                 break
         temps = [p[2] for p in parts]
         return SampleBlock(
@@ -219,6 +251,7 @@ class FifoChipDriver(Driver):
         )
 
     def _poll_once(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[Gap]]:
+        self.polls += 1
         try:
             status_ns, overrun, accel_g, temp_c = self._poll()
         except OSError as exc:
@@ -237,9 +270,12 @@ class FifoChipDriver(Driver):
             self.lost_samples += lost
         index = self._index + np.arange(n)
         self._index += n
+        self._last_poll_ns = status_ns
         if n:
             self._clock.observe(float(index[-1]) / rate, status_ns)
             t_ns = self._clock.to_host_ns(index / rate)
+            self._last_sample_ns = int(t_ns[-1])
+            self._lag_ns = max(0, status_ns - self._last_sample_ns)
         else:
             t_ns = np.zeros(0, np.int64)
         gaps = [Gap(int(t_ns[0]) if n else int(status_ns), lost, GAP_FIFO_OVERRUN)] if overrun else []

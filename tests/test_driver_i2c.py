@@ -170,7 +170,8 @@ def test_mpu6050_rate_divider_dlpf_and_accel_only_fifo():
         assert chip.reg[MPU_FIFO_EN] == 0x08 and chip.reg[MPU_ACCEL_CONFIG] == 0x18
         block = driver.read(1.0)
     assert block.temp_c is None
-    assert len(block) == pytest.approx(250 * 0.98, abs=3)
+    # A second on the driver's clock: the chip runs 2 % slow, which the clock map fits only after 1 s.
+    assert 250 * 0.98 - 3 <= len(block) <= 251
     made = chip.all_made() / 2048.0
     start = np.flatnonzero((made == block.accel_raw[0]).all(axis=1))[0]
     np.testing.assert_array_equal(block.accel_raw, made[start : start + len(block)])
@@ -194,6 +195,53 @@ def test_mpu6050_fifo_overflow_is_a_gap_of_the_right_size():
     made = chip.all_made() / 8192.0
     start = np.flatnonzero((made == tail[0]).all(axis=1))[-1]
     np.testing.assert_array_equal(tail, made[start : start + len(tail)])
+
+
+# ----------------------------------------------------------------------------- one wake-up per tick
+
+
+def _ticks(driver, clock, chip, seconds: float, tick_s: float = 0.02):
+    """Reads up to each tick's sample as `tiltlink run` does (_read_s, align_reads); per read: (waits, polls, behind).
+
+    behind: samples the chip made more than a tick before the read returned that it has not handed out.
+    """
+    rate = driver.sample_rate_hz
+    per_tick = rate * tick_s
+    delivered = len(driver.read(tick_s))
+    first = chip.all_made_t()[0]
+    counts = []
+    end = clock.now_ns + round(seconds * 1e9)
+    while clock.now_ns < end:
+        waits, polls = driver.waits, driver.polls
+        wanted = max(1, int(np.ceil(per_tick - delivered % per_tick - 1e-9)))
+        delivered += len(driver.read(wanted / rate))
+        made_t = chip.all_made_t() - first  # the FIFO's first sample is the driver's first
+        behind = np.count_nonzero(made_t <= clock.now_ns / 1e9 - first - tick_s) - delivered
+        counts.append((driver.waits - waits, driver.polls - polls, behind))
+    return np.array(counts)
+
+
+@pytest.mark.parametrize(
+    ("make", "settings", "polls_per_tick"),
+    [
+        ("mpu", {}, 1),  # 1 kHz: 20 samples a tick, the FIFO holds 128
+        ("mpu", {"temperature": False, "rate_hz": 500.0}, 1),
+        ("adxl", {"rate_hz": 800.0}, 1),  # 16 samples a tick, the FIFO holds 32
+        ("adxl", {}, 3),  # 3200 Hz: 64 samples a tick, read every 24 at most (the FIFO holds 10 ms)
+    ],
+)
+def test_a_read_of_a_tick_sleeps_once_per_fifo_burst_and_is_never_a_tick_late(make, settings, polls_per_tick):
+    """Issue 17: one sleep and one burst per 50 Hz tick (or per 3/4 FIFO when a tick does not fit in it)."""
+    clock, chip, bus, driver = (_mpu if make == "mpu" else _adxl)(**settings)
+    with driver:
+        counts = _ticks(driver, clock, chip, 4.0)
+    waits, polls, behind = counts.T
+    assert len(counts) > 150
+    steady = slice(10, None)  # the clock map settles in the first reads
+    assert np.all((polls[steady] >= 1) & (polls[steady] <= polls_per_tick)), np.unique(polls, return_counts=True)
+    # At most one sleep per burst (none when the burst itself took until the next one is due)
+    assert np.all((waits[steady] >= 1) & (waits[steady] <= polls[steady])), np.unique(waits, return_counts=True)
+    assert np.max(behind) <= 0  # every sample made a tick before the read returned is out
 
 
 # ----------------------------------------------------------------------------- wrong chips, unplugging

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 from tiltlink.drivers.base import Driver, DriverError
-from tiltlink.drivers.timing import ClockMap
+from tiltlink.drivers.timing import ClockMap, WakeMargin
 
 from tiltlink.config import IioSettings
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
@@ -162,6 +162,11 @@ class IioSensor(Driver):
         self._next_poll_ns = 0
         self._last_data_ns = 0
         self._last_t_ns: int | None = None
+        self._last_sample_ns: int | None = None  # time of the newest sample handed out (buffered)
+        self._margin = WakeMargin()
+        self.waits = 0  # buffered: sleeps and polls with a timeout (wake-ups), counted for the tests
+        self.node_reads = 0  # buffered: reads of the device node
+        self.short_reads = 0
         self.clock_jumps = 0  # timestamps that went back (or, CLOCK_REALTIME, off the host clock): resynced
         self._stamp_correction_ns = 0  # added to the stamps since the last jump, so that they go on
         self._realtime_to_mono_ns = 0
@@ -411,27 +416,62 @@ class IioSensor(Driver):
         return self._clock.to_host_ns(index / self.sample_rate_hz)
 
     def _read_buffered(self, duration_s: float) -> SampleBlock:
+        """Once the newest sample's time is known: one sleep until the read's last sample is due
+        (plus a ``WakeMargin``), one read of what the buffer holds; a short read polls for the rest,
+        for at most ``duration_s`` more. Before that (the first read), polls until ``duration_s``."""
         assert self._fd is not None
-        deadline = self._clock_ns() + round(duration_s * 1e9)
-        chunks = [self._pending]
         poller = select.poll()
         poller.register(self._fd, select.POLLIN | select.POLLPRI)
+        chunks = [self._pending]
+        now_ns = self._clock_ns()
+        if self._last_sample_ns is None:
+            deadline = now_ns + round(duration_s * 1e9)
+            while (remaining_ms := (deadline - self._clock_ns()) / 1e6) > 0:
+                self.waits += 1
+                poller.poll(max(1, int(remaining_ms)))
+                chunks.append(self._read_node())
+            return self._decode_buffered(b"".join(chunks))
+        want = max(1, round(duration_s * self.sample_rate_hz))
+        margin_ns = round(self._margin.for_read(duration_s) * 1e9)
+        due_ns = self._last_sample_ns + round(want / self.sample_rate_hz * 1e9) + margin_ns
+        due_ns = min(due_ns, now_ns + round(duration_s * 1e9) + margin_ns)  # stamps ahead of the host: no long sleep
+        give_up_ns = max(due_ns, now_ns) + round(duration_s * 1e9)
+        if due_ns > now_ns:
+            self.waits += 1
+            self._sleep((due_ns - now_ns) / 1e9)
+        got = len(self._pending)
         while True:
-            remaining_ms = (deadline - self._clock_ns()) / 1e6
-            if remaining_ms <= 0:
+            chunks.append(self._read_node())
+            got += len(chunks[-1])
+            if got >= want * self._scan_bytes:
+                if len(chunks) == 2:
+                    self._margin.full()
                 break
-            poller.poll(max(1, int(remaining_ms)))
-            try:
-                data = os.read(self._fd, max(self._scan_bytes, self._scan_bytes * self.settings.buffer_samples))
-            except BlockingIOError:
-                continue
-            except OSError as exc:  # ENODEV: the device was removed
-                raise self._gone(exc) from exc
-            if not data:
-                raise DriverError(f"{self._where}: device gone (end of stream)")
-            chunks.append(data)
+            now_ns = self._clock_ns()
+            if now_ns >= give_up_ns:
+                break
+            if len(chunks) == 2:  # the first read after the sleep was short
+                self.short_reads += 1
+                self._margin.short()
+            self.waits += 1
+            poller.poll(max(1, round((give_up_ns - now_ns) / 1e6)))
+        return self._decode_buffered(b"".join(chunks))
+
+    def _read_node(self) -> bytes:
+        """What the kernel buffer holds now, without waiting."""
+        self.node_reads += 1
+        try:
+            data = os.read(self._fd, max(self._scan_bytes, self._scan_bytes * self.settings.buffer_samples))
+        except BlockingIOError:
+            return b""
+        except OSError as exc:  # ENODEV: the device was removed
+            raise self._gone(exc) from exc
+        if not data:
+            raise DriverError(f"{self._where}: device gone (end of stream)")
+        return data
+
+    def _decode_buffered(self, data: bytes) -> SampleBlock:
         host_ns = self._clock_ns()
-        data = b"".join(chunks)
         n = len(data) // self._scan_bytes
         self._pending = data[n * self._scan_bytes :]
         if n == 0:
@@ -465,6 +505,7 @@ class IioSensor(Driver):
             self._last_t_ns = int(t_ns[-1])
         else:
             t_ns = self._index_times(n, host_ns)
+        self._last_sample_ns = int(t_ns[-1])
         temp = None
         if "in_temp" in self._by_name:
             temp = (self._by_name["in_temp"].decode(scans) + self._temp_offset) * self._temp_scale / 1000.0

@@ -28,7 +28,7 @@ from collections import deque
 
 import numpy as np
 
-__all__ = ["ClockMap", "unwrap_counter"]
+__all__ = ["ClockMap", "WakeMargin", "unwrap_counter"]
 
 
 class ClockMap:
@@ -130,6 +130,32 @@ class ClockMap:
         if self._host0_ns is None:
             raise RuntimeError("ClockMap.to_device_s before any observe()")
         return self._device0_s + ((int(host_ns) - self._host0_ns) / 1e9 - self.offset_s) / self.skew
+
+
+class WakeMargin:
+    """How long after a read's last sample is due a driver that sleeps until then reads: seconds.
+
+    The data come later than their times say, by the transport's bursts (USB CDC every ~2 ms, an
+    FTDI latency timer up to 16 ms, a kernel FIFO's watermark) and scheduling. The margin grows by
+    ``step_s`` after a read that came up short and shrinks by 0.5 % after a full one, so that
+    short reads (a second wake-up) stay rare; ``for_read`` caps it at half the read, so that a
+    tick's sample is handed out within a tick of its time.
+    """
+
+    def __init__(
+        self, *, start_s: float = 0.003, min_s: float = 0.001, max_s: float = 0.02, step_s: float = 0.001
+    ) -> None:
+        self.s = start_s
+        self.min_s, self.max_s, self.step_s = min_s, max_s, step_s
+
+    def for_read(self, duration_s: float) -> float:
+        return min(self.s, max(self.min_s, 0.5 * duration_s))
+
+    def short(self) -> None:
+        self.s = min(self.s + self.step_s, self.max_s)
+
+    def full(self) -> None:
+        self.s = max(self.s * 0.995, self.min_s)
 
 
 def _slope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:

@@ -291,6 +291,61 @@ def test_unplugged_device_raises_driver_error(tmp_path):
     assert str(exc.value).startswith("IIO iio:device0 (adxl345): device gone (")
 
 
+@pytest.mark.flaky(reruns=2)
+def test_buffered_a_read_of_a_tick_wakes_once_and_hands_out_every_scan_within_a_tick(tmp_path):
+    """Issue 17: scans at 1 kHz, 2 per 2 ms write, read up to each 50 Hz tick as `tiltlink run` reads."""
+    types = {
+        "in_accel_x": (0, "le:s16/16>>0"),
+        "in_accel_y": (1, "le:s16/16>>0"),
+        "in_accel_z": (2, "le:s16/16>>0"),
+        "in_timestamp": (3, "le:s64/64>>0"),
+    }
+    make_device(tmp_path, 0, "mpu6050", types, rate_hz=1000.0)
+    elements, size = layout([ScanElement.parse(c, i, t) for c, (i, t) in types.items()])
+    writer = os.open(tmp_path / "dev" / "iio:device0", os.O_RDWR)
+    os.set_blocking(writer, False)
+    rng = np.random.default_rng(5)
+    written = [0]
+    started = threading.Event()
+
+    def kernel(seconds: float = 3.0) -> None:  # stamped with CLOCK_MONOTONIC when due, as the kernel does
+        started.wait(10)
+        t0 = time.monotonic_ns()
+        k = 0
+        while k < seconds * 1000:
+            values = {f"in_accel_{a}": np.full(2, k) for a in "xyz"}
+            values["in_timestamp"] = t0 + (k + np.arange(2)) * 1_000_000
+            os.write(writer, encode_scans(elements, size, values, rng))
+            k += 2
+            written[0] = k
+            time.sleep(max(0.0, (t0 + k * 1_000_000 - time.monotonic_ns()) / 1e9))
+
+    thread = threading.Thread(target=kernel, daemon=True)
+    try:
+        with IioSensor(IioSettings(root=str(tmp_path), mode="buffered")) as driver:
+            thread.start()
+            started.set()
+            delivered = len(driver.read(0.02))  # the first read: polls (no sample time yet)
+            while delivered == 0:
+                delivered = len(driver.read(0.02))
+            heard, before = delivered, (driver.waits, driver.node_reads)
+            behind = 0
+            while thread.is_alive():
+                wanted = 20 - delivered % 20  # up to the next tick's sample (_read_s, align_reads)
+                delivered += len(driver.read(wanted / 1000.0))
+                # Every scan written a tick before the read returned is out (by the writer's count).
+                behind = max(behind, written[0] - 20 - 2 - delivered)
+            waits, reads = driver.waits - before[0], driver.node_reads - before[1]
+    finally:
+        os.close(writer)
+    ticks = (delivered - heard) / 20
+    assert ticks > 100
+    assert behind <= 20  # a generous bound: one more tick (a loaded machine)
+    # One sleep and one read per tick, a rare short read aside; polling on the watermark (2 scans at
+    # 1 kHz... 5 ms) woke 4 to 10 times per tick.
+    assert waits <= 1.3 * ticks and reads <= 1.3 * ticks, (waits, reads, ticks, driver.short_reads)
+
+
 def test_a_stalled_buffer_raises_driver_error_after_the_timeout(tmp_path):
     types = {"in_accel_x": (0, "le:s16/16>>0"), "in_accel_y": (1, "le:s16/16>>0"), "in_accel_z": (2, "le:s16/16>>0")}
     make_device(tmp_path, 0, "adxl345", types)

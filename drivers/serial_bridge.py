@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 from tiltlink.drivers.base import Driver, DriverError
-from tiltlink.drivers.timing import ClockMap, unwrap_counter
+from tiltlink.drivers.timing import ClockMap, WakeMargin, unwrap_counter
 
 from tiltlink.config import SerialSettings
 from tiltlink.errors import ConfigError
@@ -50,14 +50,6 @@ _T_US_MODULUS = 1 << 32
 # t_us stepping forward by more than the host time since the previous read plus this is a clock jump
 # (no sample can be taken later than it is read); it covers the last sample's transfer delay.
 CLOCK_JUMP_MARGIN_S = 0.1
-# How long after a read's last sample is due the driver reads: the bridge's bursts (USB CDC every
-# ~2 ms, an FTDI latency timer up to 16 ms) and scheduling. It grows by READ_MARGIN_STEP_S after a
-# short read and shrinks by 0.5 % after a full one, so that short reads stay rare; it is never more
-# than half the read, so a tick's sample is handed out within a tick of its time.
-READ_MARGIN_MIN_S = 0.001
-READ_MARGIN_START_S = 0.003
-READ_MARGIN_STEP_S = 0.001
-READ_MARGIN_MAX_S = 0.02
 
 
 def _crc_table() -> np.ndarray:
@@ -319,7 +311,7 @@ class SerialSensor(Driver):
         self.resync_bytes = 0  # ascii: bytes skipped up to a line end after open or a resync (a cut line)
         self._last_read_ns: int | None = None  # host time of the previous read with device times
         self._last_sample_ns: int | None = None  # host time of the newest sample handed out
-        self._margin_s = READ_MARGIN_START_S
+        self._margin = WakeMargin()  # after a read's last sample is due: the bridge's bursts (USB CDC ~2 ms)
         # Wake-up accounting (tests count these, not time): blocking waits (a sleep or a select with a
         # timeout) and reads from the port; reads that found fewer samples than asked for when due.
         self.waits = 0
@@ -445,9 +437,10 @@ class SerialSensor(Driver):
         more, and reads again; what it has then is returned (empty blocks raise after timeout_s).
         """
         want = max(1, round(duration_s * self.sample_rate_hz))
-        margin_s = min(self._margin_s, max(READ_MARGIN_MIN_S, 0.5 * duration_s))
-        due_ns = self._last_sample_ns + round((want / self.sample_rate_hz + margin_s) * 1e9)
+        margin_ns = round(self._margin.for_read(duration_s) * 1e9)
+        due_ns = self._last_sample_ns + round(want / self.sample_rate_hz * 1e9) + margin_ns
         now_ns = self._clock_ns()
+        due_ns = min(due_ns, now_ns + round(duration_s * 1e9) + margin_ns)  # never a longer sleep than the read
         give_up_ns = max(due_ns, now_ns) + round(duration_s * 1e9)
         if due_ns > now_ns:
             self.waits += 1
@@ -466,10 +459,10 @@ class SerialSensor(Driver):
                 break
             if len(chunks) == 2:  # the first read after the sleep was short
                 self.short_reads += 1
-                self._margin_s = min(self._margin_s + READ_MARGIN_STEP_S, READ_MARGIN_MAX_S)
+                self._margin.short()
             self._wait_readable((give_up_ns - now_ns) / 1e9)
         if got >= want and len(chunks) == 2:
-            self._margin_s = max(self._margin_s * 0.995, READ_MARGIN_MIN_S)
+            self._margin.full()
         return self._finish_read(b"".join(chunks), allow_empty=False)
 
     def _read_block(self, duration_s: float, allow_empty: bool = False) -> SampleBlock:

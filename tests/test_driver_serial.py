@@ -271,6 +271,54 @@ def test_a_bridge_that_restarts_is_a_gap_and_its_clock_is_mapped_afresh(pty_pair
     assert gaps[0].t_mono_ns == t[700]
 
 
+class _CountingSerial(_SignallingSerial):
+    """... that also counts the reads of the port (pyserial's, below the driver)."""
+
+    reads = 0
+
+    def read(self, size: int = 1) -> bytes:
+        type(self).reads += 1
+        return super().read(size)
+
+
+# The 1 kHz bridge is a Python thread; the bench's feed process (tiltlink.bench.pty_feed) covers 3.2 kHz.
+@pytest.mark.flaky(reruns=2)
+@pytest.mark.parametrize("fmt", ["ascii", "binary"])
+def test_a_read_of_a_tick_wakes_once_and_hands_out_every_sample_within_a_tick(pty_pair, fmt):
+    """Issue 17: a 1 kHz bridge sending 2 ms bursts, read up to each 50 Hz tick's sample as `tiltlink run` reads."""
+    _CountingSerial.opened = threading.Event()
+    _CountingSerial.reads = 0
+    rate_hz, burst, per_tick = 1000.0, 2, 20
+    player = BridgePlayer(
+        pty_pair.master, np.array([0, 0, 1.0]), fmt=fmt, chunk=burst, seconds=3.0, temp_c=None,
+        start=_CountingSerial.opened,
+    )  # fmt: skip
+    settings = SerialSettings(port=pty_pair.path, format=fmt, scale=1 / COUNTS_PER_G, rate_hz=rate_hz, probe_s=0.2)
+    driver = SerialSensor(settings, serial_factory=lambda port, baud: _CountingSerial(port, baud, timeout=0))
+    player.start()
+    with driver:
+        delivered = heard = len(driver.read(0.02))  # what the rate probe heard
+        before = (driver.waits, driver.port_reads, _CountingSerial.reads)
+        reads = behind = 0
+        while player.is_alive():
+            wanted = per_tick - delivered % per_tick  # up to the next tick's sample (_read_s, align_reads)
+            delivered += len(driver.read(wanted / rate_hz))
+            reads += 1
+            # Every sample written a tick before the read returned has been handed out (by sequence:
+            # the player's count of the samples it has written, taken after the read returned).
+            behind = max(behind, player.samples_written - per_tick - burst - delivered)
+        after = (driver.waits, driver.port_reads, _CountingSerial.reads)
+    waits, port_reads, serial_reads = (a - b for a, b in zip(after, before))
+
+    assert reads > 50 and delivered > 2000
+    assert behind <= per_tick  # a generous bound: one more tick (a loaded machine)
+    # One sleep and one read of the port per tick, a rare short read aside (a burst later than the
+    # margin); a reader woken by every 2 ms burst shows 10 of each per tick.
+    ticks = (delivered - heard) / per_tick
+    assert waits <= 1.3 * ticks, (waits, ticks, driver.short_reads)
+    assert port_reads <= 1.3 * ticks and serial_reads <= 1.3 * ticks, (port_reads, serial_reads, ticks)
+
+
 def test_clipping_range_is_raw_limits_times_scale():
     driver = SerialSensor(SerialSettings(port="x", scale=-0.5, raw_min=0, raw_max=1023))
     np.testing.assert_array_equal(driver._range[0], -511.5)
@@ -539,12 +587,15 @@ def test_binary_rate_probe_refuses_a_t_us_that_does_not_advance(pty_pair):
     assert "\n" not in message
 
 
-def _replug_run(tmp_path: Path, replugs: int) -> dict:
-    """`tiltlink run` on an ascii bridge (x,y,z, no t_us) written in random splits and replugged ``replugs`` times."""
+def _replug_run(tmp_path: Path, replugs: int, down_s: float = 0.0) -> dict:
+    """`tiltlink run` on an ascii bridge (x,y,z, no t_us) written in random splits and replugged ``replugs`` times.
+
+    ``down_s``: how long the bridge is unplugged each time (its port gone, no samples taken).
+    """
     roll_deg, pitch_deg = 1.5, -3.0  # a small x: the tail of a cut line is a plausible sample (|m| ~ 1)
     m_tilt = gravity_from_roll_pitch(np.radians(roll_deg), np.radians(pitch_deg))
     link = str(tmp_path / "ttyBRIDGE")
-    player = ReplugPlayer(link, m_tilt, replugs=replugs)
+    player = ReplugPlayer(link, m_tilt, replugs=replugs, down_s=down_s)
     cfg = tmp_path / "replug.toml"
     cfg.write_text(
         '[sensor]\ndriver = "serial"\nreconnect_min_s = 0.05\nreconnect_max_s = 0.2\n'
@@ -555,7 +606,7 @@ def _replug_run(tmp_path: Path, replugs: int) -> dict:
     )
     listener = Listener()
     player.start()
-    duration_s = replugs * player.session_s + 3.0
+    duration_s = replugs * (player.session_s + down_s) + 3.0
     proc = subprocess.Popen(
         _tiltlink(
             "run", "--config", str(cfg), "--duration", str(duration_s), "--connect", f"udpout:127.0.0.1:{listener.port}"
@@ -580,7 +631,17 @@ def _replug_run(tmp_path: Path, replugs: int) -> dict:
     roll_rad, pitch_rad = mav_roll_pitch_rad(m_tilt)
     error_deg = np.degrees(np.array([max(abs(a.roll - roll_rad), abs(a.pitch - pitch_rad)) for a in att]))
     t_ms = np.array([a.time_boot_ms for a in att], dtype=np.int64)
-    return dict(player=player, code=proc.returncode, err=err, error_deg=error_deg, t_ms=t_ms, att=att)
+    received_s = np.array(listener.received_at["ATTITUDE"])
+    return dict(
+        player=player,
+        down_s=down_s,
+        code=proc.returncode,
+        err=err,
+        error_deg=error_deg,
+        t_ms=t_ms,
+        received_s=received_s,
+        att=att,
+    )
 
 
 def _check_replug_run(run: dict, replugs: int) -> None:
@@ -598,6 +659,19 @@ def _check_replug_run(run: dict, replugs: int) -> None:
     # where the sensor was down (one per replug, a rare UDP drop aside) - never a clock running ahead.
     assert np.all(t_ms % 20 <= 2)
     assert np.sum(step_ms > 21) <= replugs + 2
+    # time_boot_ms follows the host clock (the listener's time.monotonic is tiltlink's clock): a tick is
+    # heard after its sample, by the processing time, or by up to probe_s for the samples of a reopened
+    # port's rate probe. Over the run, time_boot_ms advances as the host clock does, down times included.
+    boot_s = (t_ms - t_ms[0]) / 1e3
+    heard_s = run["received_s"] - run["received_s"][0]
+    span_s = heard_s[-1]
+    assert np.all(boot_s <= heard_s + 0.5)  # never ahead of the wall clock (the first tick may be heard late)
+    assert abs(boot_s[-1] - span_s) < 0.1 * span_s, (boot_s[-1], span_s)
+    assert np.ptp(heard_s - boot_s) < 0.1 * span_s, np.ptp(heard_s - boot_s)
+    if run["down_s"] > 0:  # after a down time of D, the next tick's time_boot_ms is about D later
+        # Each reconnect seen steps by the down time at least (the last one may have sent nothing yet).
+        seen = len(re.findall(r"sensor back:", err))  # replugs before tiltlink opened the port are not seen
+        assert np.sum(step_ms >= 1e3 * run["down_s"]) >= seen - 1, (seen, np.sort(step_ms)[-seen:])
 
 
 @pytest.mark.slow
@@ -605,6 +679,13 @@ def _check_replug_run(run: dict, replugs: int) -> None:
 def test_tiltlink_run_across_replugs_of_an_ascii_bridge_written_in_random_splits(tmp_path):
     """Issue 16: 10 replugs of a bridge written in random pieces (most writes end inside a line)."""
     _check_replug_run(_replug_run(tmp_path, 10), 10)
+
+
+@pytest.mark.slow
+@pytest.mark.flaky(reruns=2)
+def test_tiltlink_run_across_replugs_time_boot_ms_follows_the_host_clock_through_down_times(tmp_path):
+    """Issue 17: 6 replugs with the bridge unplugged 0.3 s each time: time_boot_ms steps by the down time."""
+    _check_replug_run(_replug_run(tmp_path, 6, down_s=0.3), 6)
 
 
 @pytest.mark.long

@@ -2,17 +2,20 @@
 
 The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contract):
 
-* ``ascii``: one sample per line, ``x,y,z`` | ``t_us,x,y,z`` | ``t_us,x,y,z,temp_c`` (or the
-  columns named in ``[sensor.serial] columns``); lines starting with ``#`` are skipped.
+* ``ascii``: one sample per line, ``x,y,z`` | ``t_us,x,y,z`` | ``t_us,x,y,z,temp_c``, with a gyro
+  ``x,y,z,gx,gy,gz`` | ``t_us,x,y,z,gx,gy,gz`` | ``t_us,x,y,z,temp_c,gx,gy,gz`` (or the columns named
+  in ``[sensor.serial] columns``); lines starting with ``#`` are skipped.
 * ``binary``: frames ``A5 5A len seq:u16 t_us:u32 x y z:i16|i32 [temp:i16 centi-degC] crc:u16``,
-  little-endian, CRC-16/CCITT-FALSE over ``len`` .. the last payload byte.
+  little-endian, CRC-16/CCITT-FALSE over ``len`` .. the last payload byte; gyro frames (an odd
+  ``len``) put a type byte ``'G'`` first and ``gx gy gz:i16`` after ``z``.
 
 Decoding works on whole buffers with numpy (sync search, CRC and field extraction are
 vectorised over the frames of a read), so the Python cost is per read, not per sample.
-x, y, z are multiplied by ``scale`` into the driver unit. Times: the device's ``t_us`` mapped to
-the host's monotonic clock with drift correction (``timing.ClockMap``); without ``t_us``, the
-sample index at the nominal rate, mapped the same way (de-jittered host time). Lost frames
-(the sequence counter skipped) and bad lines become ``Gap`` events on the block.
+x, y, z are multiplied by ``scale`` into the driver unit, gx, gy, gz by ``gyro_scale`` into rad/s.
+Times: the device's ``t_us`` mapped to the host's monotonic clock with drift correction
+(``timing.ClockMap``); without ``t_us``, the sample index at the nominal rate, mapped the same
+way (de-jittered host time). Lost frames (the sequence counter skipped) and bad lines become
+``Gap`` events on the block.
 """
 
 from __future__ import annotations
@@ -37,8 +40,18 @@ from tiltlink.samples import GAP_CLOCK_JUMP, GAP_DEVICE_RESTART, GAP_LOST_FRAMES
 log = logging.getLogger(__name__)
 
 SYNC = b"\xa5\x5a"
-# payload length (the len byte) -> (axis width in bytes, temperature present)
-FRAME_LENGTHS = {12: (2, False), 14: (2, True), 18: (4, False), 20: (4, True)}
+GYRO_FRAME_TYPE = 0x47  # 'G': the first payload byte of a gyro frame (whose len is odd; the old ones' even)
+# payload length (the len byte) -> (axis width in bytes, temperature present, gyro present)
+FRAME_LENGTHS = {
+    12: (2, False, False),
+    14: (2, True, False),
+    18: (4, False, False),
+    20: (4, True, False),
+    19: (2, False, True),
+    21: (2, True, True),
+    25: (4, False, True),
+    27: (4, True, True),
+}
 _SEQ_MODULUS = 1 << 16
 _T_US_MODULUS = 1 << 32
 # t_us stepping forward by more than the host time since the previous read plus this is a clock jump
@@ -67,6 +80,7 @@ def _crc_table16(table: np.ndarray) -> np.ndarray:
 _CRC_TABLE = _crc_table()
 _CRC_TABLE16 = _crc_table16(_CRC_TABLE)
 _KNOWN_LENGTH = np.isin(np.arange(256), list(FRAME_LENGTHS))  # len byte -> a frame length
+_GYRO_LENGTH = np.isin(np.arange(256), [n for n, (_, _, gyro) in FRAME_LENGTHS.items() if gyro])
 
 
 def crc16_ccitt_false(data: bytes | np.ndarray) -> int | np.ndarray:
@@ -85,15 +99,24 @@ def crc16_ccitt_false(data: bytes | np.ndarray) -> int | np.ndarray:
 
 
 def encode_frame(
-    seq: int, t_us: int, xyz: tuple[int, int, int], temp_c: float | None = None, wide: bool = False
+    seq: int,
+    t_us: int,
+    xyz: tuple[int, int, int],
+    temp_c: float | None = None,
+    wide: bool = False,
+    gyro: tuple[int, int, int] | None = None,
 ) -> bytes:
-    """One binary frame (PROTOCOL.md), as the firmware sends it. For tests and reference firmware."""
+    """One binary frame (PROTOCOL.md), as the firmware sends it; with ``gyro`` (int16 counts) a gyro frame."""
     axis = "<i" if wide else "<h"
     payload = bytearray()
+    if gyro is not None:
+        payload.append(GYRO_FRAME_TYPE)
     payload += int(seq % _SEQ_MODULUS).to_bytes(2, "little")
     payload += int(t_us % _T_US_MODULUS).to_bytes(4, "little")
     for v in xyz:
         payload += np.array(v, dtype=axis).tobytes()
+    for v in gyro or ():
+        payload += np.array(v, dtype="<i2").tobytes()
     if temp_c is not None:
         payload += np.array(round(temp_c * 100), dtype="<i2").tobytes()
     body = bytes([len(payload)]) + bytes(payload)
@@ -108,6 +131,7 @@ class Decoded:
     t_us: np.ndarray | None = None  # (N,) int64 device microseconds (wrapping), if sent
     seq: np.ndarray | None = None  # (N,) int64 sequence counter (wrapping), binary only
     temp_c: np.ndarray | None = None  # (N,) float64
+    gyro: np.ndarray | None = None  # (N, 3) float64 raw gyro counts, before gyro_scale (NaN: a frame without)
     consumed: int = 0  # bytes of the buffer used up (the rest is an incomplete frame or line)
     bad_crc: int = 0  # binary: frames with a valid header whose CRC failed
     noise_bytes: int = 0  # binary: bytes outside any valid frame
@@ -127,12 +151,15 @@ def decode_binary(buffer: bytes) -> Decoded:
     cand = np.flatnonzero((arr[:-1] == 0xA5) & (arr[1:] == 0x5A))
     has_len = cand + 2 < n
     lengths = np.where(has_len, arr[np.minimum(cand + 2, n - 1)], 0).astype(np.int64)
-    known = _KNOWN_LENGTH[lengths]
+    # A gyro frame's length is known only with its type byte (an odd len with another type: a false sync).
+    has_type = cand + 3 < n
+    type_ok = ~has_type | (arr[np.minimum(cand + 3, n - 1)] == GYRO_FRAME_TYPE)
+    known = _KNOWN_LENGTH[lengths] & (~_GYRO_LENGTH[lengths] | type_ok)
     size = 5 + lengths
     complete = has_len & known & (cand + size <= n)
     starts, ends, parts = [], [], []
     bad_crc_positions = []
-    for length, (width, has_temp) in FRAME_LENGTHS.items():
+    for length, (width, has_temp, has_gyro) in FRAME_LENGTHS.items():
         pos = cand[complete & (lengths == length)]
         if pos.size == 0:
             continue
@@ -143,31 +170,47 @@ def decode_binary(buffer: bytes) -> Decoded:
         pos, body = pos[ok], body[ok]
         if pos.size == 0:
             continue
-        payload = np.ascontiguousarray(body[:, 1:])
+        payload = np.ascontiguousarray(body[:, 2:] if has_gyro else body[:, 1:])  # after the type byte
         seq = payload[:, 0:2].copy().view("<u2")[:, 0].astype(np.int64)
         t_us = payload[:, 2:6].copy().view("<u4")[:, 0].astype(np.int64)
-        axes = payload[:, 6 : 6 + 3 * width].copy().view("<i2" if width == 2 else "<i4").astype(np.float64)
+        end_axes = 6 + 3 * width
+        axes = payload[:, 6:end_axes].copy().view("<i2" if width == 2 else "<i4").astype(np.float64)
+        if has_gyro:
+            rates = payload[:, end_axes : end_axes + 6].copy().view("<i2").astype(np.float64)
+            end_axes += 6
+        else:
+            rates = np.full((pos.size, 3), np.nan)
         temp = (
-            payload[:, 6 + 3 * width : 8 + 3 * width].copy().view("<i2")[:, 0] / 100.0
+            payload[:, end_axes : end_axes + 2].copy().view("<i2")[:, 0] / 100.0
             if has_temp
             else np.full(pos.size, np.nan)
         )
         starts.append(pos)
         ends.append(pos + 5 + length)
-        parts.append((seq, t_us, axes, temp, np.full(pos.size, has_temp)))
+        parts.append((seq, t_us, axes, temp, np.full(pos.size, has_temp), rates, np.full(pos.size, has_gyro)))
     if starts:
         start = np.concatenate(starts)
         order = np.argsort(start, kind="stable")
         start = start[order]
         end = np.concatenate(ends)[order]
-        seq, t_us, axes, temp, has_temp = (np.concatenate([p[i] for p in parts])[order] for i in range(5))
+        seq, t_us, axes, temp, has_temp, rates, has_gyro = (
+            np.concatenate([p[i] for p in parts])[order] for i in range(7)
+        )
         # Frames never overlap; a frame starting inside an earlier valid one is a false sync.
         previous_end = np.maximum.accumulate(np.concatenate([[-1], end[:-1]]))
         keep = start >= previous_end
-        start, end, seq, t_us, axes, temp, has_temp = (a[keep] for a in (start, end, seq, t_us, axes, temp, has_temp))
+        start, end, seq, t_us, axes, temp, has_temp, rates, has_gyro = (
+            a[keep] for a in (start, end, seq, t_us, axes, temp, has_temp, rates, has_gyro)
+        )
     else:
         start = end = seq = t_us = np.zeros(0, np.int64)
-        axes, temp, has_temp = np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+        axes, temp, has_temp, rates, has_gyro = (
+            np.zeros((0, 3)),
+            np.zeros(0),
+            np.zeros(0, bool),
+            np.zeros((0, 3)),
+            np.zeros(0, bool),
+        )
     last_end = int(end[-1]) if end.size else 0
     # Keep an incomplete frame at the end for the next read.
     pending = cand[(cand >= last_end) & ~complete & (~has_len | known)]
@@ -193,6 +236,7 @@ def decode_binary(buffer: bytes) -> Decoded:
         t_us=t_us,
         seq=seq,
         temp_c=temp if has_temp.any() else None,
+        gyro=rates if has_gyro.any() else None,
         consumed=consumed,
         bad_crc=int(bad.size),
         noise_bytes=consumed - int(np.sum(end - start)),
@@ -250,6 +294,8 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     out.raw = table[:, [columns.index("x"), columns.index("y"), columns.index("z")]]
     if "temp_c" in columns:
         out.temp_c = table[:, columns.index("temp_c")]
+    if "gx" in columns:
+        out.gyro = table[:, [columns.index("gx"), columns.index("gy"), columns.index("gz")]]
     return out
 
 
@@ -258,7 +304,15 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
 _NUMBER = re.compile(rb"[ \t]*[+-]?(\d+\.?\d*([eE][+-]?\d+)?|\.\d+([eE][+-]?\d+)?|nan|inf|infinity)[ \t]*", re.I)
 _NUMBER_BYTES = b"0123456789+-.eE \t,\nnNaAiIfFtTyY"  # every byte such a line may hold
 
-AUTO_COLUMNS = {3: ("x", "y", "z"), 4: ("t_us", "x", "y", "z"), 5: ("t_us", "x", "y", "z", "temp_c")}
+# The column sets told apart by the field count (PROTOCOL.md, ascii); each count names one set.
+AUTO_COLUMNS = {
+    3: ("x", "y", "z"),
+    4: ("t_us", "x", "y", "z"),
+    5: ("t_us", "x", "y", "z", "temp_c"),
+    6: ("x", "y", "z", "gx", "gy", "gz"),
+    7: ("t_us", "x", "y", "z", "gx", "gy", "gz"),
+    8: ("t_us", "x", "y", "z", "temp_c", "gx", "gy", "gz"),
+}
 
 
 class SerialSensor(Driver):
@@ -302,6 +356,7 @@ class SerialSensor(Driver):
         self.bad_lines = 0
         self.restarts = 0
         self.clock_jumps = 0  # t_us jumped (back with the sequence counter going on, or forward): resynced
+        self.has_gyro = False  # the probe at open saw gyro samples (gx,gy,gz columns or gyro frames)
         self.resync_bytes = 0  # ascii: bytes skipped up to a line end after open or a resync (a cut line)
         self._last_read_ns: int | None = None  # host time of the previous read with device times
 
@@ -363,6 +418,7 @@ class SerialSensor(Driver):
         finally:
             self._probing = False
         self._pending = [b for b in blocks if len(b)]
+        self.has_gyro = any(b.gyro_rad_s is not None for b in self._pending)
         listened_s = (self._clock_ns() - start_ns) / 1e9
         arrival_hz = (got + sum(g.lost for b in blocks for g in b.gaps)) / listened_s
         if s.rate_hz > 0:
@@ -405,7 +461,8 @@ class SerialSensor(Driver):
             self._serial = None
 
     def describe(self) -> str:
-        return f"serial {self.port} {self.settings.format} {self.sample_rate_hz:.6g} Hz"
+        gyro = " with gyro" if self.has_gyro else ""
+        return f"serial {self.port} {self.settings.format} {self.sample_rate_hz:.6g} Hz{gyro}"
 
     # ------------------------------------------------------------------ reading
 
@@ -476,13 +533,14 @@ class SerialSensor(Driver):
             # A damaged line is not a lost sample period: without t_us nothing tells whether it
             # replaced a sample or came on top; with t_us the next sample's step tells.
             return _empty(self._range)
-        raw, temp, t_us = decoded.raw, decoded.temp_c, decoded.t_us
+        raw, temp, t_us, gyro = decoded.raw, decoded.temp_c, decoded.t_us, decoded.gyro
         if decoded.seq is None and t_us is not None:  # ascii: a line repeated (same t_us) is dropped
             previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0] - 1], t_us[:-1]])
             fresh = (t_us - previous) % _T_US_MODULUS != 0
             if not fresh.all():
                 raw, t_us = raw[fresh], t_us[fresh]
                 temp = temp[fresh] if temp is not None else None
+                gyro = gyro[fresh] if gyro is not None else None
                 n = raw.shape[0]
                 if n == 0:
                     return _empty(self._range)
@@ -496,6 +554,7 @@ class SerialSensor(Driver):
                 restart_at[keep],
             )
             temp = temp[keep] if temp is not None else None
+            gyro = gyro[keep] if gyro is not None else None
             t_us = t_us[keep] if t_us is not None else None
             index_offset = np.cumsum(lost_before)
             n = raw.shape[0]
@@ -525,6 +584,7 @@ class SerialSensor(Driver):
             t_mono_ns=t_ns,
             accel_raw=raw * s.scale,
             temp_c=temp,
+            gyro_rad_s=gyro * s.gyro_scale if gyro is not None else None,
             range_low=self._range[0],
             range_high=self._range[1],
             gaps=tuple(gaps),
@@ -674,10 +734,13 @@ def _concat(blocks: list[SampleBlock], ranges: tuple[np.ndarray, np.ndarray]) ->
     if len(blocks) == 1:
         return blocks[0]
     temps = [b.temp_c for b in blocks]
+    gyros = [b.gyro_rad_s if b.gyro_rad_s is not None else np.full((len(b), 3), np.nan) for b in blocks]
+    has_gyro = any(b.gyro_rad_s is not None for b in blocks)
     return SampleBlock(
         t_mono_ns=np.concatenate([b.t_mono_ns for b in blocks]),
         accel_raw=np.concatenate([b.accel_raw for b in blocks]),
         temp_c=np.concatenate(temps) if all(t is not None for t in temps) else None,  # type: ignore[arg-type]
+        gyro_rad_s=np.concatenate(gyros) if has_gyro else None,
         range_low=ranges[0],
         range_high=ranges[1],
         gaps=tuple(g for b in blocks for g in b.gaps),

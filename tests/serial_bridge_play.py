@@ -2,7 +2,8 @@
 
 ``BridgePlayer`` writes a sensor at a known, fixed tilt (plus seeded white noise) into the
 master side of a pty at a fixed sample rate on the host clock, in ``chunk`` samples per write,
-as ascii lines or binary frames (drivers/PROTOCOL.md). Optional damage: noise bytes between
+as ascii lines or binary frames (drivers/PROTOCOL.md), with a gyro at a fixed rate when given
+(``gyro_rad_s``: gx,gy,gz columns or gyro frames, GYRO_COUNTS_PER_RAD_S). Optional damage: noise bytes between
 frames, frames skipped (the counter still advances, as a bridge whose transmit buffer is full
 does), frames with a flipped payload byte (bad CRC), garbage ascii lines. Writes never block: when
 nobody reads the port (before tiltlink opens it), bytes are dropped as a UART would drop them.
@@ -21,6 +22,7 @@ import numpy as np
 from tiltlink.drivers.serial_bridge import encode_frame
 
 COUNTS_PER_G = 4096  # the played part: int16 counts, 4096 per g (+-8 g)
+GYRO_COUNTS_PER_RAD_S = 1000  # its gyro: int16 mrad/s ([sensor.serial] gyro_scale = 0.001, the default)
 
 
 class Pty:
@@ -57,6 +59,8 @@ class BridgePlayer(threading.Thread):
         seed: int = 7,
         start: threading.Event | None = None,
         drift_ppm: float = 0.0,
+        gyro_rad_s: np.ndarray | None = None,
+        gyro_noise_rad_s: float = 0.01,
     ) -> None:
         super().__init__(daemon=True)
         self.fd = master_fd
@@ -72,6 +76,9 @@ class BridgePlayer(threading.Thread):
         self.rng = np.random.default_rng(seed)
         self.start_event = start
         self.drift_ppm = drift_ppm
+        self.gyro_rad_s = None if gyro_rad_s is None else np.asarray(gyro_rad_s, dtype=np.float64)
+        self.gyro_noise_rad_s = gyro_noise_rad_s
+        self.sent_gyro: dict[int, tuple[int, int, int]] = {}  # seq -> gyro counts, for the samples in sent
         self.stop = threading.Event()
         self.sent: dict[int, tuple[int, tuple[int, int, int]]] = {}  # seq -> (t_us, counts), frames sent whole
         self.skipped: list[int] = []  # seq of frames never sent
@@ -83,10 +90,19 @@ class BridgePlayer(threading.Thread):
         g = self.m_sensor + self.rng.normal(0.0, self.noise_g, (n, 3))
         return np.round(g * COUNTS_PER_G).astype(np.int64)
 
-    def _encode(self, seq: int, t_us: int, c: np.ndarray) -> bytes:
+    def gyro_counts(self, n: int) -> np.ndarray | None:
+        if self.gyro_rad_s is None:
+            return None
+        w = self.gyro_rad_s + self.rng.normal(0.0, self.gyro_noise_rad_s, (n, 3))
+        return np.round(w * GYRO_COUNTS_PER_RAD_S).astype(np.int64)
+
+    def _encode(self, seq: int, t_us: int, c: np.ndarray, gc: np.ndarray | None = None) -> bytes:
         xyz = (int(c[0]), int(c[1]), int(c[2]))
+        gyro = None if gc is None else (int(gc[0]), int(gc[1]), int(gc[2]))
+        if gyro is not None:
+            self.sent_gyro[seq] = gyro  # read only for the seqs in sent
         if self.fmt == "binary":
-            frame = encode_frame(seq, t_us, xyz, self.temp_c)
+            frame = encode_frame(seq, t_us, xyz, self.temp_c, gyro=gyro)
             if self.damage:
                 roll = self.rng.random()
                 if roll < 0.01:
@@ -107,6 +123,8 @@ class BridgePlayer(threading.Thread):
             return frame
         fields = {"t_us": str(t_us), "x": str(xyz[0]), "y": str(xyz[1]), "z": str(xyz[2])}
         fields["temp_c"] = f"{self.temp_c:.2f}" if self.temp_c is not None else "nan"
+        if gyro is not None:
+            fields.update(gx=str(gyro[0]), gy=str(gyro[1]), gz=str(gyro[2]))
         line = ",".join(fields[c] for c in self.columns.split(",")) + "\n"
         if self.damage:
             roll = self.rng.random()
@@ -130,8 +148,12 @@ class BridgePlayer(threading.Thread):
         while seq < total and not self.stop.is_set():
             n = min(self.chunk, total - seq)
             c = self.counts(n)
+            gc = self.gyro_counts(n)
             data = b"".join(
-                self._encode(seq + i, round((seq + i) * device_period_us) % (1 << 32), c[i]) for i in range(n)
+                self._encode(
+                    seq + i, round((seq + i) * device_period_us) % (1 << 32), c[i], None if gc is None else gc[i]
+                )
+                for i in range(n)
             )
             seq += n
             self._write(data)

@@ -423,8 +423,9 @@ class SerialSettings:
     port: str = ""  # e.g. /dev/serial/by-id/usb-Arduino_..., /dev/ttyACM0, /dev/ttyUSB0
     baud: int = 230400  # line speed (binary at 1 kHz needs >= 230400; USB CDC ignores it)
     format: str = "binary"  # "ascii" (one sample per text line) | "binary" (CRC-checked frames)
-    columns: str = ""  # ascii: "" = by field count (x,y,z | t_us,x,y,z | t_us,x,y,z,temp_c) or e.g. "x,y,z,temp_c"
+    columns: str = ""  # ascii: "" = by field count (PROTOCOL.md: 3 to 8 fields) or e.g. "x,y,z,temp_c,gx,gy,gz"
     scale: float = 1.0  # driver unit per raw count (x, y, z are multiplied by this; e.g. ADC volts per count)
+    gyro_scale: float = 0.001  # rad/s per raw gyro count (gx, gy, gz; 0.001: the bridge sends mrad/s)
     raw_min: float = -32768.0  # raw value (before scale) at which the part or ADC saturates low (clipping)
     raw_max: float = 32767.0  # raw value (before scale) at which it saturates high
     rate_hz: float = 0.0  # nominal sample rate; 0: measured from the first probe_s of data at open
@@ -436,14 +437,24 @@ class SerialSettings:
         _check(self.format in formats, f"{key}.format", self.format, f"must be one of {', '.join(formats)}")
         _check_in(f"{key}.baud", self.baud, 50, 10_000_000, "baud")
         names = [c.strip() for c in self.columns.split(",")] if self.columns else []
-        allowed = ("t_us", "x", "y", "z", "temp_c")
+        allowed = ("t_us", "x", "y", "z", "temp_c", "gx", "gy", "gz")
+        gyro = {"gx", "gy", "gz"} & set(names)
         _check(
-            not names or ({"x", "y", "z"} <= set(names) <= set(allowed) and len(set(names)) == len(names)),
+            not names
+            or (
+                {"x", "y", "z"} <= set(names) <= set(allowed) and len(set(names)) == len(names) and len(gyro) in (0, 3)
+            ),
             f"{key}.columns",
             self.columns,
-            "must be empty or a comma list of x,y,z with optional t_us and temp_c, each once",
+            "must be empty or a comma list of x,y,z with optional t_us, temp_c and gx,gy,gz (all three), each once",
         )
         _check(1e-12 <= abs(self.scale) <= 1e12, f"{key}.scale", self.scale, "must be non-zero, 1e-12 to 1e12 in size")
+        _check(
+            1e-12 <= abs(self.gyro_scale) <= 1e12,
+            f"{key}.gyro_scale",
+            self.gyro_scale,
+            "must be non-zero, 1e-12 to 1e12 in size (rad/s per count)",
+        )
         _check_in(f"{key}.raw_min", self.raw_min, -(2.0**32), 2.0**32)
         _check_in(f"{key}.raw_max", self.raw_max, -(2.0**32), 2.0**32)
         _check(self.raw_min < self.raw_max, f"{key}.raw_min", self.raw_min, "must be < raw_max")

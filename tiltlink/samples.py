@@ -16,7 +16,19 @@ REASON_NONFINITE = "nonfinite"
 REASON_CLIPPED = "clipped"
 REASON_NORM_LOW = "norm_low"
 REASON_NORM_HIGH = "norm_high"
-REASONS = (REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH)
+# The fused estimator's own (docs/design.md §8), used instead of the above when the block has gyro samples
+REASON_GYRO_SATURATED = "gyro_saturated"  # the gyro reached its full scale (settle_s since)
+REASON_NOT_CONVERGED = "not_converged"  # no rest seen yet and not settle_s since start
+REASON_ACCEL_UNTRUSTED = "accel_untrusted"  # no usable accelerometer sample for longer than gyro_hold_s
+REASONS = (
+    REASON_NONFINITE,
+    REASON_CLIPPED,
+    REASON_NORM_LOW,
+    REASON_NORM_HIGH,
+    REASON_GYRO_SATURATED,
+    REASON_NOT_CONVERGED,
+    REASON_ACCEL_UNTRUSTED,
+)
 
 # Gap kinds a driver reports (samples the sensor made that never reached tiltlink).
 GAP_LOST_FRAMES = "lost_frames"  # serial: sequence counter skipped (noise, bad CRC, dropped bytes)
@@ -94,13 +106,15 @@ class TickBatch:
 
     Estimate (meaningful only where ``valid``):
       t_mono_ns (K,) int64        time of the sample the tick was taken at
-      m_tilt (K, 3)               filtered, normalised specific force in the tilt frame (FLU)
+      m_tilt (K, 3)               filtered, normalised specific force in the tilt frame (FLU);
+                                  with a gyro, the fused gravity direction (unit), tilt frame
       pitch_deg, roll_deg (K,)    paper's full-range alpha3, beta3 (eq. 9-12)
       mav_roll_rad, mav_pitch_rad (K,)  aeronautical roll and pitch (docs/design.md §5)
       quaternion (K, 4)           zero-yaw (w, x, y, z), FRD body to NED-like level frame
-      rate_frd_rad_s (K, 3)       body rate perpendicular to gravity (Kalman filter), FRD, rad/s
+      rate_frd_rad_s (K, 3)       body rate perpendicular to gravity (Kalman filter), FRD, rad/s;
+                                  with a gyro, the bias-corrected gyro rate, FRD, rad/s
     Health:
-      norm (K,)                   |m| (eq. 13)
+      norm (K,)                   |m| of the filtered specific force (eq. 13), also with a gyro
       valid (K,) bool
       reason (K,) str             "" when valid, otherwise one of REASONS
     """

@@ -15,7 +15,8 @@ tiltlink drivers touch:
   the selected range, and keep a FIFO that behaves as the data sheets say: the ADXL345's 32-level
   FIFO in bypass/FIFO/stream mode, one level popped per read of the data registers, OVERRUN in
   INT_SOURCE; the MPU-6050's 1024-byte FIFO filled in register order for the FIFO_EN bits
-  (accel, temperature, gyro), FIFO_COUNT, FIFO_R_W popping without address increment, the
+  (accel, temperature, gyro: 6 to 14 bytes a sample), the gyro from ``gyro_deg_s(t_s) -> (N, 3)``
+  quantised at GYRO_CONFIG's full scale, FIFO_COUNT, FIFO_R_W popping without address increment, the
   oldest bytes lost on overflow with FIFO_OFLOW_INT, FIFO_RESET, DEVICE_RESET, SLEEP.
 * Each model records every sample it made (``made``), so a test can check that the driver got
   all of them and nothing else.
@@ -348,8 +349,17 @@ class Mpu6050Model(ChipModel):
     address = 0x68
     registers_size = 0x76
 
-    def __init__(self, *args, who_am_i: int = 0x68, **kwargs) -> None:
+    def __init__(
+        self,
+        *args,
+        who_am_i: int = 0x68,
+        gyro_deg_s: Callable[[np.ndarray], np.ndarray] | None = None,
+        **kwargs,
+    ) -> None:
         self.who_am_i = who_am_i
+        self.gyro_deg_s = gyro_deg_s or _static((0.0, 0.0, 0.0))  # angular rate, deg/s, chip axes
+        self.made_gyro: list[np.ndarray] = []  # (k, 3) int gyro counts of every sample made, in order
+        self.latest_gyro = np.zeros(3, np.int64)
         self.fifo = bytearray()
         self.last_fifo_byte = 0
         self.int_status = 0
@@ -377,29 +387,41 @@ class Mpu6050Model(ChipModel):
         lsb_per_g = 16384 >> ((self.reg[MPU_ACCEL_CONFIG] >> 3) & 0x03)
         return np.clip(np.round(g * lsb_per_g), -32768, 32767).astype(np.int64)
 
+    def quantise_gyro(self, deg_s: np.ndarray) -> np.ndarray:
+        """GYRO_CONFIG FS_SEL 0..3: 131 / 65.5 / 32.8 / 16.4 LSB per deg/s, int16 (the rails saturate)."""
+        lsb = (131.0, 65.5, 32.8, 16.4)[(self.reg[MPU_GYRO_CONFIG] >> 3) & 0x03]
+        return np.clip(np.round(deg_s * lsb), -32768, 32767).astype(np.int64)
+
+    def all_made_gyro(self) -> np.ndarray:
+        return np.concatenate(self.made_gyro) if self.made_gyro else np.zeros((0, 3), np.int64)
+
     def temp_raw(self) -> int:
         return int(round((self.temp_c - 36.53) * 340))  # Temp = TEMP_OUT / 340 + 36.53 degC
 
-    def frame_bytes(self, counts: np.ndarray) -> np.ndarray:
-        """(k, 3) counts -> (k, B) FIFO bytes in register order for the enabled FIFO_EN bits."""
+    def frame_bytes(self, counts: np.ndarray, gyro: np.ndarray | None = None) -> np.ndarray:
+        """(k, 3) accel and gyro counts -> (k, B) FIFO bytes in register order for the enabled FIFO_EN bits."""
         k = counts.shape[0]
+        gyro = np.zeros((k, 3), np.int64) if gyro is None else gyro
         parts = []
         enables = self.reg[MPU_FIFO_EN]
         if enables & 0x08:  # ACCEL_FIFO_EN: 0x3B-0x40
             parts.append(counts.astype(">i2").view(np.uint8).reshape(k, 6))
         if enables & 0x80:  # TEMP_FIFO_EN: 0x41-0x42
             parts.append(np.tile(np.array([self.temp_raw()], dtype=">i2").view(np.uint8), (k, 1)))
-        for bit in (0x40, 0x20, 0x10):  # XG, YG, ZG: a vehicle at rest, 0 deg/s
+        for axis, bit in enumerate((0x40, 0x20, 0x10)):  # XG 0x43-0x44, YG 0x45-0x46, ZG 0x47-0x48
             if enables & bit:
-                parts.append(np.zeros((k, 2), np.uint8))
+                parts.append(np.ascontiguousarray(gyro[:, axis]).astype(">i2").view(np.uint8).reshape(k, 2))
         return np.concatenate(parts, axis=1) if parts else np.zeros((k, 0), np.uint8)
 
     def _store(self, counts: np.ndarray, t_s: np.ndarray) -> None:
+        gyro = self.quantise_gyro(np.asarray(self.gyro_deg_s(t_s), dtype=np.float64).reshape(-1, 3))
+        self.made_gyro.append(gyro)
         self.latest = counts[-1]
+        self.latest_gyro = gyro[-1]
         self.int_status |= 0x01  # DATA_RDY_INT
         if not self.reg[MPU_USER_CTRL] & 0x40:  # FIFO_EN in USER_CTRL
             return
-        frames = self.frame_bytes(counts)
+        frames = self.frame_bytes(counts, gyro)
         if frames.shape[1] == 0:
             return
         data = frames.tobytes()
@@ -431,6 +453,8 @@ class Mpu6050Model(ChipModel):
             return int(np.asarray(self.latest, dtype=">i2").view(np.uint8)[register - MPU_ACCEL_XOUT_H])
         if register in (MPU_TEMP_OUT_H, MPU_TEMP_OUT_H + 1):
             return int(np.array([self.temp_raw()], dtype=">i2").view(np.uint8)[register - MPU_TEMP_OUT_H])
+        if MPU_GYRO_XOUT_H <= register < MPU_GYRO_XOUT_H + 6:
+            return int(np.asarray(self.latest_gyro, dtype=">i2").view(np.uint8)[register - MPU_GYRO_XOUT_H])
         return self.reg[register] if register < self.registers_size else 0
 
     _count_latched: int | None = None

@@ -137,7 +137,7 @@ def _mpu(bus_hz=400_000.0, osc_error=-0.02, **settings):
 
 @pytest.mark.parametrize("bus_hz", [400_000.0, 100_000.0])
 def test_mpu6050_sustains_1_khz_with_temperature_and_no_lost_sample(bus_hz):
-    clock, chip, bus, driver = _mpu(bus_hz=bus_hz)
+    clock, chip, bus, driver = _mpu(bus_hz=bus_hz, gyro=False)  # the gyro: test_driver_mpu6050_gyro.py
     with driver:
         assert driver.sample_rate_hz == 1000.0
         assert chip.resets == 1 and chip.reg[MPU_PWR_MGMT_1] == 0x01
@@ -164,7 +164,7 @@ def test_mpu6050_sustains_1_khz_with_temperature_and_no_lost_sample(bus_hz):
 
 
 def test_mpu6050_rate_divider_dlpf_and_accel_only_fifo():
-    clock, chip, bus, driver = _mpu(rate_hz=250.0, dlpf_hz=260, range_g=16, temperature=False)
+    clock, chip, bus, driver = _mpu(rate_hz=250.0, dlpf_hz=260, range_g=16, temperature=False, gyro=False)
     with driver:
         assert chip.reg[MPU_CONFIG] == 0 and chip.reg[MPU_SMPLRT_DIV] == 31  # 8 kHz / 32
         assert chip.reg[MPU_FIFO_EN] == 0x08 and chip.reg[MPU_ACCEL_CONFIG] == 0x18
@@ -178,7 +178,7 @@ def test_mpu6050_rate_divider_dlpf_and_accel_only_fifo():
 
 
 def test_mpu6050_fifo_overflow_is_a_gap_of_the_right_size():
-    clock, chip, bus, driver = _mpu()
+    clock, chip, bus, driver = _mpu(gyro=False)
     with driver:
         before = _run(driver, clock, 5.0)
         clock.sleep(0.5)  # the host stalls: 500 samples made, 128 fit in the FIFO

@@ -87,3 +87,13 @@ def test_the_hardware_page_configs_are_valid():
         drivers.append(config.sensor.driver)
     assert drivers == ["adxl345", "serial", "iio"]
     assert "dtoverlay=mpu6050,interrupt=4,addr=0x68" in section
+
+
+def test_an_mpu6050_is_listed_with_its_gyro(tmp_path):
+    (tmp_path / "dev").mkdir()
+    (tmp_path / "dev" / "i2c-3").write_text("")
+    clock = ReplayClock()
+    bus = I2cBusModel(clock, Mpu6050Model(clock))
+    found = [f for f in discover(tmp_path, bus_factory=lambda n: bus) if f.kind == "i2c"]
+    assert [f.what for f in found] == ["0x68: MPU-6050 (register 0x75 = 0x68), with gyro"]
+    assert config_from_dict(tomllib.loads(found[0].config)).sensor.mpu6050.gyro  # its gyro is read by default

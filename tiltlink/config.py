@@ -504,14 +504,16 @@ class Adxl345Settings:
 
 @dataclass(frozen=True)
 class Mpu6050Settings:
-    """An MPU-6050 on I2C (smbus2), accelerometer (and temperature) through the FIFO; driver unit g."""
+    """An MPU-6050 on I2C (smbus2), accelerometer, gyro and temperature through the FIFO; driver unit g."""
 
     bus: int = 1  # I2C bus number: /dev/i2c-N
     address: int = 0x68  # 0x68 (AD0 low) or 0x69 (AD0 high)
     range_g: int = 4  # accelerometer full scale: 2, 4, 8 or 16 g (ACCEL_CONFIG.AFS_SEL)
     rate_hz: float = 1000.0  # sample rate 1000 / (1 + SMPLRT_DIV), at most 1000 (the accelerometer's output rate)
     dlpf_hz: int = 44  # on-chip low-pass (CONFIG.DLPF_CFG), accel bandwidth: 260, 184, 94, 44, 21, 10 or 5 Hz
-    temperature: bool = True  # put TEMP_OUT in the FIFO too (8 instead of 6 bytes per sample)
+    temperature: bool = True  # put TEMP_OUT in the FIFO too (2 more bytes per sample)
+    gyro: bool = True  # put the gyro in the FIFO too (6 more bytes per sample): gyro-aided tilt ([gyro])
+    gyro_range_deg_s: int = 2000  # gyro full scale: 250, 500, 1000 or 2000 deg/s (GYRO_CONFIG.FS_SEL)
 
     def validate(self, key: str) -> None:
         _check(0 <= self.bus <= 255, f"{key}.bus", self.bus, "must be in 0..255 (/dev/i2c-N)")
@@ -527,6 +529,12 @@ class Mpu6050Settings:
         )
         bandwidths = (260, 184, 94, 44, 21, 10, 5)
         _check(self.dlpf_hz in bandwidths, f"{key}.dlpf_hz", self.dlpf_hz, "must be one of 260, 184, 94, 44, 21, 10, 5")
+        _check(
+            self.gyro_range_deg_s in (250, 500, 1000, 2000),
+            f"{key}.gyro_range_deg_s",
+            self.gyro_range_deg_s,
+            "must be 250, 500, 1000 or 2000",
+        )
 
 
 DRIVERS = ("sim", "csv", "serial", "iio", "adxl345", "mpu6050")

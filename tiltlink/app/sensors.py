@@ -26,6 +26,7 @@ log = logging.getLogger(__name__)
 
 PROBE_ADDRESSES = (0x53, 0x1D, 0x68, 0x69)
 _DRIVER_FOR_CHIP = {"ADXL345": "adxl345", "MPU-6050": "mpu6050"}
+_WITH_GYRO = {"MPU-6050"}  # chips with a driver that reads their gyro ([sensor.mpu6050] gyro)
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,8 @@ def _i2c_buses(root: Path, probe: bool, bus_factory: Callable[[int], Any] | None
                 found.append(Found("i2c", path, f"0x{address:02X}: a device that is no chip tiltlink knows"))
                 continue
             what = f"0x{address:02X}: {chip} (register 0x{register:02X} = 0x{value:02X})"
+            if chip in _WITH_GYRO:
+                what += ", with gyro"
             driver = _DRIVER_FOR_CHIP.get(chip)
             config = ""
             if driver:

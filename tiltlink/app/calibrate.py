@@ -7,6 +7,7 @@ Methods (``tiltlink.calibration`` holds the pure fits):
 * ``poses``  six or more still poses in any orientation (ArduPilot style), any ``pose`` labels
 * ``level``  the vehicle standing level: sets the ``[mount]`` trim
 * ``temperature``  still data with ``temp_c`` spanning >= 10 degC: offset (and gain) drift
+* ``gyro``   the gyro's bias at rest (rows with ``gx,gy,gz``, rad/s): ``[gyro] initial_bias_rad_s``
 
 From a file: ``tiltlink calibrate METHOD INPUT.csv [--config FILE] [--write]``.
 Live: ``tiltlink calibrate METHOD --live [--config FILE] [--write]`` reads the configured sensor,
@@ -44,7 +45,7 @@ from tiltlink.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
-METHODS = ("sweep", "three", "poses", "level", "temperature")
+METHODS = ("sweep", "three", "poses", "level", "temperature", "gyro")
 _IDENTITY = ((1, 0, 0), (0, 1, 0), (0, 0, 1))
 
 
@@ -62,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--average-s", type=float, default=2.0, metavar="S", help="live: averaging time per pose")
     parser.add_argument("--still-g", type=float, default=0.01, metavar="G", help="live: stillness threshold, g")
     parser.add_argument("--settle-s", type=float, default=0.5, metavar="S", help="live: still this long first")
+    parser.add_argument(
+        "--still-deg-s", type=float, default=1.0, metavar="D", help="gyro: stillness threshold (rate spread), deg/s"
+    )
     parser.add_argument("--timeout-s", type=float, default=30.0, metavar="S", help="live: give up on a pose after")
     parser.add_argument("--count", type=int, default=12, metavar="N", help="live poses: 6 (no cross-axis) or 12")
     parser.add_argument("--step-deg", type=float, default=15.0, metavar="D", help="live sweep: angle step")
@@ -95,11 +99,14 @@ def command(
         raise ConfigError("calibrate: give either INPUT.csv or --live (one of them)")
     if args.write and not args.config:
         raise ConfigError("calibrate --write: needs --config FILE (the file to update)")
-    for name in ("average_s", "still_g", "settle_s", "timeout_s", "duration_s", "step_deg", "max_residual_g"):
+    names = ("average_s", "still_g", "settle_s", "timeout_s", "duration_s", "step_deg", "max_residual_g", "still_deg_s")
+    for name in names:
         value = getattr(args, name)
         if not value > 0 or not np.isfinite(value):
             raise ConfigError(f"--{name.replace('_', '-')} = {value!r}: must be > 0")
     config = load_config(args.config)
+    if args.method == "gyro":
+        return _gyro_command(args, config, stdin, stdout, driver)
     limits = replace(
         FitLimits(), max_residual_g=args.max_residual_g, position_tolerance_deg=args.position_tolerance_deg
     )
@@ -137,6 +144,8 @@ class CalibrationData:
     pose: np.ndarray | None  # (N,) str labels
     alpha_deg: np.ndarray | None
     beta_deg: np.ndarray | None
+    gyro_rad_s: np.ndarray | None = None  # (N, 3) chip axes
+    time_s: np.ndarray | None = None
 
 
 def read_input(path: Path, method: str) -> CalibrationData:
@@ -154,11 +163,14 @@ def read_input(path: Path, method: str) -> CalibrationData:
     need = ["x", "y", "z"] + {"sweep": ["alpha_deg", "beta_deg"], "three": ["pose"], "poses": ["pose"]}.get(method, [])
     if method == "temperature":
         need.append("temp_c")
+    if method == "gyro":
+        need += ["gx", "gy", "gz"]
     missing = [c for c in need if c not in header]
     if missing:
         raise InputError(f"{path}:1: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
     index = {name: i for i, name in enumerate(header)}
-    numeric = [c for c in ("x", "y", "z", "temp_c", "alpha_deg", "beta_deg") if c in index]
+    extra = ("time_s", "gx", "gy", "gz") if method == "gyro" else ()
+    numeric = [c for c in ("x", "y", "z", "temp_c", "alpha_deg", "beta_deg", *extra) if c in index]
     values: dict[str, list[float]] = {c: [] for c in numeric}
     labels: list[str] = []
     for line, row in enumerate(rows[1:], start=2):
@@ -193,6 +205,10 @@ def read_input(path: Path, method: str) -> CalibrationData:
         np.asarray(labels) if "pose" in index else None,
         col("alpha_deg"),
         col("beta_deg"),
+        np.column_stack([values["gx"], values["gy"], values["gz"]])
+        if all(c in values for c in ("gx", "gy", "gz"))
+        else None,
+        col("time_s"),
     )
 
 
@@ -666,3 +682,171 @@ class _Live:
     def _progress(self, fraction: float, extra: str = "") -> None:
         n = int(round(30 * min(1.0, fraction)))
         self._say(f"\r  averaging [{'#' * n}{'.' * (30 - n)}] {100 * min(1.0, fraction):3.0f}% {extra}")
+
+
+# ----------------------------------------------------------------------------- gyro bias
+
+
+def _gyro_command(args: argparse.Namespace, config: Config, stdin: IO[str], stdout: IO[str], driver: Any) -> int:
+    """``tiltlink calibrate gyro``: the bias at rest from a CSV with gx,gy,gz (or --live), report, write."""
+    if args.live:
+        path = Path(args.record or f"calibration-gyro-{_utc_stamp()}.csv")
+        _record_gyro(args, config, stdin, stdout, driver, path)
+        stdout.write(f"recorded {path} (redo the fit with: tiltlink calibrate gyro {path})\n")
+    else:
+        path = Path(args.input)
+    data = read_input(path, "gyro")
+    assert data.gyro_rad_s is not None
+    m = CalibrationModel.from_settings(config.calibration).normalise(data.u, data.temp_c)
+    t = data.time_s if data.time_s is not None else np.full(len(data.u), np.nan)
+    limits = cal.GyroBiasLimits(max_accel_std_g=args.still_g, max_gyro_std_deg_s=args.still_deg_s)
+    result = cal.fit_gyro_bias(data.gyro_rad_s, m, t, limits)
+    stdout.write(format_gyro_report(result))
+    if result.refusals:
+        more = f" (and {len(result.refusals) - 1} more, see the report)" if len(result.refusals) > 1 else ""
+        raise CalibrationError(f"calibration refused: {result.refusals[0]}{more}; nothing written")
+    if args.write:
+        backup = write_gyro_config(Path(args.config), result, source=path)
+        stdout.write(f"wrote {args.config} (backup: {backup})\n")
+    else:
+        stdout.write("not written (add --write --config FILE to update the config)\n")
+    return 0
+
+
+def format_gyro_report(result: cal.GyroBiasResult) -> str:
+    """The bias per axis (rad/s and deg/s) with its uncertainty, the spreads seen, and the verdict."""
+    span = f" over {result.duration_s:.1f} s" if np.isfinite(result.duration_s) else ""
+    lines = ["calibration: gyro (bias at rest, chip axes)", f"  {result.samples} samples{span}"]
+    for i, axis in enumerate("xyz"):
+        b, u = result.bias_rad_s[i], result.uncertainty_rad_s[i]
+        lines.append(
+            f"  bias_{axis} = {b:+.6f} rad/s ({np.degrees(b):+.4f} deg/s)"
+            f"  (u = {u:.2g} rad/s, {np.degrees(u):.2g} deg/s)"
+        )
+    lines.append(
+        "  rate spread (deg/s): "
+        + ", ".join(f"{np.degrees(v):.3f}" for v in result.gyro_std_rad_s)
+        + "; specific-force spread (g): "
+        + ", ".join(f"{v:.4f}" for v in result.accel_std_g)
+    )
+    if result.refusals:
+        lines.append("  verdict: REFUSED")
+        lines += [f"    - {r}" for r in result.refusals]
+    else:
+        lines.append("  verdict: accepted")
+    return "\n".join(lines) + "\n"
+
+
+def write_gyro_config(path: Path, result: cal.GyroBiasResult, *, source: str | Path) -> Path:
+    """Sets ``[gyro] initial_bias_rad_s`` in the config file in place (after a backup), with a comment saying
+    how and when it was measured. Returns the backup."""
+    import tomlkit  # only --write needs it
+
+    try:
+        original = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    bias = [float(f"{v:.6g}") for v in result.bias_rad_s]
+    try:
+        text = updated_toml(original, {("gyro", "initial_bias_rad_s"): bias})
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    doc = tomlkit.parse(text)
+    date = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d")
+    span = f" over {result.duration_s:.1f} s" if np.isfinite(result.duration_s) else ""
+    u = ", ".join(f"{v:.2g}" for v in result.uncertainty_rad_s)
+    item = doc["gyro"]["initial_bias_rad_s"]
+    item.comment(
+        f"gyro bias at rest, chip axes, rad/s: measured by `tiltlink calibrate gyro` on {date} "
+        f"from {source}, the mean of {result.samples} still samples{span}, u = {u}"
+    )
+    item.trivia.comment_ws = "  "
+    text = tomlkit.dumps(doc)
+    try:
+        config_from_dict(tomlkit.parse(text).unwrap())
+    except ConfigError as exc:
+        raise CalibrationError(
+            f"calibration refused: the result is not a valid config ({exc}); nothing written"
+        ) from None
+    backup = path.with_name(f"{path.name}.{_utc_stamp()}.bak")
+    try:
+        shutil.copy2(path, backup)
+        write_text_atomically(path, text)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot write: {exc.strerror}") from exc
+    return backup
+
+
+def _record_gyro(
+    args: argparse.Namespace, config: Config, stdin: IO[str], stdout: IO[str], driver: Any, record: Path
+) -> None:
+    """Live: waits until the sensor is still for --settle-s, records --average-s of samples to ``record``."""
+    from tiltlink.drivers import create_driver
+
+    driver = create_driver(config) if driver is None else driver
+    model = CalibrationModel.from_settings(config.calibration)
+    window_s = 0.2
+    driver.open()
+    try:
+        stdout.write(
+            f"tiltlink calibrate gyro --live on {driver.describe()}: put it down and keep it still "
+            f"(about {args.settle_s + args.average_s:g} s), press Enter > "
+        )
+        stdout.flush()
+        if stdin.readline() == "":
+            raise InputError("calibrate --live: stdin closed before the calibration was complete")
+        if hasattr(driver, "move_to"):  # the sim: it turns itself level and holds, standing in for the person
+            driver.move_to(0.0, 0.0)
+        waited, still_for, got = 0.0, 0.0, 0.0
+        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+        while got < args.average_s:
+            block = driver.read(window_s)
+            if len(block) == 0:
+                waited += window_s
+                if waited > args.timeout_s:
+                    raise InputError(f"calibrate --live: no samples from {driver.describe()} in {args.timeout_s:g} s")
+                continue
+            if block.gyro_rad_s is None:
+                raise CalibrationError(
+                    f"calibration refused: {driver.describe()} gives no gyro samples "
+                    "(an accelerometer alone, or its gyro is off in the config); nothing written"
+                )
+            dt = len(block) / driver.sample_rate_hz
+            waited += dt
+            still = bool(
+                np.all(model.normalise(block.accel_raw, block.temp_c).std(axis=0) < args.still_g)
+                and np.all(np.degrees(block.gyro_rad_s.std(axis=0)) < args.still_deg_s)
+            )
+            if still_for < args.settle_s:
+                still_for = still_for + dt if still else 0.0
+                if waited > args.timeout_s:
+                    raise CalibrationError(
+                        f"calibration refused: not still within {args.timeout_s:g} s (keep it still); nothing written"
+                    )
+                continue
+            parts.append((block.t_mono_ns, block.accel_raw, block.gyro_rad_s, block.temp_c))
+            got += dt
+            n = int(round(30 * min(1.0, got / args.average_s)))
+            stdout.write(f"\r  averaging [{'#' * n}{'.' * (30 - n)}] {100 * min(1.0, got / args.average_s):3.0f}%")
+            stdout.flush()
+        stdout.write("\n")
+    finally:
+        driver.close()
+    t = np.concatenate([p[0] for p in parts])
+    has_temp = all(p[3] is not None for p in parts)
+    header = ["time_s", "x", "y", "z"] + (["temp_c"] if has_temp else []) + ["gx", "gy", "gz"]
+    u, w = np.vstack([p[1] for p in parts]), np.vstack([p[2] for p in parts])
+    temp = np.concatenate([p[3] for p in parts]) if has_temp else None  # type: ignore[misc]
+    try:
+        with open(record, "w", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            writer.writerow(header)
+            for i in range(len(t)):
+                row = [f"{(t[i] - t[0]) / 1e9:.6f}", *(f"{v:.9g}" for v in u[i])]
+                if temp is not None:
+                    row.append(f"{temp[i]:.4f}")
+                writer.writerow(row + [f"{v:.9g}" for v in w[i]])
+    except OSError as exc:
+        raise InputError(f"{record}: cannot write the recording: {exc.strerror}") from exc

@@ -2,7 +2,7 @@
 
 ``model`` is the per-sample model; ``results`` what a fit takes and gives; ``fits`` the paper's sweep and
 three-position fits and the pose fit; ``temperature`` the temperature fit; ``level`` the level trim;
-``align`` the level trim from the autopilot's attitude.
+``align`` the level trim from the autopilot's attitude; ``gyro`` the gyro's bias at rest.
 """
 
 from tiltlink.calibration.align import align_trim_deg, fit_align
@@ -16,6 +16,7 @@ from tiltlink.calibration.fits import (
     separation_deg,
     sweep_reference_g,
 )
+from tiltlink.calibration.gyro import GyroBiasLimits, GyroBiasResult, fit_gyro_bias
 from tiltlink.calibration.level import fit_level, level_trim_deg
 from tiltlink.calibration.model import IDENTITY_AXES, CalibrationError, CalibrationModel, temperature_poly
 from tiltlink.calibration.results import (
@@ -34,6 +35,8 @@ __all__ = [
     "CalibrationModel",
     "FitLimits",
     "FitResult",
+    "GyroBiasLimits",
+    "GyroBiasResult",
     "IDENTITY_AXES",
     "Pose",
     "THREE_POSES",
@@ -42,6 +45,7 @@ __all__ = [
     "delta_u_from_samples",
     "distinct_poses",
     "fit_align",
+    "fit_gyro_bias",
     "fit_level",
     "fit_poses",
     "fit_sweep",

@@ -9,13 +9,14 @@ The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contra
   little-endian, CRC-16/CCITT-FALSE over ``len`` .. the last payload byte; gyro frames (an odd
   ``len``) put a type byte ``'G'`` first and ``gx gy gz:i16`` after ``z``.
 
+gx, gy, gz (either format) are multiplied by ``gyro_scale`` into rad/s, on the chip's axes.
+
 Decoding works on whole buffers with numpy (sync search, CRC and field extraction are
 vectorised over the frames of a read), so the Python cost is per read, not per sample.
-x, y, z are multiplied by ``scale`` into the driver unit, gx, gy, gz by ``gyro_scale`` into rad/s.
-Times: the device's ``t_us`` mapped to the host's monotonic clock with drift correction
-(``timing.ClockMap``); without ``t_us``, the sample index at the nominal rate, mapped the same
-way (de-jittered host time). Lost frames (the sequence counter skipped) and bad lines become
-``Gap`` events on the block.
+x, y, z are multiplied by ``scale`` into the driver unit. Times: the device's ``t_us`` mapped to
+the host's monotonic clock with drift correction (``timing.ClockMap``); without ``t_us``, the
+sample index at the nominal rate, mapped the same way (de-jittered host time). Lost frames
+(the sequence counter skipped) and bad lines become ``Gap`` events on the block.
 """
 
 from __future__ import annotations

@@ -423,8 +423,9 @@ class SerialSettings:
     port: str = ""  # e.g. /dev/serial/by-id/usb-Arduino_..., /dev/ttyACM0, /dev/ttyUSB0
     baud: int = 230400  # line speed (binary at 1 kHz needs >= 230400; USB CDC ignores it)
     format: str = "binary"  # "ascii" (one sample per text line) | "binary" (CRC-checked frames)
-    columns: str = ""  # ascii: "" = by field count (x,y,z | t_us,x,y,z | t_us,x,y,z,temp_c) or e.g. "x,y,z,temp_c"
+    columns: str = ""  # ascii: "" = by field count (PROTOCOL.md: 3 to 8 fields) or e.g. "x,y,z,temp_c,gx,gy,gz"
     scale: float = 1.0  # driver unit per raw count (x, y, z are multiplied by this; e.g. ADC volts per count)
+    gyro_scale: float = 0.001  # rad/s per raw gyro count (gx, gy, gz; 0.001: the bridge sends mrad/s)
     raw_min: float = -32768.0  # raw value (before scale) at which the part or ADC saturates low (clipping)
     raw_max: float = 32767.0  # raw value (before scale) at which it saturates high
     rate_hz: float = 0.0  # nominal sample rate; 0: measured from the first probe_s of data at open
@@ -436,14 +437,24 @@ class SerialSettings:
         _check(self.format in formats, f"{key}.format", self.format, f"must be one of {', '.join(formats)}")
         _check_in(f"{key}.baud", self.baud, 50, 10_000_000, "baud")
         names = [c.strip() for c in self.columns.split(",")] if self.columns else []
-        allowed = ("t_us", "x", "y", "z", "temp_c")
+        allowed = ("t_us", "x", "y", "z", "temp_c", "gx", "gy", "gz")
+        gyro = {"gx", "gy", "gz"} & set(names)
         _check(
-            not names or ({"x", "y", "z"} <= set(names) <= set(allowed) and len(set(names)) == len(names)),
+            not names
+            or (
+                {"x", "y", "z"} <= set(names) <= set(allowed) and len(set(names)) == len(names) and len(gyro) in (0, 3)
+            ),
             f"{key}.columns",
             self.columns,
-            "must be empty or a comma list of x,y,z with optional t_us and temp_c, each once",
+            "must be empty or a comma list of x,y,z with optional t_us, temp_c and gx,gy,gz (all three), each once",
         )
         _check(1e-12 <= abs(self.scale) <= 1e12, f"{key}.scale", self.scale, "must be non-zero, 1e-12 to 1e12 in size")
+        _check(
+            1e-12 <= abs(self.gyro_scale) <= 1e12,
+            f"{key}.gyro_scale",
+            self.gyro_scale,
+            "must be non-zero, 1e-12 to 1e12 in size (rad/s per count)",
+        )
         _check_in(f"{key}.raw_min", self.raw_min, -(2.0**32), 2.0**32)
         _check_in(f"{key}.raw_max", self.raw_max, -(2.0**32), 2.0**32)
         _check(self.raw_min < self.raw_max, f"{key}.raw_min", self.raw_min, "must be < raw_max")
@@ -493,14 +504,16 @@ class Adxl345Settings:
 
 @dataclass(frozen=True)
 class Mpu6050Settings:
-    """An MPU-6050 on I2C (smbus2), accelerometer (and temperature) through the FIFO; driver unit g."""
+    """An MPU-6050 on I2C (smbus2), accelerometer, gyro and temperature through the FIFO; driver unit g."""
 
     bus: int = 1  # I2C bus number: /dev/i2c-N
     address: int = 0x68  # 0x68 (AD0 low) or 0x69 (AD0 high)
     range_g: int = 4  # accelerometer full scale: 2, 4, 8 or 16 g (ACCEL_CONFIG.AFS_SEL)
     rate_hz: float = 1000.0  # sample rate 1000 / (1 + SMPLRT_DIV), at most 1000 (the accelerometer's output rate)
     dlpf_hz: int = 44  # on-chip low-pass (CONFIG.DLPF_CFG), accel bandwidth: 260, 184, 94, 44, 21, 10 or 5 Hz
-    temperature: bool = True  # put TEMP_OUT in the FIFO too (8 instead of 6 bytes per sample)
+    temperature: bool = True  # put TEMP_OUT in the FIFO too (2 more bytes per sample)
+    gyro: bool = True  # put the gyro in the FIFO too (6 more bytes per sample): gyro-aided tilt ([gyro])
+    gyro_range_deg_s: int = 2000  # gyro full scale: 250, 500, 1000 or 2000 deg/s (GYRO_CONFIG.FS_SEL)
 
     def validate(self, key: str) -> None:
         _check(0 <= self.bus <= 255, f"{key}.bus", self.bus, "must be in 0..255 (/dev/i2c-N)")
@@ -516,6 +529,12 @@ class Mpu6050Settings:
         )
         bandwidths = (260, 184, 94, 44, 21, 10, 5)
         _check(self.dlpf_hz in bandwidths, f"{key}.dlpf_hz", self.dlpf_hz, "must be one of 260, 184, 94, 44, 21, 10, 5")
+        _check(
+            self.gyro_range_deg_s in (250, 500, 1000, 2000),
+            f"{key}.gyro_range_deg_s",
+            self.gyro_range_deg_s,
+            "must be 250, 500, 1000 or 2000",
+        )
 
 
 DRIVERS = ("sim", "csv", "serial", "iio", "adxl345", "mpu6050")

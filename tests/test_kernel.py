@@ -128,3 +128,38 @@ def test_kernel_equals_the_reference_with_the_full_calibration_model() -> None:
         ]
 
     _compare(run(Pipeline, [0, 5, 250, 251, 700, n]), run(ReferencePipeline, [0, n]))
+
+
+def test_kernel_equals_the_reference_when_the_vehicle_takes_off_and_lands() -> None:
+    """set_airborne between blocks: those ticks are all 'airborne'; [validity] airborne = "ignore" turns it off."""
+    config = Config()
+    stream = _stream(config, 4.0, 400.0, 2)
+    n = len(stream)
+    ignore = replace(config, validity={"airborne": "ignore"})
+    plan = {400: ("airborne", True), 800: ("config", ignore), 1000: ("config", config), 1200: ("airborne", False)}
+    bounds = [0, 100, 400, 401, 650, 800, 1000, 1200, 1300, n]
+
+    def run(cls):
+        pipeline = cls(config, 400.0)
+        out = []
+        for i, j in zip(bounds[:-1], bounds[1:]):
+            kind, value = plan.get(i, (None, None))
+            if kind == "airborne":
+                pipeline.set_airborne(value)
+            elif kind == "config":
+                pipeline.reconfigure(value)
+            out.append(
+                pipeline.process(
+                    SampleBlock(stream.t_mono_ns[i:j], stream.accel_raw[i:j], range_high=stream.range_high)
+                )
+            )
+        return pipeline, out
+
+    kernel, got = run(Pipeline)
+    reference, expected = run(ReferencePipeline)
+    _compare(got, expected)
+    assert vars(kernel.counters) == vars(reference.counters)
+    reasons = [set(r.ticks.reason) for r in got]
+    assert reasons[2] == reasons[3] == reasons[4] == reasons[6] == {"airborne"}  # 400..800 and 1000..1200
+    assert "airborne" not in reasons[0] | reasons[1] | reasons[5] | reasons[7] | reasons[8]
+    assert kernel.counters.rejected["airborne"] == sum(len(r.ticks) for r in got[2:5] + got[6:7])

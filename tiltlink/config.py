@@ -780,6 +780,19 @@ class GyroSettings:
         )
 
 
+@dataclass(frozen=True)
+class ValiditySettings:
+    """Rejections beyond eq. 13 (docs/design.md §3): what tiltlink knows that the accelerometer cannot tell it."""
+
+    # "reject": accel-only ticks are rejected ("airborne") while the autopilot's HEARTBEAT says a flying
+    # vehicle is armed or EXTENDED_SYS_STATE says in air (in flight the accelerometer reads thrust, not
+    # gravity); "ignore": never. Fused (gyro) ticks are exempt.
+    airborne: str = "reject"
+
+    def validate(self, key: str) -> None:
+        _check(self.airborne in ("reject", "ignore"), f"{key}.airborne", self.airborne, 'must be "reject" or "ignore"')
+
+
 # ----------------------------------------------------------------------------- outputs
 
 
@@ -894,6 +907,7 @@ class Config:
     output: OutputSettings = field(default_factory=OutputSettings)
     rates: RatesSettings = field(default_factory=RatesSettings)
     gyro: GyroSettings = field(default_factory=GyroSettings)
+    validity: ValiditySettings = field(default_factory=ValiditySettings)
     mavlink: MavlinkSettings = field(default_factory=MavlinkSettings)
     rerun: RerunSettings = field(default_factory=RerunSettings)
     crosscheck: CrosscheckSettings = field(default_factory=CrosscheckSettings)
@@ -1148,6 +1162,7 @@ __all__ = [
     "RerunSettings",
     "SensorSettings",
     "SimSettings",
+    "ValiditySettings",
     "config_from_dict",
     "load_config",
     "mount_matrix",

@@ -20,6 +20,8 @@ REASON_NORM_HIGH = "norm_high"
 REASON_GYRO_SATURATED = "gyro_saturated"  # the gyro reached its full scale (settle_s since)
 REASON_NOT_CONVERGED = "not_converged"  # no rest seen yet and not settle_s since start
 REASON_ACCEL_UNTRUSTED = "accel_untrusted"  # no usable accelerometer sample for longer than gyro_hold_s
+# An accel-only tick while the autopilot says the vehicle flies ([validity] airborne; fused ticks exempt)
+REASON_AIRBORNE = "airborne"
 REASONS = (
     REASON_NONFINITE,
     REASON_CLIPPED,
@@ -28,6 +30,7 @@ REASONS = (
     REASON_GYRO_SATURATED,
     REASON_NOT_CONVERGED,
     REASON_ACCEL_UNTRUSTED,
+    REASON_AIRBORNE,
 )
 
 # Gap kinds a driver reports (samples the sensor made that never reached tiltlink).

@@ -25,6 +25,7 @@ from reference.vibration import VibeLevel, VibrationReport
 from tiltlink.calibration import CalibrationModel
 from tiltlink.config import Config, FilterSettings, mount_matrix
 from tiltlink.samples import (
+    REASON_AIRBORNE,
     REASON_CLIPPED,
     REASON_NONFINITE,
     REASON_NORM_HIGH,
@@ -38,8 +39,10 @@ from tiltlink.samples import (
 _NEVER = np.iinfo(np.int64).min // 2
 _NO_CONTEXT = contextlib.nullcontext()
 # Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
-_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH = range(5)
-_REASON_OF_CODE = np.array([REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH], object)
+_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH, _CODE_AIRBORNE = range(6)
+_REASON_OF_CODE = np.array(
+    [REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH, REASON_AIRBORNE], object
+)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -85,6 +88,7 @@ class Pipeline:
         self._offset_col = self._calibration.offset.reshape(3, 1).astype(np.float64)
         self._gain_col = self._calibration.gain.reshape(3, 1).astype(np.float64)
         self._delta_u = cal.delta_u
+        self._airborne = False  # set_airborne: every tick is rejected as airborne ([validity] airborne = "reject")
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
         self._lowpass: LowPass | TrackedFilter = _make_filter(config, sample_rate_hz)
         self._rates = RateEstimator(config.rates)
@@ -252,6 +256,10 @@ class Pipeline:
         if self.epoch_ns is None:
             return None
         return self._grid_origin_ns + (self._last_tick_index + 1) * self.tick_period_ns
+
+    def set_airborne(self, airborne: bool) -> None:
+        """The vehicle flies (the autopilot's word): from the next sample on, ticks are rejected as airborne."""
+        self._airborne = bool(airborne)
 
     def reconfigure(self, config: Config) -> None:
         """Applies run-time changes (MAVLink parameters) without a restart and without a jump in the output.
@@ -428,6 +436,8 @@ class Pipeline:
             window_start[0] = t[0] - 1
         code[(t - last_clip < self._clip_holdoff_ns) & (code != _CODE_NONFINITE)] = _CODE_CLIPPED
         code[last_nonfinite > window_start] = _CODE_NONFINITE
+        if self._airborne and self.config.validity.airborne == "reject":
+            code[:] = _CODE_AIRBORNE
         reason = _REASON_OF_CODE[code]
         valid = code == _CODE_VALID
 

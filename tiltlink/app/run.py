@@ -110,6 +110,7 @@ def run(
         gap_log = _GapLog(config.sensor.gap_burst_s)
         described = False
         last_sample_ns: int | None = None  # time of the newest sample read (aligns reads to ticks)
+        was_airborne = False
         line = _StatusLine(status, rerun.path)
         vibration = _VibrationOut(config)
         heartbeat_period_ns = round(1e9 / config.mavlink.heartbeat_hz)
@@ -210,6 +211,11 @@ def run(
                 health = Health(pipeline.config.mavlink, time.monotonic_ns())
                 services.reconnected(pipeline, health)
             block = step.block
+            airborne = mav.autopilot.airborne(time.monotonic_ns())  # the airborne guard (docs/design.md §3)
+            if airborne != was_airborne:
+                was_airborne = airborne
+                log.info("the autopilot says %s", "airborne: accel-only ticks rejected" if airborne else "not airborne")
+            pipeline.set_airborne(airborne)
             result = pipeline.process(block)
             services.observe(result.filtered_tilt_g)
             if not described and len(block):  # for an exact replay of the .rrd

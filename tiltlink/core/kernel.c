@@ -535,8 +535,9 @@ int64_t tl_pipeline_tick_bound(const tl_pipeline *p, const int64_t *t_mono_ns, i
     return bound < n ? bound : n;
 }
 
-/** @brief The rejection reason of a tick: eq. 13, then the clip and non-finite holdoffs. */
+/** @brief The rejection reason of a tick: airborne, else eq. 13, then the clip and non-finite holdoffs. */
 static int tick_reason(const tl_pipeline *p, const double *m, double norm, int64_t t, int64_t window_start) {
+    if (p->ticks.airborne) return TL_AIRBORNE; /* in flight the accelerometer measures thrust, not gravity */
     int reason = luczak_eq13_reason(m, norm, p->ticks.delta_u);
     if (t - p->last_clip_ns < p->ticks.clip_holdoff_ns && reason != TL_NONFINITE) reason = TL_CLIPPED;
     if (p->last_nonfinite_ns > window_start) reason = TL_NONFINITE;

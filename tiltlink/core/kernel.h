@@ -21,7 +21,8 @@ enum {
     TL_GYRO_SATURATED = 5,  /* the fused estimator (tl_fusion): the gyro reached its full scale */
     TL_NOT_CONVERGED = 6,   /* ... no rest seen yet and not settle_s since start */
     TL_ACCEL_UNTRUSTED = 7, /* ... no usable accelerometer sample for longer than gyro_hold_s */
-    TL_REASONS = 8
+    TL_AIRBORNE = 8,        /* accel-only tick while the autopilot says the vehicle flies (ticks.airborne) */
+    TL_REASONS = 9
 };
 
 /* Columns of a tick row (tl_output.tick_float). */
@@ -157,6 +158,7 @@ typedef struct {
     int64_t origin_ns;
     double delta_u;               /* eq. 13 */
     int64_t clip_holdoff_ns;      /* a clipped sample rejects ticks this long */
+    int airborne;                 /* 1: the vehicle flies, accel-only ticks are TL_AIRBORNE (fused ones exempt) */
 } tl_tick_settings;
 
 typedef struct {
@@ -225,7 +227,7 @@ typedef struct {
     int64_t ticks;
     int64_t filter_inputs;
     int analysis_due;
-    int64_t reason_count[8];
+    int64_t reason_count[9];
 } tl_output;
 
 /* The pipeline */

@@ -89,6 +89,7 @@ class Pipeline:
         self.epoch_ns: int | None = epoch_ns  # time of the first sample: tick grid origin, time_boot 0
         s.ticks.origin_ns = epoch_ns or 0  # the tick grid: epoch_ns, or the last tick before an output-rate change
         s.ticks.period_ns = round(1e9 / config.output.rate_hz)
+        self._airborne = False  # the autopilot says the vehicle flies (set_airborne)
         self._set_tick_settings(config)
         # Gyro fusion (docs/design.md §8): blocks with gyro samples, unless [gyro] use = "off"
         self._use_gyro = config.gyro.use == "auto"
@@ -190,6 +191,12 @@ class Pipeline:
             lib.tl_cascade_change(ffi.addressof(self._state.lowpass), _cascade_settings(sos))
             self._tracking.changed()
             self._state.delay_s = self._tracking.delay_s
+
+    def set_airborne(self, airborne: bool) -> None:
+        """From the next sample on: the vehicle flies (the autopilot's word), so accel-only ticks are
+        rejected as ``airborne`` unless [validity] airborne = "ignore"; fused (gyro) ticks are exempt."""
+        self._airborne = bool(airborne)
+        self._state.ticks.airborne = int(self._airborne and self.config.validity.airborne == "reject")
 
     # ------------------------------------------------------------------ state and diagnostics
 
@@ -336,6 +343,7 @@ class Pipeline:
         s, f = self._state, config.filter
         period_ns = s.ticks.period_ns
         s.ticks.delta_u = config.calibration.delta_u
+        s.ticks.airborne = int(self._airborne and config.validity.airborne == "reject")
         # After a clipped sample the filter output is wrong for about its settling time.
         s.ticks.clip_holdoff_ns = period_ns + round(2e9 * longest_delay_s(f, self.sample_rate_hz))
         s.lag.enabled = bool(f.lag_compensation)

@@ -56,6 +56,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.config import MavlinkSettings
 from tiltlink.core.vibration import VibrationReport
 from tiltlink.errors import OutputError
+from tiltlink.mavlink.autopilot import AutopilotState
 from tiltlink.mavlink.commands import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -97,6 +98,7 @@ _POLL_BUDGET_NS = (1_000_000, 4_000_000)  # ... or after 20 % of a tick period, 
 _PARAM_REQUEST_KINDS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 _COMMAND_KINDS = ("COMMAND_LONG", "COMMAND_INT")
 _HANDLED_KINDS = frozenset((*_PARAM_REQUEST_KINDS, *_COMMAND_KINDS))
+_AUTOPILOT_KINDS = frozenset(("HEARTBEAT", "EXTENDED_SYS_STATE"))  # what AutopilotState hears
 
 # Outcomes of one write.
 _SENT = "sent"
@@ -446,6 +448,7 @@ class MavlinkOutput:
         self._listed: set[tuple[int, int]] = set()  # sources whose PARAM_REQUEST_LIST this poll answered
         self._input_log = LogThrottle()  # handler failures
         self._refused_log = LogThrottle()  # refused PARAM_SETs
+        self.autopilot = AutopilotState(settings.system_id)  # its type, armed, landed state (the airborne guard)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -678,7 +681,8 @@ class MavlinkOutput:
             if msg.type == mavlink2.MAV_TYPE_GCS:
                 self._gcs_sources.add((msg.get_srcSystem(), msg.get_srcComponent()))
             self._on_heartbeat(msg)
-        elif kind in _HANDLED_KINDS:
+            self._dispatch(msg)
+        elif kind in _HANDLED_KINDS or kind in _AUTOPILOT_KINDS:
             self._dispatch(msg)
 
     def _end_batch(self, params: ParamTable) -> None:
@@ -765,8 +769,12 @@ class MavlinkOutput:
         return source[0] == self.system_id or is_gcs
 
     def _dispatch(self, msg: Any) -> None:
-        """Answers the parameter protocol and COMMAND_LONG/COMMAND_INT addressed to us (params: also component 0)."""
+        """Answers the parameter protocol and COMMAND_LONG/COMMAND_INT addressed to us (params: also component 0);
+        HEARTBEAT and EXTENDED_SYS_STATE go to ``autopilot``."""
         kind = msg.get_type()
+        if kind in _AUTOPILOT_KINDS:
+            self._hear_autopilot(kind, msg)
+            return
         if kind not in _HANDLED_KINDS:
             return
         if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.system_id, self._settings.component_id):
@@ -800,6 +808,16 @@ class MavlinkOutput:
         if kind == "PARAM_SET":
             self._param_set(params, index, msg)
         self._send_param(index)  # PARAM_SET: the value now, changed or (refused) unchanged
+
+    def _hear_autopilot(self, kind: str, msg: Any) -> None:
+        """HEARTBEAT / EXTENDED_SYS_STATE to AutopilotState, with the host arrival time."""
+        state, now_ns = self.autopilot, time.monotonic_ns()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        state.set_own((self.system_id, self._settings.component_id))
+        if kind == "HEARTBEAT":
+            state.heartbeat(*source, msg.type, msg.autopilot, msg.base_mode, now_ns)
+        else:
+            state.extended_sys_state(*source, msg.landed_state, now_ns)
 
     def _param_set(self, params: ParamTable, index: int, msg: Any) -> None:
         name = params.get(index)[0]

@@ -163,3 +163,18 @@ def test_kernel_equals_the_reference_when_the_vehicle_takes_off_and_lands() -> N
     assert reasons[2] == reasons[3] == reasons[4] == reasons[6] == {"airborne"}  # 400..800 and 1000..1200
     assert "airborne" not in reasons[0] | reasons[1] | reasons[5] | reasons[7] | reasons[8]
     assert kernel.counters.rejected["airborne"] == sum(len(r.ticks) for r in got[2:5] + got[6:7])
+
+
+def test_fused_gyro_ticks_are_exempt_from_the_airborne_guard() -> None:
+    config = Config()
+    settings = dataclasses.replace(config.sensor.sim, rate_hz=200.0, gyro=True, profile="flight")
+    sim = SimSensor(settings, realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    block = sim.read(2.0)
+    accel_only = dataclasses.replace(block, gyro_rad_s=None)
+    for source, airborne_expected in ((block, False), (accel_only, True)):
+        pipeline = Pipeline(config, 200.0)
+        pipeline.set_airborne(True)
+        reasons = set(pipeline.process(source).ticks.reason)
+        assert (reasons == {"airborne"}) == airborne_expected, reasons
+        assert ("airborne" in reasons) == airborne_expected, reasons

@@ -1,0 +1,132 @@
+"""The airborne guard end to end (issue 18 item 3): a real `tiltlink run` on the sim's flight profile
+(a multirotor whose accelerometer reads along its thrust axis) beside a fake autopilot made of
+pymavlink and its own UDP socket on 127.0.0.1.
+
+A quadrotor that says it is armed and in air: once tiltlink has heard it, every tick is rejected
+as `airborne` and no ATTITUDE is sent. A rover that says it is armed: nothing is rejected as
+airborne, and tiltlink's ATTITUDE flows.
+"""
+
+from __future__ import annotations
+
+import re
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from installed import tiltlink_argv
+from pymavlink.dialects.v20 import common as mavlink2
+
+RUN_S = 5.0
+ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+
+class FakeAutopilot:
+    """System 1, component 1 (ArduPilot) on its own socket: tiltlink udpout:s to it, it answers to tiltlink's port."""
+
+    def __init__(self, mav_type: int, landed_state: int | None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.01)
+        self.port = self.sock.getsockname()[1]
+        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=mavlink2.MAV_COMP_ID_AUTOPILOT1)
+        self.parser = mavlink2.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.mav_type, self.landed_state = mav_type, landed_state
+        self.peer: tuple[str, int] | None = None
+        self.received: list[tuple[str, object]] = []  # (type, message), in arrival order
+        self._next_send = 0.0
+
+    def _send(self, msg: object) -> None:
+        self.sock.sendto(msg.pack(self.mav), self.peer)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+    def step(self) -> None:
+        """Reads what tiltlink sent; every 0.2 s (once tiltlink's port is known) its HEARTBEAT and landed state."""
+        try:
+            data, self.peer = self.sock.recvfrom(65535)
+        except TimeoutError:
+            data = b""
+        for msg in self.parser.parse_buffer(data) or []:
+            if msg.get_type() != "BAD_DATA":
+                self.received.append((msg.get_type(), msg))
+        now = time.monotonic()
+        if self.peer is not None and now >= self._next_send:
+            self._next_send = now + 0.2
+            self._send(self.mav.heartbeat_encode(self.mav_type, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, ARMED, 0, 4))
+            if self.landed_state is not None:
+                self._send(self.mav.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, self.landed_state))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _accounting(stderr: str) -> tuple[int, int, dict[str, int]]:
+    """(ticks, accepted, rejected by reason) from tiltlink's last log lines."""
+    ticks, accepted = map(int, re.search(r"(\d+) ticks = accepted (\d+) \+ rejected", stderr).groups())
+    rejected_text = re.search(r"rejected (\{[^}]*\}|none)", stderr).group(1)
+    rejected = {k: int(v) for k, v in re.findall(r"'(\w+)': (\d+)", rejected_text)}
+    return ticks, accepted, rejected
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Both runs at once: {name: (autopilot, returncode, stderr)}."""
+    tmp = tmp_path_factory.mktemp("airborne")
+    setups = {
+        "quadrotor": (mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_LANDED_STATE_IN_AIR),
+        "rover": (mavlink2.MAV_TYPE_GROUND_ROVER, None),
+    }
+    started = {}
+    for name, (mav_type, landed) in setups.items():
+        autopilot = FakeAutopilot(mav_type, landed)
+        config = Path(tmp / f"{name}.toml")
+        config.write_text('[rerun]\nsink = "off"\n[sensor.sim]\nprofile = "flight"\nhold_s = [0.5, 1.0]\n')
+        argv = tiltlink_argv(
+            "run", "--config", str(config), "--duration", str(RUN_S), "--connect", f"udpout:127.0.0.1:{autopilot.port}"
+        )
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp, text=True)
+        started[name] = (autopilot, proc)
+    deadline = time.monotonic() + RUN_S + 40
+    while time.monotonic() < deadline and any(p.poll() is None for _, p in started.values()):
+        for autopilot, _ in started.values():
+            autopilot.step()
+    results = {}
+    for name, (autopilot, proc) in started.items():
+        if proc.poll() is None:
+            proc.kill()
+        _, err = proc.communicate(timeout=10)
+        for _ in range(20):
+            autopilot.step()
+        autopilot.close()
+        results[name] = (autopilot, proc.returncode, err)
+    return results
+
+
+def test_an_armed_quadrotor_in_air_has_every_accel_only_tick_rejected_as_airborne(runs):
+    autopilot, returncode, err = runs["quadrotor"]
+    assert returncode == 0, err
+    ticks, accepted, rejected = _accounting(err)
+    assert "the autopilot says airborne" in err
+    # Only the ticks before tiltlink first heard the autopilot (its first poll) may be anything else.
+    assert rejected.get("airborne", 0) > 0.9 * ticks, err
+    kinds = [kind for kind, _ in autopilot.received]
+    attitudes = kinds.count("ATTITUDE")
+    assert attitudes == accepted  # each accepted tick's ATTITUDE, and no other
+    texts = [(i, msg.text) for i, (kind, msg) in enumerate(autopilot.received) if kind == "STATUSTEXT"]
+    warned = [i for i, text in texts if "airborne" in text]
+    assert warned, texts  # the reject STATUSTEXT names the dominant reason
+    assert "ATTITUDE" not in kinds[warned[0] :]  # once rejecting as airborne: no attitude at all
+
+
+def test_an_armed_rover_is_not_airborne_and_its_attitude_flows(runs):
+    autopilot, returncode, err = runs["rover"]
+    assert returncode == 0, err
+    ticks, accepted, rejected = _accounting(err)
+    assert "airborne" not in rejected and "the autopilot says airborne" not in err
+    assert accepted > 0.5 * ticks, err
+    attitudes = sum(kind == "ATTITUDE" for kind, _ in autopilot.received)
+    assert attitudes == accepted
+    assert not any("airborne" in msg.text for kind, msg in autopilot.received if kind == "STATUSTEXT")

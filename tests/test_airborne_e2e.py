@@ -10,57 +10,35 @@ airborne, and tiltlink's ATTITUDE flows.
 from __future__ import annotations
 
 import re
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
+from autopilot_peer import AutopilotPeer
 from installed import tiltlink_argv
 from pymavlink.dialects.v20 import common as mavlink2
 
 RUN_S = 5.0
-ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
-class FakeAutopilot:
-    """System 1, component 1 (ArduPilot) on its own socket: tiltlink udpout:s to it, it answers to tiltlink's port."""
+class FakeAutopilot(AutopilotPeer):
+    """Armed; every 0.2 s (once tiltlink's port is known) its HEARTBEAT and, if given, EXTENDED_SYS_STATE."""
 
     def __init__(self, mav_type: int, landed_state: int | None) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.01)
-        self.port = self.sock.getsockname()[1]
-        self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=mavlink2.MAV_COMP_ID_AUTOPILOT1)
-        self.parser = mavlink2.MAVLink(None)
-        self.parser.robust_parsing = True
-        self.mav_type, self.landed_state = mav_type, landed_state
-        self.peer: tuple[str, int] | None = None
-        self.received: list[tuple[str, object]] = []  # (type, message), in arrival order
+        super().__init__(mav_type)
+        self.armed = True
+        self.landed_state = landed_state
         self._next_send = 0.0
 
-    def _send(self, msg: object) -> None:
-        self.sock.sendto(msg.pack(self.mav), self.peer)
-        self.mav.seq = (self.mav.seq + 1) % 256
-
     def step(self) -> None:
-        """Reads what tiltlink sent; every 0.2 s (once tiltlink's port is known) its HEARTBEAT and landed state."""
-        try:
-            data, self.peer = self.sock.recvfrom(65535)
-        except TimeoutError:
-            data = b""
-        for msg in self.parser.parse_buffer(data) or []:
-            if msg.get_type() != "BAD_DATA":
-                self.received.append((msg.get_type(), msg))
+        self.pump()
         now = time.monotonic()
         if self.peer is not None and now >= self._next_send:
             self._next_send = now + 0.2
-            self._send(self.mav.heartbeat_encode(self.mav_type, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, ARMED, 0, 4))
+            self.heartbeat()
             if self.landed_state is not None:
-                self._send(self.mav.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, self.landed_state))
-
-    def close(self) -> None:
-        self.sock.close()
+                self.send(self.mav.extended_sys_state_encode(mavlink2.MAV_VTOL_STATE_UNDEFINED, self.landed_state))
 
 
 def _accounting(stderr: str) -> tuple[int, int, dict[str, int]]:
@@ -112,10 +90,10 @@ def test_an_armed_quadrotor_in_air_has_every_accel_only_tick_rejected_as_airborn
     assert "the autopilot says airborne" in err
     # Only the ticks before tiltlink first heard the autopilot (its first poll) may be anything else.
     assert rejected.get("airborne", 0) > 0.9 * ticks, err
-    kinds = [kind for kind, _ in autopilot.received]
+    kinds = [msg.get_type() for _, msg in autopilot.received]
     attitudes = kinds.count("ATTITUDE")
     assert attitudes == accepted  # each accepted tick's ATTITUDE, and no other
-    texts = [(i, msg.text) for i, (kind, msg) in enumerate(autopilot.received) if kind == "STATUSTEXT"]
+    texts = [(i, msg.text) for i, (_, msg) in enumerate(autopilot.received) if msg.get_type() == "STATUSTEXT"]
     warned = [i for i, text in texts if "airborne" in text]
     assert warned, texts  # the reject STATUSTEXT names the dominant reason
     assert "ATTITUDE" not in kinds[warned[0] :]  # once rejecting as airborne: no attitude at all
@@ -127,6 +105,5 @@ def test_an_armed_rover_is_not_airborne_and_its_attitude_flows(runs):
     ticks, accepted, rejected = _accounting(err)
     assert "airborne" not in rejected and "the autopilot says airborne" not in err
     assert accepted > 0.5 * ticks, err
-    attitudes = sum(kind == "ATTITUDE" for kind, _ in autopilot.received)
-    assert attitudes == accepted
-    assert not any("airborne" in msg.text for kind, msg in autopilot.received if kind == "STATUSTEXT")
+    assert len(autopilot.of_type("ATTITUDE")) == accepted
+    assert not any("airborne" in msg.text for _, msg in autopilot.of_type("STATUSTEXT"))

@@ -225,7 +225,7 @@ def test_events_static_geometry_and_blueprint(recording: tuple[RerunLogger, Path
         batch = chunk.to_record_batch()
         if "ViewBlueprint:class_identifier" in batch.schema.names:
             views += [v[0] for v in batch.column("ViewBlueprint:class_identifier").to_pylist() if v]
-    assert sorted(views) == ["3D", "TextLog"] + ["TimeSeries"] * 7
+    assert sorted(views) == ["3D", "TextLog"] + ["TimeSeries"] * 8  # with the cross-check view (issue 20)
 
 
 def test_rrd_verify_passes_after_close(recording: tuple[RerunLogger, Path, list[BlockResult]]) -> None:

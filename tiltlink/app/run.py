@@ -30,7 +30,9 @@ from tiltlink.app.health import Event, Health
 from tiltlink.app.sdnotify import SystemdNotifier
 from tiltlink.app.stream_checks import SensorWatch
 from tiltlink.config import Config, SensorSettings, check_connect_target, check_regular_file
+from tiltlink.core.crosscheck import CrossCheck
 from tiltlink.core.pipeline import Pipeline, PipelineCounters
+from tiltlink.core.tilt import mav_roll_pitch_rad
 from tiltlink.drivers import Driver, DriverError, create_driver
 from tiltlink.errors import ConfigError, InputError
 from tiltlink.mavlink import commands as cmd
@@ -38,7 +40,7 @@ from tiltlink.mavlink.commands import Commands
 from tiltlink.mavlink.output import MavlinkOutput
 from tiltlink.mavlink.params import ParamSpec, ParamTable, Persister, config_change
 from tiltlink.rerun.logger import RerunLogger
-from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
+from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock, TickBatch
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +115,7 @@ def run(
         was_airborne = False
         line = _StatusLine(status, rerun.path)
         vibration = _VibrationOut(config)
+        crosscheck = _CrossCheckOut(config)
         heartbeat_period_ns = round(1e9 / config.mavlink.heartbeat_hz)
         next_heartbeat_ns = start_ns
         if notifier is not None:
@@ -228,6 +231,7 @@ def run(
                     probe.sent(result.ticks.t_mono_ns)
                 rerun.log(result, pipeline.epoch_ns)
                 vibration.after_block(block, pipeline, mav, rerun)
+                crosscheck.after_block(result.ticks, step.hold, pipeline.epoch_ns, mav, rerun)
             now = time.monotonic_ns()
             for event in health.update(result.ticks, now) if not step.stuck else ():  # stuck: announced already
                 _announce(mav, rerun, now, event)
@@ -600,6 +604,38 @@ class _VibrationOut:
         if mav_due:
             mav.send_vibration(report, t, pipeline.epoch_ns)
             self._next_mav_ns = t + self._mav_period_ns
+
+
+class _CrossCheckOut:
+    """Issue 20: tiltlink's ticks against the autopilot's ATTITUDE (tiltlink/core/crosscheck.py).
+
+    The autopilot's ATTITUDEs heard by the last poll (host arrival time) go in before a block's
+    ticks; warnings and recoveries become STATUSTEXT, reports NAMED_VALUE_FLOAT TILT_DIFF, and the
+    judged ticks the Rerun entities angles/autopilot/ and crosscheck/. Ticks held back (a stuck
+    sensor) count as invalid. ``[crosscheck] enabled = false``: nothing.
+    """
+
+    def __init__(self, config: Config) -> None:
+        self._check = CrossCheck(config.crosscheck) if config.crosscheck.enabled else None
+
+    def after_block(self, ticks: TickBatch, hold: bool, epoch_ns: int, mav: MavlinkOutput, rerun: RerunLogger) -> None:
+        check = self._check
+        if check is None:
+            return
+        heard = mav.take_autopilot_attitudes()
+        if heard:
+            t_ns, roll_rad, pitch_rad = (np.array(column) for column in zip(*heard))
+            check.attitude(t_ns, roll_rad, pitch_rad)
+        valid = np.zeros(len(ticks), dtype=bool) if hold else ticks.valid
+        out = check.process(ticks.t_mono_ns, ticks.m_tilt, valid)
+        for event in out.events:
+            _announce(mav, rerun, time.monotonic_ns(), Event(event.severity, event.text))
+        for t_ns, difference_deg in out.reports:
+            mav.send_tilt_diff(t_ns, epoch_ns, difference_deg)
+        if len(out):
+            with np.errstate(invalid="ignore"):
+                roll, pitch = mav_roll_pitch_rad(out.autopilot_tilt)
+            rerun.log_crosscheck(out.t_ns, epoch_ns, np.degrees(roll), np.degrees(pitch), out.difference_deg)
 
 
 def _announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event, lost: str | None = None) -> None:

@@ -98,7 +98,8 @@ _POLL_BUDGET_NS = (1_000_000, 4_000_000)  # ... or after 20 % of a tick period, 
 _PARAM_REQUEST_KINDS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 _COMMAND_KINDS = ("COMMAND_LONG", "COMMAND_INT")
 _HANDLED_KINDS = frozenset((*_PARAM_REQUEST_KINDS, *_COMMAND_KINDS))
-_AUTOPILOT_KINDS = frozenset(("HEARTBEAT", "EXTENDED_SYS_STATE"))  # what AutopilotState hears
+_AUTOPILOT_KINDS = frozenset(("HEARTBEAT", "EXTENDED_SYS_STATE", "ATTITUDE"))  # what is heard from the autopilot
+_AUTOPILOT_ATTITUDES = 1024  # the autopilot's ATTITUDEs kept between take_autopilot_attitudes() calls
 
 # Outcomes of one write.
 _SENT = "sent"
@@ -449,6 +450,7 @@ class MavlinkOutput:
         self._input_log = LogThrottle()  # handler failures
         self._refused_log = LogThrottle()  # refused PARAM_SETs
         self.autopilot = AutopilotState(settings.system_id)  # its type, armed, landed state (the airborne guard)
+        self._autopilot_attitudes: deque[tuple[int, float, float]] = deque(maxlen=_AUTOPILOT_ATTITUDES)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -770,7 +772,7 @@ class MavlinkOutput:
 
     def _dispatch(self, msg: Any) -> None:
         """Answers the parameter protocol and COMMAND_LONG/COMMAND_INT addressed to us (params: also component 0);
-        HEARTBEAT and EXTENDED_SYS_STATE go to ``autopilot``."""
+        HEARTBEAT and EXTENDED_SYS_STATE go to ``autopilot``, the autopilot's ATTITUDE to the cross-check."""
         kind = msg.get_type()
         if kind in _AUTOPILOT_KINDS:
             self._hear_autopilot(kind, msg)
@@ -810,14 +812,22 @@ class MavlinkOutput:
         self._send_param(index)  # PARAM_SET: the value now, changed or (refused) unchanged
 
     def _hear_autopilot(self, kind: str, msg: Any) -> None:
-        """HEARTBEAT / EXTENDED_SYS_STATE to AutopilotState, with the host arrival time."""
+        """HEARTBEAT / EXTENDED_SYS_STATE to AutopilotState, the autopilot's ATTITUDE kept; host arrival time."""
         state, now_ns = self.autopilot, time.monotonic_ns()
         source = (msg.get_srcSystem(), msg.get_srcComponent())
         state.set_own((self.system_id, self._settings.component_id))
         if kind == "HEARTBEAT":
             state.heartbeat(*source, msg.type, msg.autopilot, msg.base_mode, now_ns)
-        else:
+        elif kind == "EXTENDED_SYS_STATE":
             state.extended_sys_state(*source, msg.landed_state, now_ns)
+        elif state.is_autopilot(*source, now_ns):  # ATTITUDE: the autopilot's only, never ours or a companion's
+            self._autopilot_attitudes.append((now_ns, float(msg.roll), float(msg.pitch)))
+
+    def take_autopilot_attitudes(self) -> list[tuple[int, float, float]]:
+        """The autopilot's ATTITUDEs heard since the last call: (host arrival ns, roll rad, pitch rad), in order."""
+        taken = list(self._autopilot_attitudes)
+        self._autopilot_attitudes.clear()
+        return taken
 
     def _param_set(self, params: ParamTable, index: int, msg: Any) -> None:
         name = params.get(index)[0]
@@ -1046,6 +1056,12 @@ class MavlinkOutput:
         x, y, z = (float(v) if np.isfinite(v) else 0.0 for v in report.level_m_s2)
         clip = min(int(report.clip_total), 2**32 - 1)
         return self._send(mav.vibration_encode(usec, x, y, z, clip, 0, 0))
+
+    def send_tilt_diff(self, t_mono_ns: int, epoch_ns: int, difference_deg: float) -> bool:
+        """NAMED_VALUE_FLOAT TILT_DIFF: tiltlink's tilt against the autopilot's, deg (issue 20); whether written."""
+        _, mav = self._require_open()
+        ms = _boot_ms(int(t_mono_ns), int(epoch_ns))
+        return self._send(mav.named_value_float_encode(ms, b"TILT_DIFF", float(difference_deg)))
 
     def send_statustext(self, severity: str, text: str) -> None:
         """Queues a STATUSTEXT (<= 50 bytes UTF-8) and sends it now if the rate limit allows, else from poll().

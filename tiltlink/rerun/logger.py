@@ -61,7 +61,15 @@ from tiltlink.config import RerunSettings
 from tiltlink.core.vibration import VibrationReport
 from tiltlink.errors import OutputError
 from tiltlink.rerun.files import MB, first_path, prune, segment_path
-from tiltlink.rerun.schema import EVENT_LEVELS, EntityWriter, Event, Vibration, default_blueprint, log_static
+from tiltlink.rerun.schema import (
+    EVENT_LEVELS,
+    CrossCheckRows,
+    EntityWriter,
+    Event,
+    Vibration,
+    default_blueprint,
+    log_static,
+)
 from tiltlink.samples import BlockResult
 
 _log = logging.getLogger(__name__)
@@ -282,6 +290,27 @@ class RerunLogger:
             np.asarray(report.clip_count, np.float64).copy(),
             float(report.cutoff_hz),
             1e3 * float(report.delay_s),
+        )
+        if not self._queue.put(item):
+            self._dropped_events += 1
+
+    def log_crosscheck(
+        self,
+        t_mono_ns: np.ndarray,
+        epoch_ns: int,
+        autopilot_roll_deg: np.ndarray,
+        autopilot_pitch_deg: np.ndarray,
+        difference_deg: np.ndarray,
+    ) -> None:
+        """Queues judged cross-check ticks (angles/autopilot/, crosscheck/); never blocks, dropped when full."""
+        if self._worker is None or self._closed or not len(t_mono_ns):
+            return
+        item = CrossCheckRows(
+            np.asarray(t_mono_ns, np.int64).copy(),
+            int(epoch_ns),
+            np.asarray(autopilot_roll_deg, np.float64).copy(),
+            np.asarray(autopilot_pitch_deg, np.float64).copy(),
+            np.asarray(difference_deg, np.float64).copy(),
         )
         if not self._queue.put(item):
             self._dropped_events += 1
@@ -543,7 +572,7 @@ class RerunLogger:
                     break
                 if not pending and not events:
                     first_wall = time.monotonic()
-                if isinstance(item, (Event, Vibration)):
+                if isinstance(item, (Event, Vibration, CrossCheckRows)):
                     events.append(item)  # type: ignore[arg-type]
                     continue
                 result, epoch_ns = item  # type: ignore[misc]
@@ -670,11 +699,14 @@ class RerunLogger:
             self._writer.samples(rec, pending)
             self._writer.ticks(rec, pending)
         vibrations = [e for e in events if isinstance(e, Vibration)]
-        events = [e for e in events if not isinstance(e, Vibration)]
+        crosschecks = [e for e in events if isinstance(e, CrossCheckRows)]
+        events = [e for e in events if isinstance(e, Event)]
         if events:
             self._writer.events(rec, events)
         if vibrations:
             self._writer.vibrations(rec, vibrations)
+        if crosschecks:
+            self._writer.crosscheck(rec, crosschecks)
         self._flush(rec)
 
     def _flush(self, rec: rr.RecordingStream) -> None:

@@ -10,7 +10,9 @@ Entity paths (fixed: the replay-from-rrd reader relies on them):
   axes, when the driver has a gyro), accel/tilt, accel/filtered
   sensor/info (static: sample_rate_hz, range_low, range_high; see describe_sensor)
   health/norm, health/rejected/<reason> (value |m|), angles/paper/{pitch,roll}_deg,
-  angles/mav/{roll,pitch}_deg, rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
+  angles/mav/{roll,pitch}_deg, angles/autopilot/{roll,pitch}_deg (the autopilot's ATTITUDE at the
+  ticks, interpolated; issue 20), crosscheck/difference_deg (the angle between the two gravity
+  directions on compared ticks), rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
   world/sensor/gravity (Arrows3D), events (TextLog)
 
 All of it is sent as columns (``send_columns``), one call per entity per batch.
@@ -58,6 +60,17 @@ class Vibration:
     delay_ms: float
 
 
+@dataclass(frozen=True)
+class CrossCheckRows:
+    """The cross-check's judged ticks (issue 20) queued for the worker: the autopilot's angles and the difference."""
+
+    t_mono_ns: np.ndarray  # (K,) int64 tick times
+    epoch_ns: int
+    autopilot_roll_deg: np.ndarray  # (K,) NaN where the autopilot was stale
+    autopilot_pitch_deg: np.ndarray
+    difference_deg: np.ndarray  # (K,) NaN where not compared
+
+
 class ArrowBatch:
     """An arrow array as a rerun ComponentBatchLike (what ``rr.ComponentColumn`` partitions)."""
 
@@ -97,7 +110,8 @@ def default_blueprint() -> rrb.Blueprint:
                     rrb.TimeSeriesView(origin="accel/filtered", name="filtered, tilt frame, g"),
                     rrb.TimeSeriesView(origin="accel/tilt", name="before the low-pass, g"),
                 ),
-                rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3) vs MAVLink, deg"),
+                rrb.TimeSeriesView(origin="angles", name="angles: paper (α3, β3), MAVLink, autopilot, deg"),
+                rrb.TimeSeriesView(origin="crosscheck", name="tilt difference to the autopilot, deg"),
                 rrb.TimeSeriesView(origin="health", name="|m| and rejected ticks"),
                 rrb.TimeSeriesView(origin="rates", name="rates, deg/s"),
             ),
@@ -122,6 +136,9 @@ def log_static(rec: rr.RecordingStream) -> None:
         "angles/paper/roll_deg": "paper roll (β3)",
         "angles/mav/pitch_deg": "MAVLink pitch",
         "angles/mav/roll_deg": "MAVLink roll",
+        "angles/autopilot/roll_deg": "autopilot roll",
+        "angles/autopilot/pitch_deg": "autopilot pitch",
+        "crosscheck/difference_deg": "tilt difference to the autopilot",
         "rates/roll_deg_s": "roll rate",
         "rates/pitch_deg_s": "pitch rate",
     }
@@ -184,6 +201,22 @@ class EntityWriter:
         rec.send_columns("vibration/clipped", indexes, [scalar_column(clipped)])
         rec.send_columns("vibration/cutoff_hz", indexes, [scalar_column([v.cutoff_hz for v in items])])
         rec.send_columns("vibration/delay_ms", indexes, [scalar_column([v.delay_ms for v in items])])
+
+    def crosscheck(self, rec: rr.RecordingStream, items: list[CrossCheckRows]) -> None:
+        """angles/autopilot/{roll,pitch}_deg where the autopilot was fresh, crosscheck/difference_deg where compared."""
+        t_mono = np.concatenate([c.t_mono_ns for c in items])
+        epoch = np.concatenate([np.full(len(c.t_mono_ns), c.epoch_ns, dtype=np.int64) for c in items])
+        roll = np.concatenate([c.autopilot_roll_deg for c in items])
+        pitch = np.concatenate([c.autopilot_pitch_deg for c in items])
+        difference = np.concatenate([c.difference_deg for c in items])
+        fresh, compared = np.isfinite(roll), np.isfinite(difference)
+        if fresh.any():
+            at = time_indexes(t_mono[fresh], epoch[fresh])
+            rec.send_columns("angles/autopilot/roll_deg", at, [scalar_column(roll[fresh])])
+            rec.send_columns("angles/autopilot/pitch_deg", at, [scalar_column(pitch[fresh])])
+        if compared.any():
+            at = time_indexes(t_mono[compared], epoch[compared])
+            rec.send_columns("crosscheck/difference_deg", at, [scalar_column(difference[compared])])
 
     def samples(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
         blocks = [result.block for result, _ in pending]
@@ -300,6 +333,7 @@ __all__ = [
     "RGB",
     "TIMELINE_MONO",
     "TIMELINE_T",
+    "CrossCheckRows",
     "EntityWriter",
     "Event",
     "Vibration",

@@ -418,6 +418,30 @@ def test_explicit_system_id_is_never_changed() -> None:
         assert message.get_srcSystem() == 9
 
 
+def test_attitude_is_taken_from_the_autopilots_component_only() -> None:
+    """Issue 20: ATTITUDE from a GCS, a companion, tiltlink's own source or an unknown autopilot is not kept."""
+
+    def attitude_bytes(system_id: int, component_id: int, roll: float) -> bytes:
+        mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        return mav.attitude_encode(0, roll, 0.02, 0.0, 0.0, 0.0, 0.0).pack(mav)
+
+    with (
+        udp_listener() as listener,
+        MavlinkOutput(settings(f"udpout:127.0.0.1:{listener.getsockname()[1]}")) as out,
+    ):
+        out.send_heartbeat(critical=False)
+        _, our_address = listener.recvfrom(65535)
+        listener.sendto(attitude_bytes(1, 1, 0.1), our_address)  # before its HEARTBEAT: not known as the autopilot
+        listener.sendto(heartbeat_bytes(1, 1, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA), our_address)
+        for source in ((255, 190), (1, 197), (1, 191), (2, 1)):  # GCS, companion, tiltlink's own, another vehicle
+            listener.sendto(attitude_bytes(*source, 0.2), our_address)
+        listener.sendto(attitude_bytes(1, 1, 0.3), our_address)
+        assert wait_until(lambda: out.counters.received >= 7, out.poll)
+        taken = out.take_autopilot_attitudes()
+        assert [(roll, pitch) for _, roll, pitch in taken] == [(pytest.approx(0.3), pytest.approx(0.02))]
+        assert out.take_autopilot_attitudes() == []
+
+
 # ----------------------------------------------------------------------------- 3. TCP
 
 

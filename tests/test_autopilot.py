@@ -75,6 +75,7 @@ def test_a_stale_heartbeat_or_landed_state_no_longer_counts():
     [
         ((255, 190), mavlink2.MAV_TYPE_GCS, mavlink2.MAV_AUTOPILOT_INVALID),  # QGroundControl
         ((255, 190), mavlink2.MAV_TYPE_GCS, ARDUPILOT),  # a GCS that fills in the autopilot field
+        ((255, 190), mavlink2.MAV_TYPE_QUADROTOR, ARDUPILOT),  # a GCS's component claiming to be a vehicle
         ((1, 191), mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID),  # tiltlink's own
         ((1, 197), mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, ARDUPILOT),  # another companion
         ((1, 154), mavlink2.MAV_TYPE_GIMBAL, ARDUPILOT),
@@ -117,3 +118,10 @@ def test_a_configured_system_id_takes_only_that_systems_autopilot():
     assert not state.heartbeat(1, 1, mavlink2.MAV_TYPE_QUADROTOR, ARDUPILOT, ARMED, 0)
     assert state.heartbeat(3, 1, mavlink2.MAV_TYPE_QUADROTOR, ARDUPILOT, ARMED, 0)
     assert state.airborne(0)
+
+
+def test_once_tiltlinks_system_is_known_only_that_systems_autopilot_counts():
+    state = AutopilotState()
+    state.set_own((1, 191), same_system=True)  # adopted (or configured) system 1
+    assert not state.heartbeat(7, 1, mavlink2.MAV_TYPE_QUADROTOR, ARDUPILOT, ARMED, 0)
+    assert state.heartbeat(1, 1, mavlink2.MAV_TYPE_QUADROTOR, ARDUPILOT, ARMED, 0)

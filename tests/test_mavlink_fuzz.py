@@ -93,7 +93,10 @@ class Tiltlink:
         self.config.write_text(
             f'[sensor]\ndriver = "csv"\n[sensor.csv]\npath = "{self.csv}"\n'
             "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
-            '[output]\nrate_hz = 50.0\n[rerun]\nsink = "off"\n[mavlink]\n' + mavlink,
+            '[output]\nrate_hz = 50.0\n[rerun]\nsink = "off"\n'
+            # A fuzzed HEARTBEAT may be an armed quadrotor's autopilot: its guard would rightly reject every
+            # tick. The HEARTBEATs still reach AutopilotState (no crash); only the rejection is off here.
+            '[validity]\nairborne = "ignore"\n[mavlink]\n' + mavlink,
             encoding="utf-8",
         )
         self.watch = AttitudeWatch()

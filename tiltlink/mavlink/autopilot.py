@@ -21,6 +21,7 @@ from dataclasses import dataclass
 MAV_AUTOPILOT_INVALID = 8  # "not a flight controller": GCS, companion computers, peripherals
 MAV_MODE_FLAG_SAFETY_ARMED = 128  # base_mode bit
 MAV_COMP_ID_AUTOPILOT1 = 1
+MAV_COMP_ID_MISSIONPLANNER = 190  # ground stations' component id (QGroundControl, MAVSDK)
 MAV_LANDED_STATE_UNDEFINED = 0
 MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
@@ -118,15 +119,20 @@ class AutopilotState:
         self._landed_state = MAV_LANDED_STATE_UNDEFINED
         self._landed_ns: int | None = None
 
-    def set_own(self, own: tuple[int, int]) -> None:
-        """tiltlink's own (system, component) now (its system id may be adopted after start)."""
+    def set_own(self, own: tuple[int, int], *, same_system: bool = False) -> None:
+        """tiltlink's own (system, component) now; ``same_system``: its system id is known (set or
+        adopted), so only that system's autopilot counts."""
         self._own = own
+        if same_system:
+            self._system_id = own[0]
 
     def heartbeat(self, system: int, component: int, mav_type: int, autopilot: int, base_mode: int, t_ns: int) -> bool:
         """A HEARTBEAT's fields; returns whether it came from (and updated) the autopilot."""
         source = (system, component)
         if autopilot == MAV_AUTOPILOT_INVALID or mav_type in NOT_A_VEHICLE_TYPES or system == 0 or source == self._own:
             return False
+        if component == MAV_COMP_ID_MISSIONPLANNER:
+            return False  # a ground station's component, whatever its HEARTBEAT says
         if self._system_id and system != self._system_id:
             return False
         current = self._source

@@ -815,7 +815,8 @@ class MavlinkOutput:
         """HEARTBEAT / EXTENDED_SYS_STATE to AutopilotState, the autopilot's ATTITUDE kept; host arrival time."""
         state, now_ns = self.autopilot, time.monotonic_ns()
         source = (msg.get_srcSystem(), msg.get_srcComponent())
-        state.set_own((self.system_id, self._settings.component_id))
+        known = self._settings.system_id != 0 or self._adopted_system_id is not None
+        state.set_own((self.system_id, self._settings.component_id), same_system=known)
         if kind == "HEARTBEAT":
             state.heartbeat(*source, msg.type, msg.autopilot, msg.base_mode, now_ns)
         elif kind == "EXTENDED_SYS_STATE":

@@ -7,6 +7,8 @@ Methods (``tiltlink.calibration`` holds the pure fits):
 * ``poses``  six or more still poses in any orientation (ArduPilot style), any ``pose`` labels
 * ``level``  the vehicle standing level: sets the ``[mount]`` trim
 * ``temperature``  still data with ``temp_c`` spanning >= 10 degC: offset (and gain) drift
+* ``align``  live only, the vehicle at rest beside its autopilot: the ``[mount]`` trim that makes
+  tiltlink agree with the autopilot's ATTITUDE (issue 20; ``--connect``, ``--align-s``)
 
 From a file: ``tiltlink calibrate METHOD INPUT.csv [--config FILE] [--write]``.
 Live: ``tiltlink calibrate METHOD --live [--config FILE] [--write]`` reads the configured sensor,
@@ -29,6 +31,7 @@ import datetime as _dt
 import logging
 import shutil
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -38,13 +41,22 @@ import numpy as np
 
 import tiltlink.calibration as cal
 from tiltlink.calibration import CalibrationError, CalibrationModel, FitLimits, FitResult, Pose
-from tiltlink.config import Config, config_from_dict, load_config, mount_matrix, updated_toml, write_text_atomically
+from tiltlink.config import (
+    Config,
+    check_connect,
+    config_from_dict,
+    load_config,
+    mount_matrix,
+    updated_toml,
+    write_text_atomically,
+)
 from tiltlink.core.tilt import mav_roll_pitch_rad, mount_rotation
 from tiltlink.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
 
-METHODS = ("sweep", "three", "poses", "level", "temperature")
+METHODS = ("sweep", "three", "poses", "level", "temperature", "align")
+_ALIGN_READ_S = 0.05  # live align: sensor read per loop (MAVLink polled between reads)
 _IDENTITY = ((1, 0, 0), (0, 1, 0), (0, 0, 1))
 
 
@@ -74,6 +86,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="poses: fit the cross-axis terms (default: when >= 9 distinct poses)",
     )
+    parser.add_argument(
+        "--connect", metavar="CONN", help="align: the MAVLink link to the autopilot ([mavlink] connect)"
+    )
+    parser.add_argument("--align-s", type=float, default=10.0, metavar="S", help="align: compare at rest this long")
     parser.add_argument("--paper", action="store_true", help="sweep: the paper's model, no cross-axis terms")
     parser.add_argument("--temp-order", type=int, default=2, metavar="K", help="temperature: polynomial order 1..3")
     parser.add_argument("--temp-gain", action="store_true", help="temperature: fit the gain drift too (>= 2 poses)")
@@ -91,11 +107,22 @@ def command(
     """
     stdin = sys.stdin if stdin is None else stdin
     stdout = sys.stdout if stdout is None else stdout
+    if args.method == "align" and not args.live:
+        raise ConfigError("calibrate align: needs --live (the autopilot's ATTITUDE is heard over MAVLink)")
     if args.live == (args.input is not None):
         raise ConfigError("calibrate: give either INPUT.csv or --live (one of them)")
     if args.write and not args.config:
         raise ConfigError("calibrate --write: needs --config FILE (the file to update)")
-    for name in ("average_s", "still_g", "settle_s", "timeout_s", "duration_s", "step_deg", "max_residual_g"):
+    for name in (
+        "average_s",
+        "still_g",
+        "settle_s",
+        "timeout_s",
+        "duration_s",
+        "step_deg",
+        "max_residual_g",
+        "align_s",
+    ):
         value = getattr(args, name)
         if not value > 0 or not np.isfinite(value):
             raise ConfigError(f"--{name.replace('_', '-')} = {value!r}: must be > 0")
@@ -103,20 +130,23 @@ def command(
     limits = replace(
         FitLimits(), max_residual_g=args.max_residual_g, position_tolerance_deg=args.position_tolerance_deg
     )
-    if args.live:
+    if args.method == "align":
+        result = live_align(config, args.connect, args.align_s, limits, driver)
+        source: str | Path = "the autopilot's ATTITUDE"
+    elif args.live:
         path = Path(args.record or f"calibration-{args.method}-{_utc_stamp()}.csv")
         _Live(args, config, stdin, stdout).run(path, driver)
         stdout.write(f"recorded {path} (redo the fit with: tiltlink calibrate {args.method} {path})\n")
         data = read_input(path, args.method)
+        result, source = fit(args.method, data, config, args, limits), path
     else:
         data = read_input(Path(args.input), args.method)
-    result = fit(args.method, data, config, args, limits)
+        result, source = fit(args.method, data, config, args, limits), Path(args.input)
     stdout.write(format_report(result, config))
     if result.refusals:
         more = f" (and {len(result.refusals) - 1} more, see the report)" if len(result.refusals) > 1 else ""
         raise CalibrationError(f"calibration refused: {result.refusals[0]}{more}; nothing written")
     if args.write:
-        source = path if args.live else Path(args.input)
         backup = write_config(Path(args.config), result, keep_delta_u=args.keep_delta_u, source=source)
         stdout.write(f"wrote {args.config} (backup: {backup})\n")
     else:
@@ -250,6 +280,59 @@ def fit(method: str, data: CalibrationData, config: Config, args: argparse.Names
     return result
 
 
+def live_align(config: Config, connect: str | None, seconds: float, limits: FitLimits, driver: Any = None) -> FitResult:
+    """``calibrate align``: the sensor and the autopilot's ATTITUDE for ``seconds`` at rest, then ``fit_align``.
+
+    The same pipeline and cross-check as ``tiltlink run`` (tiltlink/core/crosscheck.py): each
+    compared tick pairs tiltlink's gravity direction with the autopilot's, interpolated at the tick.
+    tiltlink sends its HEARTBEAT (so a router or an autopilot learns where it is) but no attitude.
+    """
+    from tiltlink.core.crosscheck import CrossCheck
+    from tiltlink.core.pipeline import Pipeline
+    from tiltlink.drivers import create_driver
+    from tiltlink.mavlink.output import MavlinkOutput
+
+    if connect:
+        check_connect("--connect", connect)
+    mavlink = replace(config.mavlink, connect=connect) if connect else config.mavlink
+    sensor = driver if driver is not None else create_driver(config)
+    check = CrossCheck(config.crosscheck)
+    tick_t, tick_m, pairs_m, pairs_a = [], [], [], []
+    with sensor, MavlinkOutput(mavlink) as mav:
+        pipeline = Pipeline(config, sensor.sample_rate_hz)
+        end_ns = time.monotonic_ns() + round(seconds * 1e9)
+        next_heartbeat_ns = 0
+        while time.monotonic_ns() < end_ns and not sensor.exhausted:
+            if time.monotonic_ns() >= next_heartbeat_ns:
+                mav.send_heartbeat(critical=False)
+                next_heartbeat_ns = time.monotonic_ns() + 1_000_000_000
+            mav.poll()
+            heard = mav.take_autopilot_attitudes()
+            if heard:
+                check.attitude(*(np.array(column) for column in zip(*heard)))
+            ticks = pipeline.process(sensor.read(_ALIGN_READ_S)).ticks
+            tick_t.append(ticks.t_mono_ns)
+            tick_m.append(ticks.m_tilt)
+            out = check.process_ticks(ticks)
+            if out.compared.any():
+                t_all, m_all = np.concatenate(tick_t), np.concatenate(tick_m)
+                rows = np.searchsorted(t_all, out.t_ns[out.compared])
+                pairs_m.append(m_all[rows])
+                pairs_a.append(out.autopilot_tilt[out.compared])
+                tick_t, tick_m = [t_all[rows[-1] :]], [m_all[rows[-1] :]]
+    compared = sum(len(p) for p in pairs_m)
+    log.info("align: %d ticks compared with the autopilot (%s)", compared, check.counters)
+    if compared < 2:
+        raise CalibrationError(
+            f"calibrate align: {compared} tick(s) compared with the autopilot in {seconds:g} s "
+            f"(no fresh ATTITUDE from an autopilot on {mavlink.connect}, or no valid tick); nothing written"
+        )
+    mount = config.mount
+    return cal.fit_align(
+        np.concatenate(pairs_m), np.concatenate(pairs_a), mount.trim_roll_deg, mount.trim_pitch_deg, limits=limits
+    )
+
+
 # ----------------------------------------------------------------------------- report
 
 
@@ -288,7 +371,7 @@ def _round(v: float) -> float:
 
 def updates_for(result: FitResult, *, keep_delta_u: bool = False) -> dict[str, dict[str, Any]]:
     """The config keys a result sets, by section."""
-    if result.method == "level":
+    if result.method in ("level", "align"):
         assert result.trim_deg is not None
         return {"mount": {"trim_roll_deg": _round(result.trim_deg[0]), "trim_pitch_deg": _round(result.trim_deg[1])}}
     values = result.model.settings_values()

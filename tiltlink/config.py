@@ -800,13 +800,19 @@ class GyroSettings:
 
 @dataclass(frozen=True)
 class ValiditySettings:
-    """Checks beyond eq. 13 (docs/design.md §3): the motion gate (reason ``moving``)."""
+    """Checks beyond eq. 13 (docs/design.md §3): the motion gate (``moving``), the autopilot's word (``airborne``)."""
 
     motion_gate: bool = True  # a tick is valid only if the specific force's direction has been steady
     motion_window_s: float = 1.0  # ... over this long, s
     motion_max_deg: float = 4.0  # ... wandering less than this (RMS about its mean direction), degrees
 
+    # "reject": accel-only ticks are rejected ("airborne") while the autopilot's HEARTBEAT says a flying
+    # vehicle is armed or EXTENDED_SYS_STATE says in air (in flight the accelerometer reads thrust, not
+    # gravity); "ignore": never. Fused (gyro) ticks are exempt.
+    airborne: str = "reject"
+
     def validate(self, key: str) -> None:
+        _check(self.airborne in ("reject", "ignore"), f"{key}.airborne", self.airborne, 'must be "reject" or "ignore"')
         _check(
             0.05 <= self.motion_window_s <= 10,
             f"{key}.motion_window_s",
@@ -1187,6 +1193,7 @@ __all__ = [
     "RerunSettings",
     "SensorSettings",
     "SimSettings",
+    "ValiditySettings",
     "config_from_dict",
     "load_config",
     "mount_matrix",

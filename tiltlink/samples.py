@@ -22,6 +22,8 @@ REASON_MOVING = "moving"  # the motion gate (beyond the paper): the specific for
 REASON_GYRO_SATURATED = "gyro_saturated"  # the gyro reached its full scale (settle_s since)
 REASON_NOT_CONVERGED = "not_converged"  # no rest seen yet and not settle_s since start
 REASON_ACCEL_UNTRUSTED = "accel_untrusted"  # no usable accelerometer sample for longer than gyro_hold_s
+# An accel-only tick while the autopilot says the vehicle flies ([validity] airborne; fused ticks exempt)
+REASON_AIRBORNE = "airborne"
 # kernel.h's codes 1.. in order (not the precedence, which is docs/design.md §3's)
 REASONS = (
     REASON_NONFINITE,
@@ -33,6 +35,7 @@ REASONS = (
     REASON_GYRO_SATURATED,
     REASON_NOT_CONVERGED,
     REASON_ACCEL_UNTRUSTED,
+    REASON_AIRBORNE,
 )
 
 # Gap kinds a driver reports (samples the sensor made that never reached tiltlink).

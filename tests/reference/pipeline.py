@@ -26,6 +26,7 @@ from reference.vibration import VibeLevel, VibrationReport
 from tiltlink.calibration import CalibrationModel
 from tiltlink.config import Config, FilterSettings, mount_matrix
 from tiltlink.samples import (
+    REASON_AIRBORNE,
     REASON_CLIPPED,
     REASON_MOVING,
     REASON_NONFINITE,
@@ -41,9 +42,27 @@ from tiltlink.samples import (
 _NEVER = np.iinfo(np.int64).min // 2
 _NO_CONTEXT = contextlib.nullcontext()
 # Validity reasons as small integers inside _ticks (indexes of _REASON_OF_CODE)
-_CODE_VALID, _CODE_NONFINITE, _CODE_CLIPPED, _CODE_NORM_LOW, _CODE_NORM_HIGH, _CODE_STARTING, _CODE_MOVING = range(7)
+(
+    _CODE_VALID,
+    _CODE_NONFINITE,
+    _CODE_CLIPPED,
+    _CODE_NORM_LOW,
+    _CODE_NORM_HIGH,
+    _CODE_STARTING,
+    _CODE_MOVING,
+    _CODE_AIRBORNE,
+) = range(8)
 _REASON_OF_CODE = np.array(
-    [REASON_VALID, REASON_NONFINITE, REASON_CLIPPED, REASON_NORM_LOW, REASON_NORM_HIGH, REASON_STARTING, REASON_MOVING],
+    [
+        REASON_VALID,
+        REASON_NONFINITE,
+        REASON_CLIPPED,
+        REASON_NORM_LOW,
+        REASON_NORM_HIGH,
+        REASON_STARTING,
+        REASON_MOVING,
+        REASON_AIRBORNE,
+    ],
     object,
 )
 
@@ -91,6 +110,7 @@ class Pipeline:
         self._offset_col = self._calibration.offset.reshape(3, 1).astype(np.float64)
         self._gain_col = self._calibration.gain.reshape(3, 1).astype(np.float64)
         self._delta_u = cal.delta_u
+        self._airborne = False  # set_airborne: every tick is rejected as airborne ([validity] airborne = "reject")
         self._rotation = tilt.mount_rotation(mount_matrix(mount.axes), mount.trim_roll_deg, mount.trim_pitch_deg)
         self._lowpass: LowPass | TrackedFilter = _make_filter(config, sample_rate_hz)
         self._rates = RateEstimator(config.rates)
@@ -265,6 +285,10 @@ class Pipeline:
         if self.epoch_ns is None:
             return None
         return self._grid_origin_ns + (self._last_tick_index + 1) * self.tick_period_ns
+
+    def set_airborne(self, airborne: bool) -> None:
+        """The vehicle flies (the autopilot's word): from the next sample on, ticks are rejected as airborne."""
+        self._airborne = bool(airborne)
 
     def reconfigure(self, config: Config) -> None:
         """Applies run-time changes (MAVLink parameters) without a restart and without a jump in the output.
@@ -461,6 +485,8 @@ class Pipeline:
         code[(t - last_clip < self._clip_holdoff_ns) & (code != _CODE_NONFINITE)] = _CODE_CLIPPED
         raw_nonfinite = last_nonfinite > window_start
         code[raw_nonfinite] = _CODE_NONFINITE
+        if self._airborne and self.config.validity.airborne == "reject":  # kernel.c tick_reason: airborne first
+            code[:] = _CODE_AIRBORNE
         # kernel.c motion_gate_reason: nonfinite > starting (no filtered sample) > clipped > eq. 13 >
         # starting (the gate's window not yet full) > moving
         motion_deg, started, filled = gate

@@ -23,7 +23,8 @@ enum {
     TL_GYRO_SATURATED = 7,  /* the fused estimator (tl_fusion): the gyro reached its full scale */
     TL_NOT_CONVERGED = 8,   /* ... no rest seen yet and not settle_s since start */
     TL_ACCEL_UNTRUSTED = 9, /* ... no usable accelerometer sample for longer than gyro_hold_s */
-    TL_REASONS = 10
+    TL_AIRBORNE = 10,       /* accel-only tick while the autopilot says the vehicle flies (ticks.airborne) */
+    TL_REASONS = 11
 };
 
 /* Columns of a tick row (tl_output.tick_float). */
@@ -179,6 +180,7 @@ typedef struct {
     int64_t origin_ns;
     double delta_u;               /* eq. 13 */
     int64_t clip_holdoff_ns;      /* a clipped sample rejects ticks this long */
+    int airborne;                 /* 1: the vehicle flies, accel-only ticks are TL_AIRBORNE (fused ones exempt) */
 } tl_tick_settings;
 
 typedef struct {
@@ -248,7 +250,7 @@ typedef struct {
     int64_t ticks;
     int64_t filter_inputs;
     int analysis_due;
-    int64_t reason_count[10];     /* TL_REASONS */
+    int64_t reason_count[11];     /* TL_REASONS */
     double *tick_motion_deg;      /* (max_ticks,) the motion gate's statistic at each tick, or NULL */
 } tl_output;
 

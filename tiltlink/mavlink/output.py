@@ -56,6 +56,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.config import MavlinkSettings
 from tiltlink.core.vibration import VibrationReport
 from tiltlink.errors import OutputError
+from tiltlink.mavlink.autopilot import AutopilotState
 from tiltlink.mavlink.commands import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -97,6 +98,8 @@ _POLL_BUDGET_NS = (1_000_000, 4_000_000)  # ... or after 20 % of a tick period, 
 _PARAM_REQUEST_KINDS = ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
 _COMMAND_KINDS = ("COMMAND_LONG", "COMMAND_INT")
 _HANDLED_KINDS = frozenset((*_PARAM_REQUEST_KINDS, *_COMMAND_KINDS))
+_AUTOPILOT_KINDS = frozenset(("HEARTBEAT", "EXTENDED_SYS_STATE", "ATTITUDE"))  # what is heard from the autopilot
+_AUTOPILOT_ATTITUDES = 1024  # the autopilot's ATTITUDEs kept between take_autopilot_attitudes() calls
 
 # Outcomes of one write.
 _SENT = "sent"
@@ -446,6 +449,8 @@ class MavlinkOutput:
         self._listed: set[tuple[int, int]] = set()  # sources whose PARAM_REQUEST_LIST this poll answered
         self._input_log = LogThrottle()  # handler failures
         self._refused_log = LogThrottle()  # refused PARAM_SETs
+        self.autopilot = AutopilotState(settings.system_id)  # its type, armed, landed state (the airborne guard)
+        self._autopilot_attitudes: deque[tuple[int, float, float]] = deque(maxlen=_AUTOPILOT_ATTITUDES)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -678,7 +683,8 @@ class MavlinkOutput:
             if msg.type == mavlink2.MAV_TYPE_GCS:
                 self._gcs_sources.add((msg.get_srcSystem(), msg.get_srcComponent()))
             self._on_heartbeat(msg)
-        elif kind in _HANDLED_KINDS:
+            self._dispatch(msg)
+        elif kind in _HANDLED_KINDS or kind in _AUTOPILOT_KINDS:
             self._dispatch(msg)
 
     def _end_batch(self, params: ParamTable) -> None:
@@ -765,8 +771,12 @@ class MavlinkOutput:
         return source[0] == self.system_id or is_gcs
 
     def _dispatch(self, msg: Any) -> None:
-        """Answers the parameter protocol and COMMAND_LONG/COMMAND_INT addressed to us (params: also component 0)."""
+        """Answers the parameter protocol and COMMAND_LONG/COMMAND_INT addressed to us (params: also component 0);
+        HEARTBEAT and EXTENDED_SYS_STATE go to ``autopilot``, the autopilot's ATTITUDE to the cross-check."""
         kind = msg.get_type()
+        if kind in _AUTOPILOT_KINDS:
+            self._hear_autopilot(kind, msg)
+            return
         if kind not in _HANDLED_KINDS:
             return
         if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.system_id, self._settings.component_id):
@@ -800,6 +810,25 @@ class MavlinkOutput:
         if kind == "PARAM_SET":
             self._param_set(params, index, msg)
         self._send_param(index)  # PARAM_SET: the value now, changed or (refused) unchanged
+
+    def _hear_autopilot(self, kind: str, msg: Any) -> None:
+        """HEARTBEAT / EXTENDED_SYS_STATE to AutopilotState, the autopilot's ATTITUDE kept; host arrival time."""
+        state, now_ns = self.autopilot, time.monotonic_ns()
+        source = (msg.get_srcSystem(), msg.get_srcComponent())
+        known = self._settings.system_id != 0 or self._adopted_system_id is not None
+        state.set_own((self.system_id, self._settings.component_id), same_system=known)
+        if kind == "HEARTBEAT":
+            state.heartbeat(*source, msg.type, msg.autopilot, msg.base_mode, now_ns)
+        elif kind == "EXTENDED_SYS_STATE":
+            state.extended_sys_state(*source, msg.landed_state, now_ns)
+        elif state.is_autopilot(*source, now_ns):  # ATTITUDE: the autopilot's only, never ours or a companion's
+            self._autopilot_attitudes.append((now_ns, float(msg.roll), float(msg.pitch)))
+
+    def take_autopilot_attitudes(self) -> list[tuple[int, float, float]]:
+        """The autopilot's ATTITUDEs heard since the last call: (host arrival ns, roll rad, pitch rad), in order."""
+        taken = list(self._autopilot_attitudes)
+        self._autopilot_attitudes.clear()
+        return taken
 
     def _param_set(self, params: ParamTable, index: int, msg: Any) -> None:
         name = params.get(index)[0]
@@ -1028,6 +1057,12 @@ class MavlinkOutput:
         x, y, z = (float(v) if np.isfinite(v) else 0.0 for v in report.level_m_s2)
         clip = min(int(report.clip_total), 2**32 - 1)
         return self._send(mav.vibration_encode(usec, x, y, z, clip, 0, 0))
+
+    def send_tilt_diff(self, t_mono_ns: int, epoch_ns: int, difference_deg: float) -> bool:
+        """NAMED_VALUE_FLOAT TILT_DIFF: tiltlink's tilt against the autopilot's, deg (issue 20); whether written."""
+        _, mav = self._require_open()
+        ms = _boot_ms(int(t_mono_ns), int(epoch_ns))
+        return self._send(mav.named_value_float_encode(ms, b"TILT_DIFF", float(difference_deg)))
 
     def send_statustext(self, severity: str, text: str) -> None:
         """Queues a STATUSTEXT (<= 50 bytes UTF-8) and sends it now if the rate limit allows, else from poll().

@@ -153,6 +153,13 @@ def scenarios(plan: Plan) -> tuple[list[Scenario], list[str]]:
             300 * d,
         )
     )
+    # Issue 18: the motion that fools eq. 13 on real recordings (drivers/sim.py profiles; |m| stays near 1 g).
+    for key, text in (
+        ("handheld", "6. hand-held swings about a pivot 0.3 m from the sensor (lever-arm acceleration)"),
+        ("translate", "6. horizontal back-and-forth strokes of 0.08-0.22 g, |m| within eq. 13's band"),
+        ("turn", "6. a vehicle turning at constant speed: a steady centripetal 0.1-0.25 g"),
+    ):
+        out.append(Scenario(f"motion_{key}", text, {**quiet, "profile": key}, 300 * d))
     notes: list[str] = []
     temperature = _temperature_scenario(d)
     if temperature is None:

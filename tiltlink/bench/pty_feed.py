@@ -3,8 +3,8 @@
 ``python -m tiltlink.bench.pty_feed --fd N --rate-hz R --format ascii|binary --seconds S`` writes
 int16 counts (4096 per g) of a slowly rocking sensor into the pty master ``N`` (inherited), in
 bursts of ``--burst-ms`` as a USB CDC device hands them to the host, paced on the host clock.
-Every byte is made before the first write, so the feed's own CPU is a write per burst. The bench
-runs it once per measured process, so tiltlink and the paced script read the same stream.
+Each burst is made just before it is written. The bench runs it once per measured process, so
+tiltlink and the paced script read the same stream.
 """
 
 from __future__ import annotations
@@ -30,30 +30,36 @@ def counts_at(t_s: float) -> tuple[int, int, int]:
     return tuple(round(v * COUNTS_PER_G) for v in g)  # type: ignore[return-value]
 
 
+def burst_bytes(fmt: str, rate_hz: float, start: int, count: int) -> bytes:
+    """Samples ``start`` .. ``start + count - 1`` as the bridge sends them."""
+    parts = []
+    for seq in range(start, start + count):
+        t_us = round(seq * 1e6 / rate_hz)
+        xyz = counts_at(seq / rate_hz)
+        if fmt == "binary":
+            parts.append(encode_frame(seq, t_us, xyz))
+        else:
+            parts.append(f"{t_us},{xyz[0]},{xyz[1]},{xyz[2]}\n".encode())
+    return b"".join(parts)
+
+
 def stream_bytes(fmt: str, rate_hz: float, seconds: float, burst_s: float) -> list[bytes]:
-    """The whole run, one bytes object per burst."""
+    """The whole run, one bytes object per burst (for tests; the feed makes each burst when it is due)."""
     per_burst = max(1, round(rate_hz * burst_s))
     total = int(rate_hz * seconds)
-    bursts = []
-    for start in range(0, total, per_burst):
-        parts = []
-        for seq in range(start, min(total, start + per_burst)):
-            t_us = round(seq * 1e6 / rate_hz)
-            xyz = counts_at(seq / rate_hz)
-            if fmt == "binary":
-                parts.append(encode_frame(seq, t_us, xyz))
-            else:
-                parts.append(f"{t_us},{xyz[0]},{xyz[1]},{xyz[2]}\n".encode())
-        bursts.append(b"".join(parts))
-    return bursts
+    return [burst_bytes(fmt, rate_hz, start, min(per_burst, total - start)) for start in range(0, total, per_burst)]
 
 
-def feed(fd: int, bursts: Sequence[bytes], burst_s: float) -> int:
-    """Writes each burst at its time; a burst the pty cannot take is dropped, as a UART drops it. Bytes dropped."""
+def feed(fd: int, fmt: str, rate_hz: float, seconds: float, burst_s: float) -> int:
+    """Writes each burst at its time, made just before (a few samples: far less than the reader's work);
+    a burst the pty cannot take is dropped, as a UART drops it. Returns the bytes dropped."""
     os.set_blocking(fd, False)
+    per_burst = max(1, round(rate_hz * burst_s))
+    total = int(rate_hz * seconds)
     dropped = 0
     t0 = time.monotonic()
-    for i, data in enumerate(bursts):
+    for i, start in enumerate(range(0, total, per_burst)):
+        data = burst_bytes(fmt, rate_hz, start, min(per_burst, total - start))
         wait = t0 + i * burst_s - time.monotonic()
         if wait > 0:
             time.sleep(wait)
@@ -74,9 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--burst-ms", type=float, default=2.0)
     args = parser.parse_args(argv)
-    burst_s = args.burst_ms / 1e3
-    bursts = stream_bytes(args.format, args.rate_hz, args.seconds, burst_s)
-    feed(args.fd, bursts, burst_s)
+    feed(args.fd, args.format, args.rate_hz, args.seconds, args.burst_ms / 1e3)
     return 0
 
 

@@ -135,7 +135,11 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
         say(_md_streams(streams, plan) + _md_stages(stages))
         serial = [
             measure_serial_stream(
-                SerialStreamCase(fmt, rate), work / "serial", seconds=plan.serial_s, rounds=plan.serial_rounds
+                SerialStreamCase(fmt, rate),
+                work / "serial",
+                seconds=plan.serial_s,
+                warmup_s=plan.serial_warmup_s,
+                rounds=plan.serial_rounds,
             )
             for fmt, rate in plan.serial_cases
         ]

@@ -45,12 +45,13 @@ class Plan:
     serial_cases: tuple[tuple[str, float], ...] = ()  # (bridge format, rate Hz) on a pty, against the paced script
     serial_s: float = 15.0  # each serial run's measured window, after start-up and warm-up
     serial_rounds: int = 3  # tiltlink, tiltlink + Rerun and the paced script in turn, this many times
+    serial_warmup_s: float = 4.0  # after each process's first datagram, before its CPU is measured
 
     @classmethod
     def make(cls, quick: bool) -> Plan:
         if quick:
             serial_quick = (("ascii", 1000.0),)
-            return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0, 3200.0), (), serial_quick, 2.0, 1)
+            return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0, 3200.0), (), serial_quick, 1.0, 1, 0.5)
         variants = ((1000.0, 0.01, False), (3200.0, 0.01, False))  # the loop before aligned reads: 100 wake-ups/s
         serial = tuple((fmt, rate) for fmt in ("ascii", "binary") for rate in (1000.0, 3200.0))
         return cls(False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants, serial)

@@ -22,6 +22,7 @@ from pathlib import Path
 from tiltlink.bench.cost import process_cpu_s, udp_reader
 from tiltlink.bench.pty_feed import COUNTS_PER_G
 
+_STREAMING_BYTES = 2000  # ATTITUDE is flowing (HEARTBEATs alone would take minutes to send this much)
 BURST_MS = 2.0  # USB CDC hands a bridge's data to the host in bursts about this far apart
 TILTLINK, TILTLINK_RERUN, SCRIPT = "tiltlink", "tiltlink + Rerun", "paced script"
 ESTIMATORS = (TILTLINK, TILTLINK_RERUN, SCRIPT)
@@ -83,7 +84,7 @@ def _one_run(work: Path, tag: str, estimator: str, case: SerialStreamCase, secon
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
             deadline = time.monotonic() + 60.0
-            while not received[0] and proc.poll() is None and time.monotonic() < deadline:
+            while received[0] < _STREAMING_BYTES and proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)  # start-up (imports, the rate probe) is not what is measured
             time.sleep(warmup_s)
             cpu0, wall0, sent0 = process_cpu_s(proc.pid), time.monotonic(), received[0]

@@ -1,0 +1,36 @@
+"""The bench's serial streaming pieces: the feed's bytes, and the paced script's parsers against tiltlink's own."""
+
+from __future__ import annotations
+
+import numpy as np
+from tiltlink.drivers.serial_bridge import decode_ascii, decode_binary
+
+from tiltlink.bench import paced_script, pty_feed
+
+
+def _expected_g(rate_hz: float, n: int) -> np.ndarray:
+    return np.array([pty_feed.counts_at(i / rate_hz) for i in range(n)]) / pty_feed.COUNTS_PER_G
+
+
+def test_the_paced_script_reads_what_the_feed_writes_and_tiltlink_reads_the_same():
+    rate_hz = 3200.0
+    for fmt, parse in (("ascii", paced_script.parse_ascii), ("binary", paced_script.parse_binary)):
+        data = b"".join(pty_feed.stream_bytes(fmt, rate_hz, 0.05, 0.002))
+        samples, rest = parse(data)
+        assert rest in (b"", b"\n") or len(rest) < 20
+        np.testing.assert_array_equal(np.array(samples), _expected_g(rate_hz, 160), err_msg=fmt)
+        decoded = decode_binary(data) if fmt == "binary" else decode_ascii(data, ("t_us", "x", "y", "z"))
+        np.testing.assert_array_equal(decoded.raw / pty_feed.COUNTS_PER_G, np.array(samples), err_msg=fmt)
+
+
+def test_the_paced_script_keeps_a_cut_frame_and_drops_a_damaged_one():
+    frames = pty_feed.burst_bytes("binary", 1000.0, 0, 3)
+    size = len(frames) // 3
+    samples, rest = paced_script.parse_binary(frames[: 2 * size + 5])
+    assert len(samples) == 2 and rest == frames[2 * size : 2 * size + 5]  # the cut frame waits for its end
+    damaged = bytearray(frames)
+    damaged[size + 8] ^= 0x10  # a payload byte of the second frame: its CRC fails
+    samples, _ = paced_script.parse_binary(bytes(damaged))
+    np.testing.assert_array_equal(np.array(samples), _expected_g(1000.0, 3)[[0, 2]])
+    lines, rest = paced_script.parse_ascii(b"0,1,2,4096\ngarbage\n1000,1,2,40")
+    assert lines == [(1 / 4096, 2 / 4096, 1.0)] and rest == b"1000,1,2,40"

@@ -25,7 +25,7 @@ from tiltlink.drivers.sim import SimSensor
 from tiltlink.app.cli import build_parser, main
 from tiltlink.app.health import Health
 from tiltlink.app.run import _StatusLine
-from tiltlink.config import Config, SerialSettings, SimSettings
+from tiltlink.config import Config, SerialSettings, SimSettings, config_from_dict
 from tiltlink.core.pipeline import Pipeline
 from tiltlink.errors import DriverError
 from tiltlink.samples import SampleBlock
@@ -188,7 +188,7 @@ def test_a_replay_with_every_tick_rejected_warns_with_counts_and_the_likely_caus
 
 
 def test_a_normal_replay_gives_no_warning(tmp_path):
-    _write_sim_csv(tmp_path / "in.csv", 1.0)
+    _write_sim_csv(tmp_path / "in.csv", 3.0)  # longer than the start-up and the motion gate's 1 s window
     done = _run("replay", "in.csv", "--out", "out.csv", "-q", cwd=tmp_path)
     assert done.returncode == 0 and done.stderr == ""
 
@@ -406,7 +406,7 @@ def _block(t0_ns: int, n: int, m_tilt_g: tuple[float, float, float]) -> SampleBl
 
 
 def test_the_status_line_shows_dashes_and_the_reason_while_no_tick_is_valid():
-    config = Config()
+    config = config_from_dict({"validity": {"motion_gate": False}})  # the first second valid: no window to fill
     pipeline = Pipeline(config, RATE_HZ)
     health = Health(config.mavlink, 0)
     term = _Terminal()
@@ -482,7 +482,7 @@ def test_an_unknown_subcommand_is_exit_2_naming_the_choices(tmp_path):
         (["bench", "--out", "/proc/tiltlink-bench"], "--out /proc/tiltlink-bench: cannot create the folder"),
         (["sensors", "--root", "nodir"], "--root nodir: no such folder"),
         (["replay", "in.csv", "--out", "o.csv", "--config", "nope.toml"], "nope.toml: no such config file"),
-        (["replay", ".", "--out", "o.csv"], ".: cannot open: Is a directory"),
+        (["replay", ".", "--out", "o.csv"], ".: a folder, not a regular file"),
         (["replay", "header.csv", "--out", "o.csv"], "header.csv: needs at least 2 samples"),
         (["replay", "empty.csv", "--out", "o.csv"], "empty.csv: empty file"),
         (["replay", "in.csv", "--out", "o.csv", "--rrd", "-"], "--rrd -: the Rerun recording goes to a file"),

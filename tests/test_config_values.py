@@ -239,11 +239,11 @@ def test_a_key_file_that_is_not_a_regular_file_is_refused_without_opening_it(tmp
     ]
 
 
-def test_a_fifo_as_replay_input_or_csv_path_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_fifo_as_the_csv_sensors_path_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The csv sensor opens its file at start: a FIFO would hold the start until a writer came. (replay's
+    INPUT may be a pipe: a recording streamed through it, test_cli_stumbles.py::test_ctrl_c_in_replay_...)"""
     fifo = tmp_path / "in.csv"
     os.mkfifo(fifo)
-    assert main(["replay", str(fifo), "--out", str(tmp_path / "out.csv")]) == 2
-    assert _one_error_line(capsys) == f"tiltlink: error: {fifo}: a FIFO (named pipe), not a regular file"
     config = tmp_path / "tiltlink.toml"
     config.write_text(f'[sensor]\ndriver = "csv"\n[sensor.csv]\npath = "{fifo}"\n[rerun]\nsink = "off"\n')
     assert main(["run", "--config", str(config), "--duration", "1", "--connect", "udpout:127.0.0.1:9"]) == 2

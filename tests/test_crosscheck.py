@@ -256,7 +256,9 @@ def test_a_message_ahead_of_the_ticks_keeps_the_one_before_it_for_the_next_tick(
 
 
 def test_process_ticks_takes_the_pipelines_tick_batch():
-    config = config_from_dict({"calibration": {"offset": [0.0] * 3, "gain": [1.0] * 3}})
+    config = config_from_dict(  # the motion gate off: its 1 s window would hold the whole second
+        {"calibration": {"offset": [0.0] * 3, "gain": [1.0] * 3}, "validity": {"motion_gate": False}}
+    )
     t = np.arange(400, dtype=np.int64) * 2_500_000  # 1 s at 400 Hz, level
     ticks = (
         Pipeline(config, 400.0).process(SampleBlock(t_mono_ns=t, accel_raw=np.tile([0.0, 0.0, 1.0], (400, 1)))).ticks

@@ -47,11 +47,12 @@ def test_px4_log_agrees_with_ekf2_and_gives_no_warning_with_the_defaults():
     assert run.crosscheck.events == () and run.checker.counters.warnings == 0
     figures = px4.figures(run, DEFAULTS.warn_deg)
     every, still, moving = figures["all"], figures["still"], figures["moving"]
-    assert every.compared > 0.95 * every.ticks  # ticks are valid and EKF2 is never stale
-    # Measured: median 0.054, p95 0.126, max 7.98 deg; still 0.053 / 0.102 / 0.62; moving median 1.75.
+    assert every.compared > 0.9 * every.ticks  # most ticks valid (the motion gate rejects some of the moving ones)
+    # Measured with the motion gate: median 0.053, p95 0.10, max 2.94 deg (7.98 with eq. 13 alone); the gate
+    # keeps 30 of the 183 moving ticks, median 1.22 deg.
     assert every.median_deg < 0.15 and every.p95_deg < 0.3 and every.max_deg < 12.0
     assert still.p95_deg < 0.25 and still.max_deg < 1.5
-    assert 0.5 < moving.median_deg < 4.0 and moving.compared > 50
+    assert 0.5 < moving.median_deg < 4.0 and moving.compared > 20
     assert every.longest_above_warn_s < DEFAULTS.hold_s / 4  # measured 0.12 s above 5 deg
     reports = np.array([t for t, _ in run.crosscheck.reports])
     assert np.all(np.diff(reports) >= 1e9 / DEFAULTS.report_hz)

@@ -290,8 +290,9 @@ def test_bad_sim_settings_are_one_line_naming_the_key(sim, message):
 
 def _pipeline_on_sim(profile: str, seconds: int) -> dict[str, np.ndarray]:
     """The real Pipeline on the sim's samples (defaults, vibration and noise on), and the reference gate on its
-    filtered samples, as tests/test_motion_gate.py does on a BROAD slice."""
-    config = Config()
+    filtered samples, as tests/test_motion_gate.py does on a BROAD slice; the kernel's own gate off, so that
+    ``valid`` is eq. 13's word alone."""
+    config = config_from_dict({"validity": {"motion_gate": False}})
     sim = _sim(profile=profile)
     pipeline = Pipeline(config, sim.sample_rate_hz)
     gate = MotionGate(MotionGateSettings(), sim.sample_rate_hz)

@@ -13,6 +13,7 @@ import contextlib
 import logging
 import os
 import signal
+import stat
 import sys
 import threading
 from collections.abc import Iterator, Sequence
@@ -273,7 +274,9 @@ def _replay(args: argparse.Namespace) -> int:
     from tiltlink.app.replay import ReplayInterrupted, replay
 
     config = load_config(args.config)
-    if os.path.lexists(args.input):  # a FIFO or a device would block the read: only a regular file will do
+    # A regular file, or a pipe a recording streams through (mkfifo, a shell's <(...); Ctrl-C stops a
+    # read that waits on it). A folder or a device is refused before anything is opened.
+    if os.path.lexists(args.input) and not stat.S_ISFIFO(os.stat(args.input).st_mode):
         try:
             check_regular_file(args.input, args.input)
         except ConfigError as exc:

@@ -19,7 +19,7 @@ from tiltlink.config import Config
 from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers.csv_file import CsvSensor
 from tiltlink.errors import InputError, OutputError
-from tiltlink.samples import REASON_CLIPPED, REASON_NONFINITE, SampleBlock, TickBatch
+from tiltlink.samples import REASON_CLIPPED, REASON_MOVING, REASON_NONFINITE, REASON_STARTING, SampleBlock, TickBatch
 
 if TYPE_CHECKING:
     from tiltlink.rerun.reader import RrdRecording
@@ -278,6 +278,11 @@ _STANDARD_GRAVITY = 9.80665
 
 
 def _cause(top_reason: str, ticks: list[TickBatch], raw_head: list[np.ndarray], config: Config) -> str:
+    window_s = config.validity.motion_window_s
+    if top_reason == REASON_STARTING:
+        return f"the recording is shorter than the motion gate's window ([validity] motion_window_s = {window_s:g} s)"
+    if top_reason == REASON_MOVING:
+        return f"the direction was never steady for [validity] motion_window_s = {window_s:g} s (the motion gate)"
     if top_reason == REASON_NONFINITE:
         return "the samples are not finite numbers (nan or inf in the input)"
     if top_reason == REASON_CLIPPED:

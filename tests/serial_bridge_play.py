@@ -192,7 +192,7 @@ class ReplugPlayer(threading.Thread):
         m_sensor: np.ndarray,
         *,
         replugs: int,
-        session_s: float = 0.7,
+        session_s: float = 2.0,  # longer than the motion gate's window (1 s), which a fresh session must fill
         down_s: float = 0.0,
         rate_hz: float = 1000.0,
         noise_g: float = 0.001,

@@ -892,7 +892,7 @@ class RerunSettings:
         sinks = ("file", "live", "off")
         _check_host(f"{key}.bind", self.bind)
         _check_in(f"{key}.rotate_mb", self.rotate_mb, 0.1, 1e6, "MB", off=True)
-        _check_in(f"{key}.rotate_min", self.rotate_min, 0.1, 1e5, "min", off=True)
+        _check_in(f"{key}.rotate_min", self.rotate_min, 0.01, 1e5, "min", off=True)
         _check_in(f"{key}.max_total_mb", self.max_total_mb, 0.2, 1e9, "MB", off=True)
         _check(
             self.max_total_mb == 0 or self.rotate_mb == 0 or self.max_total_mb >= 2 * self.rotate_mb,

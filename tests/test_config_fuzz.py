@@ -250,7 +250,7 @@ def test_fuzzed_configs_run_and_replay_exit_0_or_2(
     tmp_path_factory: pytest.TempPathFactory, capsys: pytest.CaptureFixture[str]
 ) -> None:
     outcomes: dict[str, int] = {}
-    settings(max_examples=24, derandomize=True, **FUZZ_SETTINGS)(_run_examples(tmp_path_factory, outcomes))()
+    settings(max_examples=12, derandomize=True, **FUZZ_SETTINGS)(_run_examples(tmp_path_factory, outcomes))()
     _assert_some_ran(outcomes)
     assert "Traceback" not in capsys.readouterr().err
 

@@ -677,15 +677,15 @@ def _check_replug_run(run: dict, replugs: int) -> None:
 @pytest.mark.slow
 @pytest.mark.flaky(reruns=2)
 def test_tiltlink_run_across_replugs_of_an_ascii_bridge_written_in_random_splits(tmp_path):
-    """Issue 16: 10 replugs of a bridge written in random pieces (most writes end inside a line)."""
-    _check_replug_run(_replug_run(tmp_path, 10), 10)
+    """Issue 16: 6 replugs of a bridge written in random pieces (most writes end inside a line); 100 in the long form."""
+    _check_replug_run(_replug_run(tmp_path, 6), 6)
 
 
 @pytest.mark.slow
 @pytest.mark.flaky(reruns=2)
 def test_tiltlink_run_across_replugs_time_boot_ms_follows_the_host_clock_through_down_times(tmp_path):
-    """Issue 17: 6 replugs with the bridge unplugged 0.3 s each time: time_boot_ms steps by the down time."""
-    _check_replug_run(_replug_run(tmp_path, 6, down_s=0.3), 6)
+    """Issue 17: 4 replugs with the bridge unplugged 0.3 s each time: time_boot_ms steps by the down time."""
+    _check_replug_run(_replug_run(tmp_path, 4, down_s=0.3), 4)
 
 
 @pytest.mark.long

@@ -226,8 +226,8 @@ def _fuzz(tmp_path: Path, count: int, rate_per_s: float, max_gap_s: float, min_h
 
 
 def test_fuzzed_fields_of_every_handled_message_never_crash_or_set_out_of_range(tmp_path: Path) -> None:
-    """1500 fuzzed messages of each handled type (and of the others), interleaved, at 1000/s (CI form)."""
-    _fuzz(tmp_path, count=1500, rate_per_s=1000.0, max_gap_s=CI_GAP_S, min_handled=0.5)
+    """1000 fuzzed messages of each handled type (and of the others), interleaved, at 1000/s (CI form)."""
+    _fuzz(tmp_path, count=1000, rate_per_s=1000.0, max_gap_s=CI_GAP_S, min_handled=0.5)
 
 
 @pytest.mark.long

@@ -677,7 +677,7 @@ def _check_replug_run(run: dict, replugs: int) -> None:
 @pytest.mark.slow
 @pytest.mark.flaky(reruns=2)
 def test_tiltlink_run_across_replugs_of_an_ascii_bridge_written_in_random_splits(tmp_path):
-    """Issue 16: 6 replugs of a bridge written in random pieces (most writes end inside a line); 100 in the long form."""
+    """Issue 16: 6 replugs of a bridge written in random pieces (most writes end inside a line); 100 when long."""
     _check_replug_run(_replug_run(tmp_path, 6), 6)
 
 

@@ -100,7 +100,7 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     streaming = next(
         rows for header, rows in by_header.items() if header[:5] == ("rate Hz", "Rerun", "block s", "aligned", "CPU %")
     )
-    assert {(r[0], r[1]) for r in streaming} == {("1000", "on"), ("1000", "off"), ("3200", "on"), ("3200", "off")}
+    assert {(r[0], r[1]) for r in streaming} == {("1000", "on"), ("1000", "off")}  # --quick: one rate
     for row in streaming:
         assert row[3] in ("yes", "no")
         assert all(_number(c) >= 0 for c in [row[2], *row[4:]])

@@ -51,7 +51,7 @@ class Plan:
     def make(cls, quick: bool) -> Plan:
         if quick:
             serial_quick = (("ascii", 1000.0),)
-            return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0, 3200.0), (), serial_quick, 1.0, 1, 0.5)
+            return cls(True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0,), (), serial_quick, 1.0, 1, 0.5)
         variants = ((1000.0, 0.01, False), (3200.0, 0.01, False))  # the loop before aligned reads: 100 wake-ups/s
         serial = tuple((fmt, rate) for fmt in ("ascii", "binary") for rate in (1000.0, 3200.0))
         return cls(False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants, serial)

@@ -15,9 +15,9 @@ stream), and pure random bytes. What must hold for every input:
   parser of PROTOCOL.md's grammar (and a line left intact gives its original sample). CSV: the
   rows handed out, and the error raised, equal an independent reference reader's.
 
-The default run pushes 100 000 seeded inputs through each parser (generated from precomputed
-pools) plus a short hypothesis run; TILTLINK_FUZZ_INPUTS=N sets another count; ``pytest -m long``
-runs hypothesis with 100 000 examples per parser.
+The default run pushes 20 000 seeded inputs through each parser (generated from precomputed
+pools) plus a short hypothesis run; ``pytest -m long`` pushes 100 000 seeded inputs and 100 000
+hypothesis examples through each; TILTLINK_FUZZ_INPUTS=N sets another seeded count for both.
 """
 
 from __future__ import annotations
@@ -46,11 +46,12 @@ from tiltlink.drivers.serial_bridge import SerialSensor, decode_ascii, decode_bi
 from tiltlink.config import CsvSettings, SerialSettings
 from tiltlink.errors import InputError
 
-# Seeded inputs per parser in the default run: issue 5's 100 000 each (about 2 minutes for this file
-# on a loaded 2-core host; binary decoding costs ~0.2 ms an input in-process). TILTLINK_FUZZ_INPUTS=N
-# sets another count; -m long runs hypothesis with 100 000 examples each.
+# Seeded inputs per parser: a fifth of the full count in the default run, the full 100 000 each under
+# -m long. TILTLINK_FUZZ_INPUTS=N sets another count for both; -m long also runs hypothesis with
+# 100 000 examples each.
 _INPUTS = os.environ.get("TILTLINK_FUZZ_INPUTS")
-BINARY_INPUTS, ASCII_INPUTS, CSV_INPUTS = (int(_INPUTS),) * 3 if _INPUTS else (100_000, 100_000, 100_000)
+CI_INPUTS = int(_INPUTS) if _INPUTS else 20_000
+FULL_INPUTS = int(_INPUTS) if _INPUTS else 100_000
 LONG_EXAMPLES = 100_000  # per parser, hypothesis, under -m long
 
 # ----------------------------------------------------------------------------- damage
@@ -577,15 +578,15 @@ def _report(name: str, tally: Tally, elapsed_s: float) -> None:
     )
 
 
-def test_binary_parser_on_damaged_and_random_inputs():
+def _seeded_binary(inputs: int) -> None:
     rng = Draws(20261213)
     tally = Tally()
     start = time.perf_counter()
-    while tally.inputs < BINARY_INPUTS - BINARY_INPUTS // 10:
+    while tally.inputs < inputs - inputs // 10:
         run_binary(rng, tally)
     random_tally = Tally()
     np_rng = np.random.default_rng(5)
-    while random_tally.inputs < BINARY_INPUTS // 10:  # pure random bytes, half of them sync-rich
+    while random_tally.inputs < inputs // 10:  # pure random bytes, half of them sync-rich
         data = rng.bytes(rng.integers(0, 400))
         if rng.random() < 0.5:
             arr = np.frombuffer(data, np.uint8).copy()
@@ -595,39 +596,66 @@ def test_binary_parser_on_damaged_and_random_inputs():
         check_binary(BinaryStream([], []), data, [len(data) // 2], random_tally)
         random_tally.inputs += 1
     _report("binary", tally, time.perf_counter() - start)
-    assert tally.inputs + random_tally.inputs >= BINARY_INPUTS
+    assert tally.inputs + random_tally.inputs >= inputs
     assert random_tally.accepted == random_tally.collisions  # from random bytes: only chance-valid frames
     # Chance CRC matches are rare: far below one per thousand inputs (expected ~ 1 per 65536 candidates).
-    assert tally.collisions + random_tally.collisions <= BINARY_INPUTS // 1000
+    assert tally.collisions + random_tally.collisions <= inputs // 1000
 
 
-def test_ascii_parser_on_damaged_and_random_inputs():
+def _seeded_ascii(inputs: int) -> None:
     rng = Draws(7)
     tally = Tally()
     start = time.perf_counter()
-    while tally.inputs < ASCII_INPUTS - ASCII_INPUTS // 10:
+    while tally.inputs < inputs - inputs // 10:
         run_ascii(rng, tally)
-    while tally.inputs < ASCII_INPUTS:
+    while tally.inputs < inputs:
         data = rng.choice_bytes(b"0123456789,.-+eE\n\r# \tnaif_x\x00\xff\x0c", rng.integers(0, 200))
         columns = ASCII_COLUMNS[rng.integers(len(ASCII_COLUMNS))]
         tally.accepted += check_ascii([], data, columns, [len(data) // 3])
         tally.inputs += 1
     _report("ascii", tally, time.perf_counter() - start)
-    assert tally.inputs >= ASCII_INPUTS
+    assert tally.inputs >= inputs
 
 
-def test_csv_reader_on_damaged_and_random_inputs(tmp_path):
+def _seeded_csv(inputs: int, tmp_path: Path) -> None:
     rng = Draws(11)
     tally = Tally()
     path = fast_dir(tmp_path) / "fuzz.csv"
     start = time.perf_counter()
-    while tally.inputs < CSV_INPUTS - CSV_INPUTS // 10:
+    while tally.inputs < inputs - inputs // 10:
         run_csv(rng, path, tally)
-    while tally.inputs < CSV_INPUTS:
+    while tally.inputs < inputs:
         body = rng.choice_bytes(b'0123456789,.-e\n\r" natime_sxyz\xff\xc3', rng.integers(0, 200))
         check_csv(b"time_s,x,y,z\n" + body if rng.random() < 0.7 else body, path, rng.integers(8, 200), tally)
     _report("csv", tally, time.perf_counter() - start)
-    assert tally.inputs >= CSV_INPUTS
+    assert tally.inputs >= inputs
+
+
+def test_binary_parser_on_damaged_and_random_inputs():
+    _seeded_binary(CI_INPUTS)
+
+
+def test_ascii_parser_on_damaged_and_random_inputs():
+    _seeded_ascii(CI_INPUTS)
+
+
+def test_csv_reader_on_damaged_and_random_inputs(tmp_path):
+    _seeded_csv(CI_INPUTS, tmp_path)
+
+
+@pytest.mark.long
+def test_binary_parser_on_damaged_and_random_inputs_long():
+    _seeded_binary(FULL_INPUTS)
+
+
+@pytest.mark.long
+def test_ascii_parser_on_damaged_and_random_inputs_long():
+    _seeded_ascii(FULL_INPUTS)
+
+
+@pytest.mark.long
+def test_csv_reader_on_damaged_and_random_inputs_long(tmp_path):
+    _seeded_csv(FULL_INPUTS, tmp_path)
 
 
 # ----------------------------------------------------------------------------- hypothesis

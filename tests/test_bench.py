@@ -18,7 +18,16 @@ from tiltlink.core import tilt
 from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-SECTIONS = ("Targets", "Accuracy", "Throughput", "Replay", "Streaming", "Streaming on the serial path", "Filter design")
+SECTIONS = (
+    "Targets",
+    "Accuracy",
+    "Throughput",
+    "Replay",
+    "Streaming",
+    "Streaming on the serial path",
+    "Filter design",
+    "Cross-check against the autopilot's attitude (real recordings)",
+)
 
 
 def _tables(markdown: str) -> list[list[list[str]]]:
@@ -60,7 +69,12 @@ def test_quick_report_has_every_section_and_plot(quick_report: Path) -> None:
     assert "machine:" in text and "`tiltlink bench --quick`" in text
     images = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text)
     keys = [s.key for s in scenarios.scenarios(scenarios.Plan.make(True))[0]]
-    assert set(images) == {f"accuracy_{k}.png" for k in keys} | {"cpu_vs_rate.png", "filter_delay_attenuation.png"}
+    from tiltlink.bench.crosscheck_report import PX4_PLOT, shared_data_dir
+
+    data = shared_data_dir()
+    px4_plot = {PX4_PLOT} if data is not None and (data / "px4" / "sample.ulg").is_file() else set()
+    expected = {f"accuracy_{k}.png" for k in keys} | {"cpu_vs_rate.png", "filter_delay_attenuation.png"}
+    assert set(images) == expected | px4_plot
     for name in images:
         data = (quick_report / name).read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 5000, name

@@ -107,3 +107,37 @@ def test_longest_above_measures_runs_of_compared_ticks():
     assert longest_above_s(t, d, compared, 7.0) == 0.0
     empty = CrossCheckOutput(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 3)), np.zeros(0, bool), (), ())
     assert DifferenceFigures.of(empty, 5.0).compared == 0
+
+
+@pytest.mark.skipif(not PX4_LOG.exists(), reason=f"the PX4 sample log is not at {PX4_LOG} (shared data)")
+def test_bench_section_tabulates_every_recording_and_plots_the_px4_log_against_ekf2(tmp_path):
+    """The bench's cross-check section on the PX4 log and two BROAD slices, written beside an existing report."""
+    from tiltlink.bench.crosscheck_report import PX4_PLOT, SECTION, bench_crosscheck
+
+    report_md = tmp_path / "report.md"
+    report_md.write_text("# tiltlink bench\n\n## Targets\n\nkept\n", encoding="utf-8")
+    for _ in range(2):  # a second run replaces the section, keeps the rest
+        report = bench_crosscheck(tmp_path, px4_log=PX4_LOG, broad_dir=BROAD_SLICES)
+    text = report_md.read_text(encoding="utf-8")
+    assert text.count(SECTION) == 1 and "## Targets\n\nkept" in text
+    assert f"![{PX4_PLOT}]({PX4_PLOT})" in text
+    assert (tmp_path / PX4_PLOT).read_bytes().startswith(b"\x89PNG") and (tmp_path / PX4_PLOT).stat().st_size > 20_000
+    rows = [line.strip("|").split("|") for line in text.splitlines() if line.startswith("| PX4 ") or "| BROAD " in line]
+    cells = {r[0].strip(): [c.strip() for c in r] for r in rows}
+    assert set(cells) == {"PX4 sample", *(f"BROAD {p.stem}" for p in sorted(BROAD_SLICES.glob("*.hdf5")))}
+    px4_row = cells["PX4 sample"]
+    assert px4_row[1:3] == ["EKF2", "PX4"] and px4_row[-1] == "0"  # no warning with the defaults
+    median, p95, most = (float(c.rstrip("°")) for c in px4_row[4:7])
+    assert median < 0.15 and p95 < 0.3 and most < 12.0  # as test_px4_log_agrees_with_ekf2... measures
+    assert all(cells[k][-1] == "0" for k in cells)
+    assert "No recording raises a warning with the defaults" in text
+    assert [c.warnings for c in report.cases] == [0] * len(cells)
+
+
+def test_bench_section_says_which_recordings_it_did_not_find(tmp_path):
+    from tiltlink.bench.crosscheck_report import bench_crosscheck
+
+    report = bench_crosscheck(tmp_path, px4_log=tmp_path / "none.ulg", broad_dir=tmp_path / "no-broad")
+    text = (tmp_path / "report.md").read_text(encoding="utf-8")
+    assert report.cases == [] and "Not found, so not in the table: the PX4 log" in text and "no-broad" in text
+    assert "No recording raises" not in text and ".png" not in text

@@ -156,6 +156,9 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
     report.elapsed_s = time.perf_counter() - started
     _plots(report, out)
     (out / "report.md").write_text(render(report), encoding="utf-8")
+    from tiltlink.bench.crosscheck_report import bench_crosscheck  # (pyulog, h5py: the bench extra)
+
+    bench_crosscheck(out, stream=stream)  # its section (the PX4 log against EKF2, BROAD) after the rest
     say(f"\nwrote {out / 'report.md'} ({report.elapsed_s:.0f} s)\n")
     return report
 

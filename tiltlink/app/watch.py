@@ -5,14 +5,17 @@ vehicle where tiltlink shares the autopilot's system id it would show the autopi
 Instead every message is taken raw (MAVSDK's MavlinkDirect plugin, one subscription per system),
 with its source component, and a component counts as tiltlink when its HEARTBEAT has type
 ONBOARD_CONTROLLER and autopilot INVALID (what tiltlink sends). Only those components' ATTITUDE,
-NAMED_VALUE_FLOAT TILT_PITCH/TILT_ROLL, STATUSTEXT and HEARTBEAT are shown; everything else is
-listed as "not tiltlink".
+NAMED_VALUE_FLOAT TILT_PITCH/TILT_ROLL/TILT_DIFF, STATUSTEXT and HEARTBEAT are shown as tiltlink's.
+The autopilot (as tiltlink/mavlink/autopilot.py identifies it: a HEARTBEAT with a real autopilot
+type, component 1 preferred) is shown beside it, labelled as the autopilot's, for the cross-check
+(issue 20); everything else is listed as "not tiltlink".
 
 Shown per component: aeronautical roll/pitch (ATTITUDE) and the paper's full-range roll/pitch
-(TILT_ROLL/TILT_PITCH), a text attitude indicator, the ATTITUDE rate against the output rate
-(TILT_RATE_HZ, read once with PARAM_REQUEST_READ) and the share of ticks not published (rejected
-by eq. 13, or lost on the link), link state (time since the last HEARTBEAT), sensor state
-(HEARTBEAT system_status), and the last STATUSTEXTs.
+(TILT_ROLL/TILT_PITCH), the autopilot's roll/pitch (its ATTITUDE) and tiltlink's difference to it
+(TILT_DIFF, with its age: tiltlink sends it only while it compares), a text attitude indicator,
+the ATTITUDE rate against the output rate (TILT_RATE_HZ, read once with PARAM_REQUEST_READ) and
+the share of ticks not published (rejected by eq. 13, or lost on the link), link state (time
+since the last HEARTBEAT), sensor state (HEARTBEAT system_status), and the last STATUSTEXTs.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import numpy as np
 
 from tiltlink.config import RerunSettings
 from tiltlink.errors import InputError, OutputError
+from tiltlink.mavlink.autopilot import AutopilotState
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +44,8 @@ MAV_STATE_ACTIVE = 4
 LINK_LOST_AFTER_S = 3.0  # no HEARTBEAT for this long: the link is shown as lost
 RATE_WINDOW_S = 2.0  # ATTITUDE rate and not-published share over this window
 STATUSTEXTS_SHOWN = 4
+DIFF_WAIT_S = 3.0  # --once beside an autopilot: waits this long after tiltlink's first ATTITUDE for a TILT_DIFF
+DIFF_STALE_S = 2.0  # TILT_DIFF comes at 1-5 Hz while tiltlink compares: older than this, it is not comparing now
 _GCS_SYSTEM_ID = 245  # MAVSDK's ground-station ids
 _GCS_COMPONENT_ID = 190
 
@@ -86,6 +92,10 @@ class ComponentState:
     vibration_m_s2: tuple[float, float, float] | None = None  # VIBRATION x, y, z (issue 8)
     clipping: int | None = None  # VIBRATION clipping_0: samples at the rails since tiltlink started
     vibration_s: float | None = None  # when the last VIBRATION came
+    is_autopilot: bool = False  # its HEARTBEAT made it its system's autopilot (tiltlink/mavlink/autopilot.py)
+    attitude_s: float | None = None  # when the last ATTITUDE came (host clock)
+    tilt_diff_deg: float | None = None  # NAMED_VALUE_FLOAT TILT_DIFF: tiltlink's tilt against the autopilot's
+    tilt_diff_s: float | None = None  # when it came
 
     @property
     def is_tiltlink(self) -> bool:
@@ -112,7 +122,8 @@ class Watch:
         self._lock = threading.Lock()
         self._clock = clock
         self.components: dict[tuple[int, int], ComponentState] = {}
-        self.listeners: list[Any] = []  # called with (state, message name, fields) for tiltlink components
+        self._autopilots: dict[int, AutopilotState] = {}  # by system id
+        self.listeners: list[Any] = []  # called with (state, name, fields, arrival s): tiltlink and autopilot
 
     def on_message(self, name: str, system_id: int, component_id: int, fields: dict[str, Any]) -> None:
         now = self._clock()
@@ -121,25 +132,44 @@ class Watch:
             state = self.components.get(key)
             if state is None:
                 state = self.components[key] = ComponentState(system_id, component_id)
+            t_ns = round(now * 1e9)
             if name == "HEARTBEAT":
                 state.mav_type = int(fields.get("type", -1))
                 state.autopilot = int(fields.get("autopilot", -1))
                 state.system_status = int(fields.get("system_status", 0))
                 state.last_heartbeat_s = now
+                autopilots = self._autopilots.setdefault(system_id, AutopilotState(system_id))
+                autopilots.heartbeat(
+                    system_id, component_id, state.mav_type, state.autopilot, int(fields.get("base_mode", 0)), t_ns
+                )
+                for other in self.components.values():
+                    if other.system_id == system_id:
+                        other.is_autopilot = autopilots.is_autopilot(system_id, other.component_id, t_ns)
                 return
             if name == "STATUSTEXT":  # kept for every component: tiltlink's first one precedes its HEARTBEAT
                 state.statustexts.append(str(fields.get("text", "")).rstrip("\x00"))
-            if not state.is_tiltlink:
-                return  # the autopilot's ATTITUDE (or anyone else's) is never shown as tiltlink's
-            if name == "ATTITUDE":
+            if state.is_autopilot and not state.is_tiltlink:
+                if name != "ATTITUDE":
+                    return
+                state.roll_rad = float(fields["roll"])  # shown as the autopilot's, never as tiltlink's
+                state.pitch_rad = float(fields["pitch"])
+                state.time_boot_ms = int(fields["time_boot_ms"])
+                state.attitude_s = now
+            elif not state.is_tiltlink:
+                return  # anyone else's ATTITUDE is never shown
+            elif name == "ATTITUDE":
                 state.roll_rad = float(fields["roll"])
                 state.pitch_rad = float(fields["pitch"])
                 state.time_boot_ms = int(fields["time_boot_ms"])
+                state.attitude_s = now
                 state.attitude_times_s.append(now)
                 if state.first_attitude_s is None:
                     state.first_attitude_s = now
                 while state.attitude_times_s and now - state.attitude_times_s[0] > RATE_WINDOW_S:
                     state.attitude_times_s.popleft()
+            elif name == "NAMED_VALUE_FLOAT" and str(fields.get("name", "")).rstrip("\x00") == "TILT_DIFF":
+                state.tilt_diff_deg = float(fields["value"])
+                state.tilt_diff_s = now
             elif name == "NAMED_VALUE_FLOAT" and str(fields.get("name", "")).startswith("TILT_"):
                 state.full_range_deg[str(fields["name"])] = float(fields["value"])
             elif name == "VIBRATION":
@@ -150,7 +180,7 @@ class Watch:
                 state.output_rate_hz = float(fields["param_value"])
             listeners = list(self.listeners)
         for listener in listeners:
-            listener(state, name, fields)
+            listener(state, name, fields, now)
 
     def should_ask_rate(self, key: tuple[int, int], every_s: float = 1.0) -> bool:
         """True (and noted) when TILT_RATE_HZ is unknown and was not asked for within every_s."""
@@ -214,6 +244,39 @@ def _deg(value: float | None) -> str:
     return "    ---" if value is None else f"{math.degrees(value):+7.2f}"
 
 
+def autopilot_of(tiltlink: ComponentState, states: list[ComponentState]) -> ComponentState | None:
+    """The autopilot a tiltlink component compares with: its own system's, else the only one heard."""
+    autopilots = [s for s in states if s.is_autopilot and not s.is_tiltlink]
+    same = [s for s in autopilots if s.system_id == tiltlink.system_id]
+    if same:
+        return same[0]
+    return autopilots[0] if len(autopilots) == 1 else None
+
+
+def _age(now_s: float, then_s: float | None) -> str:
+    return "" if then_s is None else f"  ({now_s - then_s:.1f} s ago)"
+
+
+def crosscheck_lines(s: ComponentState, autopilot: ComponentState | None, now_s: float) -> list[str]:
+    """The autopilot's attitude (its ATTITUDE, as its own) and tiltlink's TILT_DIFF to it, with their ages."""
+    if autopilot is None:
+        lines = [f"  autopilot (ATTITUDE)     ---  (no autopilot HEARTBEAT heard on system {s.system_id})"]
+    else:
+        heard = autopilot.last_heartbeat_s is not None and now_s - autopilot.last_heartbeat_s <= LINK_LOST_AFTER_S
+        where = f"system {autopilot.system_id} component {autopilot.component_id}"
+        lines = [
+            f"  autopilot (ATTITUDE)     roll {_deg(autopilot.roll_rad)} deg  pitch {_deg(autopilot.pitch_rad)} deg"
+            f"  ({where}{'' if heard else ', link LOST'})" + _age(now_s, autopilot.attitude_s)
+        ]
+    if s.tilt_diff_deg is None:
+        lines.append("  difference (TILT_DIFF)       ---  (not sent: no valid tick beside a fresh autopilot ATTITUDE)")
+    else:
+        age = now_s - (s.tilt_diff_s if s.tilt_diff_s is not None else now_s)
+        state = "" if age <= DIFF_STALE_S else ", STALE: not comparing now"
+        lines.append(f"  difference (TILT_DIFF)   {s.tilt_diff_deg:7.2f} deg  ({age:.1f} s ago{state})")
+    return lines
+
+
 def render(states: list[ComponentState], now_s: float, where: str) -> str:
     """The snapshot text: one block per tiltlink component, then the components that are not tiltlink."""
     tiltlinks = [s for s in states if s.is_tiltlink]
@@ -246,6 +309,7 @@ def render(states: list[ComponentState], now_s: float, where: str) -> str:
             + ("    ---" if fr_pitch is None else f"{fr_pitch:+7.2f}")
             + " deg"
         )
+        lines.extend(crosscheck_lines(s, autopilot_of(s, states), now_s))
         if s.vibration_m_s2 is None:
             lines.append("  VIBRATION                ---  (tiltlink sends it with [mavlink] vibration_hz > 0)")
         else:
@@ -261,7 +325,7 @@ def render(states: list[ComponentState], now_s: float, where: str) -> str:
     for s in others:
         lines.append(
             f"not tiltlink: system {s.system_id} component {s.component_id} (HEARTBEAT type {s.mav_type}, "
-            f"autopilot {s.autopilot})"
+            f"autopilot {s.autopilot})" + (": the autopilot" if s.is_autopilot else "")
         )
     return "\n".join(lines) + "\n"
 
@@ -351,7 +415,13 @@ def _mavsdk_log(level: Any, message: str, file: str | None, line: int) -> bool:
 
 
 class _RerunStream:
-    """--rerun: what the first tiltlink component sends, as ticks on tiltlink's own entity paths (live)."""
+    """--rerun: what the first tiltlink component sends, as ticks on tiltlink's own entity paths (live),
+    with the autopilot's ATTITUDE (angles/autopilot/) and TILT_DIFF (crosscheck/difference_deg).
+
+    Both on tiltlink's clock (its time_boot_ms): the autopilot's ATTITUDE is placed by its arrival,
+    less tiltlink's boot time on the host clock (the smallest arrival - time_boot_ms of its ATTITUDE
+    seen, so one link delay early at most).
+    """
 
     def __init__(self, settings: RerunSettings | None = None) -> None:
         from tiltlink.rerun.logger import RerunLogger
@@ -359,15 +429,28 @@ class _RerunStream:
         self._logger = RerunLogger(settings or RerunSettings(sink="live"), recording_name="tiltlink-watch")
         self._logger.open()
         self._key: tuple[int, int] | None = None
+        self._autopilot_key: tuple[int, int] | None = None
+        self._boot_ns: int | None = None  # tiltlink's time_boot 0 on the host clock
 
-    def __call__(self, state: ComponentState, name: str, fields: dict[str, Any]) -> None:
+    def __call__(self, state: ComponentState, name: str, fields: dict[str, Any], arrival_s: float) -> None:
+        key = (state.system_id, state.component_id)
+        if state.is_autopilot and not state.is_tiltlink:
+            if name == "ATTITUDE":
+                self._autopilot_attitude(key, fields, arrival_s)
+            return
+        if name == "NAMED_VALUE_FLOAT" and key == self._key and str(fields.get("name", "")).startswith("TILT_DIFF"):
+            nan = np.full(1, np.nan)
+            t_ns = np.array([int(fields["time_boot_ms"]) * 1_000_000], dtype=np.int64)
+            self._logger.log_crosscheck(t_ns, 0, nan, nan, np.array([float(fields["value"])]))
+            return
         if name != "ATTITUDE":
             return
-        key = (state.system_id, state.component_id)
         if self._key is None:
             self._key = key
         if key != self._key:
             return
+        boot_ns = round(arrival_s * 1e9) - int(fields["time_boot_ms"]) * 1_000_000
+        self._boot_ns = boot_ns if self._boot_ns is None else min(self._boot_ns, boot_ns)
         from tiltlink.core import tilt
         from tiltlink.samples import BlockResult, SampleBlock, TickBatch
 
@@ -395,8 +478,30 @@ class _RerunStream:
         empty = SampleBlock(np.zeros(0, np.int64), np.zeros((0, 3)))
         self._logger.log(BlockResult(empty, np.zeros((0, 3)), np.zeros((0, 3)), ticks), epoch_ns=0)
 
+    def _autopilot_attitude(self, key: tuple[int, int], fields: dict[str, Any], arrival_s: float) -> None:
+        """The autopilot's ATTITUDE at its arrival on tiltlink's clock (once tiltlink's ATTITUDE gave the offset)."""
+        if self._key is None or self._boot_ns is None:
+            return
+        if self._autopilot_key is None or (self._autopilot_key[0] != self._key[0] and key[0] == self._key[0]):
+            self._autopilot_key = key  # its own system's autopilot preferred
+        if key != self._autopilot_key:
+            return
+        t_ns = np.array([round(arrival_s * 1e9) - self._boot_ns], dtype=np.int64)
+        roll, pitch = (np.array([math.degrees(float(fields[f]))]) for f in ("roll", "pitch"))
+        self._logger.log_crosscheck(t_ns, 0, roll, pitch, np.full(1, np.nan))
+
     def close(self) -> None:
         self._logger.close()
+
+
+def _ready(s: ComponentState, states: list[ComponentState], now_s: float) -> bool:
+    """--once: a second of ATTITUDE and the output rate; beside an autopilot, its ATTITUDE and a TILT_DIFF too."""
+    if s.first_attitude_s is None or now_s - s.first_attitude_s < 1.0 or not s.output_rate_hz:
+        return False
+    autopilot = autopilot_of(s, states)
+    if autopilot is None or s.tilt_diff_deg is not None:
+        return True
+    return now_s - s.first_attitude_s >= DIFF_WAIT_S  # tiltlink may not hear that autopilot: not for ever
 
 
 def watch(
@@ -410,7 +515,8 @@ def watch(
     refresh_s: float = 0.5,
 ) -> int:
     """Runs the view. --once: waits until every tiltlink component heard has sent a second of ATTITUDE
-    (or timeout_s passes), prints one snapshot and returns 0, or 1 when no tiltlink component was heard."""
+    (and, beside an autopilot, a TILT_DIFF), or timeout_s passes; prints one snapshot and returns 0,
+    or 1 when no tiltlink component was heard."""
     url = mavsdk_url(connect)
     stop = stop or threading.Event()
     state = Watch()
@@ -427,10 +533,7 @@ def watch(
             if once:
                 snapshot = state.snapshot()
                 tiltlinks = [s for s in snapshot if s.is_tiltlink]
-                ready = tiltlinks and all(
-                    s.first_attitude_s is not None and now - s.first_attitude_s >= 1.0 and s.output_rate_hz
-                    for s in tiltlinks
-                )
+                ready = tiltlinks and all(_ready(s, snapshot, now) for s in tiltlinks)
                 if ready or now - start >= timeout_s:
                     out.write(render(snapshot, now, url))
                     out.flush()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +133,11 @@ def test_bench_section_tabulates_every_recording_and_plots_the_px4_log_against_e
     assert all(cells[k][-1] == "0" for k in cells)
     assert "No recording raises a warning with the defaults" in text
     assert [c.warnings for c in report.cases] == [0] * len(cells)
+    assert "| warn_deg | hold_s | half A | PX4 |" in text  # the slices: 02 and 16 are both in half A
+    assert f"| {DEFAULTS.warn_deg:g} | {DEFAULTS.hold_s:g} | 0 of 2 | 0 of 1 |" in text  # as the defaults' run
+    px4_case = next(c for c in report.cases if c.group == "PX4")
+    strict = dataclasses.replace(DEFAULTS, warn_deg=0.02, hold_s=0.2)  # below EKF2's 0.05 deg median
+    assert px4_case.warnings_with(strict) > 0 and px4_case.warnings_with(DEFAULTS) == 0  # the sweep's re-run warns
 
 
 def test_bench_section_says_which_recordings_it_did_not_find(tmp_path):

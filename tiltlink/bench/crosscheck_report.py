@@ -10,8 +10,9 @@ and the valid ticks marked.
 
 from __future__ import annotations
 
+import dataclasses
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
@@ -19,12 +20,16 @@ import numpy as np
 
 from tiltlink.bench import broad
 from tiltlink.bench.broad_report import HALF_A, HALF_B
-from tiltlink.bench.crosscheck import DifferenceFigures, crosscheck_broad
+from tiltlink.bench.crosscheck import DifferenceFigures, broad_attitude, crosscheck_broad
 from tiltlink.config import Config, CrosscheckSettings
+from tiltlink.core.crosscheck import crosscheck_recorded
 from tiltlink.core.tilt import mav_roll_pitch_rad
 
 SECTION = "## Cross-check against the autopilot's attitude (real recordings)"
 PX4_PLOT = "crosscheck_px4_ekf2.png"
+SWEEP_WARN_DEG = (0.5, 1.0, 2.0, 5.0)  # [crosscheck] warn_deg tried: how much margin the defaults keep
+SWEEP_HOLD_S = (0.5, 2.0)  # ... with each of these hold_s
+GROUPS = ("half A", "half B", "PX4")  # choose on half A, check on half B; PX4 a separate check
 
 
 @dataclass(frozen=True)
@@ -37,6 +42,11 @@ class RecordingCase:
     figures: DifferenceFigures
     warnings: int
     events: tuple[str, ...]  # the STATUSTEXTs the cross-check would have sent
+    streams: tuple[np.ndarray, ...] = field(default=(), repr=False, compare=False)  # crosscheck_recorded's inputs
+
+    def warnings_with(self, settings: CrosscheckSettings) -> int:
+        """The warnings the same two streams raise with other settings."""
+        return crosscheck_recorded(settings, *self.streams)[1].counters.warnings
 
 
 @dataclass
@@ -46,6 +56,8 @@ class CrosscheckReport:
     px4_run: object | None = None  # tiltlink.bench.px4.Px4Run, for the plot
     px4_log: object | None = None  # tiltlink.bench.px4.Px4Log
     missing: tuple[str, ...] = ()  # recordings not found (said so in the section)
+    sweep: list[tuple[float, float, dict[str, tuple[int, int]]]] = field(default_factory=list)
+    # (warn_deg, hold_s, {group: (recordings that warn, recordings)})
 
 
 def shared_data_dir() -> Path | None:
@@ -69,9 +81,10 @@ def _group(key: str) -> str:
 
 
 def run_crosscheck(
-    px4_log: Path | None, broad_dir: Path | None, settings: CrosscheckSettings | None = None
+    px4_log: Path | None, broad_dir: Path | None, settings: CrosscheckSettings | None = None, *, sweep: bool = True
 ) -> CrosscheckReport:
-    """The PX4 log (if given and present) and every BROAD trial of broad_dir (if present) through the cross-check."""
+    """The PX4 log (if given and present) and every BROAD trial of broad_dir (if present) through the cross-check;
+    with ``sweep``, the warnings of other warn_deg and hold_s too."""
     settings = settings or Config().crosscheck
     report = CrosscheckReport(settings, [])
     missing = []
@@ -84,9 +97,9 @@ def run_crosscheck(
         run = px4.run_px4(log, settings=settings)
         events = tuple(e.text for e in run.crosscheck.events)
         figures = DifferenceFigures.of(run.crosscheck, settings.warn_deg)
-        report.cases.append(
-            RecordingCase(f"PX4 {log.name}", "EKF2", "PX4", figures, run.checker.counters.warnings, events)
-        )
+        streams = (log.attitude_t_ns, log.roll_rad, log.pitch_rad, run.tick_t_ns, run.m_tilt, run.valid)
+        warnings = run.checker.counters.warnings
+        report.cases.append(RecordingCase(f"PX4 {log.name}", "EKF2", "PX4", figures, warnings, events, streams))
         report.px4_run, report.px4_log = run, log
     else:
         missing.append(f"the PX4 log ({px4_log})")
@@ -98,15 +111,34 @@ def run_crosscheck(
         missing.append(f"the BROAD trials ({broad_dir})")
     for path in files:
         trial = broad.read_broad(path)
-        out, checker, _ = crosscheck_broad(trial, broad.run_pipeline(trial), settings)
+        run = broad.run_pipeline(trial)
+        out, checker, _ = crosscheck_broad(trial, run, settings)
         figures = DifferenceFigures.of(out, settings.warn_deg)
         events = tuple(e.text for e in out.events)
-        name = f"BROAD {trial.name}"
+        streams = (*broad_attitude(trial), trial.t_ns[run.sample_index], run.gravity, run.valid)
+        group, warnings = _group(trial.name[:2]), checker.counters.warnings
         report.cases.append(
-            RecordingCase(name, "optical truth", _group(trial.name[:2]), figures, checker.counters.warnings, events)
+            RecordingCase(f"BROAD {trial.name}", "optical truth", group, figures, warnings, events, streams)
         )
     report.missing = tuple(missing)
+    if sweep:
+        report.sweep = sweep_settings(report)
     return report
+
+
+def sweep_settings(report: CrosscheckReport) -> list[tuple[float, float, dict[str, tuple[int, int]]]]:
+    """For each warn_deg x hold_s of the sweep (other settings as given): per set, how many recordings warn."""
+    out = []
+    for warn_deg in SWEEP_WARN_DEG:
+        for hold_s in SWEEP_HOLD_S:
+            settings = dataclasses.replace(report.settings, warn_deg=warn_deg, hold_s=hold_s)
+            counts = {}
+            for group in GROUPS:
+                cases = [c for c in report.cases if c.group == group]
+                if cases:
+                    counts[group] = (sum(c.warnings_with(settings) > 0 for c in cases), len(cases))
+            out.append((warn_deg, hold_s, counts))
+    return out
 
 
 def _deg(x: float) -> str:
@@ -149,8 +181,42 @@ def render_section(report: CrosscheckReport, plots: list[str]) -> str:
         lines += _margin_lines(report)
     elif report.cases:
         lines += _margin_lines(report)
+    lines += _sweep_lines(report)
     lines += [f"![{name}]({name})" for name in plots]
     return "\n".join(lines) + "\n"
+
+
+def _sweep_lines(report: CrosscheckReport) -> list[str]:
+    """The sweep as a table (recordings that warn, of those in the set), and the lowest warn_deg without a
+    warning on half A at the default hold_s, checked on half B and PX4."""
+    if not report.sweep:
+        return []
+    groups = [g for g in GROUPS if g in report.sweep[0][2]]
+    lines = [
+        "Recordings that would warn with other settings (of the recordings in the set):",
+        "",
+        "| warn_deg | hold_s | " + " | ".join(groups) + " |",
+        "|" + "---|" * (2 + len(groups)),
+    ]
+    for warn_deg, hold_s, counts in report.sweep:
+        cells = [f"{counts[g][0]} of {counts[g][1]}" for g in groups]
+        lines.append(f"| {warn_deg:g} | {hold_s:g} | " + " | ".join(cells) + " |")
+    lines.append("")
+    hold = report.settings.hold_s
+    at_hold = [(w, counts) for w, h, counts in report.sweep if h == hold]
+    quiet_a = [w for w, counts in at_hold if counts.get("half A", (1, 1))[0] == 0]
+    if quiet_a:
+        lowest = min(quiet_a)
+        counts = dict(at_hold)[lowest]
+        checked = ", ".join(f"{g} {counts[g][0]} of {counts[g][1]} warn" for g in groups if g != "half A")
+        lines += [
+            f"Chosen on half A: the lowest warn_deg tried without a warning at hold_s = {hold:g} s is {lowest:g}°;",
+            f"checked with it: {checked}. That is the defaults' margin, not a proposal: these",
+            "references are near-truth (a real EKF adds its own error), and the recordings' disagreements are",
+            "short, so hold_s is what keeps them quiet.",
+            "",
+        ]
+    return lines
 
 
 def _margin_lines(report: CrosscheckReport) -> list[str]:

@@ -334,7 +334,7 @@ def test_watch_once_shows_both_attitudes_and_the_difference_of_a_real_run_beside
             stderr=log,
             cwd=tmp_path,
         )
-    next_heartbeat_s = 0.0
+    next_heartbeat_s = next_attitude_s = 0.0
     try:
         while watch.poll() is None and run.poll() is None:
             peer.pump()
@@ -342,10 +342,11 @@ def test_watch_once_shows_both_attitudes_and_the_difference_of_a_real_run_beside
             if now >= next_heartbeat_s:
                 peer.heartbeat()
                 next_heartbeat_s = now + 0.5
-            boot_ms = round(now * 1000) % 4_000_000_000  # the autopilot's own clock: not tiltlink's
-            peer.send(
-                peer.mav.attitude_encode(boot_ms, math.radians(ap_roll_deg), math.radians(ap_pitch_deg), 0, 0, 0, 0)
-            )
+            if now >= next_attitude_s:  # 50 Hz
+                boot_ms = round(now * 1000) % 4_000_000_000  # the autopilot's own clock: not tiltlink's
+                roll, pitch = math.radians(ap_roll_deg), math.radians(ap_pitch_deg)
+                peer.send(peer.mav.attitude_encode(boot_ms, roll, pitch, 0, 0, 0, 0))
+                next_attitude_s = now + 0.02
         out, err = watch.communicate(timeout=30)
     finally:
         for proc in (watch, run):

@@ -128,10 +128,10 @@ def test_a_10_deg_departure_warns_within_hold_s_and_recovers_when_it_comes_back(
     warnings = [(t, text) for t, text in texts if "differs" in text]
     recoveries = [(t, text) for t, text in texts if "agrees" in text]
     assert len(warnings) == 1 and len(recoveries) == 1, texts
-    # Issue 20 asks for hold_s + 0.5 s. Measured 0.56 s before the motion gate landed, 1.04-1.06 s since (the
-    # recovery still comes hold_s + 0.06 s after the return): an extra ~0.5 s before the warning, not yet
-    # explained. The bound says what holds today; issue 20 stays open on it.
-    assert 1.5 <= warnings[0][0] <= 1.5 + HOLD_S + 1.0, texts
+    # Issue 20: within hold_s + 0.5 s. STATUSTEXT is limited to one a second on the link ([mavlink]
+    # statustext_min_interval_s), so any other STATUSTEXT just before would hold the warning back; none is
+    # due here (the motion gate's start-up window is not a rejection to warn of: tiltlink/app/health.py).
+    assert 1.5 <= warnings[0][0] <= 1.5 + HOLD_S + 0.5, texts
     assert 3.0 <= recoveries[0][0] <= 4.5, texts
 
 

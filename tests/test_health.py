@@ -64,6 +64,24 @@ def test_the_filters_first_rejected_ticks_raise_no_warning():
     assert events == []
 
 
+def test_the_start_up_window_of_starting_ticks_raises_no_warning():
+    # A fresh pipeline with the motion gate: its first second is `starting` (the gate's window filling),
+    # 40 % of a 5 s window at 2.5 s. That is the warm-up, not a rejection: no STATUSTEXT (it used to send
+    # "rejecting 40% (starting)", which held the next STATUSTEXT, e.g. a cross-check warning, for 1 s).
+    health = Health(MavlinkSettings(reject_warn_percent=20.0, reject_window_s=5.0), start_ns=0)
+    events = []
+    for i in range(1, 100):
+        valid = i > 10
+        events += health.update(_ticks([valid] * 5, reason="starting"), i * S // 10)
+    assert events == []
+    assert health.rejected_percent() == 0.0
+    # Other reasons still count: 3 of 5 rejected as norm_high from 10 s on.
+    for i in range(100, 160):
+        events += health.update(_ticks([True, True, False, False, False]), i * S // 10)
+    assert [e.text.split()[::2] for e in events] == [["rejecting", "(norm_high)"]], events
+    assert not health.critical(16 * S)
+
+
 def test_critical_after_no_valid_tick_and_back():
     health = Health(MavlinkSettings(critical_after_s=2.0), start_ns=0)
     assert not health.critical(S)

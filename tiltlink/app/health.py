@@ -3,6 +3,10 @@
 ``Health.update(ticks, now_ns)`` returns the events that happened (rejection rate rising above
 or falling back below the threshold, valid output lost or regained); ``critical(now_ns)`` says
 whether HEARTBEAT should report MAV_STATE_CRITICAL (no valid sample published for a while).
+
+Ticks rejected as ``starting`` (a fresh pipeline: no filtered sample yet, or the motion gate's
+window not yet full once; docs/design.md §3) are its warm-up, not a rejection of the data: they
+are left out of the rejected share (they still count towards ``critical``).
 """
 
 from __future__ import annotations
@@ -55,11 +59,14 @@ class Health:
             n_valid = int(np.count_nonzero(ticks.valid))
             if n_valid:
                 self._last_valid_ns = now_ns
-            self._window.append((now_ns, k, k - n_valid))
-            self._window_ticks += k
-            self._window_rejected += k - n_valid
-            rejected = ticks.reason[~ticks.valid] if n_valid < k else ()
-            self._window_reasons.append(Counter(str(r) for r in rejected) if len(rejected) else None)
+            rejected = ticks.reason[~ticks.valid] if n_valid < k else np.zeros(0, dtype=object)
+            n_starting = int(np.count_nonzero(rejected == "starting"))
+            k_judged, n_rejected = k - n_starting, k - n_valid - n_starting
+            self._window.append((now_ns, k_judged, n_rejected))
+            self._window_ticks += k_judged
+            self._window_rejected += n_rejected
+            reasons = Counter(str(r) for r in rejected if r != "starting") if n_rejected else None
+            self._window_reasons.append(reasons)
         while self._window and now_ns - self._window[0][0] > self._window_ns:
             _, old_k, old_rejected = self._window.popleft()
             self._window_ticks -= old_k

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import fields
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -268,3 +271,38 @@ def test_process_ticks_takes_the_pipelines_tick_batch():
     out = check.process_ticks(ticks)
     np.testing.assert_array_equal(out.t_ns, ticks.t_mono_ns)
     assert out.compared.sum() == ticks.valid.sum() > 40 and np.nanmax(out.difference_deg) < 1e-6
+
+
+def test_the_replays_cross_check_gives_the_streaming_result_on_every_tick_in_order():
+    """tiltlink replay's ReplayCrossCheck (blocks of any size, all ATTITUDEs known): the live result, tick by tick."""
+    from tiltlink.app.replay import ReplayCrossCheck
+    from tiltlink.core.pipeline import _empty_ticks
+
+    tick_t, m, (ap_t, ap_roll, ap_pitch) = _streams(8.0, _departure(2.0, 5.0))
+    keep = (ap_t < 3_000_000_000) | (ap_t > 4_000_000_000)  # a 1 s gap: stale (stale_s = 0.5 s)
+    ap = (ap_t[keep], ap_roll[keep], ap_pitch[keep])
+    valid = np.ones(tick_t.size, bool)
+    valid[100:130] = False
+    live, _ = _run(tick_t, m, ap, valid)
+    base = _empty_ticks()
+    k = tick_t.size
+    ticks = dataclasses.replace(
+        base,
+        **{f.name: np.resize(getattr(base, f.name), (k,) + getattr(base, f.name).shape[1:]) for f in fields(base)},
+    )
+    ticks = dataclasses.replace(ticks, t_mono_ns=tick_t, m_tilt=m, valid=valid, roll_deg=np.arange(k, dtype=float))
+    replay = ReplayCrossCheck(SETTINGS, *ap)
+    pairs = []
+    for start in range(0, k, 37):  # blocks that end anywhere between two ATTITUDEs
+        part = slice(start, start + 37)
+        pairs += replay.ticks(
+            dataclasses.replace(ticks, **{f.name: getattr(ticks, f.name)[part] for f in fields(ticks)})
+        )
+    pairs += replay.finish()
+    order = np.concatenate([t.roll_deg for t, _ in pairs])
+    difference = np.concatenate([d for _, d in pairs])
+    assert np.array_equal(order, np.arange(k))  # every tick once, in order
+    np.testing.assert_array_equal(difference[: len(live)], live.difference_deg)
+    assert np.all(np.isnan(difference[len(live) :]))  # the last ones wait for an ATTITUDE that never comes
+    assert np.isnan(difference[100:130]).all() and np.isnan(difference[(tick_t > 3.1e9) & (tick_t < 3.9e9)]).all()
+    assert np.nanmax(difference) > 9.0

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 import rerun as rr
 from autopilot_peer import AutopilotPeer
@@ -101,7 +102,29 @@ def run(tmp_path_factory):
     for _ in range(20):
         peer.pump()
     peer.close()
-    return {"peer": peer, "returncode": proc.returncode, "stderr": err, "start": start_s, "rrd": rrd}
+    return {
+        "peer": peer,
+        "returncode": proc.returncode,
+        "stderr": err,
+        "start": start_s,
+        "rrd": rrd,
+        "config": config_path,
+    }
+
+
+def _rrd_series(path: Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
+    """(t timeline ns, values (N, K)) of an entity's scalars, in time order (rerun's reader, not tiltlink's)."""
+    times, rows = [], []
+    for chunk in rr.chunk.RrdReader(path).stream():
+        if chunk.entity_path == "/" + entity and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            times.append(batch.column("t").cast(pa.int64()).to_numpy())
+            column = batch.column("Scalars:scalars")
+            rows.append(column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), -1))
+    assert times, f"{entity} not in {path}"
+    t = np.concatenate(times)
+    order = np.argsort(t, kind="stable")
+    return t[order], np.concatenate(rows)[order]
 
 
 def _rrd_values(path: Path, entity: str) -> np.ndarray:
@@ -163,3 +186,50 @@ def test_the_recording_carries_the_autopilots_angles_and_the_difference(run):
     assert len(roll) == len(pitch) > 200 and len(difference) > 200  # 50 Hz ticks over seconds of each phase
     assert np.all(np.isfinite(roll)) and np.all(np.isfinite(difference))
     assert np.median(difference) < 1.0 and abs(np.max(difference) - DEPART_DEG) < 1.0
+
+
+def test_the_recording_holds_the_attitudes_as_heard(run):
+    t, values = _rrd_series(run["rrd"], "autopilot/attitude_rad")
+    assert values.shape[1] == 2 and len(t) > 300  # 50 Hz over most of the run
+    assert np.all(np.diff(t) > 0)
+    departed = values[:, 0] > np.radians(DEPART_DEG / 2)  # the sim's roll is near 0: only the departures
+    assert departed.any() and not departed.all()
+
+
+def test_replay_of_the_recording_recomputes_the_live_difference(run, tmp_path):
+    """`tiltlink replay run.rrd` with the run's config: the same ATTITUDEs at the same arrival times and
+    the same ticks through the same cross-check, so the same difference on every tick compared live.
+
+    The one difference by design: the replay does not know the autopilot's armed state, so the
+    ticks live rejected as `airborne` are valid in the replay, and compared there (the autopilot
+    was fresh). No alignment error is added: the replay uses the recorded arrival times.
+    """
+    out = tmp_path / "replay.csv"
+    new_rrd = tmp_path / "replay.rrd"
+    argv = tiltlink_argv(
+        "replay", str(run["rrd"]), "--out", str(out), "--config", str(run["config"]), "--rrd", str(new_rrd)
+    )
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert rows.dtype.names[-1] == "tilt_diff_deg"
+    replay_t = np.round(rows["time_s"] * 1e9).astype(np.int64)
+    replay_difference = rows["tilt_diff_deg"].astype(np.float64)
+    live_t, live_difference = _rrd_series(run["rrd"], "crosscheck/difference_deg")
+    assert len(live_t) > 200
+    at = np.searchsorted(replay_t, live_t)
+    assert np.array_equal(replay_t[at], live_t)  # every tick compared live is a replayed tick
+    np.testing.assert_allclose(replay_difference[at], live_difference[:, 0], rtol=0, atol=1e-9)
+    assert abs(np.max(replay_difference[at]) - DEPART_DEG) < 1.0  # the departure is in it
+    # Compared in the replay only: the ticks live rejected as airborne (and no other).
+    airborne_t, _ = _rrd_series(run["rrd"], "health/rejected/airborne")
+    extra = np.setdiff1d(replay_t[np.isfinite(replay_difference)], live_t)
+    assert np.all(np.isin(extra, airborne_t)), extra
+    # The new recording: the recorded difference and the replayed one, and the ATTITUDEs to replay it again.
+    recorded_t, recorded = _rrd_series(new_rrd, "recorded/crosscheck/difference_deg")
+    assert np.array_equal(recorded_t, live_t) and np.array_equal(recorded, live_difference)
+    replayed_t, replayed = _rrd_series(new_rrd, "replay/crosscheck/difference_deg")
+    np.testing.assert_allclose(replayed[np.isin(replayed_t, live_t), 0], live_difference[:, 0], rtol=0, atol=1e-9)
+    assert len(_rrd_series(new_rrd, "autopilot/attitude_rad")[0]) == len(
+        _rrd_series(run["rrd"], "autopilot/attitude_rad")[0]
+    )

@@ -15,7 +15,8 @@ from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
-from tiltlink.config import Config
+from tiltlink.config import Config, CrosscheckSettings
+from tiltlink.core.crosscheck import CrossCheck
 from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers.csv_file import CsvSensor
 from tiltlink.errors import InputError, OutputError
@@ -36,6 +37,7 @@ OUTPUT_COLUMNS = (
     "roll_rate_deg_s",
     "pitch_rate_deg_s",
 )
+CROSSCHECK_COLUMN = "tilt_diff_deg"  # after OUTPUT_COLUMNS, when the .rrd holds the autopilot's ATTITUDEs
 STDOUT = "-"  # --out -: the rows go to stdout (logs and warnings stay on stderr)
 _DIAGNOSIS_SAMPLES = 4096  # raw samples kept to name the likely cause when every tick is rejected
 
@@ -60,8 +62,11 @@ def replay(
     (docs/design.md §8) unless ``[gyro] use = "off"``.
     From an .rrd the raw samples are taken at their recorded times (``t_mono_ns``) with the
     recorded sample rate and clipping limits, so the same config gives back the recorded estimate
-    exactly; ``time_s`` is then the recording's ``t`` timeline. ``rrd_out``: also a Rerun recording
-    with the raw samples, the recorded estimate (``recorded/``) and the new one (``replay/``).
+    exactly; ``time_s`` is then the recording's ``t`` timeline. An .rrd that recorded the
+    autopilot's ATTITUDEs (``autopilot/attitude_rad``) is cross-checked again with them
+    (tiltlink/core/crosscheck.py, ``[crosscheck]`` of the config), into the column ``tilt_diff_deg``.
+    ``rrd_out``: also a Rerun recording with the raw samples, the recorded estimate (``recorded/``)
+    and the new one (``replay/``).
     The output appears only when the whole input was read: it is written beside OUT and renamed
     into place, so a malformed input leaves no half-written OUT behind. OUT ``-`` is stdout.
     Ctrl-C (SIGINT) stops at a block boundary: OUT then holds the complete rows so far, NEW.rrd
@@ -76,6 +81,8 @@ def replay(
     rrd = None if rrd_out is None else Path(rrd_out)
     _check_outputs(input_path, out, rrd)
     all_ticks: list[TickBatch] = []
+    differences: list[np.ndarray] = []  # per tick of all_ticks, when cross-checked
+    check: ReplayCrossCheck | None = None
     raw_head: list[np.ndarray] = []  # the first raw samples, for the diagnosis of an all-rejected replay
     with _HeldInterrupts() as interrupts:
         if input_path.suffix.lower() == ".rrd":
@@ -85,7 +92,9 @@ def replay(
             pipeline = Pipeline(config, recording.sample_rate_hz)
             raw_head.append(recording.accel_raw[:_DIAGNOSIS_SAMPLES])
             blocks = _rrd_blocks(recording)
-            rows = _write_csv(pipeline, blocks, out, recording.epoch_ns, all_ticks, interrupts)
+            if recording.autopilot_attitude is not None and config.crosscheck.enabled:
+                check = ReplayCrossCheck(config.crosscheck, *recording.autopilot_attitude)
+            rows = _write_csv(pipeline, blocks, out, recording.epoch_ns, all_ticks, interrupts, check, differences)
         else:
             settings = dataclasses.replace(config.sensor.csv, path=str(input_path))
             driver = CsvSensor(settings, realtime=False)
@@ -110,7 +119,8 @@ def replay(
 
             with interrupts.held():  # a second Ctrl-C must not cut the recording before its footer
                 try:
-                    write_comparison(rrd, recording, _concat_ticks(all_ticks))
+                    difference = np.concatenate(differences) if check is not None and differences else None
+                    write_comparison(rrd, recording, _concat_ticks(all_ticks), difference)
                 except OutputError as exc:  # a path the user gave (exit 2, like --out)
                     raise InputError(str(exc)) from None
         if interrupts.stopped:
@@ -206,8 +216,14 @@ def _write_csv(
     time_origin_ns: int,
     keep: list[TickBatch],
     interrupts: _HeldInterrupts,
+    check: ReplayCrossCheck | None = None,
+    keep_difference: list[np.ndarray] | None = None,
 ) -> int:
-    """Writes the header and a row per tick to OUT (None: stdout); returns the number of rows written."""
+    """Writes the header and a row per tick to OUT (None: stdout); returns the number of rows written.
+
+    With ``check``, each row also has the tick's cross-check difference (``tilt_diff_deg``); a
+    row then waits until its tick is judged (the autopilot's next ATTITUDE).
+    """
     # A device or FIFO (/dev/null, a pipe to another program) is written as it is: renaming a file over it
     # would replace it.
     special = out_path is not None and out_path.exists() and not out_path.is_file()
@@ -218,18 +234,29 @@ def _write_csv(
         target = partial if partial is not None else out_path
         with open(target, "w", encoding="utf-8", newline="") if target is not None else _stdout() as out:
             try:
+                columns = OUTPUT_COLUMNS + ((CROSSCHECK_COLUMN,) if check is not None else ())
                 with interrupts.held():
-                    out.write(",".join(OUTPUT_COLUMNS) + "\n")
+                    out.write(",".join(columns) + "\n")
+
+                def write(ready: list[tuple[TickBatch, np.ndarray | None]]) -> None:
+                    nonlocal rows
+                    for ticks, difference in ready:
+                        shifted = ticks
+                        if time_origin_ns:
+                            shifted = dataclasses.replace(ticks, t_mono_ns=ticks.t_mono_ns - time_origin_ns)
+                        text = format_ticks(shifted, difference)
+                        with interrupts.held():  # the rows of a block are written whole, or not at all
+                            keep.append(ticks)
+                            if difference is not None and keep_difference is not None:
+                                keep_difference.append(difference)
+                            out.write(text)
+                            rows += len(ticks)
+
                 for block in blocks:
                     ticks = pipeline.process(block).ticks
-                    shifted = ticks
-                    if time_origin_ns:
-                        shifted = dataclasses.replace(ticks, t_mono_ns=ticks.t_mono_ns - time_origin_ns)
-                    text = format_ticks(shifted)
-                    with interrupts.held():  # the rows of a block are written whole, or not at all
-                        keep.append(ticks)
-                        out.write(text)
-                        rows += len(ticks)
+                    write(check.ticks(ticks) if check is not None else [(ticks, None)])
+                if check is not None:
+                    write(check.finish())
             except KeyboardInterrupt:
                 interrupts.stopped = True
             except BrokenPipeError:  # --out - into `head`: the reader has what it wanted
@@ -355,14 +382,88 @@ def _recording_of(path: Path, blocks: list[SampleBlock], sample_rate_hz: float) 
     )
 
 
+class ReplayCrossCheck:
+    """The recorded ATTITUDEs and the replayed ticks through the live cross-check (tiltlink/core/crosscheck.py).
+
+    Both are fed as they would have arrived: the ATTITUDEs that arrived up to a tick, then the
+    ticks, in steps of at most ``STEP_NS`` (so that the checker's message buffer never overflows).
+    The same arrival times, the same ticks and the same settings give the live run's difference.
+    """
+
+    STEP_NS = 1_000_000_000
+
+    def __init__(
+        self, settings: CrosscheckSettings, t_ns: np.ndarray, roll_rad: np.ndarray, pitch_rad: np.ndarray
+    ) -> None:
+        self.check = CrossCheck(settings)
+        self._t = np.asarray(t_ns, dtype=np.int64)
+        self._roll, self._pitch = np.asarray(roll_rad, np.float64), np.asarray(pitch_rad, np.float64)
+        self._fed = 0  # ATTITUDEs given to the checker so far
+        self._waiting: list[TickBatch] = []  # ticks given to the checker, not yet judged, in order
+
+    def ticks(self, ticks: TickBatch) -> list[tuple[TickBatch, np.ndarray]]:
+        """A block's ticks in; out the ticks judged now (earlier blocks' too), each with its difference, deg."""
+        ready: list[tuple[TickBatch, np.ndarray]] = []
+        t = ticks.t_mono_ns
+        start = 0
+        while start < len(t):
+            stop = int(np.searchsorted(t, int(t[start]) + self.STEP_NS, side="left"))
+            self._feed_until(int(t[stop - 1]))
+            part = _slice_ticks(ticks, start, stop)
+            self._waiting.append(part)
+            ready += self._take(self.check.process(part.t_mono_ns, part.m_tilt, part.valid).difference_deg)
+            start = stop
+        return ready
+
+    def finish(self) -> list[tuple[TickBatch, np.ndarray]]:
+        """The rest of the ATTITUDEs; ticks still waiting (no ATTITUDE after them) are not compared (NaN)."""
+        self._feed_until(None)
+        ready = self._take(
+            self.check.process(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, bool)).difference_deg
+        )
+        ready += [(batch, np.full(len(batch), np.nan)) for batch in self._waiting if len(batch)]
+        self._waiting = []
+        return ready
+
+    def _feed_until(self, t_ns: int | None) -> None:
+        end = len(self._t) if t_ns is None else int(np.searchsorted(self._t, t_ns, side="right"))
+        if end > self._fed:
+            part = slice(self._fed, end)
+            self.check.attitude(self._t[part], self._roll[part], self._pitch[part])
+            self._fed = end
+
+    def _take(self, difference: np.ndarray) -> list[tuple[TickBatch, np.ndarray]]:
+        """Pairs the judged differences (in tick order) with the oldest waiting ticks."""
+        ready: list[tuple[TickBatch, np.ndarray]] = []
+        done = 0
+        while done < len(difference):
+            batch = self._waiting[0]
+            n = min(len(batch), len(difference) - done)
+            ready.append((_slice_ticks(batch, 0, n), difference[done : done + n]))
+            self._waiting[0] = _slice_ticks(batch, n, len(batch))
+            if not len(self._waiting[0]):
+                self._waiting.pop(0)
+            done += n
+        return ready
+
+
+def _slice_ticks(ticks: TickBatch, start: int, stop: int) -> TickBatch:
+    return TickBatch(
+        **{
+            f.name: None if getattr(ticks, f.name) is None else getattr(ticks, f.name)[start:stop]
+            for f in dataclasses.fields(TickBatch)
+        }
+    )
+
+
 def _concat_ticks(batches: list[TickBatch]) -> TickBatch:
     return TickBatch(
         **{f.name: np.concatenate([getattr(b, f.name) for b in batches]) for f in dataclasses.fields(TickBatch)}
     )
 
 
-def format_ticks(ticks: TickBatch) -> str:
-    """Output-CSV rows (docs/design.md §7) for a batch of ticks."""
+def format_ticks(ticks: TickBatch, difference_deg: np.ndarray | None = None) -> str:
+    """Output-CSV rows (docs/design.md §7) for a batch of ticks; ``difference_deg``: the tilt_diff_deg column."""
     if len(ticks) == 0:
         return ""
     pitch = _numbers(ticks.pitch_deg)
@@ -378,6 +479,8 @@ def format_ticks(ticks: TickBatch) -> str:
         _numbers(np.degrees(ticks.rate_frd_rad_s[:, 0])),
         _numbers(np.degrees(ticks.rate_frd_rad_s[:, 1])),
     ]
+    if difference_deg is not None:
+        columns.append(_numbers(np.asarray(difference_deg, np.float64)))
     return "\n".join(map(",".join, zip(*columns))) + "\n"
 
 

@@ -624,19 +624,20 @@ class _CrossCheckOut:
         if check is None:
             return
         heard = mav.take_autopilot_attitudes()
+        taken = None
         if heard:
-            t_ns, roll_rad, pitch_rad = (np.array(column) for column in zip(*heard))
-            check.attitude(t_ns, roll_rad, pitch_rad)
+            taken = tuple(np.array(column) for column in zip(*heard))  # host ns, roll rad, pitch rad
+            check.attitude(*taken)
         valid = np.zeros(len(ticks), dtype=bool) if hold else ticks.valid
         out = check.process(ticks.t_mono_ns, ticks.m_tilt, valid)
         for event in out.events:
             _announce(mav, rerun, time.monotonic_ns(), Event(event.severity, event.text))
         for t_ns, difference_deg in out.reports:
             mav.send_tilt_diff(t_ns, epoch_ns, difference_deg)
-        if len(out):
+        if len(out) or taken is not None:  # the ATTITUDEs too, so that a replay of the .rrd redoes the cross-check
             with np.errstate(invalid="ignore"):
                 roll, pitch = mav_roll_pitch_rad(out.autopilot_tilt)
-            rerun.log_crosscheck(out.t_ns, epoch_ns, np.degrees(roll), np.degrees(pitch), out.difference_deg)
+            rerun.log_crosscheck(out.t_ns, epoch_ns, np.degrees(roll), np.degrees(pitch), out.difference_deg, taken)
 
 
 def _announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event, lost: str | None = None) -> None:

@@ -301,9 +301,13 @@ class RerunLogger:
         autopilot_roll_deg: np.ndarray,
         autopilot_pitch_deg: np.ndarray,
         difference_deg: np.ndarray,
+        heard: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> None:
-        """Queues judged cross-check ticks (angles/autopilot/, crosscheck/); never blocks, dropped when full."""
-        if self._worker is None or self._closed or not len(t_mono_ns):
+        """Queues judged cross-check ticks (angles/autopilot/, crosscheck/) and the ATTITUDEs taken
+        (``heard``: host arrival ns, roll rad, pitch rad; autopilot/attitude_rad); never blocks, dropped when full."""
+        empty = np.zeros(0)
+        heard_t, heard_roll, heard_pitch = heard if heard is not None else (empty, empty, empty)
+        if self._worker is None or self._closed or not (len(t_mono_ns) or len(heard_t)):
             return
         item = CrossCheckRows(
             np.asarray(t_mono_ns, np.int64).copy(),
@@ -311,6 +315,9 @@ class RerunLogger:
             np.asarray(autopilot_roll_deg, np.float64).copy(),
             np.asarray(autopilot_pitch_deg, np.float64).copy(),
             np.asarray(difference_deg, np.float64).copy(),
+            np.asarray(heard_t, np.int64).copy(),
+            np.asarray(heard_roll, np.float64).copy(),
+            np.asarray(heard_pitch, np.float64).copy(),
         )
         if not self._queue.put(item):
             self._dropped_events += 1

@@ -7,8 +7,10 @@ and writes ``--rrd NEW.rrd`` synchronously (a replay has no real-time path to pr
 What a recording holds (``rerun_log``'s entity paths): ``sensor/raw`` (x, y, z in the driver unit)
 on the timelines ``t`` (duration since the run's epoch) and ``t_mono_ns`` (the exact int64 sample
 times), ``sensor/temp_c`` when the driver has a thermometer, the static ``sensor/info`` (nominal
-sample rate, clipping limits), ``sensor/gyro`` (rad/s, chip axes) when the driver has a gyro, and the
-estimate at ``angles/*``, ``health/norm``.
+sample rate, clipping limits), ``sensor/gyro`` (rad/s, chip axes) when the driver has a gyro, the
+estimate at ``angles/*``, ``health/norm``, and, when an autopilot was heard (issue 20), its
+ATTITUDEs at ``autopilot/attitude_rad`` (roll, pitch at their host arrival times) and the
+cross-check's ``crosscheck/difference_deg``.
 
 A recording its run did not close (SIGKILL, power loss, a full disk) is read as far as it goes:
 it has no footer (rerun then scans the whole file), and its last message may be cut short, which
@@ -44,7 +46,9 @@ ESTIMATE_PATHS = (
     "angles/mav/roll_deg",
     "angles/mav/pitch_deg",
     "health/norm",
+    "crosscheck/difference_deg",
 )
+AUTOPILOT_PATH = "autopilot/attitude_rad"
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,8 @@ class RrdRecording:
     range_high: np.ndarray
     estimates: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # path -> (t_mono_ns, values)
     gyro_rad_s: np.ndarray | None = None  # (N, 3) rad/s, chip axes, when every sample has one
+    # The autopilot's ATTITUDEs the cross-check took: (M,) host arrival ns, (M,) roll rad, (M,) pitch rad
+    autopilot_attitude: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def _column_values(batch: pa.RecordBatch, name: str) -> np.ndarray:
@@ -167,7 +173,7 @@ def read_rrd(path: str | Path) -> RrdRecording:
         raise InputError(f"{path}: no such recording")
     temporal: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     info: dict[str, np.ndarray] = {}
-    wanted = {"/sensor/raw", "/sensor/temp_c", "/sensor/gyro", *("/" + p for p in ESTIMATE_PATHS)}
+    wanted = {"/sensor/raw", "/sensor/temp_c", "/sensor/gyro", "/" + AUTOPILOT_PATH, *("/" + p for p in ESTIMATE_PATHS)}
     try:
         for chunk in _chunks(path):
             entity = chunk.entity_path
@@ -223,6 +229,12 @@ def read_rrd(path: str | Path) -> RrdRecording:
         logger.warning("%s: no sensor/info (older recording): sample rate estimated as %g Hz", path, rate)
     if not rate > 0:
         raise InputError(f"{path}: cannot tell the sample rate (one sample, no sensor/info)")
+    autopilot = gather(AUTOPILOT_PATH)
+    autopilot_attitude = None
+    if autopilot is not None and autopilot[2].shape[1] == 2:
+        autopilot_attitude = (autopilot[0], autopilot[2][:, 0], autopilot[2][:, 1])
+    elif autopilot is not None:
+        logger.warning("%s: %s has no (roll, pitch) pairs: the cross-check is not replayed", path, AUTOPILOT_PATH)
     estimates = {}
     for entity in ESTIMATE_PATHS:
         got = gather(entity)
@@ -239,6 +251,7 @@ def read_rrd(path: str | Path) -> RrdRecording:
         range_high=info.get("range_high", np.full(3, np.inf)),
         estimates=estimates,
         gyro_rad_s=gyro_rad_s,
+        autopilot_attitude=autopilot_attitude,
     )
 
 
@@ -254,14 +267,19 @@ def comparison_blueprint() -> rrb.Blueprint:
             ("angles/mav/roll_deg", "MAVLink roll, deg"),
             ("angles/mav/pitch_deg", "MAVLink pitch, deg"),
             ("health/norm", "|m|"),
+            ("crosscheck/difference_deg", "tilt difference to the autopilot, deg"),
         )
     ]
     return rrb.Blueprint(rrb.Vertical(rrb.TimeSeriesView(origin="sensor/raw", name="raw (driver unit)"), *views))
 
 
-def write_comparison(path: str | Path, recording: RrdRecording, ticks: TickBatch) -> None:
+def write_comparison(
+    path: str | Path, recording: RrdRecording, ticks: TickBatch, difference_deg: np.ndarray | None = None
+) -> None:
     """NEW.rrd: the original raw samples, the recorded estimate under ``recorded/`` and the replayed one
-    under ``replay/``, all on the original timelines (t, t_mono_ns). Raises OutputError naming the file."""
+    under ``replay/``, all on the original timelines (t, t_mono_ns). ``difference_deg`` (per tick, NaN
+    where not compared): the replayed cross-check, with the autopilot's ATTITUDEs kept at
+    ``autopilot/attitude_rad``. Raises OutputError naming the file."""
     path = Path(path)
     rec = rr.RecordingStream("tiltlink-replay")
     try:
@@ -296,6 +314,12 @@ def write_comparison(path: str | Path, recording: RrdRecording, ticks: TickBatch
             ),
             static=True,
         )
+        if recording.autopilot_attitude is not None:
+            heard_t, heard_roll, heard_pitch = recording.autopilot_attitude
+            rec.log(AUTOPILOT_PATH, rr.SeriesLines(names=["autopilot roll, rad", "autopilot pitch, rad"]), static=True)
+            rec.send_columns(
+                AUTOPILOT_PATH, indexes(heard_t), rr.Scalars.columns(scalars=np.stack([heard_roll, heard_pitch], 1))
+            )
         for entity, (t_mono, values) in recording.estimates.items():
             rec.log(f"recorded/{entity}", rr.SeriesLines(names=f"recorded {entity}"), static=True)
             rec.send_columns(f"recorded/{entity}", indexes(t_mono), rr.Scalars.columns(scalars=values))
@@ -307,6 +331,9 @@ def write_comparison(path: str | Path, recording: RrdRecording, ticks: TickBatch
             "angles/mav/pitch_deg": (valid, np.degrees(ticks.mav_pitch_rad)),
             "health/norm": (np.ones_like(valid), ticks.norm),
         }
+        if difference_deg is not None:
+            difference_deg = np.asarray(difference_deg, np.float64)
+            replayed["crosscheck/difference_deg"] = (np.isfinite(difference_deg), difference_deg)
         for entity, (rows, values) in replayed.items():
             rec.log(f"replay/{entity}", rr.SeriesLines(names=f"replay {entity}"), static=True)
             if np.any(rows):
@@ -322,4 +349,4 @@ def write_comparison(path: str | Path, recording: RrdRecording, ticks: TickBatch
         rec.disconnect()
 
 
-__all__ = ["ESTIMATE_PATHS", "RrdRecording", "comparison_blueprint", "read_rrd", "write_comparison"]
+__all__ = ["AUTOPILOT_PATH", "ESTIMATE_PATHS", "RrdRecording", "comparison_blueprint", "read_rrd", "write_comparison"]

@@ -13,8 +13,9 @@ Entity paths (fixed: the replay-from-rrd reader relies on them):
   health/motion_deg (the motion gate's statistic, docs/design.md §3), angles/paper/{pitch,roll}_deg,
   angles/mav/{roll,pitch}_deg, angles/autopilot/{roll,pitch}_deg (the autopilot's ATTITUDE at the
   ticks, interpolated; issue 20), crosscheck/difference_deg (the angle between the two gravity
-  directions on compared ticks), rates/{roll,pitch}_deg_s, world/sensor (Transform3D),
-  world/sensor/gravity (Arrows3D), events (TextLog)
+  directions on compared ticks), autopilot/attitude_rad (roll, pitch: the autopilot's ATTITUDEs
+  as the cross-check took them, at their host arrival times, so that a replay redoes it),
+  rates/{roll,pitch}_deg_s, world/sensor (Transform3D), world/sensor/gravity (Arrows3D), events (TextLog)
 
 All of it is sent as columns (``send_columns``), one call per entity per batch.
 """
@@ -70,6 +71,9 @@ class CrossCheckRows:
     autopilot_roll_deg: np.ndarray  # (K,) NaN where the autopilot was stale
     autopilot_pitch_deg: np.ndarray
     difference_deg: np.ndarray  # (K,) NaN where not compared
+    heard_t_mono_ns: np.ndarray  # (M,) int64: the ATTITUDEs taken since the last rows, host arrival times
+    heard_roll_rad: np.ndarray  # (M,) as received
+    heard_pitch_rad: np.ndarray
 
 
 class ArrowBatch:
@@ -152,6 +156,8 @@ def log_static(rec: rr.RecordingStream) -> None:
     }
     for path, name in styles.items():
         rec.log(path, rr.SeriesLines(names=name), static=True)
+    attitude_names = ["autopilot roll, rad", "autopilot pitch, rad"]
+    rec.log("autopilot/attitude_rad", rr.SeriesLines(names=attitude_names), static=True)
     # 3D: world is the level frame, NED-like (x north/forward at zero yaw, z down); world/sensor
     # is the body (FRD), rotated by the tick quaternion.
     rec.log("world", rr.ViewCoordinates.FRD, static=True)
@@ -212,7 +218,16 @@ class EntityWriter:
         rec.send_columns("vibration/delay_ms", indexes, [scalar_column([v.delay_ms for v in items])])
 
     def crosscheck(self, rec: rr.RecordingStream, items: list[CrossCheckRows]) -> None:
-        """angles/autopilot/{roll,pitch}_deg where the autopilot was fresh, crosscheck/difference_deg where compared."""
+        """angles/autopilot/{roll,pitch}_deg where the autopilot was fresh, crosscheck/difference_deg where compared,
+        autopilot/attitude_rad the ATTITUDEs taken."""
+        heard_t = np.concatenate([c.heard_t_mono_ns for c in items])
+        if len(heard_t):
+            heard_epoch = np.concatenate([np.full(len(c.heard_t_mono_ns), c.epoch_ns, np.int64) for c in items])
+            heard = np.stack(
+                [np.concatenate([c.heard_roll_rad for c in items]), np.concatenate([c.heard_pitch_rad for c in items])],
+                axis=1,
+            )
+            rec.send_columns("autopilot/attitude_rad", time_indexes(heard_t, heard_epoch), [scalar_column(heard)])
         t_mono = np.concatenate([c.t_mono_ns for c in items])
         epoch = np.concatenate([np.full(len(c.t_mono_ns), c.epoch_ns, dtype=np.int64) for c in items])
         roll = np.concatenate([c.autopilot_roll_deg for c in items])

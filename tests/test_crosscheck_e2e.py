@@ -233,3 +233,13 @@ def test_replay_of_the_recording_recomputes_the_live_difference(run, tmp_path):
     assert len(_rrd_series(new_rrd, "autopilot/attitude_rad")[0]) == len(
         _rrd_series(run["rrd"], "autopilot/attitude_rad")[0]
     )
+
+
+def test_replay_with_the_cross_check_off_has_no_difference_column(run, tmp_path):
+    config = tmp_path / "off.toml"
+    config.write_text("[crosscheck]\nenabled = false\n")
+    out = tmp_path / "replay.csv"
+    argv = tiltlink_argv("replay", str(run["rrd"]), "--out", str(out), "--config", str(config))
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert out.read_text().splitlines()[0].split(",")[-1] == "pitch_rate_deg_s"

@@ -109,7 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_calibrate_arguments(calibrate)
     bench = sub.add_parser("bench", help="accuracy against two baselines, throughput, streaming cost; writes report.md")
-    bench.add_argument("--quick", action="store_true", help="short scenarios and runs (under a minute, for CI)")
+    bench.add_argument(
+        "--quick",
+        action="store_true",
+        help="short scenarios and runs (under a minute, for CI); with --broad: a short cost run",
+    )
     bench.add_argument("--out", metavar="DIR", default="bench", help="folder for report.md and plots (default: bench)")
     bench.add_argument("--broad", metavar="DIR", help="only the BROAD recordings of DIR (*.hdf5), beside the script")
     sensors = sub.add_parser("sensors", help="list the serial ports, IIO accelerometers and I2C chips found here")
@@ -252,7 +256,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.broad is not None:
         from tiltlink.bench.broad_report import bench_broad
 
-        bench_broad(args.broad, args.out, stream=sys.stdout)
+        bench_broad(args.broad, args.out, quick=args.quick, stream=sys.stdout)
         return EXIT_OK
     try:
         Path(args.out).mkdir(parents=True, exist_ok=True)

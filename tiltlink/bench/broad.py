@@ -1,11 +1,14 @@
 """BROAD recordings (Laidig et al., *Data* 6(7):72, 2021, CC-BY-4.0): read, run, score against optical truth.
 
 A BROAD trial is one HDF5 file as published: ``imu_acc`` (N, 3) m/s² in the IMU frame (+9.81 on z
-lying flat, so mount FLU: the IMU frame is the tilt frame), ``opt_quat`` (N, 4) w, x, y, z from the
-IMU frame to ENU (NaN where tracking was lost), ``movement`` (N,) and the ``sampling_rate`` attribute.
-Truth "up" in the IMU frame is R(q)⁻¹ · (0, 0, 1). The error of a tick is the angle between its
-gravity direction and that vector; a tick is scored against the truth sample it was taken at, and
-counts as moving where ``movement`` is 1 there. h5py (the ``bench`` extra) is imported lazily.
+lying flat, so mount FLU: the IMU frame is the tilt frame), ``imu_gyr`` (N, 3) rad/s in the same
+frame, ``opt_quat`` (N, 4) w, x, y, z from the IMU frame to ENU (NaN where tracking was lost),
+``movement`` (N,) and the ``sampling_rate`` attribute. Truth "up" in the IMU frame is
+R(q)⁻¹ · (0, 0, 1). The error of a tick is the angle between its gravity direction and that vector;
+a tick is scored against the truth sample it was taken at, and counts as moving where ``movement``
+is 1 there. Accel-only ticks are scored on the valid ones (issue 18); a gyro-aided estimator on
+every moving tick, valid or not (issue 19; BROAD's own figure, a group's being the mean over its
+trials), with tiltlink's share valid once converged beside. h5py (the ``bench`` extra) is imported lazily.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ class BroadTrial:
     accel_ms2: np.ndarray  # (N, 3) specific force, IMU frame = tilt frame (FLU)
     up_truth: np.ndarray  # (N, 3) unit "up" in the IMU frame; NaN rows where tracking was lost
     moving: np.ndarray  # (N,) bool, BROAD's movement phase
+    gyro_rad_s: np.ndarray | None = None  # (N, 3) angular rate, IMU frame; None where the file has no imu_gyr
 
     @property
     def t_ns(self) -> np.ndarray:
@@ -76,14 +80,17 @@ def read_broad(path: str | Path) -> BroadTrial:
             quat = np.asarray(f["opt_quat"][()], np.float64)
             moving = np.asarray(f["movement"][()]).astype(bool).reshape(-1)
             rate = float(f.attrs["sampling_rate"])
+            gyro = np.asarray(f["imu_gyr"][()], np.float64) if "imu_gyr" in f else None
     except OSError as exc:
         raise InputError(f"{path}: cannot read as HDF5: {exc}") from exc
     n = len(moving)
     if accel.shape != (n, 3) or quat.shape != (n, 4):
         raise InputError(f"{path}: imu_acc {accel.shape}, opt_quat {quat.shape} and movement ({n},) disagree")
+    if gyro is not None and gyro.shape != (n, 3):
+        raise InputError(f"{path}: imu_gyr {gyro.shape} and imu_acc {accel.shape} disagree")
     if not rate > 0:
         raise InputError(f"{path}: sampling_rate {rate} must be > 0")
-    return BroadTrial(path.stem, rate, accel, up_from_quat_wxyz(quat), moving)
+    return BroadTrial(path.stem, rate, accel, up_from_quat_wxyz(quat), moving, gyro)
 
 
 def broad_config(overrides: dict | None = None) -> Config:
@@ -104,15 +111,21 @@ class TrialRun:
     filtered: np.ndarray | None = None  # (N, 3) the pipeline's low-passed samples (sensor rate), for the gate study
 
 
-def run_pipeline(trial: BroadTrial, config: Config | None = None) -> TrialRun:
-    """The trial through ``tiltlink.core.pipeline.Pipeline`` in blocks, as `replay` feeds it."""
+def run_pipeline(trial: BroadTrial, config: Config | None = None, *, gyro: bool = False) -> TrialRun:
+    """The trial through ``tiltlink.core.pipeline.Pipeline`` in blocks, as `replay` feeds it.
+
+    ``gyro``: the blocks carry the trial's gyro too, so [gyro] use = "auto" fuses it (accel-only without).
+    """
     config = config or broad_config()
+    if gyro and trial.gyro_rad_s is None:
+        raise InputError(f"{trial.name}: no gyro samples (imu_gyr) to fuse")
     pipeline = Pipeline(config, trial.sample_rate_hz)
     t = trial.t_ns
     ticks_t, gravity, valid, filtered = [], [], [], []
     for i in range(0, len(t), _BLOCK_SAMPLES):
         part = slice(i, i + _BLOCK_SAMPLES)
-        result = pipeline.process(SampleBlock(t_mono_ns=t[part], accel_raw=trial.accel_ms2[part]))
+        rates = trial.gyro_rad_s[part] if gyro else None
+        result = pipeline.process(SampleBlock(t_mono_ns=t[part], accel_raw=trial.accel_ms2[part], gyro_rad_s=rates))
         ticks_t.append(result.ticks.t_mono_ns)
         gravity.append(result.ticks.m_tilt)
         valid.append(result.ticks.valid)
@@ -123,6 +136,11 @@ def run_pipeline(trial: BroadTrial, config: Config | None = None) -> TrialRun:
         np.concatenate(valid),
         np.concatenate(filtered),
     )
+
+
+def at_ticks(up_per_sample: np.ndarray, sample_index: np.ndarray) -> TrialRun:
+    """A per-sample estimate (an anchor's) taken at the given ticks; it has no validity: every tick counts."""
+    return TrialRun(sample_index, np.asarray(up_per_sample, np.float64)[sample_index], np.ones(len(sample_index), bool))
 
 
 def run_script(trial: BroadTrial, sample_index: np.ndarray, gate: float = SCRIPT_GATE) -> TrialRun:
@@ -192,3 +210,38 @@ def score(trial: BroadTrial, run: TrialRun, valid: np.ndarray | None = None) -> 
 def pool(scores: list[Scored]) -> Scored:
     """Trials pooled tick by tick."""
     return Scored(*(np.concatenate([getattr(s, name) for s in scores]) for name in ("error_deg", "valid", "moving")))
+
+
+@dataclass(frozen=True)
+class MovingScore:
+    """Issue 19's figure of one trial: the inclination RMSE over every moving tick with truth, valid or not."""
+
+    ticks: int  # moving ticks with truth
+    rmse_deg: float  # NaN when there are none
+    valid_share: float  # of the moving ticks from the first valid tick on (once converged); 1 without validity
+    first_valid_s: float  # time of the first valid tick from the trial's start; NaN if none
+
+    @staticmethod
+    def mean(scores: list[MovingScore]) -> MovingScore:
+        """A group of trials: the mean of their figures (BROAD's averaging), ticks summed."""
+        return MovingScore(
+            sum(s.ticks for s in scores),
+            *(float(np.mean([getattr(s, f) for s in scores])) for f in ("rmse_deg", "valid_share", "first_valid_s")),
+        )
+
+
+def score_moving(trial: BroadTrial, run: TrialRun) -> MovingScore:
+    """Every moving tick of ``run`` against the truth sample it was taken at (issue 19's metric)."""
+    i = run.sample_index
+    error = angle_deg(np.asarray(run.gravity, np.float64), trial.up_truth[i])
+    moving = trial.moving[i] & np.isfinite(error)
+    valid = np.asarray(run.valid, bool)
+    first = int(np.argmax(valid)) if valid.any() else len(valid)
+    converged = moving & (np.arange(len(valid)) >= first)
+    e = error[moving]
+    return MovingScore(
+        ticks=int(moving.sum()),
+        rmse_deg=float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+        valid_share=float(np.mean(valid[converged])) if converged.any() else float("nan"),
+        first_valid_s=float(i[first] / trial.sample_rate_hz) if first < len(valid) else float("nan"),
+    )

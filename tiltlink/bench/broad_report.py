@@ -1,10 +1,13 @@
-"""`tiltlink bench --broad DIR`: tiltlink (defaults) beside the script on BROAD's recordings, report.md and plots.
+"""`tiltlink bench --broad DIR`: tiltlink (defaults) beside the script and the gyro anchors on BROAD, report.md.
 
 Every trial (tiltlink.bench.broad) goes through the real Pipeline with the defaults (the motion gate
 on) and through the twenty-line script on the same samples and ticks. Tables per trial, per half
 (the gate was chosen on half A and checked on half B) and pooled; the issue 18 targets on the pooled
 trials; two plots: one trial's error over time with the valid ticks marked, and availability against
 RMSE of the valid moving ticks for a sweep of tiltlink's motion_max_deg and of the script's |a| gate.
+With the trials' gyro: tiltlink fused (defaults, [gyro] use = "auto") beside VQF, Madgwick, Fusion
+and a complementary filter (tiltlink.bench.anchors) at tiltlink's ticks, the RMSE over every moving
+tick per trial, per half and the mean of the trials; issue 19's targets; the cost per sample of each.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from typing import TextIO
 
 import numpy as np
 
+from tiltlink.bench import anchors as anchor_runs
 from tiltlink.bench import broad
 from tiltlink.errors import InputError
 
@@ -31,6 +35,11 @@ TARGET_MOVING_FAR_OFF = 0.10
 TARGET_MOVING_VALID = 0.05
 TARGET_REST_VALID = 0.95
 TARGET_REST_RMSE_DEG = 0.5
+TARGET_FUSED_RMSE_DEG = 0.7  # issue 19's Done-when: the mean over the trials, every moving tick, defaults
+COST_SAMPLES = 5000  # the cost per sample is timed on this many samples of the first trial ...
+COST_REPEATS = 5  # ... the median of this many runs
+QUICK_COST = (1000, 1)  # --quick: samples, runs
+FUSED = "tiltlink fused"
 
 
 @dataclass
@@ -40,6 +49,7 @@ class TrialResult:
     tiltlink: broad.Scored
     script: broad.Scored
     run: broad.TrialRun  # tiltlink's ticks (the error plot)
+    fused: dict[str, broad.MovingScore] = field(default_factory=dict)  # FUSED and each anchor -> its figure
 
 
 @dataclass
@@ -47,6 +57,12 @@ class BroadReport:
     trials: list[TrialResult]
     sweep: list[tuple[str, float, broad.PhaseScore]] = field(default_factory=list)  # (estimator, setting, moving)
     targets: list[tuple[str, str, bool]] = field(default_factory=list)  # (target, measured, met)
+    estimators: list[str] = field(default_factory=list)  # FUSED and the anchors that ran, the fused table's columns
+    notes: list[str] = field(default_factory=list)  # why an anchor (or the fused table) was left out
+    fused_targets: list[tuple[str, str, bool]] = field(default_factory=list)
+    cost: list[tuple[str, float]] = field(default_factory=list)  # (estimator, median µs per sample)
+    cost_samples: int = 0  # ... timed on this many samples of the first trial
+    cost_repeats: int = 0  # ... the median of this many runs
 
 
 def broad_files(data_dir: str | Path) -> list[Path]:
@@ -87,9 +103,54 @@ def targets(pooled: broad.Scored) -> list[tuple[str, str, bool]]:
     ]
 
 
-def run_broad(data_dir: str | Path, *, sweep: bool = True, stream: TextIO | None = None) -> BroadReport:
-    """Reads, runs and scores every trial of data_dir; with ``sweep`` the availability-vs-RMSE points."""
+def fused_targets(report: BroadReport) -> list[tuple[str, str, bool]]:
+    """Issue 19's Done-when on the mean of the trials."""
+    keys = [r.key for r in report.trials]
+    mean = {e: broad.MovingScore.mean([r.fused[e] for r in report.trials]) for e in report.estimators}
+    fused = mean[FUSED]
+    lowest_valid = min(r.fused[FUSED].valid_share for r in report.trials)
+    out = [
+        (
+            f"mean over the {len(keys)} trials of the RMSE over every moving tick <= {TARGET_FUSED_RMSE_DEG:g}°",
+            f"{fused.rmse_deg:.2f}°",
+            fused.rmse_deg <= TARGET_FUSED_RMSE_DEG,
+        ),
+        (
+            "every moving tick valid once converged, in every trial",
+            f"lowest share {100 * lowest_valid:.2f} %",
+            lowest_valid == 1.0,
+        ),
+    ]
+    vqf = anchor_runs.ANCHORS[0].name
+    if vqf in mean:
+        v = mean[vqf].rmse_deg
+        out.append((f"beats {vqf} on the same ticks", f"{fused.rmse_deg:.2f}° against {v:.2f}°", fused.rmse_deg < v))
+    return out
+
+
+def _score_fused(trial: broad.BroadTrial, runners: list[anchor_runs.Anchor]) -> dict[str, broad.MovingScore]:
+    """tiltlink fused (the defaults with the gyro) and each anchor at tiltlink's ticks."""
+    run = broad.run_pipeline(trial, gyro=True)
+    out = {FUSED: broad.score_moving(trial, run)}
+    for anchor in runners:
+        out[anchor.name] = broad.score_moving(trial, broad.at_ticks(anchor.run(trial), run.sample_index))
+    return out
+
+
+def run_broad(
+    data_dir: str | Path,
+    *,
+    sweep: bool = True,
+    gyro: bool = True,
+    cost_samples: int = COST_SAMPLES,
+    cost_repeats: int = COST_REPEATS,
+    stream: TextIO | None = None,
+) -> BroadReport:
+    """Reads, runs and scores every trial of data_dir; with ``sweep`` the availability-vs-RMSE points; with
+    ``gyro`` tiltlink fused beside the anchors and the cost per sample (the first ``cost_samples`` samples
+    of the first trial, the median of ``cost_repeats`` runs; 0: no cost)."""
     say = stream.write if stream is not None else (lambda _text: None)
+    runners, notes = anchor_runs.available() if gyro else ([], [])
     results = []
     for path in broad_files(data_dir):
         trial = broad.read_broad(path)
@@ -97,9 +158,27 @@ def run_broad(data_dir: str | Path, *, sweep: bool = True, stream: TextIO | None
         script = broad.run_script(trial, run.sample_index)
         key = trial.name[:2]
         results.append(TrialResult(key, trial, broad.score(trial, run), broad.score(trial, script), run))
+        if gyro and trial.gyro_rad_s is not None:
+            results[-1].fused = _score_fused(trial, runners)
         say(f"  {trial.name}: {len(trial.moving)} samples at {trial.sample_rate_hz:g} Hz\n")
-    report = BroadReport(results)
+    report = BroadReport(results, notes=notes)
     report.targets = targets(broad.pool([r.tiltlink for r in results]))
+    if gyro:
+        without = [r.trial.name for r in results if not r.fused]
+        if without:
+            report.notes.append(f"the gyro-aided table is left out: no imu_gyr in {', '.join(without)}")
+        else:
+            report.estimators = [FUSED, *(a.name for a in runners)]
+            report.fused_targets = fused_targets(report)
+            if cost_repeats > 0:
+                first = results[0].trial
+                cut = slice(0, min(cost_samples, len(first.moving)))
+                sample = broad.BroadTrial(
+                    first.name, first.sample_rate_hz, first.accel_ms2[cut], first.up_truth[cut], first.moving[cut],
+                    first.gyro_rad_s[cut],
+                )  # fmt: skip
+                report.cost = anchor_runs.cost_per_sample(sample, runners, cost_repeats)
+                report.cost_samples, report.cost_repeats = cut.stop, cost_repeats
     if sweep:
         for max_deg in GATE_SWEEP_DEG:
             config = broad.broad_config({"validity": {"motion_max_deg": max_deg}})
@@ -122,6 +201,55 @@ def _row(name: str, estimator: str, s: broad.Scored) -> str:
 
     cells = [name, estimator, pct(m.valid_share), deg(m.rmse_deg), pct(m.far_off_share), pct(r.valid_share)]
     return "| " + " | ".join([*cells, deg(r.rmse_deg)]) + " |"
+
+
+def fused_rows(report: BroadReport) -> list[tuple[str, dict[str, broad.MovingScore]]]:
+    """The gyro-aided table's rows: each trial, then each half and the mean of all the trials."""
+    by_key = {r.key: r for r in report.trials}
+    rows = [(r.trial.name, r.fused) for r in report.trials]
+    for name, members in groups([r.key for r in report.trials]).items():
+        label = f"mean of the {len(members)}" if name.startswith("pooled") else name
+        rows.append(
+            (label, {e: broad.MovingScore.mean([by_key[k].fused[e] for k in members]) for e in report.estimators})
+        )
+    return rows
+
+
+def _fused_lines(report: BroadReport) -> list[str]:
+    lines = ["", "### Gyro-aided: tiltlink fused beside the anchors", ""]
+    if report.estimators:
+        lines += [
+            'tiltlink with its defaults and the trials\' gyro (`[gyro] use = "auto"`) beside the anchors on the same',
+            "samples, each anchor with its package's defaults, scored at tiltlink's 50 Hz ticks: the inclination",
+            "RMSE over every moving tick with truth, valid or not (BROAD's figure); a group's figure is the mean",
+            "of its trials'. \"valid\" is tiltlink's share of moving ticks valid from its first valid tick on.",
+            "",
+            "| trial | " + " | ".join([f"{FUSED}: RMSE", f"{FUSED}: valid", *report.estimators[1:]]) + " |",
+            "|" + "---|" * (len(report.estimators) + 2),
+        ]
+        for name, scores in fused_rows(report):
+            bold = name if name in (r.trial.name for r in report.trials) else f"**{name}**"
+            f = scores[FUSED]
+            cells = [bold, f"{f.rmse_deg:.2f}°", f"{100 * f.valid_share:.2f} %"]
+            cells += [f"{scores[e].rmse_deg:.2f}°" for e in report.estimators[1:]]
+            lines.append("| " + " | ".join(cells) + " |")
+    if report.notes:
+        lines += ["", *[f"Skipped: {note}." for note in report.notes]]
+    if report.fused_targets:
+        lines += ["", f"Targets (issue 19, the mean of {len(report.trials)} trials, defaults):", ""]
+        lines += [f"- {'met' if ok else 'NOT met'}: {what} (measured {v})" for what, v, ok in report.fused_targets]
+    if report.cost:
+        lines += [
+            "",
+            f"Cost per sample on the first {report.cost_samples} samples of {report.trials[0].trial.name}: wall time,",
+            f"the median of {report.cost_repeats} runs. Fusion's and Madgwick's figures are mostly Python's: imufusion",
+            "is C called once per sample, ahrs' Madgwick numpy per sample; VQF is C++ over the whole batch.",
+            "",
+            "| estimator | µs per sample |",
+            "|---|---|",
+        ]
+        lines += [f"| {name} | {us:.2f} |" for name, us in report.cost]
+    return lines
 
 
 def render_section(report: BroadReport, plots: list[str]) -> str:
@@ -148,6 +276,8 @@ def render_section(report: BroadReport, plots: list[str]) -> str:
         lines.append(_row("", "the script", broad.pool([by_key[k].script for k in members])))
     lines += ["", f"Targets (issue 18, pooled {len(keys)} trials, defaults):", ""]
     lines += [f"- {'met' if ok else 'NOT met'}: {what} (measured {value})" for what, value, ok in report.targets]
+    if report.estimators or report.notes:
+        lines += _fused_lines(report)
     if report.sweep:
         lines += ["", "Availability against accuracy, moving ticks pooled:", ""]
         lines += ["| estimator | setting | valid | RMSE of valid | > 5° off |", "|---|---|---|---|---|"]
@@ -183,6 +313,26 @@ def print_summary(report: BroadReport, stream: TextIO) -> None:
     stream.write(f"\ntargets (pooled {len(keys)} trials, defaults): {'met' if met else 'not met'}\n")
     for what, value, ok in report.targets:
         stream.write(f"  {'met' if ok else 'NOT met':8} {what}: {value}\n")
+    if report.estimators:
+        stream.write("\ngyro-aided, RMSE over every moving tick, degrees (a group: the mean of its trials)\n")
+        stream.write(f"{'':40} {'tiltlink valid':>15}" + "".join(f" {e:>21}" for e in report.estimators) + "\n")
+        for name, scores in fused_rows(report):
+            stream.write(
+                f"{name:40} {100 * scores[FUSED].valid_share:13.2f} %"
+                + "".join(f" {scores[e].rmse_deg:21.3f}" for e in report.estimators)
+                + "\n"
+            )
+    for note in report.notes:
+        stream.write(f"skipped: {note}\n")
+    if report.fused_targets:
+        met = all(ok for _, _, ok in report.fused_targets)
+        stream.write(f"\ntargets (issue 19, the mean of {len(keys)} trials): {'met' if met else 'not met'}\n")
+        for what, value, ok in report.fused_targets:
+            stream.write(f"  {'met' if ok else 'NOT met':8} {what}: {value}\n")
+    if report.cost:
+        stream.write(f"\ncost per sample, median of {report.cost_repeats} runs on {report.cost_samples} samples:\n")
+        for name, us in report.cost:
+            stream.write(f"  {name:48} {us:8.2f} us\n")
 
 
 def _plots(report: BroadReport, out: Path) -> list[str]:
@@ -234,13 +384,18 @@ def write_section(report_md: Path, section: str) -> None:
     report_md.write_text(text + section, encoding="utf-8")
 
 
-def bench_broad(data_dir: str | Path, out_dir: str | Path, *, stream: TextIO | None = None) -> BroadReport:
-    """Runs the BROAD part: prints the tables and the targets, writes out_dir/report.md's section and the plots."""
+def bench_broad(
+    data_dir: str | Path, out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = None
+) -> BroadReport:
+    """Runs the BROAD part: prints the tables and the targets, writes out_dir/report.md's section and the plots.
+
+    ``quick``: the cost per sample from one short run (QUICK_COST), for CI; the figures are the same."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if stream is not None:
         stream.write(f"BROAD recordings in {data_dir}:\n")
-    report = run_broad(data_dir, stream=stream)
+    samples, repeats = QUICK_COST if quick else (COST_SAMPLES, COST_REPEATS)
+    report = run_broad(data_dir, cost_samples=samples, cost_repeats=repeats, stream=stream)
     names = _plots(report, out)
     write_section(out / "report.md", render_section(report, names))
     if stream is not None:

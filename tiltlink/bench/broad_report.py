@@ -50,6 +50,7 @@ class TrialResult:
     script: broad.Scored
     run: broad.TrialRun  # tiltlink's ticks (the error plot)
     fused: dict[str, broad.MovingScore] = field(default_factory=dict)  # FUSED and each anchor -> its figure
+    fused_run: broad.TrialRun | None = None  # tiltlink fused's ticks (the error plot)
 
 
 @dataclass
@@ -128,13 +129,13 @@ def fused_targets(report: BroadReport) -> list[tuple[str, str, bool]]:
     return out
 
 
-def _score_fused(trial: broad.BroadTrial, runners: list[anchor_runs.Anchor]) -> dict[str, broad.MovingScore]:
+def _score_fused(result: TrialResult, runners: list[anchor_runs.Anchor]) -> None:
     """tiltlink fused (the defaults with the gyro) and each anchor at tiltlink's ticks."""
-    run = broad.run_pipeline(trial, gyro=True)
-    out = {FUSED: broad.score_moving(trial, run)}
+    trial = result.trial
+    result.fused_run = run = broad.run_pipeline(trial, gyro=True)
+    result.fused = {FUSED: broad.score_moving(trial, run)}
     for anchor in runners:
-        out[anchor.name] = broad.score_moving(trial, broad.at_ticks(anchor.run(trial), run.sample_index))
-    return out
+        result.fused[anchor.name] = broad.score_moving(trial, broad.at_ticks(anchor.run(trial), run.sample_index))
 
 
 def run_broad(
@@ -159,7 +160,7 @@ def run_broad(
         key = trial.name[:2]
         results.append(TrialResult(key, trial, broad.score(trial, run), broad.score(trial, script), run))
         if gyro and trial.gyro_rad_s is not None:
-            results[-1].fused = _score_fused(trial, runners)
+            _score_fused(results[-1], runners)
         say(f"  {trial.name}: {len(trial.moving)} samples at {trial.sample_rate_hz:g} Hz\n")
     report = BroadReport(results, notes=notes)
     report.targets = targets(broad.pool([r.tiltlink for r in results]))
@@ -348,6 +349,15 @@ def _plots(report: BroadReport, out: Path) -> list[str]:
     ax.plot(t, chosen.script.error_deg, color="0.7", lw=0.8, label="the script, every tick")
     ax.plot(t, s.error_deg, color="C0", lw=0.8, label="tiltlink, every tick")
     ax.scatter(t[s.valid], s.error_deg[s.valid], s=6, color="C3", zorder=3, label="tiltlink, valid ticks")
+    if chosen.fused_run is not None:
+        fused = broad.score(chosen.trial, chosen.fused_run).error_deg
+        ax.plot(
+            chosen.fused_run.sample_index / chosen.trial.sample_rate_hz,
+            fused,
+            color="C2",
+            lw=0.8,
+            label=f"{FUSED}, every tick",
+        )
     moving = s.moving.astype(float)
     ax.fill_between(t, 0, moving * np.nanmax(np.append(s.error_deg, 1.0)), color="C1", alpha=0.08, label="moving")
     ax.set(xlabel="time, s", ylabel="tilt error, deg", title=f"BROAD {chosen.trial.name}: error of the 50 Hz ticks")

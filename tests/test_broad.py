@@ -295,17 +295,20 @@ def test_an_anchor_that_cannot_run_is_skipped_with_a_note():
 @pytest.mark.long
 @pytest.mark.skipif(not FULL.is_dir(), reason=f"the eight BROAD trials are not in {FULL}")
 def test_the_eight_trials_bench_and_research_script_agree():
-    """The full trials: the bench's fused figures equal the research script's and an independent computation."""
-    import importlib.machinery
-
-    script = importlib.machinery.SourceFileLoader("gyro_fusion", str(ROOT / "scripts/research/gyro_fusion.py"))
-    research = script.load_module()
+    """The full trials: the bench's figures equal the research script's, the fused one an independent computation."""
+    spec = importlib.util.spec_from_file_location("gyro_fusion", ROOT / "scripts" / "research" / "gyro_fusion.py")
+    research = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(research)
     report = broad_report.run_broad(FULL, sweep=False, cost_repeats=0)
     assert len(report.trials) == 8
     for result in report.trials:
         trial = research.load_trial(str(FULL), result.key)
-        ours = broad.score_moving(trial, broad.run_pipeline(trial, gyro=True))
+        row = research.score_trial(trial, {key: research.RUNNERS[key] for key in ("vqf", "madgwick", "complementary")})
+        ours = row["pipeline"]
         assert ours == result.fused["tiltlink fused"]
+        assert row["complementary"] == result.fused["complementary τ=2 s"]
+        for key, name in (("vqf", "VQF online"), ("madgwick", "Madgwick β=0.033")):
+            assert name not in result.fused or row[key] == result.fused[name]
         rmse, valid = _independent_fused_rmse(FULL / f"{trial.name}.hdf5")
         assert ours.rmse_deg == pytest.approx(rmse, rel=1e-9) and ours.valid_share == pytest.approx(valid)
         assert all(np.isfinite(s.rmse_deg) for s in result.fused.values())

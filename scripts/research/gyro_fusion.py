@@ -113,6 +113,29 @@ def cost_per_sample_us(trial: broad.BroadTrial, n: int = 20000, block: int = 64)
     return (time.process_time() - start) / n * 1e6
 
 
+RUNNERS = {
+    "vqf": anchors.run_vqf,
+    "madgwick": anchors.run_madgwick,
+    "complementary": anchors.run_complementary,
+    "fusion": anchors.run_fusion,
+    "accel_only": run_accel_only,
+}
+
+
+def score_trial(trial: broad.BroadTrial, runners: dict = RUNNERS) -> dict[str, broad.MovingScore]:
+    """The runtime pipeline, the reference and each runner at the pipeline's ticks, scored as the bench does."""
+    pipeline = broad.run_pipeline(trial, gyro=True)
+    ticks = pipeline.sample_index
+    row = {"pipeline": broad.score_moving(trial, pipeline), "ours": broad.score_moving(trial, run_ours(trial, ticks))}
+    for name, run in runners.items():
+        try:
+            row[name] = broad.score_moving(trial, broad.at_ticks(run(trial), ticks))
+        except ImportError as exc:
+            print(f"note: {name} skipped ({exc})")
+            row[name] = broad.MovingScore(0, math.nan, math.nan, math.nan)
+    return row
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("directory", nargs="?", default=os.path.join("..", "shared", "data", "broad"))
@@ -121,31 +144,14 @@ def main() -> int:
     args = parser.parse_args()
     if args.pipeline_only:
         return pipeline_main(args.directory)
-    runners = {
-        "vqf": anchors.run_vqf,
-        "madgwick": anchors.run_madgwick,
-        "complementary": anchors.run_complementary,
-    }
-    if not args.skip_fusion:
-        runners["fusion"] = anchors.run_fusion
-    runners["accel_only"] = run_accel_only
+    runners = dict(RUNNERS)
+    if args.skip_fusion:
+        del runners["fusion"]
     names = ["pipeline", "ours", *runners]
     rows: dict[str, dict[str, broad.MovingScore]] = {}
     for trial_id in HALF_A + HALF_B:
         trial = load_trial(args.directory, trial_id)
-        pipeline = broad.run_pipeline(trial, gyro=True)
-        ticks = pipeline.sample_index
-        row = {
-            "pipeline": broad.score_moving(trial, pipeline),
-            "ours": broad.score_moving(trial, run_ours(trial, ticks)),
-        }
-        for name, run in runners.items():
-            try:
-                row[name] = broad.score_moving(trial, broad.at_ticks(run(trial), ticks))
-            except ImportError as exc:
-                print(f"note: {name} skipped ({exc})")
-                row[name] = broad.MovingScore(0, math.nan, math.nan, math.nan)
-        rows[trial_id] = row
+        rows[trial_id] = row = score_trial(trial, runners)
         ours = row["ours"]
         print(
             f"{trial.name:38s} "

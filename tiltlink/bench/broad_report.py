@@ -12,6 +12,7 @@ tick per trial, per half and the mean of the trials; issue 19's targets; the cos
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,19 +114,19 @@ def fused_targets(report: BroadReport) -> list[tuple[str, str, bool]]:
     out = [
         (
             f"mean over the {len(keys)} trials of the RMSE over every moving tick <= {TARGET_FUSED_RMSE_DEG:g}°",
-            f"{fused.rmse_deg:.2f}°",
+            f"{fused.rmse_deg:.3f}°",
             fused.rmse_deg <= TARGET_FUSED_RMSE_DEG,
         ),
         (
             "every moving tick valid once converged, in every trial",
-            f"lowest share {100 * lowest_valid:.2f} %",
+            f"lowest share {_share(lowest_valid)}",
             lowest_valid == 1.0,
         ),
     ]
     vqf = anchor_runs.ANCHORS[0].name
     if vqf in mean:
         v = mean[vqf].rmse_deg
-        out.append((f"beats {vqf} on the same ticks", f"{fused.rmse_deg:.2f}° against {v:.2f}°", fused.rmse_deg < v))
+        out.append((f"beats {vqf} on the same ticks", f"{fused.rmse_deg:.3f}° against {v:.3f}°", fused.rmse_deg < v))
     return out
 
 
@@ -216,6 +217,11 @@ def fused_rows(report: BroadReport) -> list[tuple[str, dict[str, broad.MovingSco
     return rows
 
 
+def _share(x: float) -> str:
+    """A share in %, rounded down (never 100.00 % unless every tick)."""
+    return "–" if np.isnan(x) else f"{math.floor(x * 1e4) / 100:.2f} %"
+
+
 def _fused_lines(report: BroadReport) -> list[str]:
     lines = ["", "### Gyro-aided: tiltlink fused beside the anchors", ""]
     if report.estimators:
@@ -231,8 +237,8 @@ def _fused_lines(report: BroadReport) -> list[str]:
         for name, scores in fused_rows(report):
             bold = name if name in (r.trial.name for r in report.trials) else f"**{name}**"
             f = scores[FUSED]
-            cells = [bold, f"{f.rmse_deg:.2f}°", f"{100 * f.valid_share:.2f} %"]
-            cells += [f"{scores[e].rmse_deg:.2f}°" for e in report.estimators[1:]]
+            cells = [bold, f"{f.rmse_deg:.3f}°", _share(f.valid_share)]
+            cells += [f"{scores[e].rmse_deg:.3f}°" for e in report.estimators[1:]]
             lines.append("| " + " | ".join(cells) + " |")
     if report.notes:
         lines += ["", *[f"Skipped: {note}." for note in report.notes]]
@@ -277,8 +283,6 @@ def render_section(report: BroadReport, plots: list[str]) -> str:
         lines.append(_row("", "the script", broad.pool([by_key[k].script for k in members])))
     lines += ["", f"Targets (issue 18, pooled {len(keys)} trials, defaults):", ""]
     lines += [f"- {'met' if ok else 'NOT met'}: {what} (measured {value})" for what, value, ok in report.targets]
-    if report.estimators or report.notes:
-        lines += _fused_lines(report)
     if report.sweep:
         lines += ["", "Availability against accuracy, moving ticks pooled:", ""]
         lines += ["| estimator | setting | valid | RMSE of valid | > 5° off |", "|---|---|---|---|---|"]
@@ -287,6 +291,8 @@ def render_section(report: BroadReport, plots: list[str]) -> str:
                 f"| {estimator} | {value:g} | {100 * m.valid_share:.1f} % | {m.rmse_deg:.2f}° |"
                 f" {100 * m.far_off_share:.1f} % |"
             )
+    if report.estimators or report.notes:
+        lines += _fused_lines(report)
     lines.append("")
     lines += [f"![{name}]({name})" for name in plots]
     return "\n".join(lines) + "\n"
@@ -319,7 +325,7 @@ def print_summary(report: BroadReport, stream: TextIO) -> None:
         stream.write(f"{'':40} {'tiltlink valid':>15}" + "".join(f" {e:>21}" for e in report.estimators) + "\n")
         for name, scores in fused_rows(report):
             stream.write(
-                f"{name:40} {100 * scores[FUSED].valid_share:13.2f} %"
+                f"{name:40} {_share(scores[FUSED].valid_share):>15}"
                 + "".join(f" {scores[e].rmse_deg:21.3f}" for e in report.estimators)
                 + "\n"
             )

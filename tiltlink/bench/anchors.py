@@ -117,14 +117,15 @@ def available(anchors: tuple[Anchor, ...] = ANCHORS) -> tuple[list[Anchor], list
 def median_us_per_sample(
     run: Callable[[object], object], samples: int, repeats: int, setup: Callable[[], object] = lambda: None
 ) -> float:
-    """Median wall time of ``repeats`` calls of ``run(setup())`` (each over ``samples`` samples), µs per sample;
-    ``setup`` (a fresh estimator) is not timed."""
+    """Median process CPU time of ``repeats`` calls of ``run(setup())`` (each over ``samples`` samples), µs per
+    sample; ``setup`` (a fresh estimator) is not timed. CPU time, not wall time: on a shared machine the wall
+    time counts the other programs too."""
     times = []
     for _ in range(max(1, repeats)):
         state = setup()
-        start = time.perf_counter()
+        start = time.process_time()
         run(state)
-        times.append(time.perf_counter() - start)
+        times.append(time.process_time() - start)
     return statistics.median(times) / samples * 1e6
 
 

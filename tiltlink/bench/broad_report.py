@@ -248,9 +248,9 @@ def _fused_lines(report: BroadReport) -> list[str]:
     if report.cost:
         lines += [
             "",
-            f"Cost per sample on the first {report.cost_samples} samples of {report.trials[0].trial.name}: wall time,",
-            f"the median of {report.cost_repeats} runs. Fusion's and Madgwick's figures are mostly Python's: imufusion",
-            "is C called once per sample, ahrs' Madgwick numpy per sample; VQF is C++ over the whole batch.",
+            f"Cost per sample on the first {report.cost_samples} samples of {report.trials[0].trial.name}: process CPU",
+            f"time, the median of {report.cost_repeats} runs. Fusion's and Madgwick's figures are mostly Python's:",
+            "imufusion is C called once per sample, ahrs' Madgwick numpy per sample; VQF is C++ over the batch.",
             "",
             "| estimator | µs per sample |",
             "|---|---|",

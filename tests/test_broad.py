@@ -312,3 +312,18 @@ def test_the_eight_trials_bench_and_research_script_agree():
         rmse, valid = _independent_fused_rmse(FULL / f"{trial.name}.hdf5")
         assert ours.rmse_deg == pytest.approx(rmse, rel=1e-9) and ours.valid_share == pytest.approx(valid)
         assert all(np.isfinite(s.rmse_deg) for s in result.fused.values())
+
+
+def test_trials_without_a_gyro_leave_the_gyro_table_out_with_a_note(tmp_path):
+    data = tmp_path / "broad"
+    data.mkdir()
+    with h5py.File(ROTATION) as f, h5py.File(data / "02_no_gyro.hdf5", "w") as g:
+        for name in ("imu_acc", "opt_quat", "movement"):
+            g.create_dataset(name, data=f[name][()])
+        g.attrs["sampling_rate"] = f.attrs["sampling_rate"]
+    report = broad_report.run_broad(data, sweep=False)
+    assert report.estimators == [] and report.cost == [] and report.trials[0].fused == {}
+    assert report.notes[-1] == "the gyro-aided table is left out: no imu_gyr in 02_no_gyro"
+    section = broad_report.render_section(report, [])
+    assert "Skipped: the gyro-aided table is left out: no imu_gyr in 02_no_gyro." in section
+    assert "| trial | tiltlink fused" not in section and "| 02_no_gyro | tiltlink |" in section

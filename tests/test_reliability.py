@@ -29,6 +29,9 @@ from tiltlink.core.tilt import gravity_from_roll_pitch, mav_roll_pitch_rad
 CYCLES = 20
 UP_S = 0.5  # the bridge plays this long after tiltlink publishes again
 DOWN_S = 0.3  # unplugged this long
+# The motion gate's window in the replug test: each reopened sensor's first window of ticks is `starting`,
+# so the default 1 s would make each of the 20 cycles 0.7 s longer without testing anything more.
+REPLUG_MOTION_WINDOW_S = 0.3
 TILTS_DEG = ((10.0, -20.0), (35.0, 5.0))  # (roll, pitch), alternating per connection
 
 
@@ -110,6 +113,7 @@ def test_replug_20_times_recovers_each_time_and_never_publishes_a_wrong_sample(t
         "rate_hz = 1000.0\nprobe_s = 0.1\n"
         "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
         "[mavlink]\nheartbeat_hz = 10.0\nstatustext_min_interval_s = 0.05\n"
+        f"[validity]\nmotion_window_s = {REPLUG_MOTION_WINDOW_S}\n"
         f'[rerun]\npath = "{tmp_path / "replug.rrd"}"\n'
     )
     listener = ThreadedListener()
@@ -178,7 +182,7 @@ def test_replug_20_times_recovers_each_time_and_never_publishes_a_wrong_sample(t
     assert len(first_at) == CYCLES
     # issue 5: publishing resumes within 1 s, plus the motion gate's window (a new pipeline judges
     # steadiness afresh: the motion during the gap is unknown)
-    assert np.max(recovery_arrival) < 1.0 + ValiditySettings().motion_window_s, figures
+    assert np.max(recovery_arrival) < 1.0 + REPLUG_MOTION_WINDOW_S, figures
 
     # No wrong sample: every ATTITUDE is the tilt played on the connection it arrived in.
     bounds = [0.0, *plugged_at, float("inf")]

@@ -13,13 +13,15 @@ import numpy as np
 import pytest
 import tomlkit
 from calibration_data import hold, make_sim
+from tiltlink.drivers.csv_file import CsvSensor
 from tiltlink.drivers.sim import SimSensor
 
 import tiltlink.calibration as cal
 from tiltlink.app.calibrate import add_arguments, command
 from tiltlink.app.cli import main
 from tiltlink.calibration import CalibrationError
-from tiltlink.config import SimSettings, load_config
+from tiltlink.config import CsvSettings, SimSettings, load_config
+from tiltlink.errors import InputError
 
 BIAS_DEG_S = (0.7, -1.1, 0.35)
 NOISE_DEG_S = 0.005  # per sqrt(Hz): sigma = 0.005 * sqrt(200) = 0.071 deg/s at 400 Hz
@@ -202,3 +204,23 @@ def test_live_without_a_gyro_is_refused(tmp_path, config_file):
     settings = replace(load_config(config_file).sensor.sim, gyro=False)
     with pytest.raises(CalibrationError, match="gives no gyro samples"):
         command(args, stdin=io.StringIO("\n"), stdout=io.StringIO(), driver=SimSensor(settings, realtime=False))
+
+
+def test_live_that_never_settles_is_refused_and_writes_nothing(tmp_path, config_file):
+    args = _live_args(tmp_path, config_file, "--write")
+    before = config_file.read_text()
+    shaking = replace(load_config(config_file).sensor.sim, vibration_rms_g=0.3)  # motors running
+    with pytest.raises(CalibrationError, match=r"not still within 30 s \(keep it still\); nothing written"):
+        command(args, stdin=io.StringIO("\n"), stdout=io.StringIO(), driver=SimSensor(shaking, realtime=False))
+    assert config_file.read_text() == before and not (tmp_path / "rec.csv").exists()
+
+
+def test_live_on_a_driver_that_runs_dry_gives_up_after_the_timeout(tmp_path, config_file):
+    """A live driver that stops giving samples (here a 1 s recording, still, played unpaced) while the
+    average is taken: the wait is counted and ends after --timeout-s, naming the driver."""
+    recording = tmp_path / "one_second.csv"
+    _write_csv(recording, hold(make_sim(_settings()), 0, 0, 1.0))
+    driver = CsvSensor(CsvSettings(path=str(recording)), realtime=False)
+    args = _live_args(tmp_path, config_file, "--timeout-s", "5")
+    with pytest.raises(InputError, match=r"no samples from csv .*one_second.csv .* in 5 s"):
+        command(args, stdin=io.StringIO("\n"), stdout=io.StringIO(), driver=driver)

@@ -7,7 +7,8 @@ import struct
 import numpy as np
 import pytest
 from tiltlink.drivers import csv_file
-from tiltlink.drivers.csv_file import CsvSensor, _decimal_rows
+from tiltlink.drivers.csv_decimal import decimal_rows
+from tiltlink.drivers.csv_file import CsvSensor
 
 from tiltlink.config import CsvSettings
 
@@ -62,7 +63,7 @@ def test_every_field_taken_is_exactly_float_of_its_text():
     for _ in range(2000):
         width = int(rng.integers(1, 7))
         raw = _text(rng, width, int(rng.integers(1, 12)))
-        got, want = _decimal_rows(raw, width), _reference(raw, width)
+        got, want = decimal_rows(raw, width), _reference(raw, width)
         _assert_same(got, want, raw)
         taken += got is not None
     assert taken > 1000  # most inputs are plain decimals
@@ -78,7 +79,7 @@ def test_one_large_chunk_of_all_field_lengths():
             fields.append(("-" if rng.random() < 0.5 else "") + text[: digits - k] + "." + text[digits - k :])
     fields = fields[: len(fields) // 4 * 4]
     raw = "".join(",".join(fields[i : i + 4]) + "\n" for i in range(0, len(fields), 4)).encode()
-    _assert_same(_decimal_rows(raw, 4), _reference(raw, 4), raw)
+    _assert_same(decimal_rows(raw, 4), _reference(raw, 4), raw)
 
 
 @pytest.mark.parametrize(
@@ -112,7 +113,7 @@ def test_one_large_chunk_of_all_field_lengths():
 )
 def test_anything_but_plain_decimals_is_left_to_the_general_path(text):
     raw = (text + "\n").encode()
-    assert _decimal_rows(raw, 2) is None
+    assert decimal_rows(raw, 2) is None
 
 
 def test_damaged_inputs_are_taken_exactly_when_float_takes_every_field():
@@ -134,17 +135,17 @@ def test_damaged_inputs_are_taken_exactly_when_float_takes_every_field():
             else:
                 del raw[at]
         raw = bytes(raw) if bytes(raw).endswith(b"\n") else bytes(raw) + b"\n"
-        _assert_same(_decimal_rows(raw, width), _reference(raw, width), raw)
+        _assert_same(decimal_rows(raw, width), _reference(raw, width), raw)
 
 
 def test_csv_driver_reads_long_and_negative_fields_as_float_does(tmp_path, monkeypatch):
     taken = []
 
     def counted(raw: bytes, width: int) -> np.ndarray | None:
-        taken.append(_decimal_rows(raw, width))
+        taken.append(decimal_rows(raw, width))
         return taken[-1]
 
-    monkeypatch.setattr(csv_file, "_decimal_rows", counted)
+    monkeypatch.setattr(csv_file, "decimal_rows", counted)
     rng = np.random.default_rng(7)
     n = 120_000  # several chunks
     t = np.arange(n) / 400.0

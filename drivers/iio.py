@@ -32,121 +32,32 @@ from __future__ import annotations
 import errno
 import logging
 import os
-import re
 import select
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tiltlink.drivers.base import Driver, DriverError
+from tiltlink.drivers.iio_abi import (
+    AXES,
+    GYRO_CHANNELS,
+    ScanElement,
+    channel_number,
+    device_rate,
+    layout,
+    number_or,
+    read_number,
+    read_text,
+    select_device,
+)
+from tiltlink.drivers.iio_stamps import KernelStamps
 from tiltlink.drivers.timing import ClockMap, WakeMargin
 
 from tiltlink.config import IioSettings
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap, SampleBlock
 
 log = logging.getLogger(__name__)
-
-AXES = ("x", "y", "z")
-GYRO_CHANNELS = tuple(f"in_anglvel_{a}" for a in AXES)
-_TYPE = re.compile(r"^(be|le):([su])(\d+)/(\d+)(?:X(\d+))?>>(\d+)$")
-
-
-@dataclass(frozen=True)
-class ScanElement:
-    """One channel of a scan: where it sits and how to decode it (``*_index``, ``*_type``)."""
-
-    name: str  # e.g. "in_accel_x", "in_timestamp"
-    index: int
-    big_endian: bool
-    signed: bool
-    bits: int
-    storage_bytes: int
-    shift: int
-    offset_bytes: int = 0
-
-    @classmethod
-    def parse(cls, name: str, index: int, type_text: str) -> ScanElement:
-        m = _TYPE.match(type_text.strip())
-        if not m or int(m.group(4)) not in (8, 16, 32, 64):
-            raise DriverError(f"IIO scan element {name}: cannot decode type {type_text.strip()!r}")
-        if m.group(5) and int(m.group(5)) != 1:
-            raise DriverError(f"IIO scan element {name}: repeated elements ({type_text.strip()}) are not supported")
-        return cls(
-            name=name,
-            index=index,
-            big_endian=m.group(1) == "be",
-            signed=m.group(2) == "s",
-            bits=int(m.group(3)),
-            storage_bytes=int(m.group(4)) // 8,
-            shift=int(m.group(6)),
-        )
-
-    def decode(self, scans: np.ndarray) -> np.ndarray:
-        """(N, scan_bytes) uint8 -> (N,) int64 values of this element."""
-        raw = np.ascontiguousarray(scans[:, self.offset_bytes : self.offset_bytes + self.storage_bytes])
-        dtype = np.dtype(f"{'>' if self.big_endian else '<'}u{self.storage_bytes}")
-        value = raw.view(dtype)[:, 0].astype(np.uint64) >> np.uint64(self.shift)
-        if self.bits < 64:
-            value &= np.uint64((1 << self.bits) - 1)
-        if not self.signed:
-            return value.astype(np.int64)
-        signed = value.astype(np.int64)  # a 64-bit pattern reinterpreted, two's complement
-        if self.bits < 64:
-            signed = np.where(signed >= (1 << (self.bits - 1)), signed - (1 << self.bits), signed)
-        return signed
-
-    @property
-    def raw_limits(self) -> tuple[int, int]:
-        if self.signed:
-            return -(1 << (self.bits - 1)), (1 << (self.bits - 1)) - 1
-        return 0, (1 << self.bits) - 1
-
-
-def layout(elements: list[ScanElement]) -> tuple[list[ScanElement], int]:
-    """Kernel scan layout (iio_compute_scan_bytes): by index, each aligned to its own size."""
-    placed, offset, largest = [], 0, 1
-    for element in sorted(elements, key=lambda e: e.index):
-        size = element.storage_bytes
-        offset = (offset + size - 1) // size * size
-        placed.append(ScanElement(**{**element.__dict__, "offset_bytes": offset}))
-        offset += size
-        largest = max(largest, size)
-    return placed, (offset + largest - 1) // largest * largest
-
-
-def _read_text(path: Path) -> str:
-    with open(path, encoding="ascii") as f:  # opened per read: sysfs attributes are re-read from 0
-        return f.read().strip()
-
-
-def _read_number(path: Path) -> float:
-    return float(_read_text(path))
-
-
-def has_gyro(device_dir: Path) -> bool:
-    """True when the device has all three in_anglvel channels (sysfs attributes or scan elements)."""
-    scan = device_dir / "scan_elements"
-    return all((device_dir / f"{c}_raw").exists() for c in GYRO_CHANNELS) or all(
-        (scan / f"{c}_en").exists() for c in GYRO_CHANNELS
-    )
-
-
-def list_devices(root: str | Path) -> list[tuple[Path, str]]:
-    """[(device dir, name)] of IIO accelerometers under root, in index order."""
-    base = Path(root) / "sys" / "bus" / "iio" / "devices"
-    found = []
-    if not base.is_dir():
-        return found
-    for path in sorted(base.glob("iio:device*"), key=lambda p: int(p.name[len("iio:device") :] or 0)):
-        if (path / "in_accel_x_raw").exists() or (path / "scan_elements" / "in_accel_x_en").exists():
-            try:
-                name = _read_text(path / "name")
-            except OSError:
-                name = "?"
-            found.append((path, name))
-    return found
 
 
 class IioSensor(Driver):
@@ -174,15 +85,12 @@ class IioSensor(Driver):
         self._index = 0
         self._next_poll_ns = 0
         self._last_data_ns = 0
-        self._last_t_ns: int | None = None
         self._last_sample_ns: int | None = None  # time of the newest sample handed out (buffered)
         self._margin = WakeMargin()
         self.waits = 0  # buffered: sleeps and polls with a timeout (wake-ups), counted for the tests
         self.node_reads = 0  # buffered: reads of the device node
         self.short_reads = 0
-        self.clock_jumps = 0  # timestamps that went back (or, CLOCK_REALTIME, off the host clock): resynced
-        self._stamp_correction_ns = 0  # added to the stamps since the last jump, so that they go on
-        self._realtime_to_mono_ns = 0
+        self._stamps = KernelStamps(realtime=False, backlog_s=0.0)  # buffered: the kernel's timestamp channel
         self.range_low = np.full(3, -np.inf)
         self.range_high = np.full(3, np.inf)
         self._has_gyro = False
@@ -190,16 +98,16 @@ class IioSensor(Driver):
     # ------------------------------------------------------------------ lifecycle
 
     def open(self) -> None:
-        self.device_dir, self.device_name = self._select()
+        self.device_dir, self.device_name = select_device(self.root, self.settings.device)
         d = self.device_dir
         try:
-            self._scale = np.array([self._channel_number(axis, "scale", 1.0) for axis in AXES])
-            self._offset = np.array([self._channel_number(axis, "offset", 0.0) for axis in AXES])
+            self._scale = np.array([channel_number(d, axis, "scale", 1.0) for axis in AXES])
+            self._offset = np.array([channel_number(d, axis, "offset", 0.0) for axis in AXES])
             self._has_temp = (d / "in_temp_raw").exists()
-            self._temp_scale = self._number_or(d / "in_temp_scale", 1.0)  # to milli-degC
-            self._temp_offset = self._number_or(d / "in_temp_offset", 0.0)
-            self._gyro_scale = np.array([self._channel_number(axis, "scale", 1.0, "anglvel") for axis in AXES])
-            self._gyro_offset = np.array([self._channel_number(axis, "offset", 0.0, "anglvel") for axis in AXES])
+            self._temp_scale = number_or(d / "in_temp_scale", 1.0)  # to milli-degC
+            self._temp_offset = number_or(d / "in_temp_offset", 0.0)
+            self._gyro_scale = np.array([channel_number(d, axis, "scale", 1.0, "anglvel") for axis in AXES])
+            self._gyro_offset = np.array([channel_number(d, axis, "offset", 0.0, "anglvel") for axis in AXES])
             if self.settings.mode == "buffered":
                 self._open_buffered()
             else:
@@ -211,44 +119,6 @@ class IioSensor(Driver):
             self.close()
             raise
         self._last_data_ns = self._clock_ns()
-
-    def _select(self) -> tuple[Path, str]:
-        want = self.settings.device.strip()
-        devices = list_devices(self.root)
-        where = self.root / "sys" / "bus" / "iio" / "devices"
-        if not devices:
-            raise DriverError(
-                f"no IIO accelerometer under {where} "
-                "(is the kernel driver loaded? `tiltlink sensors` lists what is found)"
-            )
-        if not want:
-            return devices[0]
-        by_index = want[len("iio:device") :] if want.startswith("iio:device") else want
-        for path, name in devices:
-            if (by_index.isdigit() and path.name == f"iio:device{int(by_index)}") or name == want:
-                return path, name
-        listing = ", ".join(f"{name} ({path.name})" for path, name in devices)
-        raise DriverError(f"[sensor.iio] device {want!r}: no such IIO accelerometer; found: {listing}")
-
-    def _channel_number(self, axis: str, what: str, default: float, kind: str = "accel") -> float:
-        d = self.device_dir
-        assert d is not None
-        for path in (d / f"in_{kind}_{axis}_{what}", d / f"in_{kind}_{what}"):
-            if path.exists():
-                return _read_number(path)
-        return default
-
-    @staticmethod
-    def _number_or(path: Path, default: float) -> float:
-        return _read_number(path) if path.exists() else default
-
-    def _device_rate(self) -> float:
-        d = self.device_dir
-        assert d is not None
-        for path in (d / "sampling_frequency", d / "in_accel_sampling_frequency"):
-            if path.exists():
-                return _read_number(path)
-        return 0.0
 
     def _write(self, relative: str, value: str) -> None:
         assert self.device_dir is not None
@@ -263,9 +133,9 @@ class IioSensor(Driver):
             ) from exc
 
     def _open_sysfs(self) -> None:
-        if self.settings.rate_hz > 0 and self._device_rate():
+        if self.settings.rate_hz > 0 and device_rate(self._dir):
             self._set_rate()
-        rate = self.settings.rate_hz or self._device_rate() or 100.0
+        rate = self.settings.rate_hz or device_rate(self._dir) or 100.0
         self.sample_rate_hz = float(rate)
         d = self._dir
         self._raw_paths = [d / f"in_accel_{axis}_raw" for axis in AXES]
@@ -275,7 +145,7 @@ class IioSensor(Driver):
         scan = d / "scan_elements"
         if (scan / "in_accel_x_type").exists():
             self._set_ranges(
-                [ScanElement.parse(f"in_accel_{a}", 0, _read_text(scan / f"in_accel_{a}_type")) for a in AXES]
+                [ScanElement.parse(f"in_accel_{a}", 0, read_text(scan / f"in_accel_{a}_type")) for a in AXES]
             )
         self._next_poll_ns = self._clock_ns()
 
@@ -283,7 +153,7 @@ class IioSensor(Driver):
         shared = (self._dir / "sampling_frequency").exists()
         name = "sampling_frequency" if shared else "in_accel_sampling_frequency"
         self._write(name, f"{self.settings.rate_hz:g}")
-        got = self._device_rate()
+        got = device_rate(self._dir)
         if abs(got - self.settings.rate_hz) > 1e-6 * self.settings.rate_hz:
             raise DriverError(
                 f"IIO {self.device_name}: sampling_frequency reads {got:g} Hz after writing "
@@ -308,7 +178,7 @@ class IioSensor(Driver):
         for entry in sorted(scan.glob("*_en")):  # only ours: not a magnetometer, not a lone gyro axis
             self._write(f"scan_elements/{entry.name}", "1" if entry.name[:-3] in channels + extra else "0")
         elements = [
-            ScanElement.parse(c, int(_read_text(scan / f"{c}_index")), _read_text(scan / f"{c}_type"))
+            ScanElement.parse(c, int(read_text(scan / f"{c}_index")), read_text(scan / f"{c}_type"))
             for c in channels + extra
         ]
         self._elements, self._scan_bytes = layout(elements)
@@ -322,16 +192,16 @@ class IioSensor(Driver):
             self._write("trigger/current_trigger", s.trigger)
         if s.rate_hz > 0:
             self._set_rate()
-        self.sample_rate_hz = float(s.rate_hz or self._device_rate())
+        self.sample_rate_hz = float(s.rate_hz or device_rate(self._dir))
         if not self.sample_rate_hz > 0:
             raise DriverError(f"IIO {self.device_name}: no sampling_frequency attribute; set [sensor.iio] rate_hz")
-        self._timestamp_is_realtime = False
+        self._stamps.realtime = False
+        self._stamps.backlog_ns = round(1e9 * (s.buffer_samples / self.sample_rate_hz + 1.0))
         if "in_timestamp" in self._by_name:
             if (d / "current_timestamp_clock").exists():
                 self._write("current_timestamp_clock", "monotonic")
             else:  # kernels before 4.10 stamp with CLOCK_REALTIME
-                self._timestamp_is_realtime = True
-                self._realtime_to_mono_ns = time.monotonic_ns() - time.time_ns()
+                self._stamps.realtime = True
         self._write(f"{buffer}/length", str(s.buffer_samples))
         if (d / buffer / "watermark").exists():  # wake up for ~5 ms of scans, not for every one
             watermark = max(1, min(s.buffer_samples // 2, round(self.sample_rate_hz * 0.005)))
@@ -374,6 +244,11 @@ class IioSensor(Driver):
             os.close(self._fd)
             self._fd = None
 
+    @property
+    def clock_jumps(self) -> int:
+        """Timestamps that went back (or, CLOCK_REALTIME, off the host clock): resynced."""
+        return self._stamps.jumps
+
     def describe(self) -> str:
         where = self.device_dir.name if self.device_dir else "?"
         gyro = " with gyro" if self._has_gyro else ""
@@ -412,11 +287,11 @@ class IioSensor(Driver):
             if self._next_poll_ns > now:
                 self._sleep((self._next_poll_ns - now) / 1e9)
             try:
-                rows.append([_read_number(p) for p in self._raw_paths])
+                rows.append([read_number(p) for p in self._raw_paths])
                 if self._has_temp:
-                    temps.append(_read_number(self._temp_path))
+                    temps.append(read_number(self._temp_path))
                 if self._has_gyro:
-                    gyros.append([_read_number(p) for p in self._gyro_paths])
+                    gyros.append([read_number(p) for p in self._gyro_paths])
             except OSError as exc:
                 raise self._gone(exc) from exc
             except ValueError as exc:
@@ -518,22 +393,11 @@ class IioSensor(Driver):
         raw = np.column_stack([self._by_name[f"in_accel_{a}"].decode(scans) for a in AXES]).astype(np.float64)
         gaps: tuple[Gap, ...] = ()
         if "in_timestamp" in self._by_name:
-            t_ns = self._by_name["in_timestamp"].decode(scans)
-            if self._timestamp_is_realtime:  # the offset follows a step of the wall clock (NTP, RTC)
-                self._realtime_to_mono_ns = time.monotonic_ns() - time.time_ns()
-                t_ns = t_ns + self._realtime_to_mono_ns
-            stamps_ns = t_ns
-            t_ns = stamps_ns + self._stamp_correction_ns
-            if self._stamp_correction_ns and t_ns[-1] > host_ns:  # a correction from a delayed read: lowered
-                self._stamp_correction_ns -= int(t_ns[-1] - host_ns)
-                t_ns = stamps_ns + self._stamp_correction_ns
-            if not self._plausible(t_ns, host_ns):  # the stamps jumped: back to the raw ones, or resynced
-                t_ns = stamps_ns if self._plausible(stamps_ns, host_ns) else self._resync_times(n, host_ns)
-                self._stamp_correction_ns = int(t_ns[-1] - stamps_ns[-1])
-                self.clock_jumps += 1
+            stamps_ns = self._by_name["in_timestamp"].decode(scans)
+            t_ns, jumped = self._stamps.host_times(stamps_ns, host_ns, self.sample_rate_hz)
+            if jumped:
                 log.warning("%s: timestamps jumped; sample times resynced", self._where)
                 gaps = (Gap(int(t_ns[0]), 0, GAP_CLOCK_JUMP),)
-            self._last_t_ns = int(t_ns[-1])
         else:
             t_ns = self._index_times(n, host_ns)
         self._last_sample_ns = int(t_ns[-1])
@@ -553,25 +417,3 @@ class IioSensor(Driver):
             gaps=gaps,
             gyro_rad_s=gyro,
         )
-
-    def _plausible(self, t_ns: np.ndarray, host_ns: int) -> bool:
-        """Kernel timestamps that go on from the last ones; CLOCK_REALTIME ones also within the host's reach.
-
-        CLOCK_MONOTONIC stamps (the usual case) are the host's own clock: only a step back shows a fault.
-        CLOCK_REALTIME stamps (kernels before 4.10) jump with the wall clock: a stamp later than the
-        read, or older than the kernel buffer plus a second, is a jump.
-        """
-        if np.any(np.diff(t_ns) <= 0) or (self._last_t_ns is not None and t_ns[0] <= self._last_t_ns):
-            return False
-        if self._timestamp_is_realtime:
-            backlog_ns = round(1e9 * (self.settings.buffer_samples / self.sample_rate_hz + 1.0))
-            return bool(t_ns[-1] <= host_ns + 5_000_000 and t_ns[0] >= host_ns - backlog_ns)
-        return True
-
-    def _resync_times(self, n: int, host_ns: int) -> np.ndarray:
-        """A block whose stamps jumped: the nominal spacing, the last sample at the read, after the last time."""
-        period_ns = 1e9 / self.sample_rate_hz
-        t = host_ns - np.round(period_ns * np.arange(n - 1, -1, -1)).astype(np.int64)
-        if self._last_t_ns is not None:
-            t = np.maximum(t, self._last_t_ns + 1 + np.arange(n, dtype=np.int64))
-        return t

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from installed import tiltlink_argv as _tiltlink
 from tiltlink.drivers import create_driver
-from tiltlink.drivers.iio import IioSensor, ScanElement, layout, list_devices
+from tiltlink.drivers.iio import IioSensor
+from tiltlink.drivers.iio_abi import ScanElement, layout, list_devices
 
 from tiltlink.config import IioSettings, config_from_dict
 from tiltlink.errors import ConfigError, DriverError

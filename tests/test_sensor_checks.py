@@ -399,7 +399,8 @@ def test_iio_timestamp_jumps_are_resynced_never_backwards_or_ahead(tmp_path, clo
     ahead, then 20 s back (NTP, an RTC set); or CLOCK_MONOTONIC stamps going back (a driver bug).
     Every block's times go on from the last and never run ahead of the read."""
     from test_driver_iio import encode_scans, make_device
-    from tiltlink.drivers.iio import IioSensor, ScanElement, layout
+    from tiltlink.drivers.iio import IioSensor
+    from tiltlink.drivers.iio_abi import ScanElement, layout
 
     from tiltlink.config import IioSettings
 

@@ -76,7 +76,7 @@ def _serial_ports(root: Path) -> list[Found]:
 
 
 def _iio_devices(root: Path) -> list[Found]:
-    from tiltlink.drivers.iio import has_gyro, list_devices
+    from tiltlink.drivers.iio_abi import has_gyro, list_devices
 
     found = []
     for path, name in list_devices(root):

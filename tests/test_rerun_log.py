@@ -22,6 +22,7 @@ import rerun as rr
 
 from tiltlink.config import RerunSettings
 from tiltlink.errors import OutputError
+from tiltlink.rerun import faults as rerun_faults
 from tiltlink.rerun import logger as rerun_log
 from tiltlink.rerun.logger import RerunLogger
 from tiltlink.samples import (
@@ -468,7 +469,7 @@ def test_close_returns_when_rerun_cannot_disconnect(
     caplog.set_level("INFO", logger="tiltlink.rerun.logger")
     logger = RerunLogger(RerunSettings(sink="file", path=str(tmp_path / "wedged.rrd"), batch_s=0.05))
     logger.open()
-    rec = logger._rec
+    rec = logger._recording.rec
     assert rec is not None
     never = threading.Event()
 
@@ -505,7 +506,7 @@ def test_nearly_full_disk_stops_logging_with_a_complete_file(
         checks.append(folder)
         return 10**12 if len(checks) <= 3 else 10 * 2**20  # 10 MiB left after the third batch
 
-    monkeypatch.setattr(rerun_log, "_free_bytes", free_bytes)
+    monkeypatch.setattr(rerun_faults, "free_bytes", free_bytes)
     results = make_results(seed=9, blocks=20)
     logger = RerunLogger(RerunSettings(sink="file", path=str(tmp_path / "low.rrd"), batch_s=0.05))
     logger.open()

@@ -492,3 +492,27 @@ def test_poses_with_temp_c_are_corrected_by_the_configured_temperature_model(tmp
     c = load_config(config_file).calibration
     assert c.offset == pytest.approx(truth.offset, abs=1e-4)  # not the 10 mg warmer offsets
     assert c.temp_ref_c == 25.0 and c.offset_temp_coeffs[0][0] == pytest.approx(coeffs[0][0])
+
+
+def test_the_calibrate_package_pins_its_public_names():
+    """What the CLI and the tests import from ``tiltlink.app.calibrate``; its modules are an inside matter."""
+    import tiltlink.app.calibrate as calibrate
+
+    assert sorted(calibrate.__all__) == [
+        "CalibrationData",
+        "METHODS",
+        "add_arguments",
+        "command",
+        "fit",
+        "fitted_comment",
+        "format_gyro_report",
+        "format_report",
+        "plan",
+        "read_input",
+        "updates_for",
+        "write_config",
+        "write_gyro_config",
+    ]
+    for name in calibrate.__all__:
+        assert getattr(calibrate, name) is not None, name
+    assert calibrate.METHODS == ("sweep", "three", "poses", "level", "temperature", "gyro", "align")

@@ -175,3 +175,45 @@ def test_every_right_handed_mount_is_accepted_and_only_those():
                     pass
     assert len(accepted) == 24  # the rotation group of the cube
     assert "FLU" in accepted and "FRD" in accepted and "FRU" not in accepted
+
+
+def test_the_config_package_pins_its_public_names():
+    """``from tiltlink.config import ...`` is the config's one public path; its modules are an inside matter."""
+    import tiltlink.config as config
+
+    assert sorted(config.__all__) == sorted(
+        [
+            "DRIVERS",
+            "Adxl345Settings",
+            "CalibrationSettings",
+            "Config",
+            "ConfigError",
+            "CrosscheckSettings",
+            "CsvSettings",
+            "FilterSettings",
+            "GyroSettings",
+            "IioSettings",
+            "MavlinkSettings",
+            "MountSettings",
+            "Mpu6050Settings",
+            "OutputSettings",
+            "RatesSettings",
+            "RerunSettings",
+            "SensorSettings",
+            "SerialSettings",
+            "SimSettings",
+            "ValiditySettings",
+            "check_connect",
+            "check_connect_target",
+            "check_regular_file",
+            "config_from_dict",
+            "load_config",
+            "mount_matrix",
+            "replace",
+            "updated_toml",
+            "write_text_atomically",
+        ]
+    )
+    for name in config.__all__:
+        assert getattr(config, name) is not None, name
+    assert config.ConfigError is ConfigError

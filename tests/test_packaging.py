@@ -105,3 +105,14 @@ def test_dependencies_point_inward():
                 assert not _imports(text, side), f"{name} imports {side}"
         if name.startswith(("core/", "calibration/")):
             assert not _imports(text, "tiltlink.drivers"), name
+
+
+def test_no_module_imports_another_modules_private_names():
+    """A name with a leading underscore is its module's own: no runtime module imports one from another."""
+    import ast
+
+    for name, text in _runtime_modules():
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("tiltlink"):
+                private = [a.name for a in node.names if a.name.startswith("_") and not a.name.endswith("__")]
+                assert not private, f"{name} imports {', '.join(private)} from {node.module}"

@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tiltlink.core._kernel import ffi, lib
 from tiltlink.drivers.base import Driver, DriverError
 from tiltlink.drivers.timing import ClockMap, WakeMargin, unwrap_counter
 
@@ -258,6 +259,9 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     out = Decoded(raw=np.zeros((0, 3)), consumed=cut)
     if not chunk:
         return out
+    integers = _integer_lines(chunk, width)
+    if integers is not None:  # the usual case: whole lines of integer counts, parsed in one C call
+        return _ascii_columns(out, integers.reshape(-1, width), columns)
     arr = np.frombuffer(chunk, dtype=np.uint8)
     newlines = np.flatnonzero(arr == 10)
     commas = np.concatenate([[0], np.cumsum(arr == 44)[newlines]])
@@ -290,6 +294,19 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
             else:
                 out.bad_lines += 1
         table = np.array(rows, dtype=np.float64).reshape(-1, width)
+    return _ascii_columns(out, table, columns)
+
+
+def _integer_lines(chunk: bytes, width: int) -> np.ndarray | None:
+    """(rows * width,) values when every line of ``chunk`` is ``width`` decimal integers (kernel.c), else None."""
+    max_rows = chunk.count(b"\n")
+    values = np.empty(max_rows * width)
+    rows = lib.tl_parse_ascii_integers(chunk, len(chunk), width, ffi.from_buffer("double[]", values), max_rows)
+    return values[: rows * width] if rows >= 0 else None
+
+
+def _ascii_columns(out: Decoded, table: np.ndarray, columns: tuple[str, ...]) -> Decoded:
+    """The parsed (N, width) table's columns into ``out``; lines whose t_us is not a sample time are bad."""
     finite_time = True
     if "t_us" in columns:
         t = table[:, columns.index("t_us")]

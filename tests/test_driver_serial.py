@@ -17,8 +17,10 @@ import serial
 from installed import tiltlink_argv as _tiltlink
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty, ReplugPlayer
 from test_run_e2e import Listener
+from tiltlink.core._kernel import ffi, lib
 from tiltlink.drivers import create_driver
 from tiltlink.drivers.serial_bridge import (
+    AUTO_COLUMNS,
     SerialSensor,
     crc16_ccitt_false,
     decode_ascii,
@@ -102,6 +104,53 @@ def test_ascii_forms_comments_and_bad_lines():
     assert d.bad_lines == 2 and d.comments == ["# bridge v1"]
     d = decode_ascii(b"1,2,3,25.0\n", ("x", "y", "z", "temp_c"))
     assert d.raw.tolist() == [[1, 2, 3]] and d.temp_c.tolist() == [25.0]
+
+
+def _integer_lines_reference(chunk: bytes, width: int) -> list[list[float]] | None:
+    """Python's float() of every field when each line is ``width`` plain integers (1-15 digits), else None."""
+    rows = []
+    for line in chunk.split(b"\n")[:-1]:
+        fields = line[:-1].split(b",") if line.endswith(b"\r") else line.split(b",")
+        if len(fields) != width or not all(re.fullmatch(rb"[+-]?[0-9]{1,15}", f) for f in fields):
+            return None
+        rows.append([float(f) for f in fields])
+    return rows
+
+
+def test_the_kernels_integer_line_parser_equals_float_on_random_and_damaged_lines():
+    rng = np.random.default_rng(17)
+    damage = [b" ", b"#", b".5", b"\r", b"", b",", b"e3", b"nan", b"1234567890123456", b"-", b"+", b"\r\n"]
+    for trial in range(400):
+        width = int(rng.integers(3, 9))
+        lines = []
+        for _ in range(int(rng.integers(1, 30))):
+            fields = [
+                str(v).encode() for v in rng.integers(-(10**15) + 1, 10**15, size=width) // 10 ** rng.integers(0, 15)
+            ]
+            if rng.random() < 0.1:
+                fields[0] = (b"+" if rng.random() < 0.5 else b"-") + fields[0].lstrip(b"-")
+            lines.append(b",".join(fields) + (b"\r\n" if rng.random() < 0.2 else b"\n"))
+        if trial % 2:  # damage one line somewhere
+            k = int(rng.integers(len(lines)))
+            at = int(rng.integers(len(lines[k])))
+            lines[k] = lines[k][:at] + damage[int(rng.integers(len(damage)))] + lines[k][at:]
+        chunk = b"".join(lines)
+        chunk = chunk[: chunk.rfind(b"\n") + 1]
+        values = np.empty(chunk.count(b"\n") * width)
+        rows = lib.tl_parse_ascii_integers(chunk, len(chunk), width, ffi.from_buffer("double[]", values), len(values))
+        got = values[: rows * width] if rows >= 0 else None
+        want = _integer_lines_reference(chunk, width)
+        if want is None:
+            assert got is None, chunk
+        else:
+            assert got is not None, chunk
+            assert np.array_equal(got.reshape(-1, width), np.array(want).reshape(-1, width)), chunk
+            assert np.array_equal(np.signbit(got), np.signbit(np.array(want).ravel()))  # "-0" is -0.0, as float()
+            columns = AUTO_COLUMNS[width]
+            timed = [r for r in want if "t_us" not in columns or r[0] >= 0]  # a negative t_us is a bad line
+            d = decode_ascii(chunk, columns)
+            assert d.raw.tolist() == [[r[columns.index(a)] for a in "xyz"] for r in timed]
+            assert d.bad_lines == len(want) - len(timed)
 
 
 def test_unwrap_counter_continues_across_wraps():

@@ -855,3 +855,32 @@ void tl_calibrate(const tl_calibration *calibration, const double *accel_raw, co
 void tl_quaternion(const double *roll_rad, const double *pitch_rad, int64_t n, double *quaternion) {
     for (int64_t j = 0; j < n; j++) zero_yaw_quaternion(roll_rad[j], pitch_rad[j], quaternion + 4 * j);
 }
+
+/** @brief Lines of `columns` comma-separated decimal integers (sign, 1 to 15 digits) into values, row-major.
+ *
+ * buf holds whole lines, each ending in '\n' (a '\r' just before it is allowed). Returns the rows,
+ * or -1 when any line is anything else (a comment, a fraction, nan, a space, an empty field, a
+ * wrong field count, more than max_rows lines): the caller then parses the buffer line by line.
+ * The values equal Python's float() of each field: integers below 2^53 are exact doubles.
+ */
+int64_t tl_parse_ascii_integers(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows) {
+    int64_t rows = 0, i = 0;
+    while (i < len) {
+        if (rows >= max_rows) return -1;
+        for (int64_t c = 0; c < columns; c++) {
+            int negative = 0;
+            if (i < len && (buf[i] == '-' || buf[i] == '+')) negative = buf[i++] == '-';
+            int64_t start = i, magnitude = 0;
+            while (i < len && buf[i] >= '0' && buf[i] <= '9' && i - start < 16) magnitude = 10 * magnitude + (buf[i++] - '0');
+            if (i == start || i - start > 15) return -1;
+            if (i < len && buf[i] == '\r') i++;  /* only just before the line end (checked below) */
+            char expected = c + 1 < columns ? ',' : '\n';
+            if (i >= len || buf[i] != expected || (buf[i - 1] == '\r' && expected != '\n')) return -1;
+            i++;
+            double value = (double)magnitude;
+            values[rows * columns + c] = negative ? -value : value;
+        }
+        rows++;
+    }
+    return rows;
+}

@@ -617,6 +617,9 @@ class SerialSensor(Driver):
             # replaced a sample or came on top; with t_us the next sample's step tells.
             return _empty(self._range)
         raw, temp, t_us, gyro = decoded.raw, decoded.temp_c, decoded.t_us, decoded.gyro
+        steady_ns = self._steady_times(t_us, decoded.seq, host_ns)
+        if steady_ns is not None:  # nothing repeated, lost, restarted or jumped: one clock segment
+            return self._sample_block(steady_ns, raw, temp, gyro, ())
         if decoded.seq is None and t_us is not None:  # ascii: a line repeated (same t_us) is dropped
             previous = np.concatenate([[self._last_t_us if self._last_t_us is not None else t_us[0] - 1], t_us[:-1]])
             fresh = (t_us - previous) % _T_US_MODULUS != 0
@@ -663,6 +666,12 @@ class SerialSensor(Driver):
         self.lost_frames += int(lost_before.sum())
         if gaps:
             gaps.sort(key=lambda g: g.t_mono_ns)
+        return self._sample_block(t_ns, raw, temp, gyro, tuple(gaps))
+
+    def _sample_block(
+        self, t_ns: np.ndarray, raw: np.ndarray, temp: np.ndarray | None, gyro: np.ndarray | None, gaps: tuple
+    ) -> SampleBlock:
+        s = self.settings
         return SampleBlock(
             t_mono_ns=t_ns,
             accel_raw=raw * s.scale,
@@ -670,8 +679,41 @@ class SerialSensor(Driver):
             gyro_rad_s=gyro * s.gyro_scale if gyro is not None else None,
             range_low=self._range[0],
             range_high=self._range[1],
-            gaps=tuple(gaps),
+            gaps=gaps,
         )
+
+    def _steady_times(self, t_us: np.ndarray | None, seq: np.ndarray | None, host_ns: int) -> np.ndarray | None:
+        """Host times of a read that continues the last one without an event, else None (``_decode`` then
+        looks at each sample). Without an event (the conditions of ``_sequence``, ``_lost_from_t_us`` and
+        ``_times`` checked on the extreme steps) every step is kept and the whole read is one segment of
+        the clock, unwrapped from the last sample: the same times, from a few whole-array operations."""
+        last = self._last_t_us
+        if t_us is None or last is None or self._probing:
+            return None
+        if seq is not None:  # binary: the counter steps by one frame each time
+            if self._last_seq is None:
+                return None
+            seq_step = (seq - np.concatenate([[self._last_seq], seq[:-1]])) % _SEQ_MODULUS
+            if seq_step.min() != 1 or seq_step.max() != 1:
+                return None
+        previous = np.concatenate([[last], t_us[:-1]])
+        step_us = (t_us - previous) % _T_US_MODULUS
+        low, high = int(step_us.min()), int(step_us.max())
+        elapsed_us = (host_ns - self._last_read_ns) / 1e3 if self._last_read_ns is not None else np.inf
+        if high > elapsed_us + CLOCK_JUMP_MARGIN_S * 1e6 or high >= _T_US_MODULUS // 2:  # a jump, or back
+            return None
+        if seq is None:  # ascii: no repeated line, no lost one (at most 1.5 sample periods a step)
+            rate = self.sample_rate_hz or self.settings.rate_hz
+            if low == 0 or rate <= 0 or np.rint(high / (1e6 / rate)) > 1:
+                return None
+        else:
+            self._last_seq = int(seq[-1])
+        self._last_read_ns = host_ns
+        unwrapped = last + np.cumsum(step_us)
+        self._last_t_us = int(unwrapped[-1])
+        device_s = unwrapped / 1e6
+        self._clock.observe(float(device_s[-1]), host_ns)
+        return self._clock.to_host_ns(device_s)
 
     def _skip_to_line_end(self, data: bytes) -> bytes:
         """ascii after open or a resync: drops the bytes up to and including the first line end.

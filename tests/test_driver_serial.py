@@ -153,6 +153,53 @@ def test_the_kernels_integer_line_parser_equals_float_on_random_and_damaged_line
             assert d.bad_lines == len(want) - len(timed)
 
 
+def _stream_with_events(fmt: str, rng: np.random.Generator, n: int) -> bytes:
+    """A 1 kHz stream with lost, repeated, restarted and jumping samples at random places."""
+    out, seq, t_us = [], 0, 5_000_000
+    for _ in range(n):
+        event = rng.random()
+        if event < 0.02:
+            seq, t_us = seq + 3, t_us + 3000  # two lost
+        elif event < 0.03:
+            seq, t_us = 0, 1000  # the bridge restarted
+        elif event < 0.04:
+            t_us += 700_000  # t_us jumped forward
+        elif event > 0.98:
+            seq, t_us = seq - 1, t_us - 1000  # repeated
+        xyz = tuple(int(v) for v in rng.integers(-4096, 4096, 3))
+        out.append(encode_frame(seq, t_us, xyz) if fmt == "binary" else f"{t_us},{xyz[0]},{xyz[1]},{xyz[2]}\n".encode())
+        seq, t_us = seq + 1, t_us + 1000
+    return b"".join(out)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary"])
+def test_a_read_without_events_gives_the_same_blocks_as_the_sample_by_sample_bookkeeping(fmt):
+    rng = np.random.default_rng(5)
+    data = _stream_with_events(fmt, rng, 6000)
+    settings = SerialSettings(
+        port="/dev/null", format=fmt, rate_hz=1000.0, columns="t_us,x,y,z" if fmt == "ascii" else ""
+    )
+    sensors = [SerialSensor(settings), SerialSensor(settings)]
+    sensors[1]._steady_times = lambda *_: None  # every read through the per-sample path
+    for sensor in sensors:
+        sensor.sample_rate_hz = 1000.0
+        sensor._columns = ("t_us", "x", "y", "z") if fmt == "ascii" else ()
+        sensor._resync = False
+    host_ns, start, steady = 10**12, 0, 0
+    while start < len(data):
+        size = int(rng.integers(1, 60)) * (17 if fmt == "binary" else 20)
+        host_ns += int(rng.integers(15, 25)) * 1_000_000
+        a, b = (s._decode(s._buffer + data[start : start + size], host_ns) for s in sensors)
+        steady += len(a) > 0 and not a.gaps
+        assert np.array_equal(a.t_mono_ns, b.t_mono_ns) and np.array_equal(a.accel_raw, b.accel_raw)
+        assert a.gaps == b.gaps
+        start += size
+    assert steady > 50  # most reads have no event
+    for name in ("lost_frames", "restarts", "clock_jumps", "bad_lines", "_last_t_us", "_last_seq", "_last_read_ns"):
+        assert getattr(sensors[0], name) == getattr(sensors[1], name), name
+    assert sensors[0].lost_frames and sensors[0].restarts and sensors[0].clock_jumps
+
+
 def test_unwrap_counter_continues_across_wraps():
     assert unwrap_counter(np.array([65534, 65535, 0, 1]), None, 65536).tolist() == [65534, 65535, 65536, 65537]
     assert unwrap_counter(np.array([3, 4]), 65537 + 65536, 65536).tolist() == [131075, 131076]

@@ -17,8 +17,10 @@ import serial
 from installed import tiltlink_argv as _tiltlink
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty, ReplugPlayer
 from test_run_e2e import Listener
+from tiltlink.core._kernel import ffi, lib
 from tiltlink.drivers import create_driver
 from tiltlink.drivers.serial_bridge import (
+    AUTO_COLUMNS,
     SerialSensor,
     crc16_ccitt_false,
     decode_ascii,
@@ -102,6 +104,100 @@ def test_ascii_forms_comments_and_bad_lines():
     assert d.bad_lines == 2 and d.comments == ["# bridge v1"]
     d = decode_ascii(b"1,2,3,25.0\n", ("x", "y", "z", "temp_c"))
     assert d.raw.tolist() == [[1, 2, 3]] and d.temp_c.tolist() == [25.0]
+
+
+def _integer_lines_reference(chunk: bytes, width: int) -> list[list[float]] | None:
+    """Python's float() of every field when each line is ``width`` plain integers (1-15 digits), else None."""
+    rows = []
+    for line in chunk.split(b"\n")[:-1]:
+        fields = line[:-1].split(b",") if line.endswith(b"\r") else line.split(b",")
+        if len(fields) != width or not all(re.fullmatch(rb"[+-]?[0-9]{1,15}", f) for f in fields):
+            return None
+        rows.append([float(f) for f in fields])
+    return rows
+
+
+def test_the_kernels_integer_line_parser_equals_float_on_random_and_damaged_lines():
+    rng = np.random.default_rng(17)
+    damage = [b" ", b"#", b".5", b"\r", b"", b",", b"e3", b"nan", b"1234567890123456", b"-", b"+", b"\r\n"]
+    for trial in range(400):
+        width = int(rng.integers(3, 9))
+        lines = []
+        for _ in range(int(rng.integers(1, 30))):
+            fields = [
+                str(v).encode() for v in rng.integers(-(10**15) + 1, 10**15, size=width) // 10 ** rng.integers(0, 15)
+            ]
+            if rng.random() < 0.1:
+                fields[0] = (b"+" if rng.random() < 0.5 else b"-") + fields[0].lstrip(b"-")
+            lines.append(b",".join(fields) + (b"\r\n" if rng.random() < 0.2 else b"\n"))
+        if trial % 2:  # damage one line somewhere
+            k = int(rng.integers(len(lines)))
+            at = int(rng.integers(len(lines[k])))
+            lines[k] = lines[k][:at] + damage[int(rng.integers(len(damage)))] + lines[k][at:]
+        chunk = b"".join(lines)
+        chunk = chunk[: chunk.rfind(b"\n") + 1]
+        values = np.empty(chunk.count(b"\n") * width)
+        rows = lib.tl_parse_ascii_integers(chunk, len(chunk), width, ffi.from_buffer("double[]", values), len(values))
+        got = values[: rows * width] if rows >= 0 else None
+        want = _integer_lines_reference(chunk, width)
+        if want is None:
+            assert got is None, chunk
+        else:
+            assert got is not None, chunk
+            assert np.array_equal(got.reshape(-1, width), np.array(want).reshape(-1, width)), chunk
+            assert np.array_equal(np.signbit(got), np.signbit(np.array(want).ravel()))  # "-0" is -0.0, as float()
+            columns = AUTO_COLUMNS[width]
+            timed = [r for r in want if "t_us" not in columns or r[0] >= 0]  # a negative t_us is a bad line
+            d = decode_ascii(chunk, columns)
+            assert d.raw.tolist() == [[r[columns.index(a)] for a in "xyz"] for r in timed]
+            assert d.bad_lines == len(want) - len(timed)
+
+
+def _stream_with_events(fmt: str, rng: np.random.Generator, n: int) -> bytes:
+    """A 1 kHz stream with lost, repeated, restarted and jumping samples at random places."""
+    out, seq, t_us = [], 0, 5_000_000
+    for _ in range(n):
+        event = rng.random()
+        if event < 0.02:
+            seq, t_us = seq + 3, t_us + 3000  # two lost
+        elif event < 0.03:
+            seq, t_us = 0, 1000  # the bridge restarted
+        elif event < 0.04:
+            t_us += 700_000  # t_us jumped forward
+        elif event > 0.98:
+            seq, t_us = seq - 1, t_us - 1000  # repeated
+        xyz = tuple(int(v) for v in rng.integers(-4096, 4096, 3))
+        out.append(encode_frame(seq, t_us, xyz) if fmt == "binary" else f"{t_us},{xyz[0]},{xyz[1]},{xyz[2]}\n".encode())
+        seq, t_us = seq + 1, t_us + 1000
+    return b"".join(out)
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary"])
+def test_a_read_without_events_gives_the_same_blocks_as_the_sample_by_sample_bookkeeping(fmt):
+    rng = np.random.default_rng(5)
+    data = _stream_with_events(fmt, rng, 6000)
+    settings = SerialSettings(
+        port="/dev/null", format=fmt, rate_hz=1000.0, columns="t_us,x,y,z" if fmt == "ascii" else ""
+    )
+    sensors = [SerialSensor(settings), SerialSensor(settings)]
+    sensors[1]._steady_times = lambda *_: None  # every read through the per-sample path
+    for sensor in sensors:
+        sensor.sample_rate_hz = 1000.0
+        sensor._columns = ("t_us", "x", "y", "z") if fmt == "ascii" else ()
+        sensor._resync = False
+    host_ns, start, steady = 10**12, 0, 0
+    while start < len(data):
+        size = int(rng.integers(1, 60)) * (17 if fmt == "binary" else 20)
+        host_ns += int(rng.integers(15, 25)) * 1_000_000
+        a, b = (s._decode(s._buffer + data[start : start + size], host_ns) for s in sensors)
+        steady += len(a) > 0 and not a.gaps
+        assert np.array_equal(a.t_mono_ns, b.t_mono_ns) and np.array_equal(a.accel_raw, b.accel_raw)
+        assert a.gaps == b.gaps
+        start += size
+    assert steady > 50  # most reads have no event
+    for name in ("lost_frames", "restarts", "clock_jumps", "bad_lines", "_last_t_us", "_last_seq", "_last_read_ns"):
+        assert getattr(sensors[0], name) == getattr(sensors[1], name), name
+    assert sensors[0].lost_frames and sensors[0].restarts and sensors[0].clock_jumps
 
 
 def test_unwrap_counter_continues_across_wraps():

@@ -337,3 +337,31 @@ def test_reconfigure_gyro_use_and_settings() -> None:
     pipeline.reconfigure(replace(off, gyro={"use": "auto", "tau_rest_s": 0.5}))
     third_ticks = pipeline.process(_cut(block, 2 * third, len(block))).ticks
     assert third_ticks.reason[0] == "not_converged" and third_ticks.valid[-1]
+
+
+def test_sim_flight_fused_tilt_stays_within_a_degree_while_accel_only_is_airborne() -> None:
+    """A multirotor (1 g rms motor vibration, the sim's MPU-6050-like gyro with its bias, walk and
+    scale error) on the ground for 3 s, then flying: its accelerometer reads the thrust, so in the
+    air the fused estimate holds the tilt on the gyro (bias learnt at rest despite the vibration)."""
+    from tiltlink.drivers.sim import SimSensor
+
+    config = Config()
+    settings = dataclasses.replace(config.sensor.sim, rate_hz=200.0, gyro=True, profile="flight", hold_s=(3.0, 3.0))
+    sim = SimSensor(settings, realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    ground = sim.read(3.0)
+    air = sim.read(15.0)
+    fused, accel_only = Pipeline(config, 200.0), Pipeline(config, 200.0)
+    fused.process(ground)
+    accel_only.process(dataclasses.replace(ground, gyro_rad_s=None))
+    fused.set_airborne(True)
+    accel_only.set_airborne(True)
+    ticks = fused.process(air).ticks
+    assert set(accel_only.process(dataclasses.replace(air, gyro_rad_s=None)).ticks.reason) == {"airborne"}
+    assert ticks.valid.all(), set(ticks.reason)
+    truth = sim.truth_gravity_tilt(ticks.t_mono_ns / 1e9)
+    assert np.degrees(np.arccos(truth[:, 2])).max() > 10.0  # it does tilt
+    m = ticks.m_tilt / np.linalg.norm(ticks.m_tilt, axis=1)[:, None]
+    error_deg = np.degrees(np.arccos(np.clip(np.sum(m * truth, axis=1), -1.0, 1.0)))
+    assert error_deg.max() < 1.0, error_deg.max()
+    print(f"fused error in the air: max {error_deg.max():.3f} deg")

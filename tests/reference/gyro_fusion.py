@@ -22,10 +22,16 @@ it is not a measurement (non-finite, clipped) or the caller marks it untrusted.
 
 Gyro bias b (rad/s):
   at rest  b += max(dt/τ_rest, 1/n)·(ω_meas − b), n the samples since rest was declared (a running
-           mean, then a low-pass), while rest has lasted ≥ rest_min_s; τ becomes tau_rest_s; rest is
-           |lp(ω_meas) − b| < rest_gyro, |ω_meas − lp(ω_meas)| < rest_gyro and
-           |a − lp(a)| < rest_accel, lp a first-order low-pass of time constant rest_filter_tau_s;
-  moving   b += (u_prop × u)/τ_motion while |ω| < bias_motion_max_rate: the rotation the
+           mean, then a low-pass), while rest has lasted ≥ rest_min_s; the first rest before
+           convergence sets every stage to lp(a') (the start's sample may be far off in vibration);
+           the rest test lags the start of a motion by up to about rest_filter_tau_s, so when rest
+           ends the bias goes back to its value one to two checks before (a check every
+           rest_filter_tau_s / 2 of rest); τ becomes tau_rest_s; rest is
+           |lp(ω') − b| < rest_gyro, |ω' − lp(ω')| < rest_gyro and |a' − lp(a')| < rest_accel, lp a
+           first-order low-pass of time constant rest_filter_tau_s, and ω', a' the samples through
+           two first-order stages of rest_filter_tau_s / 10 (motor vibration, tens of Hz and up,
+           is not motion: at 1 g rms it would fail the rest test on every sample);
+  moving   b += (u_prop × u)/τ_motion while |ω| < bias_motion_max_rate, once converged: the rotation the
            accelerometer applies to the gyro-propagated direction u_prop, on average the part of
            the bias error perpendicular to gravity (the only part gravity can see).
 
@@ -91,8 +97,11 @@ class GyroFusion:
         self.bias_rad_s = [float(v) for v in self.settings.initial_bias_rad_s]
         self._gyro_lp = [0.0, 0.0, 0.0]
         self._accel_lp = [0.0, 0.0, 0.0]
+        self._rest_pre: list[list[float]] = [[0.0] * 3 for _ in range(4)]  # gyro stage 1, 2; accel stage 1, 2
         self._rest_s = 0.0
         self._rest_n = 0
+        self._bias_back = [list(self.bias_rad_s), list(self.bias_rad_s)]  # the bias 1-2 and 0-1 checks ago
+        self._check_s = 0.0  # time at rest since the last check, s
         self._t_start = math.nan
         self._converged = False
         self._t_saturated = -math.inf
@@ -132,6 +141,7 @@ class GyroFusion:
                 return [math.nan] * 3, [w[0] - b[0], w[1] - b[1], w[2] - b[2]], 3
             self._stages = [list(a) for _ in range(s.stages)]
             self._gyro_lp, self._accel_lp = list(w), list(a)
+            self._rest_pre = [list(w), list(w), list(a), list(a)]
             self._t_last = self._t_start = self._t_accel = t
             self.at_rest = False
             return self._output(), [w[0] - b[0], w[1] - b[1], w[2] - b[2]], self._reason(t, w)
@@ -142,22 +152,37 @@ class GyroFusion:
 
         # rest test and bias at rest
         kr = min(1.0, dt / s.rest_filter_tau_s)
+        kp = min(1.0, dt / (0.1 * s.rest_filter_tau_s))
+        g1, g2, a1, a2 = self._rest_pre
         gl, al = self._gyro_lp, self._accel_lp
         for j in range(3):
-            gl[j] += kr * (w[j] - gl[j])
-            al[j] += kr * (a[j] - al[j])
+            g1[j] += kp * (w[j] - g1[j])
+            g2[j] += kp * (g1[j] - g2[j])
+            a1[j] += kp * (a[j] - a1[j])
+            a2[j] += kp * (a1[j] - a2[j])
+            gl[j] += kr * (g2[j] - gl[j])
+            al[j] += kr * (a2[j] - al[j])
         still = (
             (gl[0] - b[0]) ** 2 + (gl[1] - b[1]) ** 2 + (gl[2] - b[2]) ** 2 < s.rest_gyro_rad_s**2
-            and (w[0] - gl[0]) ** 2 + (w[1] - gl[1]) ** 2 + (w[2] - gl[2]) ** 2 < s.rest_gyro_rad_s**2
-            and (a[0] - al[0]) ** 2 + (a[1] - al[1]) ** 2 + (a[2] - al[2]) ** 2 < s.rest_accel_g**2
+            and (g2[0] - gl[0]) ** 2 + (g2[1] - gl[1]) ** 2 + (g2[2] - gl[2]) ** 2 < s.rest_gyro_rad_s**2
+            and (a2[0] - al[0]) ** 2 + (a2[1] - al[1]) ** 2 + (a2[2] - al[2]) ** 2 < s.rest_accel_g**2
         )
         self._rest_s = self._rest_s + dt if still else 0.0
-        self.at_rest = self._rest_s >= s.rest_min_s
+        was_at_rest, self.at_rest = self.at_rest, self._rest_s >= s.rest_min_s
         self._rest_n = self._rest_n + 1 if self.at_rest else 0
+        if was_at_rest and not self.at_rest:  # the rest test passes for a while into motion: take that back
+            b[:] = self._bias_back[0]
         if self.at_rest:
+            if not was_at_rest:
+                self._bias_back, self._check_s = [list(b), list(b)], 0.0
             kb = max(min(1.0, dt / s.bias_tau_rest_s), 1.0 / self._rest_n)
             for j in range(3):
                 b[j] += kb * (w[j] - b[j])
+            self._check_s += dt
+            if self._check_s >= 0.5 * s.rest_filter_tau_s:
+                self._bias_back, self._check_s = [self._bias_back[1], list(b)], 0.0
+            if not self._converged and accel_ok:  # the first rest: every stage from the rest test's low-pass
+                self._stages = [list(al) for _ in range(s.stages)]
             self._converged = True
 
         # propagate every stage with the bias-corrected rate: rotation by -|omega| dt (Rodrigues)
@@ -187,7 +212,7 @@ class GyroFusion:
                 v[1] += k * (x[1] - v[1])
                 v[2] += k * (x[2] - v[2])
                 x = v
-            if s.bias_tau_motion_s > 0 and not self.at_rest and rate < s.bias_motion_max_rate_rad_s:
+            if s.bias_tau_motion_s > 0 and self._converged and not self.at_rest and rate < s.bias_motion_max_rate_rad_s:
                 after = self._output()
                 kb = 1.0 / s.bias_tau_motion_s  # the correction angle over this step, into the bias
                 b[0] += kb * (before[1] * after[2] - before[2] * after[1])

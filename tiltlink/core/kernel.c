@@ -323,10 +323,13 @@ void tl_fusion_reset(tl_fusion *f) {
     for (int i = 0; i < 3; i++) {
         f->bias_rad_s[i] = f->settings.initial_bias_rad_s[i];
         f->gyro_lp[i] = f->accel_lp[i] = 0.0;
+        for (int k = 0; k < 4; k++) f->rest_pre[k][i] = 0.0;
         f->up[i] = f->rate_rad_s[i] = NAN;
     }
     f->rest_s = 0.0;
     f->rest_n = 0;
+    f->check_s = 0.0;
+    for (int i = 0; i < 3; i++) f->bias_back[0][i] = f->bias_back[1][i] = f->bias_rad_s[i];
     f->t_start_s = NAN;
     f->converged = 0;
     f->t_saturated_s = -INFINITY;
@@ -363,23 +366,44 @@ static inline double square_distance3(const double *a, const double *b) {
     return d0 * d0 + d1 * d1 + d2 * d2;
 }
 
-/** @brief The rest test (first-order low-passes of the rate and the specific force) and the bias at rest. */
-static void fusion_rest(tl_fusion *f, double dt, const double *a, const double *w) {
+/** @brief The rest test (first-order low-passes of the rate and the specific force, after a vibration
+ * pre-filter of two stages of rest_filter_tau_s / 10), the bias at rest, and the first rest seeds the stages. */
+static void fusion_rest(tl_fusion *f, double dt, const double *a, const double *w, int accel_ok) {
     const tl_fusion_settings *s = &f->settings;
-    double kr = fmin(1.0, dt / s->rest_filter_tau_s), *b = f->bias_rad_s;
+    double kr = fmin(1.0, dt / s->rest_filter_tau_s), kp = fmin(1.0, dt / (0.1 * s->rest_filter_tau_s));
+    double *g1 = f->rest_pre[0], *g2 = f->rest_pre[1], *a1 = f->rest_pre[2], *a2 = f->rest_pre[3], *b = f->bias_rad_s;
     for (int j = 0; j < 3; j++) {
-        f->gyro_lp[j] += kr * (w[j] - f->gyro_lp[j]);
-        f->accel_lp[j] += kr * (a[j] - f->accel_lp[j]);
+        g1[j] += kp * (w[j] - g1[j]);
+        g2[j] += kp * (g1[j] - g2[j]);
+        a1[j] += kp * (a[j] - a1[j]);
+        a2[j] += kp * (a1[j] - a2[j]);
+        f->gyro_lp[j] += kr * (g2[j] - f->gyro_lp[j]);
+        f->accel_lp[j] += kr * (a2[j] - f->accel_lp[j]);
     }
     double limit_gyro = s->rest_gyro_rad_s * s->rest_gyro_rad_s, limit_accel = s->rest_accel_g * s->rest_accel_g;
-    int still = square_distance3(f->gyro_lp, b) < limit_gyro && square_distance3(w, f->gyro_lp) < limit_gyro &&
-                square_distance3(a, f->accel_lp) < limit_accel;
+    int still = square_distance3(f->gyro_lp, b) < limit_gyro && square_distance3(g2, f->gyro_lp) < limit_gyro &&
+                square_distance3(a2, f->accel_lp) < limit_accel;
     f->rest_s = still ? f->rest_s + dt : 0.0;
+    int was_at_rest = f->at_rest;
     f->at_rest = f->rest_s >= s->rest_min_s;
     f->rest_n = f->at_rest ? f->rest_n + 1 : 0;
+    if (was_at_rest && !f->at_rest) /* the rest test passes for a while into a motion: take that back */
+        for (int j = 0; j < 3; j++) b[j] = f->bias_back[0][j];
     if (f->at_rest) { /* a running mean, then a low-pass of time constant bias_tau_rest_s */
+        if (!was_at_rest) {
+            f->check_s = 0.0;
+            for (int j = 0; j < 3; j++) f->bias_back[0][j] = f->bias_back[1][j] = b[j];
+        }
         double kb = fmax(fmin(1.0, dt / s->bias_tau_rest_s), 1.0 / (double)f->rest_n);
         for (int j = 0; j < 3; j++) b[j] += kb * (w[j] - b[j]);
+        f->check_s += dt;
+        if (f->check_s >= 0.5 * s->rest_filter_tau_s) { /* a check: keep the bias of one and two checks ago */
+            f->check_s = 0.0;
+            for (int j = 0; j < 3; j++) f->bias_back[0][j] = f->bias_back[1][j], f->bias_back[1][j] = b[j];
+        }
+        if (!f->converged && accel_ok) /* the first rest: every stage from the rest test's low-pass */
+            for (int k = 0; k < fusion_stages(f); k++)
+                for (int i = 0; i < 3; i++) f->stage[k][i] = f->accel_lp[i];
         f->converged = 1;
     }
 }
@@ -410,7 +434,7 @@ static void fusion_correct(tl_fusion *f, double dt, const double *a, double rate
         for (int i = 0; i < 3; i++) v[i] += k * (x[i] - v[i]);
         x = v;
     }
-    if (s->bias_tau_motion_s > 0 && !f->at_rest && rate < s->bias_motion_max_rate_rad_s) {
+    if (s->bias_tau_motion_s > 0 && f->converged && !f->at_rest && rate < s->bias_motion_max_rate_rad_s) {
         fusion_up(f, after); /* the correction's rotation over this step, into the bias */
         double kb = 1.0 / s->bias_tau_motion_s;
         b[0] += kb * (before[1] * after[2] - before[2] * after[1]);
@@ -438,7 +462,10 @@ int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int
         }
         for (int k = 0; k < fusion_stages(f); k++)
             for (int i = 0; i < 3; i++) f->stage[k][i] = a[i];
-        for (int i = 0; i < 3; i++) f->gyro_lp[i] = w[i], f->accel_lp[i] = a[i];
+        for (int i = 0; i < 3; i++) {
+            f->gyro_lp[i] = f->rest_pre[0][i] = f->rest_pre[1][i] = w[i];
+            f->accel_lp[i] = f->rest_pre[2][i] = f->rest_pre[3][i] = a[i];
+        }
         f->t_last_s = f->t_start_s = f->t_accel_s = t;
         f->at_rest = 0;
         f->started = 1;
@@ -451,7 +478,7 @@ int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int
         fusion_up(f, f->up);
         return f->reason = fusion_reason(f, t, w);
     }
-    fusion_rest(f, dt, a, w);
+    fusion_rest(f, dt, a, w, accel_ok);
     double omega[3] = {w[0] - b[0], w[1] - b[1], w[2] - b[2]};
     double rate = sqrt(omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]);
     fusion_propagate(f, omega, rate, dt);
@@ -470,6 +497,9 @@ void tl_fusion_transform(tl_fusion *f, const double *matrix) {
     map3(matrix, f->bias_rad_s);
     map3(matrix, f->gyro_lp);
     map3(matrix, f->accel_lp);
+    for (int k = 0; k < 4; k++) map3(matrix, f->rest_pre[k]);
+    map3(matrix, f->bias_back[0]);
+    map3(matrix, f->bias_back[1]);
     map3(matrix, f->up);
     map3(matrix, f->rate_rad_s);
 }
@@ -723,7 +753,8 @@ static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double
     }
 }
 
-/** @brief The fused estimator's sample: the gyro mounted with the accelerometer, the accelerometer trusted unless clipped. */
+/** @brief The fused estimator's sample: the gyro mounted with the accelerometer; the accelerometer trusted unless
+ * clipped or airborne (in flight it reads the thrust, not gravity: the gyro holds the tilt, for gyro_hold_s). */
 static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt) {
     const double *u = b->accel_raw + 3 * j, *gyro = b->gyro_rad_s + 3 * j;
     int64_t t = b->t_mono_ns[j];
@@ -735,7 +766,7 @@ static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j,
         p->have_fusion_epoch = 1;
         p->fusion_epoch_ns = t;
     }
-    tl_fusion_step(&p->fusion, (double)(t - p->fusion_epoch_ns) / 1e9, m_tilt, w_tilt, !clipped);
+    tl_fusion_step(&p->fusion, (double)(t - p->fusion_epoch_ns) / 1e9, m_tilt, w_tilt, !clipped && !p->ticks.airborne);
 }
 
 static int compare_double(const void *a, const void *b) {

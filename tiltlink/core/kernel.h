@@ -141,8 +141,11 @@ typedef struct {
     double bias_rad_s[3];         /* tilt frame */
     double gyro_lp[3];            /* the rest test's low-passes */
     double accel_lp[3];
+    double rest_pre[4][3];        /* the rest test's vibration pre-filter: gyro stage 1, 2; accel stage 1, 2 */
     double rest_s;                /* how long the rest test has passed */
     int64_t rest_n;               /* samples since rest was declared */
+    double bias_back[2][3];       /* the bias at the last check but one, and at the last (tilt frame) */
+    double check_s;               /* time at rest since the last check, s */
     double t_start_s;
     int converged;
     double t_saturated_s;

@@ -112,3 +112,45 @@ def test_non_finite_sample_and_bad_input():
         fusion.process([0.0, 0.01], [[0, 0, 1]], [[0, 0, 0], [0, 0, 0]])
     with pytest.raises(ValueError, match="tau_s must be > 0"):
         Settings(tau_s=0.0)
+
+
+def test_rest_is_found_through_motor_vibration():
+    """1 g rms of motor vibration (aliased lines at 200 Hz, as a multirotor's) is not motion: the
+    bias is learnt at rest and the estimate converges on it, not settle_s later."""
+    bias = (0.01, -0.015, 0.005)
+    t, acc, gyr, up = _rotating((0.2, -0.1, 0.97), (0.0, 0.0, 0.0), bias, seconds=5.0)
+    for hz, axis_mix in ((37.0, (0.3, 0.2, 1.0)), (61.0, (1.0, 0.5, 0.4)), (83.0, (0.2, 1.0, 0.6))):
+        acc += np.outer(np.sin(2 * np.pi * hz * t + hz), axis_mix) * 0.9
+    assert np.sqrt(np.mean(np.sum((acc - up) ** 2, axis=1))) > 1.0  # g rms
+    fusion = GyroFusion()
+    est, _, valid, _ = fusion.process(t, acc, gyr)
+    assert fusion.at_rest and valid[int(4.0 * RATE_HZ) :].all()  # settle_s is 12 s
+    np.testing.assert_allclose(fusion.bias_rad_s, bias, atol=2e-4)
+    assert _angle_deg(est[-1], up[-1])[0] < 0.5
+
+
+def test_without_a_usable_accelerometer_rest_does_not_converge():
+    """Rest alone learns the bias, but the direction needs the accelerometer: untrusted (airborne)
+    from the first sample on, the estimate never becomes valid."""
+    t, acc, gyr, _ = _rotating((0.2, -0.1, 0.97), (0.0, 0.0, 0.0), (0.01, 0.0, 0.0), seconds=20.0)
+    acc[0] = (0.5, 0.0, 0.87)  # the one trusted sample, 30 deg off
+    trusted = np.zeros(len(t), bool)
+    trusted[0] = True
+    fusion = GyroFusion(Settings(gyro_hold_s=100.0))
+    _, _, valid, reason = fusion.process(t, acc, gyr, trusted)
+    assert fusion.at_rest and not valid.any() and set(reason) == {"not_converged"}
+
+
+def test_the_start_of_a_motion_is_not_learnt_as_bias():
+    """The rest test passes for a moment into a slow start (the rate ramps up from zero): the bias
+    goes back to its value from before, and is not pulled towards the motion's rate."""
+    bias = np.array((0.01, -0.015, 0.005))
+    n = int(8.0 * RATE_HZ)
+    t = np.arange(n) / RATE_HZ
+    ramp = np.clip(t - 4.0, 0.0, None) * math.radians(10.0)  # from 4 s: +10 deg/s each second about x
+    gyr = np.outer(ramp, (1.0, 0.0, 0.0)) + bias
+    up = Rotation.from_rotvec(-np.outer(np.cumsum(ramp) / RATE_HZ, (1.0, 0.0, 0.0))).apply((0.0, 0.0, 1.0))
+    fusion = GyroFusion(Settings(bias_tau_motion_s=0.0))
+    fusion.process(t, up, gyr)
+    assert not fusion.at_rest
+    np.testing.assert_allclose(fusion.bias_rad_s, bias, atol=math.radians(0.02))

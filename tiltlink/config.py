@@ -767,7 +767,7 @@ class GyroSettings:
     bias_motion_max_rate_rad_s: float = 1.0  # the bias is learnt in motion only below this rate, rad/s
     gyro_range_deg_s: float = 2000.0  # the gyro's full scale, deg/s (a sample there: gyro_saturated)
     accel_range_g: float = 16.0  # an accelerometer sample beyond this on any axis is not used, g
-    settle_s: float = 12.0  # convergence time after start (without rest) or after saturation, s
+    settle_s: float = 12.0  # convergence: this long corrected by the accelerometer (without rest), or after saturation, s
     gyro_hold_s: float = 20.0  # longest stretch without a usable accelerometer sample still valid, s
     initial_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # gyro bias at start, chip axes, rad/s
 

@@ -37,7 +37,7 @@ Gyro bias b (rad/s):
 
 Validity (first that applies): `non_finite` (a sample that is not a number), `gyro_saturated`
 (until settle_s after a sample at the gyro's full scale), `not_converged` (until rest has been seen
-for rest_min_s, or settle_s after start), `accel_untrusted` (no usable accelerometer sample for
+for rest_min_s with the accelerometer usable, or after settle_s of accelerometer correction), `accel_untrusted` (no usable accelerometer sample for
 longer than gyro_hold_s).
 """
 
@@ -103,6 +103,7 @@ class GyroFusion:
         self._bias_back = [list(self.bias_rad_s), list(self.bias_rad_s)]  # the bias 1-2 and 0-1 checks ago
         self._check_s = 0.0  # time at rest since the last check, s
         self._t_start = math.nan
+        self._accel_s = 0.0  # time corrected by the accelerometer since the start, s
         self._converged = False
         self._t_saturated = -math.inf
         self._t_accel = math.nan
@@ -183,7 +184,7 @@ class GyroFusion:
                 self._bias_back, self._check_s = [self._bias_back[1], list(b)], 0.0
             if not self._converged and accel_ok:  # the first rest: every stage from the rest test's low-pass
                 self._stages = [list(al) for _ in range(s.stages)]
-            self._converged = True
+                self._converged = True
 
         # propagate every stage with the bias-corrected rate: rotation by -|omega| dt (Rodrigues)
         ox, oy, oz = w[0] - b[0], w[1] - b[1], w[2] - b[2]
@@ -204,6 +205,7 @@ class GyroFusion:
         # the accelerometer through the cascade, the same weight for every sample
         if accel_ok:
             self._t_accel = t
+            self._accel_s += dt
             before = self._output()
             k = min(1.0, dt * s.stages / (s.tau_rest_s if self.at_rest else s.tau_s))
             x = a
@@ -233,7 +235,7 @@ class GyroFusion:
             self._t_saturated = t
         if t - self._t_saturated < s.settle_s:
             return 2
-        if not self._converged and t - self._t_start >= s.settle_s:
+        if not self._converged and self._accel_s >= s.settle_s:
             self._converged = True
         if not self._converged:
             return 3

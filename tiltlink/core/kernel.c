@@ -331,6 +331,7 @@ void tl_fusion_reset(tl_fusion *f) {
     f->check_s = 0.0;
     for (int i = 0; i < 3; i++) f->bias_back[0][i] = f->bias_back[1][i] = f->bias_rad_s[i];
     f->t_start_s = NAN;
+    f->accel_s = 0.0;
     f->converged = 0;
     f->t_saturated_s = -INFINITY;
     f->t_accel_s = NAN;
@@ -355,7 +356,7 @@ static int fusion_reason(tl_fusion *f, double t, const double *w) {
     const tl_fusion_settings *s = &f->settings;
     if (fmax(fmax(fabs(w[0]), fabs(w[1])), fabs(w[2])) >= s->gyro_range_rad_s) f->t_saturated_s = t;
     if (t - f->t_saturated_s < s->settle_s) return TL_GYRO_SATURATED;
-    if (!f->converged && t - f->t_start_s >= s->settle_s) f->converged = 1;
+    if (!f->converged && f->accel_s >= s->settle_s) f->converged = 1;
     if (!f->converged) return TL_NOT_CONVERGED;
     if (t - f->t_accel_s > s->gyro_hold_s) return TL_ACCEL_UNTRUSTED;
     return TL_VALID;
@@ -401,10 +402,11 @@ static void fusion_rest(tl_fusion *f, double dt, const double *a, const double *
             f->check_s = 0.0;
             for (int j = 0; j < 3; j++) f->bias_back[0][j] = f->bias_back[1][j], f->bias_back[1][j] = b[j];
         }
-        if (!f->converged && accel_ok) /* the first rest: every stage from the rest test's low-pass */
+        if (!f->converged && accel_ok) { /* the first rest: every stage from the rest test's low-pass */
             for (int k = 0; k < fusion_stages(f); k++)
                 for (int i = 0; i < 3; i++) f->stage[k][i] = f->accel_lp[i];
-        f->converged = 1;
+            f->converged = 1;
+        }
     }
 }
 
@@ -484,6 +486,7 @@ int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int
     fusion_propagate(f, omega, rate, dt);
     if (accel_ok) {
         f->t_accel_s = t;
+        f->accel_s += dt;
         fusion_correct(f, dt, a, rate);
     }
     for (int i = 0; i < 3; i++) f->rate_rad_s[i] = omega[i];

@@ -147,6 +147,7 @@ typedef struct {
     double bias_back[2][3];       /* the bias at the last check but one, and at the last (tilt frame) */
     double check_s;               /* time at rest since the last check, s */
     double t_start_s;
+    double accel_s;               /* time corrected by the accelerometer since the start, s */
     int converged;
     double t_saturated_s;
     double t_accel_s;             /* the last usable accelerometer sample */

@@ -154,3 +154,20 @@ def test_the_start_of_a_motion_is_not_learnt_as_bias():
     fusion.process(t, up, gyr)
     assert not fusion.at_rest
     np.testing.assert_allclose(fusion.bias_rad_s, bias, atol=math.radians(0.02))
+
+
+def test_the_output_is_turned_on_by_the_samples_delay():
+    """Samples that are delay_s old (the sensor's own filter): the output is the body now, not then."""
+    omega = np.array((2.0, 0.0, 0.0))  # rad/s: 2.5 ms of it is 0.29 deg
+    t = np.arange(int(5.0 * RATE_HZ)) / RATE_HZ
+    turned = np.clip(t - 3.0, 0.0, None)  # at rest for 3 s, then turning about x
+    gyr = np.outer(np.diff(turned, prepend=0.0) * RATE_HZ, omega)  # the mean rate over each interval
+    delay_s = Settings().delay_s
+    assert delay_s == pytest.approx(0.0025)
+    acc = Rotation.from_rotvec(-np.outer(turned, omega)).apply((0.0, 0.0, 1.0))  # the samples: the body then
+    up_now = Rotation.from_rotvec(-np.outer(turned + delay_s, omega)).apply((0.0, 0.0, 1.0))
+    late = slice(int(4.0 * RATE_HZ), None)
+    est, _, valid, _ = GyroFusion().process(t, acc, gyr)
+    assert valid[late].all() and _angle_deg(est[late], up_now[late]).max() < 0.02
+    est_then, _, _, _ = GyroFusion(Settings(delay_s=0.0)).process(t, acc, gyr)
+    np.testing.assert_allclose(_angle_deg(est_then[late], up_now[late]), math.degrees(2.0 * delay_s), atol=0.02)

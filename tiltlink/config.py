@@ -767,9 +767,10 @@ class GyroSettings:
     bias_motion_max_rate_rad_s: float = 1.0  # the bias is learnt in motion only below this rate, rad/s
     gyro_range_deg_s: float = 2000.0  # the gyro's full scale, deg/s (a sample there: gyro_saturated)
     accel_range_g: float = 16.0  # an accelerometer sample beyond this on any axis is not used, g
-    settle_s: float = 12.0  # convergence: this long corrected by the accelerometer (without rest), or after saturation, s
+    settle_s: float = 12.0  # convergence: this long of accelerometer correction (no rest), or after saturation, s
     gyro_hold_s: float = 20.0  # longest stretch without a usable accelerometer sample still valid, s
     initial_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # gyro bias at start, chip axes, rad/s
+    delay_s: float = 0.0025  # the samples' age (the sensor's filter delay): the tilt is turned on this long, s
 
     def validate(self, key: str) -> None:
         _check(self.use in ("auto", "off"), f"{key}.use", self.use, "must be one of auto, off")
@@ -782,6 +783,7 @@ class GyroSettings:
             ("gyro_hold_s", 0.01, 3600),
             ("rest_min_s", 0, 600),
             ("settle_s", 0, 3600),
+            ("delay_s", 0, 0.1),
         ):
             _check_in(f"{key}.{name}", getattr(self, name), lo, hi, "s")
         _check_in(f"{key}.bias_tau_motion_s", self.bias_tau_motion_s, 0.1, 1e5, "s", off=True)

@@ -35,10 +35,14 @@ Gyro bias b (rad/s):
            accelerometer applies to the gyro-propagated direction u_prop, on average the part of
            the bias error perpendicular to gravity (the only part gravity can see).
 
+Output: u turned on by the bias-corrected rate over delay_s (the same rotation as above, by −|ω|·delay_s):
+the samples describe the body as it was delay_s ago (a MEMS part's digital low-pass delays its
+output by a few ms: MPU-6050 2-5 ms at DLPF 42-188 Hz). Only the output is turned, not the state.
+
 Validity (first that applies): `non_finite` (a sample that is not a number), `gyro_saturated`
 (until settle_s after a sample at the gyro's full scale), `not_converged` (until rest has been seen
-for rest_min_s with the accelerometer usable, or after settle_s of accelerometer correction), `accel_untrusted` (no usable accelerometer sample for
-longer than gyro_hold_s).
+for rest_min_s with the accelerometer usable, or after settle_s of accelerometer correction),
+`accel_untrusted` (no usable accelerometer sample for longer than gyro_hold_s).
 """
 
 from __future__ import annotations
@@ -71,6 +75,7 @@ class Settings:
     settle_s: float = 12.0  # convergence time after start or saturation, s (3 tau_s)
     gyro_hold_s: float = 20.0  # longest gyro-only stretch still valid, s
     initial_bias_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)  # e.g. from `calibrate gyro`
+    delay_s: float = 0.0025  # the samples' age (the sensor's filter delay): the output is turned on by this long, s
 
     def __post_init__(self) -> None:
         positive = ("tau_s", "tau_rest_s", "rest_filter_tau_s", "bias_tau_rest_s", "gyro_range_rad_s", "accel_range_g")
@@ -79,6 +84,8 @@ class Settings:
                 raise ValueError(f"gyro fusion: {name} must be > 0, got {getattr(self, name)!r}")
         if self.stages < 1:
             raise ValueError(f"gyro fusion: stages must be >= 1, got {self.stages!r}")
+        if not 0 <= self.delay_s <= 0.1:
+            raise ValueError(f"gyro fusion: delay_s must be in 0..0.1, got {self.delay_s!r}")
         if self.bias_tau_motion_s < 0:
             raise ValueError(f"gyro fusion: bias_tau_motion_s must be >= 0, got {self.bias_tau_motion_s!r}")
 
@@ -145,11 +152,13 @@ class GyroFusion:
             self._rest_pre = [list(w), list(w), list(a), list(a)]
             self._t_last = self._t_start = self._t_accel = t
             self.at_rest = False
-            return self._output(), [w[0] - b[0], w[1] - b[1], w[2] - b[2]], self._reason(t, w)
+            omega = [w[0] - b[0], w[1] - b[1], w[2] - b[2]]
+            return self._predicted(omega), omega, self._reason(t, w)
         dt = t - self._t_last
         self._t_last = t
         if not dt > 0:  # repeated or backwards time: nothing to integrate
-            return self._output(), [w[0] - b[0], w[1] - b[1], w[2] - b[2]], self._reason(t, w)
+            omega = [w[0] - b[0], w[1] - b[1], w[2] - b[2]]
+            return self._predicted(omega), omega, self._reason(t, w)
 
         # rest test and bias at rest
         kr = min(1.0, dt / s.rest_filter_tau_s)
@@ -220,7 +229,21 @@ class GyroFusion:
                 b[0] += kb * (before[1] * after[2] - before[2] * after[1])
                 b[1] += kb * (before[2] * after[0] - before[0] * after[2])
                 b[2] += kb * (before[0] * after[1] - before[1] * after[0])
-        return self._output(), [ox, oy, oz], self._reason(t, w)
+        return self._predicted([ox, oy, oz]), [ox, oy, oz], self._reason(t, w)
+
+    def _predicted(self, omega: list[float]) -> list[float]:
+        """The output: the gravity direction turned on by the bias-corrected rate omega over delay_s (Rodrigues)."""
+        u = self._output()
+        ox, oy, oz = omega
+        rate = math.sqrt(ox * ox + oy * oy + oz * oz)
+        angle = rate * self.settings.delay_s
+        if not angle > 0.0:
+            return u
+        kx, ky, kz = ox / rate, oy / rate, oz / rate
+        c, sn = math.cos(angle), math.sin(angle)
+        cx, cy, cz = ky * u[2] - kz * u[1], kz * u[0] - kx * u[2], kx * u[1] - ky * u[0]
+        kd = (1.0 - c) * (kx * u[0] + ky * u[1] + kz * u[2])
+        return [u[0] * c - sn * cx + kd * kx, u[1] * c - sn * cy + kd * ky, u[2] * c - sn * cz + kd * kz]
 
     def _output(self) -> list[float]:
         if self._stages is None:

@@ -36,6 +36,7 @@ def kernel_settings(gyro: GyroSettings, mount_rotation: ArrayLike | None = None)
     settings.accel_range_g = gyro.accel_range_g
     settings.settle_s = gyro.settle_s
     settings.gyro_hold_s = gyro.gyro_hold_s
+    settings.delay_s = gyro.delay_s
     settings.initial_bias_rad_s = (rotation @ np.asarray(gyro.initial_bias_rad_s, dtype=np.float64)).tolist()
     return settings
 

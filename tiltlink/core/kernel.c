@@ -351,6 +351,19 @@ static void fusion_up(const tl_fusion *f, double *up) {
     for (int i = 0; i < 3; i++) up[i] = (f->started && n > 0) ? v[i] / n : NAN;
 }
 
+/** @brief The output: the gravity direction turned on by the bias-corrected rate over delay_s (Rodrigues). */
+static void fusion_output(tl_fusion *f) {
+    fusion_up(f, f->up);
+    const double *o = f->rate_rad_s;
+    double rate = sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]), angle = rate * f->settings.delay_s;
+    if (!(angle > 0.0)) return;
+    double kx = o[0] / rate, ky = o[1] / rate, kz = o[2] / rate, c = cos(angle), sn = sin(angle), *u = f->up;
+    double cx = ky * u[2] - kz * u[1], cy = kz * u[0] - kx * u[2], cz = kx * u[1] - ky * u[0];
+    double kd = (1.0 - c) * (kx * u[0] + ky * u[1] + kz * u[2]);
+    double x = u[0] * c - sn * cx + kd * kx, y = u[1] * c - sn * cy + kd * ky, z = u[2] * c - sn * cz + kd * kz;
+    u[0] = x, u[1] = y, u[2] = z;
+}
+
 /** @brief The validity after a sample: gyro saturated, not converged, accelerometer untrusted too long. */
 static int fusion_reason(tl_fusion *f, double t, const double *w) {
     const tl_fusion_settings *s = &f->settings;
@@ -471,13 +484,13 @@ int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int
         f->t_last_s = f->t_start_s = f->t_accel_s = t;
         f->at_rest = 0;
         f->started = 1;
-        fusion_up(f, f->up);
+        fusion_output(f);
         return f->reason = fusion_reason(f, t, w);
     }
     double dt = t - f->t_last_s;
     f->t_last_s = t;
     if (!(dt > 0)) { /* repeated or backwards time: nothing to integrate */
-        fusion_up(f, f->up);
+        fusion_output(f);
         return f->reason = fusion_reason(f, t, w);
     }
     fusion_rest(f, dt, a, w, accel_ok);
@@ -490,7 +503,7 @@ int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int
         fusion_correct(f, dt, a, rate);
     }
     for (int i = 0; i < 3; i++) f->rate_rad_s[i] = omega[i];
-    fusion_up(f, f->up);
+    fusion_output(f);
     return f->reason = fusion_reason(f, t, w);
 }
 

@@ -131,6 +131,7 @@ typedef struct {
     double settle_s;              /* convergence time after start or saturation, s */
     double gyro_hold_s;           /* longest gyro-only stretch still valid, s */
     double initial_bias_rad_s[3]; /* tilt frame */
+    double delay_s;               /* the samples' age: the output is turned on by the rate over this long, s */
 } tl_fusion_settings;
 
 typedef struct {

@@ -71,7 +71,7 @@ def _moving_score(trial: broad.BroadTrial, rows: dict[str, np.ndarray]) -> tuple
 
 @pytest.mark.parametrize(
     ("name", "rmse_deg", "accel_only_valid"),
-    [("02", 0.5036, (54, 296)), ("16", 0.5650, (19, 185))],
+    [("02", 0.4359, (54, 296)), ("16", 0.4429, (19, 185))],
     ids=["02-slow-rotation", "16-fast-translation"],
 )
 def test_a_csv_with_gyro_columns_is_fused_without_a_config_change(

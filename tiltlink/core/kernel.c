@@ -323,11 +323,15 @@ void tl_fusion_reset(tl_fusion *f) {
     for (int i = 0; i < 3; i++) {
         f->bias_rad_s[i] = f->settings.initial_bias_rad_s[i];
         f->gyro_lp[i] = f->accel_lp[i] = 0.0;
+        for (int k = 0; k < 4; k++) f->rest_pre[k][i] = 0.0;
         f->up[i] = f->rate_rad_s[i] = NAN;
     }
     f->rest_s = 0.0;
     f->rest_n = 0;
+    f->check_s = 0.0;
+    for (int i = 0; i < 3; i++) f->bias_back[0][i] = f->bias_back[1][i] = f->bias_rad_s[i];
     f->t_start_s = NAN;
+    f->accel_s = 0.0;
     f->converged = 0;
     f->t_saturated_s = -INFINITY;
     f->t_accel_s = NAN;
@@ -347,12 +351,25 @@ static void fusion_up(const tl_fusion *f, double *up) {
     for (int i = 0; i < 3; i++) up[i] = (f->started && n > 0) ? v[i] / n : NAN;
 }
 
+/** @brief The output: the gravity direction turned on by the bias-corrected rate over delay_s (Rodrigues). */
+static void fusion_output(tl_fusion *f) {
+    fusion_up(f, f->up);
+    const double *o = f->rate_rad_s;
+    double rate = sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]), angle = rate * f->settings.delay_s;
+    if (!(angle > 0.0)) return;
+    double kx = o[0] / rate, ky = o[1] / rate, kz = o[2] / rate, c = cos(angle), sn = sin(angle), *u = f->up;
+    double cx = ky * u[2] - kz * u[1], cy = kz * u[0] - kx * u[2], cz = kx * u[1] - ky * u[0];
+    double kd = (1.0 - c) * (kx * u[0] + ky * u[1] + kz * u[2]);
+    double x = u[0] * c - sn * cx + kd * kx, y = u[1] * c - sn * cy + kd * ky, z = u[2] * c - sn * cz + kd * kz;
+    u[0] = x, u[1] = y, u[2] = z;
+}
+
 /** @brief The validity after a sample: gyro saturated, not converged, accelerometer untrusted too long. */
 static int fusion_reason(tl_fusion *f, double t, const double *w) {
     const tl_fusion_settings *s = &f->settings;
     if (fmax(fmax(fabs(w[0]), fabs(w[1])), fabs(w[2])) >= s->gyro_range_rad_s) f->t_saturated_s = t;
     if (t - f->t_saturated_s < s->settle_s) return TL_GYRO_SATURATED;
-    if (!f->converged && t - f->t_start_s >= s->settle_s) f->converged = 1;
+    if (!f->converged && f->accel_s >= s->settle_s) f->converged = 1;
     if (!f->converged) return TL_NOT_CONVERGED;
     if (t - f->t_accel_s > s->gyro_hold_s) return TL_ACCEL_UNTRUSTED;
     return TL_VALID;
@@ -363,24 +380,46 @@ static inline double square_distance3(const double *a, const double *b) {
     return d0 * d0 + d1 * d1 + d2 * d2;
 }
 
-/** @brief The rest test (first-order low-passes of the rate and the specific force) and the bias at rest. */
-static void fusion_rest(tl_fusion *f, double dt, const double *a, const double *w) {
+/** @brief The rest test (first-order low-passes of the rate and the specific force, after a vibration
+ * pre-filter of two stages of rest_filter_tau_s / 10), the bias at rest, and the first rest seeds the stages. */
+static void fusion_rest(tl_fusion *f, double dt, const double *a, const double *w, int accel_ok) {
     const tl_fusion_settings *s = &f->settings;
-    double kr = fmin(1.0, dt / s->rest_filter_tau_s), *b = f->bias_rad_s;
+    double kr = fmin(1.0, dt / s->rest_filter_tau_s), kp = fmin(1.0, dt / (0.1 * s->rest_filter_tau_s));
+    double *g1 = f->rest_pre[0], *g2 = f->rest_pre[1], *a1 = f->rest_pre[2], *a2 = f->rest_pre[3], *b = f->bias_rad_s;
     for (int j = 0; j < 3; j++) {
-        f->gyro_lp[j] += kr * (w[j] - f->gyro_lp[j]);
-        f->accel_lp[j] += kr * (a[j] - f->accel_lp[j]);
+        g1[j] += kp * (w[j] - g1[j]);
+        g2[j] += kp * (g1[j] - g2[j]);
+        a1[j] += kp * (a[j] - a1[j]);
+        a2[j] += kp * (a1[j] - a2[j]);
+        f->gyro_lp[j] += kr * (g2[j] - f->gyro_lp[j]);
+        f->accel_lp[j] += kr * (a2[j] - f->accel_lp[j]);
     }
     double limit_gyro = s->rest_gyro_rad_s * s->rest_gyro_rad_s, limit_accel = s->rest_accel_g * s->rest_accel_g;
-    int still = square_distance3(f->gyro_lp, b) < limit_gyro && square_distance3(w, f->gyro_lp) < limit_gyro &&
-                square_distance3(a, f->accel_lp) < limit_accel;
+    int still = square_distance3(f->gyro_lp, b) < limit_gyro && square_distance3(g2, f->gyro_lp) < limit_gyro &&
+                square_distance3(a2, f->accel_lp) < limit_accel;
     f->rest_s = still ? f->rest_s + dt : 0.0;
+    int was_at_rest = f->at_rest;
     f->at_rest = f->rest_s >= s->rest_min_s;
     f->rest_n = f->at_rest ? f->rest_n + 1 : 0;
+    if (was_at_rest && !f->at_rest) /* the rest test passes for a while into a motion: take that back */
+        for (int j = 0; j < 3; j++) b[j] = f->bias_back[0][j];
     if (f->at_rest) { /* a running mean, then a low-pass of time constant bias_tau_rest_s */
+        if (!was_at_rest) {
+            f->check_s = 0.0;
+            for (int j = 0; j < 3; j++) f->bias_back[0][j] = f->bias_back[1][j] = b[j];
+        }
         double kb = fmax(fmin(1.0, dt / s->bias_tau_rest_s), 1.0 / (double)f->rest_n);
         for (int j = 0; j < 3; j++) b[j] += kb * (w[j] - b[j]);
-        f->converged = 1;
+        f->check_s += dt;
+        if (f->check_s >= 0.5 * s->rest_filter_tau_s) { /* a check: keep the bias of one and two checks ago */
+            f->check_s = 0.0;
+            for (int j = 0; j < 3; j++) f->bias_back[0][j] = f->bias_back[1][j], f->bias_back[1][j] = b[j];
+        }
+        if (!f->converged && accel_ok) { /* the first rest: every stage from the rest test's low-pass */
+            for (int k = 0; k < fusion_stages(f); k++)
+                for (int i = 0; i < 3; i++) f->stage[k][i] = f->accel_lp[i];
+            f->converged = 1;
+        }
     }
 }
 
@@ -410,7 +449,7 @@ static void fusion_correct(tl_fusion *f, double dt, const double *a, double rate
         for (int i = 0; i < 3; i++) v[i] += k * (x[i] - v[i]);
         x = v;
     }
-    if (s->bias_tau_motion_s > 0 && !f->at_rest && rate < s->bias_motion_max_rate_rad_s) {
+    if (s->bias_tau_motion_s > 0 && f->converged && !f->at_rest && rate < s->bias_motion_max_rate_rad_s) {
         fusion_up(f, after); /* the correction's rotation over this step, into the bias */
         double kb = 1.0 / s->bias_tau_motion_s;
         b[0] += kb * (before[1] * after[2] - before[2] * after[1]);
@@ -438,29 +477,33 @@ int tl_fusion_step(tl_fusion *f, double t, const double *a, const double *w, int
         }
         for (int k = 0; k < fusion_stages(f); k++)
             for (int i = 0; i < 3; i++) f->stage[k][i] = a[i];
-        for (int i = 0; i < 3; i++) f->gyro_lp[i] = w[i], f->accel_lp[i] = a[i];
+        for (int i = 0; i < 3; i++) {
+            f->gyro_lp[i] = f->rest_pre[0][i] = f->rest_pre[1][i] = w[i];
+            f->accel_lp[i] = f->rest_pre[2][i] = f->rest_pre[3][i] = a[i];
+        }
         f->t_last_s = f->t_start_s = f->t_accel_s = t;
         f->at_rest = 0;
         f->started = 1;
-        fusion_up(f, f->up);
+        fusion_output(f);
         return f->reason = fusion_reason(f, t, w);
     }
     double dt = t - f->t_last_s;
     f->t_last_s = t;
     if (!(dt > 0)) { /* repeated or backwards time: nothing to integrate */
-        fusion_up(f, f->up);
+        fusion_output(f);
         return f->reason = fusion_reason(f, t, w);
     }
-    fusion_rest(f, dt, a, w);
+    fusion_rest(f, dt, a, w, accel_ok);
     double omega[3] = {w[0] - b[0], w[1] - b[1], w[2] - b[2]};
     double rate = sqrt(omega[0] * omega[0] + omega[1] * omega[1] + omega[2] * omega[2]);
     fusion_propagate(f, omega, rate, dt);
     if (accel_ok) {
         f->t_accel_s = t;
+        f->accel_s += dt;
         fusion_correct(f, dt, a, rate);
     }
     for (int i = 0; i < 3; i++) f->rate_rad_s[i] = omega[i];
-    fusion_up(f, f->up);
+    fusion_output(f);
     return f->reason = fusion_reason(f, t, w);
 }
 
@@ -470,6 +513,9 @@ void tl_fusion_transform(tl_fusion *f, const double *matrix) {
     map3(matrix, f->bias_rad_s);
     map3(matrix, f->gyro_lp);
     map3(matrix, f->accel_lp);
+    for (int k = 0; k < 4; k++) map3(matrix, f->rest_pre[k]);
+    map3(matrix, f->bias_back[0]);
+    map3(matrix, f->bias_back[1]);
     map3(matrix, f->up);
     map3(matrix, f->rate_rad_s);
 }
@@ -723,7 +769,8 @@ static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double
     }
 }
 
-/** @brief The fused estimator's sample: the gyro mounted with the accelerometer, the accelerometer trusted unless clipped. */
+/** @brief The fused estimator's sample: the gyro mounted with the accelerometer; the accelerometer trusted unless
+ * clipped or airborne (in flight it reads the thrust, not gravity: the gyro holds the tilt, for gyro_hold_s). */
 static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt) {
     const double *u = b->accel_raw + 3 * j, *gyro = b->gyro_rad_s + 3 * j;
     int64_t t = b->t_mono_ns[j];
@@ -735,7 +782,7 @@ static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j,
         p->have_fusion_epoch = 1;
         p->fusion_epoch_ns = t;
     }
-    tl_fusion_step(&p->fusion, (double)(t - p->fusion_epoch_ns) / 1e9, m_tilt, w_tilt, !clipped);
+    tl_fusion_step(&p->fusion, (double)(t - p->fusion_epoch_ns) / 1e9, m_tilt, w_tilt, !clipped && !p->ticks.airborne);
 }
 
 static int compare_double(const void *a, const void *b) {

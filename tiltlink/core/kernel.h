@@ -131,6 +131,7 @@ typedef struct {
     double settle_s;              /* convergence time after start or saturation, s */
     double gyro_hold_s;           /* longest gyro-only stretch still valid, s */
     double initial_bias_rad_s[3]; /* tilt frame */
+    double delay_s;               /* the samples' age: the output is turned on by the rate over this long, s */
 } tl_fusion_settings;
 
 typedef struct {
@@ -141,9 +142,13 @@ typedef struct {
     double bias_rad_s[3];         /* tilt frame */
     double gyro_lp[3];            /* the rest test's low-passes */
     double accel_lp[3];
+    double rest_pre[4][3];        /* the rest test's vibration pre-filter: gyro stage 1, 2; accel stage 1, 2 */
     double rest_s;                /* how long the rest test has passed */
     int64_t rest_n;               /* samples since rest was declared */
+    double bias_back[2][3];       /* the bias at the last check but one, and at the last (tilt frame) */
+    double check_s;               /* time at rest since the last check, s */
     double t_start_s;
+    double accel_s;               /* time corrected by the accelerometer since the start, s */
     int converged;
     double t_saturated_s;
     double t_accel_s;             /* the last usable accelerometer sample */

@@ -279,6 +279,9 @@ def test_ctrl_c_in_calibrate_live_exits_130_and_keeps_the_accepted_poses(tmp_pat
         proc.stdin.flush()
         seen += _read_until(proc.stdout, "[2/6]")
         proc.send_signal(signal.SIGINT)  # waiting for Enter at the second pose
+        # A Ctrl-C at a terminal leaves stdin open: wait for the exit before communicate() closes it, or
+        # on a loaded machine the prompt's read can see end-of-file before Python runs the SIGINT handler.
+        proc.wait(timeout=60)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

@@ -20,12 +20,15 @@ tiltlink drivers touch:
   oldest bytes lost on overflow with FIFO_OFLOW_INT, FIFO_RESET, DEVICE_RESET, SLEEP.
 * Each model records every sample it made (``made``), so a test can check that the driver got
   all of them and nothing else.
+* ``RealClock`` puts a model on the host's clock instead, behind a real-time ``tiltlink run``
+  (end-to-end tests); there the bus time is what the Python transfers take, not the wire's.
 """
 
 from __future__ import annotations
 
 import ctypes
 import errno
+import time
 from collections import deque
 from collections.abc import Callable
 
@@ -49,6 +52,23 @@ class ReplayClock:
 
     def advance_ns(self, ns: int) -> None:
         self.now_ns += ns
+
+
+class RealClock:
+    """The host's monotonic clock, for a model read in real time: bus transfers add no time of their own."""
+
+    @property
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def monotonic_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(max(0.0, seconds))
+
+    def advance_ns(self, ns: int) -> None:
+        """The bus's time on the wire: already spent by the Python that modelled the transfer."""
 
 
 def _static(m_g: tuple[float, float, float]) -> Callable[[np.ndarray], np.ndarray]:

@@ -18,7 +18,16 @@ from tiltlink.core import tilt
 from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-SECTIONS = ("Targets", "Accuracy", "Throughput", "Replay", "Streaming", "Streaming on the serial path", "Filter design")
+SECTIONS = (
+    "Targets",
+    "Accuracy",
+    "Throughput",
+    "Replay",
+    "Streaming",
+    "Streaming on the serial path",
+    "Streaming with a gyro (the fused path)",
+    "Filter design",
+)
 
 
 def _tables(markdown: str) -> list[list[list[str]]]:
@@ -109,6 +118,10 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     ]
     assert [(r[0], r[1]) for r in serial] == [("ascii", "1000")]  # --quick: one stream
     assert all(_number(c) > 0 for r in serial for c in r[2:])  # each process ran and used the CPU
+    fused = next(rows for header, rows in by_header.items() if header[:3] == ("source", "rate Hz", "accel-only %"))
+    assert [(r[0], r[1]) for r in fused] == [("serial ascii", "1000")]  # --quick: one stream, Rerun off
+    assert all(_number(c) > 0 for r in fused for c in r[2:6])  # accel-only, gyro unused, fused: ran; the ratio
+    assert any(t[0].endswith("fused CPU ≤ 1.20 × accel-only, Rerun off") for t in targets)
     filters = [t[1:] for t in tables if tuple(t[0][:3]) == ("order", "cutoff Hz", "delay ms")]
     assert len(filters) == 2
     assert all(_number(r[2]) > 0 for t in filters for r in t)  # group delay is positive for every design

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from tiltlink.drivers.serial_bridge import decode_ascii, decode_binary
 
 from tiltlink.bench import paced_script, pty_feed
@@ -34,3 +35,40 @@ def test_the_paced_script_keeps_a_cut_frame_and_drops_a_damaged_one():
     np.testing.assert_array_equal(np.array(samples), _expected_g(1000.0, 3)[[0, 2]])
     lines, rest = paced_script.parse_ascii(b"0,1,2,4096\ngarbage\n1000,1,2,40")
     assert lines == [(1 / 4096, 2 / 4096, 1.0)] and rest == b"1000,1,2,40"
+
+
+def test_the_feeds_gyro_is_read_by_tiltlinks_decoders_beside_the_same_accelerometer():
+    rate_hz = 1000.0
+    rates = np.array([pty_feed.gyro_counts_at(i / rate_hz) for i in range(100)])
+    plain = np.array([pty_feed.counts_at(i / rate_hz) for i in range(100)])
+    for fmt in ("ascii", "binary"):
+        data = b"".join(pty_feed.stream_bytes(fmt, rate_hz, 0.1, 0.002, gyro=True))
+        columns = ("t_us", "x", "y", "z", "gx", "gy", "gz")
+        decoded = decode_binary(data) if fmt == "binary" else decode_ascii(data, columns)
+        np.testing.assert_array_equal(decoded.gyro, rates, err_msg=fmt)
+        np.testing.assert_array_equal(decoded.raw, plain, err_msg=fmt)
+    assert np.abs(rates).max() > 100  # mrad/s: it does rock
+
+
+def test_the_feeds_gyro_is_the_rate_of_its_rocking():
+    """On the chip's axes the gravity direction m turns as dm/dt = m x w (w the body rate, FLU)."""
+    h = 0.005
+    for t in np.linspace(0.3, 9.7, 25):
+        m = np.array(pty_feed.counts_at(t)) / pty_feed.COUNTS_PER_G
+        dm_dt = (
+            (np.array(pty_feed.counts_at(t + h)) - np.array(pty_feed.counts_at(t - h))) / pty_feed.COUNTS_PER_G / 2 / h
+        )
+        w = np.array(pty_feed.gyro_counts_at(t)) / 1e3  # mrad/s -> rad/s
+        np.testing.assert_allclose(dm_dt, np.cross(m, w), atol=0.03)  # counts' rounding over 2 h
+
+
+def test_the_fused_cost_variants_are_checked_before_anything_runs(tmp_path):
+    from tiltlink.bench.scenarios import Plan
+    from tiltlink.bench.serial_stream import FUSED_VARIANTS, FusedCase, measure_fused_stream
+
+    for quick in (True, False):
+        plan = Plan.make(quick)
+        assert plan.fused_cases and set(plan.fused_variants) <= set(FUSED_VARIANTS)
+    with pytest.raises(ValueError, match="fused stream variants"):
+        measure_fused_stream(FusedCase("ascii", 1000.0), tmp_path, variants=("accel-only", "fast"))
+    assert not any(tmp_path.iterdir())

@@ -42,11 +42,20 @@ from tiltlink.bench.scenarios import (
     scenarios,
 )
 from tiltlink.bench.serial_stream import (
+    ACCEL_ONLY,
+    ACCEL_ONLY_RERUN,
+    FUSED,
+    FUSED_RERUN,
+    FUSED_SETTLE_S,
+    FUSED_VARIANTS,
     SCRIPT,
     TILTLINK,
     TILTLINK_RERUN,
+    FusedCase,
+    FusedCost,
     SerialStreamCase,
     SerialStreamCost,
+    measure_fused_stream,
     measure_serial_stream,
 )
 from tiltlink.config import Config, FilterSettings
@@ -67,6 +76,7 @@ class BenchReport:
     filters: dict[float, list[FilterRow]]
     targets: list[tuple[str, str, bool]]  # (target, measured, met)
     serial: list[SerialStreamCost] = field(default_factory=list)
+    fused: list[FusedCost] = field(default_factory=list)  # the fused path's streaming cost beside accel-only
     elapsed_s: float = 0.0
     config_throughput: dict[str, float] = field(default_factory=dict)  # configuration -> samples/s
 
@@ -144,6 +154,18 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
             for fmt, rate in plan.serial_cases
         ]
         say(_md_serial(serial, plan))
+        fused = [
+            measure_fused_stream(
+                FusedCase(source, rate),
+                work / "fused",
+                seconds=plan.serial_s,
+                warmup_s=plan.serial_warmup_s,
+                rounds=plan.serial_rounds,
+                variants=plan.fused_variants,
+            )
+            for source, rate in plan.fused_cases
+        ]
+        say(_md_fused(fused, plan))
 
     filters = {fs: filter_table(fs) for fs in (400.0, 1000.0)}
     say(_md_filters(filters))
@@ -151,6 +173,7 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
     report = BenchReport(plan, machine_line(), accuracy, notes, throughput, replay, streams, stages, filters, [])
     report.config_throughput = config_throughput
     report.serial = serial
+    report.fused = fused
     report.targets = _targets(report)
     say(_md_targets(report.targets))
     report.elapsed_s = time.perf_counter() - started
@@ -190,6 +213,10 @@ def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
         a, b = s.ratio(TILTLINK), s.ratio(TILTLINK_RERUN)
         out.append((f"{where}: CPU ≤ 1.0 × the paced script, Rerun off", f"{a:.2f} ×", a <= 1.0))
         out.append((f"{where}: CPU ≤ 1.5 × the paced script, Rerun on", f"{b:.2f} ×", b <= 1.5))
+    for f in r.fused:
+        where = f"{_fused_source(f.case)} {f.case.rate_hz:g} Hz"
+        ratio = f.ratio(FUSED)
+        out.append((f"{where}: fused CPU ≤ 1.20 × accel-only, Rerun off", f"{ratio:.2f} ×", ratio <= 1.20))
     defaults = [s for s in r.streams if default_loop(s)]
     off = [s for s in r.streams if not s.rerun] or r.streams
     rss = max(s.peak_rss_mb for s in off)
@@ -471,6 +498,37 @@ def _md_serial(serial: list[SerialStreamCost], plan: Plan) -> str:
     return text + _table(header, rows) + "\n"
 
 
+def _fused_source(case: FusedCase) -> str:
+    return "sim" if case.source == "sim" else f"serial {case.source}"
+
+
+def _md_fused(fused: list[FusedCost], plan: Plan) -> str:
+    text = (
+        "## Streaming with a gyro (the fused path)\n\n`tiltlink run` Rerun off (and on, where shown) on the same "
+        "stream, in turn: without a gyro (accel-only); with the gyro sent (ascii `t_us,x,y,z,gx,gy,gz`, binary "
+        'gyro frames, the sim\'s gyro) but `[gyro] use = "off"`, which is what reading and carrying it costs; and '
+        f"fused. The serial runs read the rocking pty stream of the section above, with `[validity] motion_gate "
+        f"= false` in every variant (it rejects most of the rocking, so accel-only would send almost nothing) and "
+        f"`[gyro] settle_s = {FUSED_SETTLE_S:g}` (the stream is never at rest): every variant sends every tick. "
+        f"The sim runs are its defaults at the rate shown. CPU % of one core over {plan.serial_s:g} s after start-up "
+        f"and a warm-up; medians of {plan.serial_rounds} rounds; ratio: over accel-only with the same Rerun "
+        "setting.\n\n"
+    )
+    shown = [v for v in FUSED_VARIANTS if any(v in f.cpu_pct for f in fused)]
+    header = ["source", "rate Hz", *(f"{v} %" for v in shown), "fused / accel-only"]
+    rerun = FUSED_RERUN in shown and ACCEL_ONLY_RERUN in shown
+    header += ["fused / accel-only, Rerun on"] if rerun else []
+    header += ["MAVLink kB in the window, accel-only / fused"]
+    rows = []
+    for f in fused:
+        row = [_fused_source(f.case), f"{f.case.rate_hz:g}", *(f"{f.cpu_pct[v]:.2f}" for v in shown)]
+        row.append(f"{f.ratio(FUSED):.2f}")
+        row += [f"{f.ratio(FUSED_RERUN):.2f}"] if rerun else []
+        row.append(f"{f.attitude_bytes[ACCEL_ONLY] / 1e3:.1f} / {f.attitude_bytes[FUSED] / 1e3:.1f}")
+        rows.append(row)
+    return text + _table(header, rows) + "\n"
+
+
 def _md_stages(stages: list[StageCost]) -> str:
     text = (
         "Where the streaming CPU goes, measured in-process at the same block size (mean per block × blocks/s; "
@@ -618,6 +676,7 @@ def render(r: BenchReport) -> str:
     w(_md_streams(r.streams, r.plan))
     w(_md_stages(r.stages))
     w(_md_serial(r.serial, r.plan))
+    w(_md_fused(r.fused, r.plan))
     w("![CPU vs sample rate](cpu_vs_rate.png)\n\n")
     w(_md_filters(r.filters))
     w("![filter delay vs attenuation](filter_delay_attenuation.png)\n")

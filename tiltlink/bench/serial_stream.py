@@ -5,10 +5,15 @@ writes at the sensor rate in 2 ms bursts, as USB CDC delivers a bridge's data, a
 a local UDP reader. CPU is the process's own (/proc/<pid>/stat, user + system) over the steady part
 of the run. tiltlink and the paced script (``tiltlink.bench.paced_script``) are run in turn, round
 after round, so that the machine's drift lands on both; the figures are medians over rounds.
+
+The fused path's cost (``measure_fused_stream``) is measured the same way: tiltlink on a stream
+without a gyro, on the same stream with ``gx,gy,gz`` (or gyro frames) but ``[gyro] use = "off"``
+(what parsing and carrying the gyro costs), and fused; on the serial path or the sim.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import statistics
@@ -16,6 +21,7 @@ import subprocess
 import sys
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,44 +54,114 @@ class SerialStreamCost:
         return self.cpu_pct[estimator] / self.cpu_pct[SCRIPT]
 
 
-def _tiltlink_config(work: Path, tag: str, case: SerialStreamCase, rerun: bool, port_path: str, udp_port: int) -> Path:
+# Fused runs: the rocking stream is never at rest, so the fused estimator is told to count itself
+# converged after this long ([gyro] settle_s), as accel-only publishes after its first second.
+FUSED_SETTLE_S = 1.0
+# ... and on the serial stream, accel-only runs without the motion gate, which rejects most of the
+# rocking as `moving`: every variant then publishes every tick (the same MAVLink work).
+SAME_OUTPUT_TOML = "[validity]\nmotion_gate = false\n"
+
+
+def _gyro_toml(gyro_use: str | None) -> str:
+    """The [gyro] section of a run on a stream with a gyro (None: a stream without)."""
+    return "" if gyro_use is None else f'[gyro]\nuse = "{gyro_use}"\nsettle_s = {FUSED_SETTLE_S!r}\n'
+
+
+def _tiltlink_config(
+    work: Path,
+    tag: str,
+    case: SerialStreamCase,
+    rerun: bool,
+    port_path: str,
+    udp_port: int,
+    gyro_use: str | None = None,
+    extra_toml: str = "",
+) -> Path:
+    """tiltlink on the pty; ``gyro_use``: the stream has gx,gy,gz (ascii columns or gyro frames), [gyro] use."""
     path = work / f"serial_{tag}.toml"
     rrd = (work / f"serial_{tag}.rrd").as_posix()
+    columns = ("t_us,x,y,z" + (",gx,gy,gz" if gyro_use is not None else "")) if case.fmt == "ascii" else ""
     path.write_text(
         '[sensor]\ndriver = "serial"\n'
         f'[sensor.serial]\nport = "{port_path}"\nformat = "{case.fmt}"\nrate_hz = {case.rate_hz!r}\n'
-        f'columns = "{"t_us,x,y,z" if case.fmt == "ascii" else ""}"\nscale = {1.0 / COUNTS_PER_G!r}\n'
+        f'columns = "{columns}"\nscale = {1.0 / COUNTS_PER_G!r}\n'
         "[calibration]\noffset = [0.0, 0.0, 0.0]\ngain = [1.0, 1.0, 1.0]\n"
         f'[mavlink]\nconnect = "udpout:127.0.0.1:{udp_port}"\n'
-        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{rrd}"\n',
+        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{rrd}"\n' + _gyro_toml(gyro_use) + extra_toml,
         encoding="utf-8",
     )
     return path
 
 
-def _one_run(work: Path, tag: str, estimator: str, case: SerialStreamCase, seconds: float, warmup_s: float):
-    """CPU % of one core of ``estimator`` over the steady part of one run, and the MAVLink bytes it sent."""
+def _one_run(
+    work: Path,
+    tag: str,
+    estimator: str,
+    case: SerialStreamCase,
+    seconds: float,
+    warmup_s: float,
+    gyro_use: str | None = None,
+    extra_toml: str = "",
+):
+    """CPU % of one core of ``estimator`` over the steady part of one run, and the MAVLink bytes it sent.
+
+    ``gyro_use`` (tiltlink only): the feed sends the gyro too, and tiltlink's [gyro] use is this;
+    ``extra_toml``: more of tiltlink's config.
+    """
     master, slave = os.openpty()
     tty.setraw(slave)
     port_path = os.ttyname(slave)
     feed_cmd = [sys.executable, "-m", "tiltlink.bench.pty_feed", "--fd", str(master), "--rate-hz", str(case.rate_hz)]
     run_s = warmup_s + seconds + 60.0  # ended by SIGTERM once measured; start-up may take a while on a loaded machine
     feed_cmd += ["--format", case.fmt, "--seconds", str(run_s + 5.0), "--burst-ms", str(BURST_MS)]
-    with udp_reader() as (udp_port, received):
+    feed_cmd += ["--gyro"] if gyro_use is not None else []
+    with contextlib.ExitStack() as closing:
+        closing.callback(os.close, slave)
+        closing.callback(os.close, master)
         feed = subprocess.Popen(feed_cmd, pass_fds=(master,), stdout=subprocess.DEVNULL)
+        closing.callback(_kill, feed)
         if estimator != SCRIPT:
-            config = _tiltlink_config(work, tag, case, estimator == TILTLINK_RERUN, port_path, udp_port)
-            exe = str(Path(sys.executable).with_name("tiltlink"))
-            cmd = [exe, "run", "--config", str(config), "--duration", str(run_s)]
-        else:
+
+            def command(udp_port: int) -> list[str]:
+                rerun = estimator == TILTLINK_RERUN
+                config = _tiltlink_config(work, tag, case, rerun, port_path, udp_port, gyro_use, extra_toml)
+                return [_tiltlink_exe(), "run", "--config", str(config), "--duration", str(run_s)]
+
+            return _measure(command, estimator, seconds, warmup_s)
+
+        def script(udp_port: int) -> list[str]:
             cmd = [sys.executable, "-m", "tiltlink.bench.paced_script", "--port", port_path, "--format", case.fmt]
             cmd += ["--rate-hz", str(case.rate_hz), "--connect", f"udpout:127.0.0.1:{udp_port}"]
-            cmd += ["--seconds", str(run_s)]
+            return cmd + ["--seconds", str(run_s)]
+
+        return _measure(script, estimator, seconds, warmup_s, check=False)
+
+
+def _tiltlink_exe() -> str:
+    return str(Path(sys.executable).with_name("tiltlink"))
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def _measure(
+    command: Callable[[int], list[str]], name: str, seconds: float, warmup_s: float, check: bool = True
+) -> tuple[float, int]:
+    """Runs ``command(udp_port)`` with MAVLink to a local reader: its CPU % of one core over ``seconds``
+    once ATTITUDE flows and ``warmup_s`` more have passed, and the MAVLink bytes it sent meanwhile;
+    then SIGTERM. ``check``: a non-zero exit is an error."""
+    with udp_reader() as (udp_port, received):
+        cmd = command(udp_port)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
             deadline = time.monotonic() + 60.0
             while received[0] < _STREAMING_BYTES and proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)  # start-up (imports, the rate probe) is not what is measured
+            if received[0] < _STREAMING_BYTES:
+                raise RuntimeError(f"{name}: no ATTITUDE within 60 s ({received[0]} bytes): {' '.join(cmd)}")
             time.sleep(warmup_s)
             cpu0, wall0, sent0 = process_cpu_s(proc.pid), time.monotonic(), received[0]
             time.sleep(seconds)
@@ -93,14 +169,9 @@ def _one_run(work: Path, tag: str, estimator: str, case: SerialStreamCase, secon
             proc.send_signal(signal.SIGTERM)
             _, stderr = proc.communicate(timeout=30)
         finally:
-            for p in (proc, feed):
-                if p.poll() is None:
-                    p.kill()
-                    p.wait()
-            os.close(master)
-            os.close(slave)
-    if estimator != SCRIPT and proc.returncode != 0:
-        raise RuntimeError(f"{estimator} exited with {proc.returncode}: {stderr.decode(errors='replace')[-500:]}")
+            _kill(proc)
+    if check and proc.returncode != 0:
+        raise RuntimeError(f"{name} exited with {proc.returncode}: {stderr.decode(errors='replace')[-500:]}")
     return 100.0 * (cpu1 - cpu0) / (wall1 - wall0), sent
 
 
@@ -119,12 +190,106 @@ def measure_serial_stream(
     return SerialStreamCost(case, {e: statistics.median(v) for e, v in per.items()}, per, sent)
 
 
+# ----------------------------------------------------------------------------- the fused path's cost
+
+ACCEL_ONLY, GYRO_IGNORED, FUSED = "accel-only", 'gyro sent, use = "off"', "fused"
+ACCEL_ONLY_RERUN, FUSED_RERUN = "accel-only + Rerun", "fused + Rerun"
+FUSED_VARIANTS = (ACCEL_ONLY, GYRO_IGNORED, FUSED, ACCEL_ONLY_RERUN, FUSED_RERUN)
+_GYRO_USE = {ACCEL_ONLY: None, GYRO_IGNORED: "off", FUSED: "auto", ACCEL_ONLY_RERUN: None, FUSED_RERUN: "auto"}
+
+
+@dataclass(frozen=True)
+class FusedCase:
+    """Where the samples come from: the serial bridge on a pty ("ascii" | "binary") or the sim ("sim")."""
+
+    source: str
+    rate_hz: float
+
+
+@dataclass
+class FusedCost:
+    case: FusedCase
+    cpu_pct: dict[str, float]  # variant -> median % of one core over the rounds
+    cpu_pct_rounds: dict[str, list[float]]
+    attitude_bytes: dict[str, int]  # variant -> MAVLink bytes received over the last round's measured window
+
+    def ratio(self, variant: str = FUSED) -> float:
+        """``variant``'s CPU over accel-only's with the same Rerun setting (target for fused: <= 1.20)."""
+        base = ACCEL_ONLY_RERUN if variant == FUSED_RERUN else ACCEL_ONLY
+        return self.cpu_pct[variant] / self.cpu_pct[base]
+
+
+def _sim_config(work: Path, tag: str, rate_hz: float, rerun: bool, udp_port: int, gyro_use: str | None) -> Path:
+    """tiltlink on the sim at rate_hz (its other defaults), with its gyro when ``gyro_use`` is not None."""
+    path = work / f"sim_{tag}.toml"
+    rrd = (work / f"sim_{tag}.rrd").as_posix()
+    path.write_text(
+        f"[sensor.sim]\nrate_hz = {rate_hz!r}\ngyro = {'false' if gyro_use is None else 'true'}\n"
+        f'[mavlink]\nconnect = "udpout:127.0.0.1:{udp_port}"\n'
+        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{rrd}"\n' + _gyro_toml(gyro_use),
+        encoding="utf-8",
+    )
+    return path
+
+
+def _fused_run(work: Path, tag: str, variant: str, case: FusedCase, seconds: float, warmup_s: float):
+    rerun = variant in (ACCEL_ONLY_RERUN, FUSED_RERUN)
+    gyro_use = _GYRO_USE[variant]
+    if case.source != "sim":
+        estimator = TILTLINK_RERUN if rerun else TILTLINK
+        serial = SerialStreamCase(case.source, case.rate_hz)
+        return _one_run(work, tag, estimator, serial, seconds, warmup_s, gyro_use, SAME_OUTPUT_TOML)
+    run_s = warmup_s + seconds + 60.0
+
+    def command(udp_port: int) -> list[str]:
+        config = _sim_config(work, tag, case.rate_hz, rerun, udp_port, gyro_use)
+        return [_tiltlink_exe(), "run", "--config", str(config), "--duration", str(run_s)]
+
+    return _measure(command, f"tiltlink ({variant}, sim)", seconds, warmup_s)
+
+
+def measure_fused_stream(
+    case: FusedCase,
+    work: Path,
+    *,
+    seconds: float = 20.0,
+    warmup_s: float = 4.0,
+    rounds: int = 3,
+    variants: tuple[str, ...] = FUSED_VARIANTS,
+) -> FusedCost:
+    """tiltlink accel-only, with the gyro sent but not used, and fused (each variant in turn, ``rounds``
+    times, on the same stream); medians. ACCEL_ONLY and FUSED must be among ``variants``."""
+    unknown = [v for v in variants if v not in FUSED_VARIANTS]
+    if unknown or ACCEL_ONLY not in variants or FUSED not in variants:
+        raise ValueError(
+            f"fused stream variants {variants!r}: each one of {FUSED_VARIANTS!r}, with accel-only and fused"
+        )
+    work.mkdir(parents=True, exist_ok=True)
+    per: dict[str, list[float]] = {v: [] for v in variants}
+    sent: dict[str, int] = {}
+    for _ in range(rounds):
+        for variant in variants:
+            tag = f"fused_{case.source}_{int(case.rate_hz)}_{variants.index(variant)}_{len(per[variant])}"
+            pct, sent[variant] = _fused_run(work, tag, variant, case, seconds, warmup_s)
+            per[variant].append(pct)
+    return FusedCost(case, {v: statistics.median(p) for v, p in per.items()}, per, sent)
+
+
 __all__ = [
+    "ACCEL_ONLY",
+    "ACCEL_ONLY_RERUN",
     "ESTIMATORS",
+    "FUSED",
+    "FUSED_RERUN",
+    "FUSED_VARIANTS",
+    "GYRO_IGNORED",
     "SCRIPT",
     "TILTLINK",
     "TILTLINK_RERUN",
+    "FusedCase",
+    "FusedCost",
     "SerialStreamCase",
     "SerialStreamCost",
+    "measure_fused_stream",
     "measure_serial_stream",
 ]

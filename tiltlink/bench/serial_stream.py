@@ -161,6 +161,9 @@ def _measure(
             while received[0] < _STREAMING_BYTES and proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)  # start-up (imports, the rate probe) is not what is measured
             if received[0] < _STREAMING_BYTES:
+                if proc.poll() is not None:
+                    tail = proc.communicate()[1].decode(errors="replace")[-500:]
+                    raise RuntimeError(f"{name} exited with {proc.returncode} before ATTITUDE flowed: {tail}")
                 raise RuntimeError(f"{name}: no ATTITUDE within 60 s ({received[0]} bytes): {' '.join(cmd)}")
             time.sleep(warmup_s)
             cpu0, wall0, sent0 = process_cpu_s(proc.pid), time.monotonic(), received[0]

@@ -72,3 +72,19 @@ def test_the_fused_cost_variants_are_checked_before_anything_runs(tmp_path):
     with pytest.raises(ValueError, match="fused stream variants"):
         measure_fused_stream(FusedCase("ascii", 1000.0), tmp_path, variants=("accel-only", "fast"))
     assert not any(tmp_path.iterdir())
+
+
+def test_the_fused_cost_table_shows_each_variant_and_both_ratios():
+    from tiltlink.bench.report import _md_fused
+    from tiltlink.bench.scenarios import Plan
+    from tiltlink.bench.serial_stream import FUSED_VARIANTS, FusedCase, FusedCost
+
+    cpu = dict(zip(FUSED_VARIANTS, (8.0, 8.4, 9.0, 10.0, 13.0), strict=True))
+    sent = dict.fromkeys(FUSED_VARIANTS, 67_700)
+    cost = FusedCost(FusedCase("sim", 1000.0), cpu, {v: [p] for v, p in cpu.items()}, sent)
+    assert cost.ratio() == 9.0 / 8.0 and cost.ratio("fused + Rerun") == 13.0 / 10.0  # each over its own Rerun
+    lines = [line for line in _md_fused([cost], Plan.make(False)).splitlines() if line.startswith("|")]
+    header, row = ([c.strip() for c in line.strip("|").split("|")] for line in (lines[0], lines[2]))
+    assert header[2:7] == [f"{v} %" for v in FUSED_VARIANTS]
+    assert header[7:9] == ["fused / accel-only", "fused / accel-only, Rerun on"]
+    assert row == ["sim", "1000", "8.00", "8.40", "9.00", "10.00", "13.00", "1.12", "1.30", "67.7 / 67.7"]

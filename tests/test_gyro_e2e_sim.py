@@ -5,12 +5,12 @@ against the sim's truth (``truth_mav_deg``, ``truth_rate_frd``) at each message'
 * tour: holds and rotations at 20-30 deg/s, to a ground station. The gyro has the sim's default
   bias, bias walk, noise and scale error.
 * flight: the multirotor profile (the accelerometer reads along the thrust axis), beside a fake
-  autopilot that says it is an armed quadrotor in the air: the fused ticks are exempt from the
-  airborne guard (accel-only, every tick is rejected as ``airborne``: tests/test_airborne_e2e.py).
+  autopilot that is a quadrotor on the ground until tiltlink's first ATTITUDE, then armed and in
+  the air: the fused ticks are exempt from the airborne guard (accel-only, every tick is rejected
+  as ``airborne``, and the fused ATTITUDE's 1-degree bound in the air: tests/test_airborne_e2e.py).
 
-The sim runs without motor vibration here (``vibration_rms_g = 0``): with the default 1 g of it,
-the fused estimator's rest test never passes and it converges only after ``[gyro] settle_s``
-(12 s), too long for a CI test.
+The sim runs without motor vibration here (``vibration_rms_g = 0``), so the two runs differ from
+tests/test_airborne_e2e.py's in more than the peer.
 """
 
 from __future__ import annotations
@@ -52,7 +52,10 @@ def _toml(sim: dict) -> str:
 def runs(tmp_path_factory):
     """Both runs at once: {name: (returncode, stderr, ATTITUDE messages)}."""
     tmp = tmp_path_factory.mktemp("gyro_sim")
-    peers = {"tour": GcsPeer(), "flight": FakeAutopilot(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_LANDED_STATE_IN_AIR)}
+    peers = {
+        "tour": GcsPeer(),
+        "flight": FakeAutopilot(mavlink2.MAV_TYPE_QUADROTOR, None, takeoff_on_attitude=True),
+    }
     started = {}
     for name, sim in SETUPS.items():
         config = tmp / f"{name}.toml"
@@ -75,6 +78,8 @@ def runs(tmp_path_factory):
         messages = [m for _, m in peer.received] if name == "flight" else peer.received  # (arrival, msg) there
         peer.close()
         results[name] = (proc.returncode, err, [m for m in messages if m.get_type() == "ATTITUDE"])
+    assert peers["flight"].takeoff_ms is not None, results["flight"][1]
+    results["flight_takeoff_s"] = peers["flight"].takeoff_ms / 1e3
     return results
 
 
@@ -126,11 +131,6 @@ def test_fused_ticks_flow_while_the_autopilot_says_airborne(runs):
     assert "the autopilot says airborne" in err
     t, tilt_error, rate_error = _errors("flight", attitude)
     np.testing.assert_allclose(rate_error, 0.0, atol=1.5)
-    np.testing.assert_allclose(tilt_error, 0.0, atol=2.0)  # measured 1.6 deg at most; 1 deg is the goal (below)
-
-
-@pytest.mark.xfail(reason="issue 19's goal, not met yet: the fused ATTITUDE is up to 1.6 deg off here in flight")
-def test_flight_attitude_within_1_deg_of_the_truth(runs):
-    _, _, attitude = runs["flight"]
-    _, tilt_error, _ = _errors("flight", attitude)
-    assert np.abs(tilt_error).max() <= 1.0
+    flying = t >= runs["flight_takeoff_s"] + 1.0  # tiltlink has heard IN_AIR by then
+    assert flying.sum() > 100
+    np.testing.assert_allclose(tilt_error[flying], 0.0, atol=1.0)

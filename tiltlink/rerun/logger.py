@@ -201,17 +201,7 @@ class RerunLogger:
         """Queues a vibration report (entities under ``vibration/``); never blocks, dropped when the queue is full."""
         if self._worker is None or self._closed:
             return
-        item = Vibration(
-            int(t_mono_ns),
-            int(epoch_ns),
-            np.asarray(report.level_m_s2, np.float64).copy(),
-            np.asarray(report.freq_hz, np.float64).copy(),
-            np.asarray(report.clip_count, np.float64).copy(),
-            float(report.cutoff_hz),
-            1e3 * float(report.delay_s),
-        )
-        if not self._queue.put(item):
-            self._dropped_events += 1
+        self._queue_event(Vibration.of_report(t_mono_ns, epoch_ns, report))
 
     def log_crosscheck(
         self,
@@ -224,15 +214,9 @@ class RerunLogger:
         """Queues judged cross-check ticks (angles/autopilot/, crosscheck/); never blocks, dropped when full."""
         if self._worker is None or self._closed or not len(t_mono_ns):
             return
-        item = CrossCheckRows(
-            np.asarray(t_mono_ns, np.int64).copy(),
-            int(epoch_ns),
-            np.asarray(autopilot_roll_deg, np.float64).copy(),
-            np.asarray(autopilot_pitch_deg, np.float64).copy(),
-            np.asarray(difference_deg, np.float64).copy(),
+        self._queue_event(
+            CrossCheckRows.of_arrays(t_mono_ns, epoch_ns, autopilot_roll_deg, autopilot_pitch_deg, difference_deg)
         )
-        if not self._queue.put(item):
-            self._dropped_events += 1
 
     def event(self, t_mono_ns: int, level: str, text: str) -> None:
         """Queues a text event (level "info", "warning" or "error"); never blocks."""
@@ -240,7 +224,10 @@ class RerunLogger:
             raise ValueError(f"event level {level!r}: must be one of {', '.join(EVENT_LEVELS)}")
         if self._worker is None or self._closed:
             return
-        if not self._queue.put(Event(int(t_mono_ns), level, str(text))):
+        self._queue_event(Event(int(t_mono_ns), level, str(text)))
+
+    def _queue_event(self, item: Event | Vibration | CrossCheckRows) -> None:
+        if not self._queue.put(item):
             self._dropped_events += 1
 
     def discard(self) -> None:
@@ -273,7 +260,7 @@ class RerunLogger:
                 rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
             except RuntimeError as exc:
                 self._faults.report_failure(exc, self.path)
-        self._disconnect(rec)
+        self._disconnect()
         if self._dropped_events:
             # After a reported sink failure or overflow this is part of it (the same full queue).
             _log.log(
@@ -289,18 +276,11 @@ class RerunLogger:
                 ", ".join(p.name for p in segments),
             )
 
-    def _disconnect(self, rec: rr.RecordingStream) -> None:
-        """rec.disconnect() (writes the footer), on a helper thread so that close() always returns.
-
-        rerun 0.41: when its file writer dies (disk full, I/O error) while a flush is pending, the
-        sink is wedged: disconnect(), set_sinks() and rerun's own atexit shutdown wait forever. The
-        helper thread keeps the recording referenced (its __del__ would wait too), and rerun's atexit
-        handler is unregistered so that the process can still exit.
-        """
-        closer = threading.Thread(target=rec.disconnect, name="tiltlink-rerun-close", daemon=True)
-        closer.start()
-        closer.join(timeout=_BROKEN_CLOSE_TIMEOUT_S if self._faults.sink_broken else _CLOSE_TIMEOUT_S)
-        if closer.is_alive():
+    def _disconnect(self) -> None:
+        """Disconnects the recording (``Recording.disconnect``); one that does not close in time is abandoned,
+        and rerun's atexit handler unregistered (it would wait for the dead writer) so that the process can exit."""
+        timeout_s = _BROKEN_CLOSE_TIMEOUT_S if self._faults.sink_broken else _CLOSE_TIMEOUT_S
+        if not self._recording.disconnect(timeout_s):
             _log.log(
                 logging.INFO if self._faults.failed else logging.WARNING,  # a failure already reported: a detail of it
                 "Rerun sink did not close (its writer has failed); abandoning it so that the process can exit",

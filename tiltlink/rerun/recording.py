@@ -88,6 +88,19 @@ class Recording:
             self._sensor_info = info
             self.rec.log("sensor/info", info, static=True)
 
+    def disconnect(self, timeout_s: float) -> bool:
+        """rec.disconnect() (writes the footer) on a helper thread, waited ``timeout_s``; False if it did not return.
+
+        rerun 0.41: when its file writer dies (disk full, I/O error) while a flush is pending, the
+        sink is wedged: disconnect(), set_sinks() and rerun's own atexit shutdown wait forever. The
+        helper thread keeps the recording referenced (its __del__ would wait too).
+        """
+        assert self.rec is not None
+        closer = threading.Thread(target=self.rec.disconnect, name="tiltlink-rerun-close", daemon=True)
+        closer.start()
+        closer.join(timeout=timeout_s)
+        return not closer.is_alive()
+
     def delete_files(self) -> None:
         """Deletes the files this recording wrote (a run that stopped at start leaves none behind)."""
         for path in self.segments:

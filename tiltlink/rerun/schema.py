@@ -28,6 +28,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from tiltlink.core.vibration import VibrationReport
 from tiltlink.samples import BlockResult
 
 TIMELINE_T = "t"
@@ -60,6 +61,19 @@ class Vibration:
     cutoff_hz: float
     delay_ms: float
 
+    @classmethod
+    def of_report(cls, t_mono_ns: int, epoch_ns: int, report: VibrationReport) -> Vibration:
+        """A copy of ``report``, taken at the block's last sample (the report object is reused)."""
+        return cls(
+            int(t_mono_ns),
+            int(epoch_ns),
+            np.asarray(report.level_m_s2, np.float64).copy(),
+            np.asarray(report.freq_hz, np.float64).copy(),
+            np.asarray(report.clip_count, np.float64).copy(),
+            float(report.cutoff_hz),
+            1e3 * float(report.delay_s),
+        )
+
 
 @dataclass(frozen=True)
 class CrossCheckRows:
@@ -70,6 +84,24 @@ class CrossCheckRows:
     autopilot_roll_deg: np.ndarray  # (K,) NaN where the autopilot was stale
     autopilot_pitch_deg: np.ndarray
     difference_deg: np.ndarray  # (K,) NaN where not compared
+
+    @classmethod
+    def of_arrays(
+        cls,
+        t_mono_ns: np.ndarray,
+        epoch_ns: int,
+        autopilot_roll_deg: np.ndarray,
+        autopilot_pitch_deg: np.ndarray,
+        difference_deg: np.ndarray,
+    ) -> CrossCheckRows:
+        """Copies of the caller's arrays (which it may reuse), as the worker's dtypes."""
+        return cls(
+            np.asarray(t_mono_ns, np.int64).copy(),
+            int(epoch_ns),
+            np.asarray(autopilot_roll_deg, np.float64).copy(),
+            np.asarray(autopilot_pitch_deg, np.float64).copy(),
+            np.asarray(difference_deg, np.float64).copy(),
+        )
 
 
 class ArrowBatch:

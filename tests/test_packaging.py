@@ -41,6 +41,15 @@ def test_wheel_maps_drivers_to_tiltlink_drivers(wheel):
     assert "tiltlink/core/tilt.py" in names and "tiltlink/core/pipeline.py" in names
 
 
+def test_wheel_holds_every_module_of_the_checkout(wheel):
+    """A subpackage missing from pyproject's [tool.setuptools] packages would be left out of the wheel silently."""
+    names = set(wheel.namelist())
+    modules = [p.relative_to(ROOT).as_posix() for p in (ROOT / "tiltlink").rglob("*.py")]
+    modules += ["tiltlink/drivers/" + p.name for p in (ROOT / "drivers").glob("*.py")]
+    missing = sorted(m for m in modules if m not in names)
+    assert not missing, missing
+
+
 def test_wheel_carries_the_compiled_kernel_and_its_source(wheel):
     names = set(wheel.namelist())
     assert any(re.fullmatch(r"tiltlink/core/_kernel\..*\.so", n) for n in names), sorted(names)

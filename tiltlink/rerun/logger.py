@@ -21,7 +21,7 @@ dropped samples:
     by the worker's ``flush`` after each batch, which raises. When the writer dies during that
     flush, the flush only times out; a file that cannot grow (RLIMIT_FSIZE, a full disk) is then
     found between flush slices within ~0.5 s (``SinkFaults.flush``). close() then never waits on it for long
-    (see ``_disconnect`` for the rerun 0.41 hang this avoids);
+    (see ``Recording.disconnect`` for the rerun 0.41 hang this avoids);
   * a sink slower than the data (slow disk): the queue fills and log() drops and counts samples;
     reported once, after a batch did get through (a dying sink fills the queue too, and then only
     its failure is reported).

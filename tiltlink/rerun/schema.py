@@ -29,6 +29,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from tiltlink.core.vibration import VibrationReport
 from tiltlink.samples import BlockResult
 
 TIMELINE_T = "t"
@@ -61,6 +62,19 @@ class Vibration:
     cutoff_hz: float
     delay_ms: float
 
+    @classmethod
+    def of_report(cls, t_mono_ns: int, epoch_ns: int, report: VibrationReport) -> Vibration:
+        """A copy of ``report``, taken at the block's last sample (the report object is reused)."""
+        return cls(
+            int(t_mono_ns),
+            int(epoch_ns),
+            np.asarray(report.level_m_s2, np.float64).copy(),
+            np.asarray(report.freq_hz, np.float64).copy(),
+            np.asarray(report.clip_count, np.float64).copy(),
+            float(report.cutoff_hz),
+            1e3 * float(report.delay_s),
+        )
+
 
 @dataclass(frozen=True)
 class CrossCheckRows:
@@ -74,6 +88,30 @@ class CrossCheckRows:
     heard_t_mono_ns: np.ndarray  # (M,) int64: the ATTITUDEs taken since the last rows, host arrival times
     heard_roll_rad: np.ndarray  # (M,) as received
     heard_pitch_rad: np.ndarray
+
+    @classmethod
+    def of_arrays(
+        cls,
+        t_mono_ns: np.ndarray,
+        epoch_ns: int,
+        autopilot_roll_deg: np.ndarray,
+        autopilot_pitch_deg: np.ndarray,
+        difference_deg: np.ndarray,
+        heard_t_mono_ns: np.ndarray,
+        heard_roll_rad: np.ndarray,
+        heard_pitch_rad: np.ndarray,
+    ) -> CrossCheckRows:
+        """Copies of the caller's arrays (which it may reuse), as the worker's dtypes."""
+        return cls(
+            np.asarray(t_mono_ns, np.int64).copy(),
+            int(epoch_ns),
+            np.asarray(autopilot_roll_deg, np.float64).copy(),
+            np.asarray(autopilot_pitch_deg, np.float64).copy(),
+            np.asarray(difference_deg, np.float64).copy(),
+            np.asarray(heard_t_mono_ns, np.int64).copy(),
+            np.asarray(heard_roll_rad, np.float64).copy(),
+            np.asarray(heard_pitch_rad, np.float64).copy(),
+        )
 
 
 class ArrowBatch:

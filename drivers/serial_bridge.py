@@ -307,15 +307,16 @@ def _integer_lines(chunk: bytes, width: int) -> np.ndarray | None:
 
 def _ascii_columns(out: Decoded, table: np.ndarray, columns: tuple[str, ...]) -> Decoded:
     """The parsed (N, width) table's columns into ``out``; lines whose t_us is not a sample time are bad."""
-    finite_time = True
     if "t_us" in columns:
         t = table[:, columns.index("t_us")]
-        finite_time = np.isfinite(t) & (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer
-        if not np.all(finite_time):
-            out.bad_lines += int(np.sum(~finite_time))
-            table = table[finite_time]
+        sample_time = (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer (not NaN or inf)
+        if not sample_time.all():
+            out.bad_lines += int(np.sum(~sample_time))
+            table = table[sample_time]
         out.t_us = table[:, columns.index("t_us")].astype(np.int64) % _T_US_MODULUS
-    out.raw = table[:, [columns.index("x"), columns.index("y"), columns.index("z")]]
+    x = columns.index("x")
+    xyz = slice(x, x + 3) if columns[x : x + 3] == ("x", "y", "z") else [x, columns.index("y"), columns.index("z")]
+    out.raw = table[:, xyz]
     if "temp_c" in columns:
         out.temp_c = table[:, columns.index("temp_c")]
     if "gx" in columns:
@@ -690,15 +691,19 @@ class SerialSensor(Driver):
         last = self._last_t_us
         if t_us is None or last is None or self._probing:
             return None
+        largest = ffi.new("int64_t *")
         if seq is not None:  # binary: the counter steps by one frame each time
-            if self._last_seq is None:
+            seq_c = ffi.from_buffer("int64_t[]", seq)
+            if (
+                self._last_seq is None
+                or lib.tl_counter_steps(seq_c, len(seq), self._last_seq, _SEQ_MODULUS, ffi.NULL, largest) != 1
+                or largest[0] != 1
+            ):
                 return None
-            seq_step = (seq - np.concatenate([[self._last_seq], seq[:-1]])) % _SEQ_MODULUS
-            if seq_step.min() != 1 or seq_step.max() != 1:
-                return None
-        previous = np.concatenate([[last], t_us[:-1]])
-        step_us = (t_us - previous) % _T_US_MODULUS
-        low, high = int(step_us.min()), int(step_us.max())
+        unwrapped = np.empty(len(t_us), np.int64)
+        t_c, out_c = ffi.from_buffer("int64_t[]", t_us), ffi.from_buffer("int64_t[]", unwrapped)
+        low = lib.tl_counter_steps(t_c, len(t_us), last, _T_US_MODULUS, out_c, largest)
+        high = largest[0]
         elapsed_us = (host_ns - self._last_read_ns) / 1e3 if self._last_read_ns is not None else np.inf
         if high > elapsed_us + CLOCK_JUMP_MARGIN_S * 1e6 or high >= _T_US_MODULUS // 2:  # a jump, or back
             return None
@@ -709,7 +714,6 @@ class SerialSensor(Driver):
         else:
             self._last_seq = int(seq[-1])
         self._last_read_ns = host_ns
-        unwrapped = last + np.cumsum(step_us)
         self._last_t_us = int(unwrapped[-1])
         device_s = unwrapped / 1e6
         self._clock.observe(float(device_s[-1]), host_ns)

@@ -200,6 +200,22 @@ def test_a_read_without_events_gives_the_same_blocks_as_the_sample_by_sample_boo
     assert sensors[0].lost_frames and sensors[0].restarts and sensors[0].clock_jumps
 
 
+def test_the_kernels_counter_steps_equal_unwrap_counter_across_wraps_and_steps_back():
+    rng = np.random.default_rng(3)
+    for modulus in (1 << 16, 1 << 32):
+        for _ in range(200):
+            n = int(rng.integers(1, 50))
+            last = int(rng.integers(0, 4 * modulus))
+            values = (last + np.cumsum(rng.integers(-modulus // 3, modulus // 3, n))) % modulus
+            unwrapped, largest = np.empty(n, np.int64), ffi.new("int64_t *")
+            low = lib.tl_counter_steps(
+                ffi.from_buffer("int64_t[]", values), n, last, modulus, ffi.from_buffer("int64_t[]", unwrapped), largest
+            )
+            steps = np.diff(np.concatenate([[last], unwrap_counter(values, last, modulus)]))
+            assert np.array_equal(unwrapped, unwrap_counter(values, last, modulus))
+            assert (low, largest[0]) == (steps.min(), steps.max())
+
+
 def test_unwrap_counter_continues_across_wraps():
     assert unwrap_counter(np.array([65534, 65535, 0, 1]), None, 65536).tolist() == [65534, 65535, 65536, 65537]
     assert unwrap_counter(np.array([3, 4]), 65537 + 65536, 65536).tolist() == [131075, 131076]

@@ -884,3 +884,20 @@ int64_t tl_parse_ascii_integers(const char *buf, int64_t len, int64_t columns, d
     }
     return rows;
 }
+
+/** @brief A wrapping counter's steps from the unwrapped `last`, each modulo `modulus` (forward only):
+ * unwrapped[j] = last + the steps up to j. Returns the smallest step, *largest the largest (n >= 1). */
+int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t modulus, int64_t *unwrapped,
+                         int64_t *largest) {
+    int64_t previous = last, total = last, low = INT64_MAX, high = INT64_MIN;
+    for (int64_t j = 0; j < n; j++) {
+        int64_t step = ((values[j] - previous) % modulus + modulus) % modulus;
+        previous = values[j];
+        total += step;
+        if (unwrapped) unwrapped[j] = total;
+        if (step < low) low = step;
+        if (step > high) high = step;
+    }
+    *largest = high;
+    return low;
+}

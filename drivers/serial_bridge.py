@@ -11,8 +11,11 @@ The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contra
 
 gx, gy, gz (either format) are multiplied by ``gyro_scale`` into rad/s, on the chip's axes.
 
-Decoding works on whole buffers with numpy (sync search, CRC and field extraction are
-vectorised over the frames of a read), so the Python cost is per read, not per sample.
+Decoding works on whole buffers, so the Python cost is per read, not per sample: the usual read
+(frames back to back, or lines of integers) is parsed by one kernel call (tiltlink/core/kernel.c);
+any other is searched with numpy (sync search, CRC and field extraction vectorised over the
+frames) or line by line. A read that continues the last one without an event (no repeat, loss,
+restart or jump) is timed as one clock segment; the others sample by sample.
 x, y, z are multiplied by ``scale`` into the driver unit. Times: the device's ``t_us`` mapped to
 the host's monotonic clock with drift correction (``timing.ClockMap``); without ``t_us``, the
 sample index at the nominal rate, mapped the same way (de-jittered host time). Lost frames
@@ -149,6 +152,9 @@ class Decoded:
 
 def decode_binary(buffer: bytes) -> Decoded:
     """Finds every valid frame in ``buffer`` (vectorised); see PROTOCOL.md for the layout."""
+    clean = _clean_frames(buffer)
+    if clean is not None:  # the usual case: frames back to back, parsed in one C call
+        return clean
     arr = np.frombuffer(buffer, dtype=np.uint8)
     n = arr.size
     empty = Decoded(raw=np.zeros((0, 3)), t_us=np.zeros(0, np.int64), seq=np.zeros(0, np.int64))
@@ -248,6 +254,32 @@ def decode_binary(buffer: bytes) -> Decoded:
         consumed=consumed,
         bad_crc=int(bad.size),
         noise_bytes=consumed - int(np.sum(end - start)),
+    )
+
+
+def _clean_frames(buffer: bytes) -> Decoded | None:
+    """What ``buffer`` holds when it is valid frames back to back and the start of one (kernel.c), else None."""
+    most = len(buffer) // 17 + 1  # the shortest frame: 17 bytes
+    seq, t_us, raw = np.empty(most, np.int64), np.empty(most, np.int64), np.empty((most, 3))
+    temp, gyro, consumed = np.empty(most), np.empty((most, 3)), ffi.new("int64_t *")
+    frames = lib.tl_parse_binary_frames(
+        buffer,
+        len(buffer),
+        most,
+        *(ffi.from_buffer("int64_t[]", a) for a in (seq, t_us)),
+        *(ffi.from_buffer("double[]", a) for a in (raw, temp, gyro)),
+        consumed,
+    )
+    if frames < 0:
+        return None
+    temp, gyro = temp[:frames], gyro[:frames]
+    return Decoded(
+        raw=raw[:frames],
+        t_us=t_us[:frames],
+        seq=seq[:frames],
+        temp_c=temp if not np.isnan(temp).all() else None,
+        gyro=gyro if not np.isnan(gyro).all() else None,
+        consumed=int(consumed[0]),
     )
 
 

@@ -18,9 +18,10 @@ from installed import tiltlink_argv as _tiltlink
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty, ReplugPlayer
 from test_run_e2e import Listener
 from tiltlink.core._kernel import ffi, lib
-from tiltlink.drivers import create_driver
+from tiltlink.drivers import create_driver, serial_bridge
 from tiltlink.drivers.serial_bridge import (
     AUTO_COLUMNS,
+    SYNC,
     SerialSensor,
     crc16_ccitt_false,
     decode_ascii,
@@ -61,6 +62,54 @@ def test_binary_frames_of_every_length_decode_exactly():
     assert d.raw.tolist() == [[1, -2, 3], [-32768, 32767, 0], [2**31 - 1, -(2**31), 70000], [-70000, 5, 6]]
     np.testing.assert_array_equal(d.temp_c, [np.nan, -5.25, np.nan, 99.99])
     assert d.consumed == sum(map(len, frames)) and d.noise_bytes == 0 and d.bad_crc == 0
+
+
+def _same_decoded(a, b) -> bool:
+    fields = ("raw", "t_us", "seq", "temp_c", "gyro")
+    same = all(
+        (x is None and y is None) or (x is not None and y is not None and np.array_equal(x, y, equal_nan=True))
+        for x, y in ((getattr(a, f), getattr(b, f)) for f in fields)
+    )
+    return same and (a.consumed, a.bad_crc, a.noise_bytes) == (b.consumed, b.bad_crc, b.noise_bytes)
+
+
+def test_frames_back_to_back_parsed_by_the_kernel_equal_the_candidate_search(monkeypatch):
+    """Clean reads (every frame kind, cut anywhere) and damaged ones: the same as the vectorised search."""
+    rng = np.random.default_rng(11)
+    frames = []
+    for i in range(3000):
+        kind = int(rng.integers(8))
+        xyz = tuple(int(v) for v in rng.integers(-30000, 30000, 3))
+        gyro = tuple(int(v) for v in rng.integers(-30000, 30000, 3)) if kind & 1 else None
+        temp = float(rng.integers(-4000, 9000)) / 100 if kind & 2 else None
+        frames.append(encode_frame(i, int(rng.integers(0, 2**32)), xyz, temp, wide=bool(kind & 4), gyro=gyro))
+    stream = bytearray(b"".join(frames))
+    buffers = []
+    for _ in range(3000):
+        start = int(rng.integers(len(stream) - 400))
+        start = stream.find(SYNC, start) if rng.random() < 0.8 else start
+        piece = bytearray(stream[start : start + int(rng.integers(0, 400))])
+        if piece and rng.random() < 0.3:  # a flipped byte, a dropped one or a sync pattern put in
+            at = int(rng.integers(len(piece)))
+            choice = rng.integers(3)
+            if choice == 0:
+                piece[at] ^= 1 << int(rng.integers(8))
+            elif choice == 1:
+                del piece[at]
+            else:
+                piece[at : at + 2] = SYNC
+        buffers.append(bytes(piece))
+    # A valid frame inside another one's payload, and inside the incomplete frame at the end: the
+    # search takes the inner one (its frames never overlap), so the kernel must leave such reads to it.
+    inner = encode_frame(7, 700, (1, 2, 3))
+    body = bytes([27]) + b"G" + inner + bytes(26 - len(inner))
+    outer = SYNC + body + int(crc16_ccitt_false(body)).to_bytes(2, "little")
+    buffers += [frames[0] + outer + frames[1], frames[0] + outer[:25], frames[0] + outer[:25] + frames[2][:5]]
+    fast = [decode_binary(b) for b in buffers]
+    monkeypatch.setattr(serial_bridge, "_clean_frames", lambda _: None)
+    for buffer, got in zip(buffers, fast):
+        assert _same_decoded(got, decode_binary(buffer)), buffer.hex()
+    assert sum(len(d.raw) for d in fast) > 10_000
 
 
 def test_binary_keeps_an_incomplete_frame_for_the_next_read():

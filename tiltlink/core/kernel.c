@@ -901,3 +901,88 @@ int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t
     *largest = high;
     return low;
 }
+
+/** @brief CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) of n bytes. */
+static uint16_t crc16_ccitt_false(const uint8_t *data, int64_t n) {
+    uint16_t crc = 0xFFFF;
+    for (int64_t i = 0; i < n; i++) {
+        crc ^= (uint16_t)(data[i] << 8);
+        for (int bit = 0; bit < 8; bit++) crc = (uint16_t)((crc & 0x8000) ? (crc << 1) ^ 0x1021 : crc << 1);
+    }
+    return crc;
+}
+
+/** @brief A frame's payload length -> 1 with a temperature, 2 with a gyro, 4 with 32-bit axes; -1 unknown. */
+static int binary_frame_kind(int length) {
+    switch (length) {
+        case 12: return 0;
+        case 14: return 1;
+        case 18: return 4;
+        case 20: return 5;
+        case 19: return 2;
+        case 21: return 3;
+        case 25: return 6;
+        case 27: return 7;
+        default: return -1;
+    }
+}
+
+static int sync_at(const uint8_t *buf, int64_t len, int64_t k) { return k + 1 < len && buf[k] == 0xA5 && buf[k + 1] == 0x5A; }
+
+static int64_t read_le(const uint8_t *p, int bytes) {
+    uint64_t v = 0;
+    for (int i = bytes - 1; i >= 0; i--) v = (v << 8) | p[i];
+    return (int64_t)v;
+}
+
+/** @brief Binary frames (drivers/PROTOCOL.md) back to back from buf[0], and an incomplete frame's start after them.
+ *
+ * Writes each frame's fields (temp_c and gyro NaN in frames without them) and *consumed, the bytes
+ * before the incomplete frame. Returns the frames, or -1 when the buffer holds anything else (noise,
+ * a bad CRC, an unknown length, a sync pattern inside a frame, more than max_frames frames): the
+ * caller then searches it frame candidate by candidate.
+ */
+int64_t tl_parse_binary_frames(const uint8_t *buf, int64_t len, int64_t max_frames, int64_t *seq, int64_t *t_us,
+                               double *raw, double *temp_c, double *gyro, int64_t *consumed) {
+    int64_t i = 0, frames = 0;
+    if (len < 2) return -1;
+    while (i + 3 <= len && sync_at(buf, len, i)) {
+        int length = buf[i + 2], kind = binary_frame_kind(length);
+        if (kind < 0) return -1;
+        int with_gyro = kind & 2;
+        if (with_gyro && i + 3 < len && buf[i + 3] != 0x47) return -1;
+        int64_t end = i + 5 + length;
+        if (end > len) break; /* the incomplete frame */
+        if (frames >= max_frames) return -1;
+        if (crc16_ccitt_false(buf + i + 2, length + 1) != (uint16_t)read_le(buf + i + 3 + length, 2)) return -1;
+        for (int64_t k = i + 1; k < end; k++)
+            if (sync_at(buf, len, k)) return -1;
+        const uint8_t *p = buf + i + 3 + (with_gyro ? 1 : 0);
+        int width = (kind & 4) ? 4 : 2;
+        seq[frames] = read_le(p, 2);
+        t_us[frames] = read_le(p + 2, 4);
+        for (int a = 0; a < 3; a++) {
+            int64_t v = read_le(p + 6 + a * width, width);
+            raw[3 * frames + a] = (double)(width == 2 ? (int16_t)v : (int32_t)v);
+        }
+        p += 6 + 3 * width;
+        for (int a = 0; a < 3; a++) gyro[3 * frames + a] = with_gyro ? (double)(int16_t)read_le(p + 2 * a, 2) : NAN;
+        if (with_gyro) p += 6;
+        temp_c[frames] = (kind & 1) ? (double)(int16_t)read_le(p, 2) / 100.0 : NAN;
+        frames++;
+        i = end;
+    }
+    int64_t rest = len - i;
+    if (rest == 0) {
+        if (buf[len - 1] == 0xA5) return -1;
+    } else if (rest == 1) {
+        if (buf[i] != 0xA5) return -1;
+    } else {
+        if (!sync_at(buf, len, i)) return -1;
+        if (rest >= 3 && binary_frame_kind(buf[i + 2]) < 0) return -1;
+        for (int64_t k = i + 1; k < len; k++)
+            if (sync_at(buf, len, k)) return -1;
+    }
+    *consumed = i;
+    return frames;
+}

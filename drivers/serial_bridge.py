@@ -11,8 +11,11 @@ The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contra
 
 gx, gy, gz (either format) are multiplied by ``gyro_scale`` into rad/s, on the chip's axes.
 
-Decoding works on whole buffers with numpy (sync search, CRC and field extraction are
-vectorised over the frames of a read), so the Python cost is per read, not per sample.
+Decoding works on whole buffers, so the Python cost is per read, not per sample: the usual read
+(frames back to back, or lines of integers) is parsed by one kernel call (tiltlink/core/kernel.c);
+any other is searched with numpy (sync search, CRC and field extraction vectorised over the
+frames) or line by line. A read that continues the last one without an event (no repeat, loss,
+restart or jump) is timed as one clock segment; the others sample by sample.
 x, y, z are multiplied by ``scale`` into the driver unit. Times: the device's ``t_us`` mapped to
 the host's monotonic clock with drift correction (``timing.ClockMap``); without ``t_us``, the
 sample index at the nominal rate, mapped the same way (de-jittered host time). Lost frames
@@ -149,6 +152,9 @@ class Decoded:
 
 def decode_binary(buffer: bytes) -> Decoded:
     """Finds every valid frame in ``buffer`` (vectorised); see PROTOCOL.md for the layout."""
+    clean = _clean_frames(buffer)
+    if clean is not None:  # the usual case: frames back to back, parsed in one C call
+        return clean
     arr = np.frombuffer(buffer, dtype=np.uint8)
     n = arr.size
     empty = Decoded(raw=np.zeros((0, 3)), t_us=np.zeros(0, np.int64), seq=np.zeros(0, np.int64))
@@ -251,6 +257,32 @@ def decode_binary(buffer: bytes) -> Decoded:
     )
 
 
+def _clean_frames(buffer: bytes) -> Decoded | None:
+    """What ``buffer`` holds when it is valid frames back to back and the start of one (kernel.c), else None."""
+    most = len(buffer) // 17 + 1  # the shortest frame: 17 bytes
+    seq, t_us, raw = np.empty(most, np.int64), np.empty(most, np.int64), np.empty((most, 3))
+    temp, gyro, consumed = np.empty(most), np.empty((most, 3)), ffi.new("int64_t *")
+    frames = lib.tl_parse_binary_frames(
+        buffer,
+        len(buffer),
+        most,
+        *(ffi.from_buffer("int64_t[]", a) for a in (seq, t_us)),
+        *(ffi.from_buffer("double[]", a) for a in (raw, temp, gyro)),
+        consumed,
+    )
+    if frames < 0:
+        return None
+    temp, gyro = temp[:frames], gyro[:frames]
+    return Decoded(
+        raw=raw[:frames],
+        t_us=t_us[:frames],
+        seq=seq[:frames],
+        temp_c=temp if not np.isnan(temp).all() else None,
+        gyro=gyro if not np.isnan(gyro).all() else None,
+        consumed=int(consumed[0]),
+    )
+
+
 def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     """Parses the complete lines of ``buffer`` with the given column names (PROTOCOL.md, ascii)."""
     cut = buffer.rfind(b"\n") + 1
@@ -307,15 +339,16 @@ def _integer_lines(chunk: bytes, width: int) -> np.ndarray | None:
 
 def _ascii_columns(out: Decoded, table: np.ndarray, columns: tuple[str, ...]) -> Decoded:
     """The parsed (N, width) table's columns into ``out``; lines whose t_us is not a sample time are bad."""
-    finite_time = True
     if "t_us" in columns:
         t = table[:, columns.index("t_us")]
-        finite_time = np.isfinite(t) & (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer
-        if not np.all(finite_time):
-            out.bad_lines += int(np.sum(~finite_time))
-            table = table[finite_time]
+        sample_time = (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer (not NaN or inf)
+        if not sample_time.all():
+            out.bad_lines += int(np.sum(~sample_time))
+            table = table[sample_time]
         out.t_us = table[:, columns.index("t_us")].astype(np.int64) % _T_US_MODULUS
-    out.raw = table[:, [columns.index("x"), columns.index("y"), columns.index("z")]]
+    x = columns.index("x")
+    xyz = slice(x, x + 3) if columns[x : x + 3] == ("x", "y", "z") else [x, columns.index("y"), columns.index("z")]
+    out.raw = table[:, xyz]
     if "temp_c" in columns:
         out.temp_c = table[:, columns.index("temp_c")]
     if "gx" in columns:
@@ -690,15 +723,19 @@ class SerialSensor(Driver):
         last = self._last_t_us
         if t_us is None or last is None or self._probing:
             return None
+        largest = ffi.new("int64_t *")
         if seq is not None:  # binary: the counter steps by one frame each time
-            if self._last_seq is None:
+            seq_c = ffi.from_buffer("int64_t[]", seq)
+            if (
+                self._last_seq is None
+                or lib.tl_counter_steps(seq_c, len(seq), self._last_seq, _SEQ_MODULUS, ffi.NULL, largest) != 1
+                or largest[0] != 1
+            ):
                 return None
-            seq_step = (seq - np.concatenate([[self._last_seq], seq[:-1]])) % _SEQ_MODULUS
-            if seq_step.min() != 1 or seq_step.max() != 1:
-                return None
-        previous = np.concatenate([[last], t_us[:-1]])
-        step_us = (t_us - previous) % _T_US_MODULUS
-        low, high = int(step_us.min()), int(step_us.max())
+        unwrapped = np.empty(len(t_us), np.int64)
+        t_c, out_c = ffi.from_buffer("int64_t[]", t_us), ffi.from_buffer("int64_t[]", unwrapped)
+        low = lib.tl_counter_steps(t_c, len(t_us), last, _T_US_MODULUS, out_c, largest)
+        high = largest[0]
         elapsed_us = (host_ns - self._last_read_ns) / 1e3 if self._last_read_ns is not None else np.inf
         if high > elapsed_us + CLOCK_JUMP_MARGIN_S * 1e6 or high >= _T_US_MODULUS // 2:  # a jump, or back
             return None
@@ -709,7 +746,6 @@ class SerialSensor(Driver):
         else:
             self._last_seq = int(seq[-1])
         self._last_read_ns = host_ns
-        unwrapped = last + np.cumsum(step_us)
         self._last_t_us = int(unwrapped[-1])
         device_s = unwrapped / 1e6
         self._clock.observe(float(device_s[-1]), host_ns)

@@ -181,9 +181,12 @@ class CrossCheck:
         if not (t.shape[0] == m.shape[0] == ok.shape[0]):
             raise ValueError(f"process: {t.shape[0]} times, {m.shape[0]} directions and {ok.shape[0]} flags")
         if t.size:
-            self._pending_t = np.concatenate([self._pending_t, t])
-            self._pending_m = np.concatenate([self._pending_m, m])
-            self._pending_valid = np.concatenate([self._pending_valid, ok])
+            if self._pending_t.size:
+                self._pending_t = np.concatenate([self._pending_t, t])
+                self._pending_m = np.concatenate([self._pending_m, m])
+                self._pending_valid = np.concatenate([self._pending_valid, ok])
+            else:  # copies: the caller may reuse its arrays
+                self._pending_t, self._pending_m, self._pending_valid = t.copy(), m.copy(), ok.copy()
             newest = int(t.max())
             self._now_ns = newest if self._now_ns is None else max(self._now_ns, newest)
         return self._judge()
@@ -198,6 +201,14 @@ class CrossCheck:
         t, m, ok = self._pending_t, self._pending_m, self._pending_valid
         ap_t, ap_up = self._ap_t, self._ap_up
         n_ap = ap_t.size
+        if not n_ap:  # no ATTITUDE heard: every tick is decided (stale or invalid) and none compared
+            self.counters.invalid += int((~ok).sum())
+            self.counters.stale += int(ok.sum())
+            if t.size:
+                self._since_ns = None
+            self._pending_t, self._pending_m, self._pending_valid = t[:0], m[:0], ok[:0]
+            k = t.size
+            return CrossCheckOutput(t, np.full(k, np.nan), np.full((k, 3), np.nan), np.zeros(k, bool), (), ())
         j = np.searchsorted(ap_t, t, side="left")  # first message at or after each tick
         has_next = j < n_ap
         exact = has_next & (ap_t[np.minimum(j, n_ap - 1)] == t) if n_ap else np.zeros(t.shape, dtype=bool)

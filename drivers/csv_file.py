@@ -155,8 +155,8 @@ class CsvSensor(Driver):
 
     # ------------------------------------------------------------------ parsing
     #
-    # Rows are parsed a chunk of text at a time by numpy (every field through the same float() a
-    # row would use). A chunk that is not plain (a quote, a blank line, a bad field, a stray CR, a
+    # Rows are parsed a chunk of text at a time, by the kernel (csv_decimal) or numpy (every field
+    # exactly the float() a row would use). A chunk that is not plain (a quote, a blank line, a bad field, a stray CR, a
     # row of another width, a time that does not increase) is parsed again row by row, which keeps
     # its good rows and raises the first bad row's error, with its line, once the rows before it
     # have been handed out: the same rows and the same errors as parsing every row by row.

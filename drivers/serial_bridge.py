@@ -259,9 +259,9 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     out = Decoded(raw=np.zeros((0, 3)), consumed=cut)
     if not chunk:
         return out
-    integers = _integer_lines(chunk, width)
-    if integers is not None:  # the usual case: whole lines of integer counts, parsed in one C call
-        return _ascii_columns(out, integers.reshape(-1, width), columns)
+    numbers = _decimal_lines(chunk, width)
+    if numbers is not None:  # the usual case: whole lines of integer counts, parsed in one C call
+        return _ascii_columns(out, numbers.reshape(-1, width), columns)
     arr = np.frombuffer(chunk, dtype=np.uint8)
     newlines = np.flatnonzero(arr == 10)
     commas = np.concatenate([[0], np.cumsum(arr == 44)[newlines]])
@@ -297,11 +297,11 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
     return _ascii_columns(out, table, columns)
 
 
-def _integer_lines(chunk: bytes, width: int) -> np.ndarray | None:
-    """(rows * width,) values when every line of ``chunk`` is ``width`` decimal integers (kernel.c), else None."""
+def _decimal_lines(chunk: bytes, width: int) -> np.ndarray | None:
+    """(rows * width,) values when every line of ``chunk`` is ``width`` plain decimals (kernel.c), else None."""
     max_rows = chunk.count(b"\n")
     values = np.empty(max_rows * width)
-    rows = lib.tl_parse_ascii_integers(chunk, len(chunk), width, ffi.from_buffer("double[]", values), max_rows)
+    rows = lib.tl_parse_decimal_lines(chunk, len(chunk), width, ffi.from_buffer("double[]", values), max_rows)
     return values[: rows * width] if rows >= 0 else None
 
 

@@ -164,3 +164,23 @@ def test_csv_driver_reads_long_and_negative_fields_as_float_does(tmp_path, monke
     assert np.array_equal(got.view(np.int64), want[:, 1:].view(np.int64))
     np.testing.assert_array_equal(np.concatenate([b.t_mono_ns for b in blocks]), np.round(want[:, 0] * 1e9))
     assert len(taken) > 2 and all(x is not None for x in taken)  # every chunk by the fast path
+
+
+def test_long_fields_and_halfway_cases_are_exactly_float_of_their_text():
+    rng = np.random.default_rng(29)
+    fields = [
+        "9007199254740993",  # 2**53 + 1: halfway between two doubles (to even)
+        "9007199254740995",
+        "18446744073709551616",  # 2**64: past the 19 digits a 64-bit word holds
+        "99999999999999999999.5",
+        "0.1000000000000000055511151231257827021181583404541015625",  # 0.1's exact value
+        "0." + "0" * 323 + "24703282292062328",  # just over half the smallest subnormal: rounds up to it
+    ]
+    for digits in (20, 25, 40, 120, 399):
+        for _ in range(40):
+            text = "".join(str(d) for d in rng.integers(0, 10, digits))
+            k = int(rng.integers(digits + 1))
+            fields.append(("-" if rng.random() < 0.5 else "") + text[:k] + "." + text[k:])
+    raw = "".join(f"{f},{f[::-1].strip('.-') or '0'}\n" for f in fields).encode()
+    _assert_same(decimal_rows(raw, 2), _reference(raw, 2), raw)
+    assert decimal_rows(b"1" * 401 + b",0\n", 2) is None  # longer than the kernel takes: the general path

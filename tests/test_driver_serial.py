@@ -106,20 +106,20 @@ def test_ascii_forms_comments_and_bad_lines():
     assert d.raw.tolist() == [[1, 2, 3]] and d.temp_c.tolist() == [25.0]
 
 
-def _integer_lines_reference(chunk: bytes, width: int) -> list[list[float]] | None:
-    """Python's float() of every field when each line is ``width`` plain integers (1-15 digits), else None."""
+def _decimal_lines_reference(chunk: bytes, width: int) -> list[list[float]] | None:
+    """Python's float() of every field when each line is ``width`` plain decimals (sign, digits, one '.'), else None."""
     rows = []
     for line in chunk.split(b"\n")[:-1]:
         fields = line[:-1].split(b",") if line.endswith(b"\r") else line.split(b",")
-        if len(fields) != width or not all(re.fullmatch(rb"[+-]?[0-9]{1,15}", f) for f in fields):
+        if len(fields) != width or not all(re.fullmatch(rb"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)", f) for f in fields):
             return None
         rows.append([float(f) for f in fields])
     return rows
 
 
-def test_the_kernels_integer_line_parser_equals_float_on_random_and_damaged_lines():
+def test_the_kernels_decimal_line_parser_equals_float_on_random_and_damaged_lines():
     rng = np.random.default_rng(17)
-    damage = [b" ", b"#", b".5", b"\r", b"", b",", b"e3", b"nan", b"1234567890123456", b"-", b"+", b"\r\n"]
+    damage = [b" ", b"#", b".5", b".", b"\r", b"", b",", b"e3", b"nan", b"1234567890123456789012", b"-", b"+", b"\r\n"]
     for trial in range(400):
         width = int(rng.integers(3, 9))
         lines = []
@@ -137,9 +137,9 @@ def test_the_kernels_integer_line_parser_equals_float_on_random_and_damaged_line
         chunk = b"".join(lines)
         chunk = chunk[: chunk.rfind(b"\n") + 1]
         values = np.empty(chunk.count(b"\n") * width)
-        rows = lib.tl_parse_ascii_integers(chunk, len(chunk), width, ffi.from_buffer("double[]", values), len(values))
+        rows = lib.tl_parse_decimal_lines(chunk, len(chunk), width, ffi.from_buffer("double[]", values), len(values))
         got = values[: rows * width] if rows >= 0 else None
-        want = _integer_lines_reference(chunk, width)
+        want = _decimal_lines_reference(chunk, width)
         if want is None:
             assert got is None, chunk
         else:
@@ -147,7 +147,7 @@ def test_the_kernels_integer_line_parser_equals_float_on_random_and_damaged_line
             assert np.array_equal(got.reshape(-1, width), np.array(want).reshape(-1, width)), chunk
             assert np.array_equal(np.signbit(got), np.signbit(np.array(want).ravel()))  # "-0" is -0.0, as float()
             columns = AUTO_COLUMNS[width]
-            timed = [r for r in want if "t_us" not in columns or r[0] >= 0]  # a negative t_us is a bad line
+            timed = [r for r in want if "t_us" not in columns or (0 <= r[0] < 2**53 and r[0] == int(r[0]))]  # else bad
             d = decode_ascii(chunk, columns)
             assert d.raw.tolist() == [[r[columns.index(a)] for a in "xyz"] for r in timed]
             assert d.bad_lines == len(want) - len(timed)

@@ -1,7 +1,9 @@
 /* tiltlink's per-sample and per-tick work: the one runtime implementation (kernel.h). */
 #include "kernel.h"
 
+#include <float.h>
 #include <math.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -856,28 +858,73 @@ void tl_quaternion(const double *roll_rad, const double *pitch_rad, int64_t n, d
     for (int64_t j = 0; j < n; j++) zero_yaw_quaternion(roll_rad[j], pitch_rad[j], quaternion + 4 * j);
 }
 
-/** @brief Lines of `columns` comma-separated decimal integers (sign, 1 to 15 digits) into values, row-major.
+/* ================================================================ decimal text (the CSV and serial ascii drivers) */
+
+#define TL_FIELD_CHARS 400 /* a longer field is left to the caller's general path */
+#define TL_EXACT_DOUBLE_ARITHMETIC (FLT_EVAL_METHOD == 0) /* no x87 extended precision: a division rounds once */
+
+static const double TL_POW10[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,  1e8,  1e9,  1e10, 1e11,
+                                    1e12, 1e13, 1e14, 1e15, 1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22};
+
+/** @brief The double nearest digits[0..n) * 10^-fraction (digits: ASCII '0'-'9' and at most one '.'), by strtod.
  *
- * buf holds whole lines, each ending in '\n' (a '\r' just before it is allowed). Returns the rows,
- * or -1 when any line is anything else (a comment, a fraction, nan, a space, an empty field, a
- * wrong field count, more than max_rows lines): the caller then parses the buffer line by line.
- * The values equal Python's float() of each field: integers below 2^53 are exact doubles.
+ * strtod is correctly rounded (glibc); the text has an exponent instead of the '.', so the locale's
+ * decimal point plays no part.
  */
-int64_t tl_parse_ascii_integers(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows) {
+static double decimal_value_strtod(const char *digits, int64_t n, int64_t fraction) {
+    char text[TL_FIELD_CHARS + 8];
+    int64_t m = 0;
+    for (int64_t k = 0; k < n; k++)
+        if (digits[k] != '.') text[m++] = digits[k];
+    snprintf(text + m, sizeof text - (size_t)m, "e-%d", (int)fraction);
+    return strtod(text, NULL);
+}
+
+/** @brief Lines of `columns` comma-separated decimals into values, row-major: each exactly Python's float() of its field.
+ *
+ * A field is an optional sign, then digits with at most one '.' and at least one digit ("5.", ".5"),
+ * at most TL_FIELD_CHARS long. buf holds whole lines, each ending in '\n' (a '\r' just before it is
+ * allowed). Returns the rows, or -1 when any line is anything else (a space, an exponent, nan, an
+ * empty field, a wrong field count, more than max_rows lines): the caller then takes another path.
+ */
+int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows) {
     int64_t rows = 0, i = 0;
     while (i < len) {
         if (rows >= max_rows) return -1;
         for (int64_t c = 0; c < columns; c++) {
             int negative = 0;
             if (i < len && (buf[i] == '-' || buf[i] == '+')) negative = buf[i++] == '-';
-            int64_t start = i, magnitude = 0;
-            while (i < len && buf[i] >= '0' && buf[i] <= '9' && i - start < 16) magnitude = 10 * magnitude + (buf[i++] - '0');
-            if (i == start || i - start > 15) return -1;
-            if (i < len && buf[i] == '\r') i++;  /* only just before the line end (checked below) */
+            int64_t start = i, dot = -1;
+            uint64_t mantissa = 0;
+            int significant = 0; /* digits from the first non-zero one, counted up to 19 */
+            for (; i < len; i++) {
+                unsigned digit = (unsigned char)buf[i] - '0';
+                if (digit <= 9) {
+                    if (significant < 19) {
+                        mantissa = 10 * mantissa + digit;
+                        significant += mantissa != 0;
+                    } else {
+                        mantissa = UINT64_MAX; /* a 20th digit: more than a 64-bit word holds, so not the fast path */
+                    }
+                } else if (buf[i] == '.' && dot < 0) {
+                    dot = i;
+                } else {
+                    break;
+                }
+            }
+            int64_t n = i - start;
+            if (n == (dot >= 0) || n > TL_FIELD_CHARS) return -1; /* no digit, or too long */
+            if (i < len && buf[i] == '\r') i++;                  /* only just before the line end (checked below) */
             char expected = c + 1 < columns ? ',' : '\n';
             if (i >= len || buf[i] != expected || (buf[i - 1] == '\r' && expected != '\n')) return -1;
             i++;
-            double value = (double)magnitude;
+            int64_t fraction = dot >= 0 ? start + n - dot - 1 : 0;
+            double value;
+            /* Clinger's fast path: M <= 2^53 and 10^k (k <= 22) are exact doubles, so one rounded division is nearest. */
+            if (TL_EXACT_DOUBLE_ARITHMETIC && mantissa <= (UINT64_C(1) << 53) && fraction <= 22)
+                value = (double)mantissa / TL_POW10[fraction];
+            else
+                value = decimal_value_strtod(buf + start, n, fraction);
             values[rows * columns + c] = negative ? -value : value;
         }
         rows++;

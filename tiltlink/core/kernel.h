@@ -293,7 +293,7 @@ void tl_predict_forward(double *m_tilt, const double *rate_frd, const double *ta
                         const tl_lag_settings *settings);
 void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *reason);
 
-/* The serial driver's ascii lines (drivers/PROTOCOL.md), a whole read in one call */
-int64_t tl_parse_ascii_integers(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows);
+/* Decimal text lines, a whole read in one call: the CSV driver and the serial ascii lines (drivers/PROTOCOL.md) */
+int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows);
 
 #endif

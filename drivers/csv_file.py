@@ -112,7 +112,7 @@ class CsvSensor(Driver):
             raise InputError(f"{self.path}: needs at least 2 samples to know the sample rate")
         head = self._pending[0] if len(self._pending[0]) >= 2 else np.concatenate(self._pending)
         times = head[: max(self.settings.block_samples, 2), 0]  # at least one interval
-        self.sample_rate_hz = float(1.0 / np.median(np.diff(times)))
+        self.sample_rate_hz = float(1.0 / _median(np.diff(times)))
         self._first_time = float(times[0])
         self._start_ns = self._clock_ns()
 
@@ -325,3 +325,10 @@ class CsvSensor(Driver):
                 raise InputError(f"{self.path}:{line}: time_s {t:g} does not increase (previous {self._last_time:g})")
             self._last_time = t
             out.append(tuple(values))
+
+
+def _median(values: np.ndarray) -> float:
+    """np.median's value (the mean of the middle two for an even count) without the numpy.ma import it costs."""
+    ordered = np.sort(values)
+    half = len(ordered) // 2
+    return float(ordered[half]) if len(ordered) % 2 else float((ordered[half - 1] + ordered[half]) / 2)

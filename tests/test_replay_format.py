@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
+from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.app.replay import format_ticks
+from tiltlink.config import Config
 from tiltlink.samples import TickBatch
 
 
@@ -61,3 +66,21 @@ def test_no_ticks_no_rows():
     ticks = _ticks(np.random.default_rng(5), 10)
     empty = TickBatch(**{name: value[:0] for name, value in vars(ticks).items()})
     assert format_ticks(empty) == ""
+
+
+def test_a_replay_imports_neither_calibrate_nor_numpy_ma(tmp_path):
+    sim = SimSensor(Config().sensor.sim, realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    block = sim.samples(0, 2000)
+    path = tmp_path / "in.csv"
+    rows = np.column_stack([block.t_mono_ns / 1e9, block.accel_raw])
+    text = "".join(",".join(f"{v:.6f}" for v in r) + "\n" for r in rows.tolist())
+    path.write_text("time_s,x,y,z\n" + text, encoding="utf-8")
+    code = (
+        "import sys\n"
+        "from tiltlink.app.cli import main\n"
+        f"status = main(['-q', 'replay', {str(path)!r}, '--out', {str(tmp_path / 'out.csv')!r}])\n"
+        "print(status, sorted(m for m in ('tiltlink.app.calibrate', 'numpy.ma', 'scipy') if m in sys.modules))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split("\n")[-2] == "0 []", done.stdout + done.stderr

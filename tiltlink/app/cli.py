@@ -71,7 +71,15 @@ class _SubParser(argparse.ArgumentParser):
         _add_common(self, top=False)
 
 
-def build_parser() -> argparse.ArgumentParser:
+COMMANDS = ("run", "replay", "watch", "calibrate", "bench", "sensors")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``tiltlink`` parser; with ``command``, the other commands' arguments only where they cost no import.
+
+    calibrate's arguments come from tiltlink.app.calibrate (numpy fits, scipy): only for
+    ``calibrate`` or for no command known yet (None).
+    """
     parser = argparse.ArgumentParser(
         prog="tiltlink",
         description="Full-range tilt from an extra MEMS accelerometer, sent over MAVLink and logged to Rerun.",
@@ -102,12 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     watch.add_argument("--timeout", metavar="S", type=_positive_seconds, default=5.0, help="--once waits at most S s")
     watch.add_argument("--rerun", action="store_true", help="also serve what is received to a Rerun viewer (live)")
 
-    from tiltlink.app.calibrate import add_arguments as add_calibrate_arguments
-
     calibrate = sub.add_parser(
         "calibrate", help="fit the calibration (sweep, three, poses, level, temperature) from a CSV or --live"
     )
-    add_calibrate_arguments(calibrate)
+    if command in (None, "calibrate"):
+        from tiltlink.app.calibrate import add_arguments as add_calibrate_arguments
+
+        add_calibrate_arguments(calibrate)
     bench = sub.add_parser("bench", help="accuracy against two baselines, throughput, streaming cost; writes report.md")
     bench.add_argument(
         "--quick",
@@ -134,7 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> int:
-    parser = build_parser()
+    # The command is the first word that names one (the logging flags before it take no such value).
+    parser = build_parser(next((word for word in argv if word in COMMANDS), None))
     if not argv:  # a first try: the list of commands, not only "COMMAND is required"
         parser.print_help(sys.stderr)
         return EXIT_USAGE

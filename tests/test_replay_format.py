@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -84,3 +85,29 @@ def test_a_replay_imports_neither_calibrate_nor_numpy_ma(tmp_path):
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.split("\n")[-2] == "0 []", done.stdout + done.stderr
+
+
+def _any_doubles(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Random bit patterns (every exponent, subnormals, nan, inf), powers of two and their neighbours, decimals."""
+    bits = rng.integers(0, 2**64, n, dtype=np.uint64, endpoint=False).view(np.float64)
+    scaled = rng.normal(0, 1, n) * 10.0 ** rng.integers(-20, 20, n)
+    powers = np.ldexp(1.0, rng.integers(-1074, 1024, n))
+    near = np.nextafter(powers, np.where(rng.random(n) < 0.5, 0.0, np.inf))
+    decimal = np.array([float(f"{x:.{d}g}") for x, d in zip(scaled.tolist(), rng.integers(1, 17, n).tolist())])
+    values = np.concatenate([bits, scaled, powers, near, decimal])
+    sign = rng.integers(0, 2, n, dtype=np.uint64) << np.uint64(63)
+    return (rng.permutation(values)[:n].view(np.uint64) ^ sign).view(np.float64)  # bits: no float op on a NaN
+
+
+def test_rows_are_repr_of_any_double_and_time_s_of_any_time():
+    rng = np.random.default_rng(8)
+    n = 20_000
+    floats = {name: _any_doubles(rng, n) for name in ("pitch_deg", "roll_deg", "mav_roll_rad", "mav_pitch_rad", "norm")}
+    ticks = dataclasses.replace(
+        _ticks(rng, n),
+        **floats,
+        rate_frd_rad_s=np.column_stack([_any_doubles(rng, n) for _ in range(3)]),
+        t_mono_ns=rng.integers(-(2**62), 2**62, n) // 10 ** rng.integers(0, 19, n),  # past 2**23 s too
+    )
+    with np.errstate(over="ignore", invalid="ignore"):  # np.degrees of the largest doubles
+        assert format_ticks(ticks) == _reference_rows(ticks)

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, TextIO
 import numpy as np
 
 from tiltlink.config import Config, CrosscheckSettings
+from tiltlink.core._kernel import ffi, lib
 from tiltlink.core.crosscheck import CrossCheck
 from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers.csv_file import CsvSensor
@@ -37,6 +38,7 @@ OUTPUT_COLUMNS = (
     "roll_rate_deg_s",
     "pitch_rate_deg_s",
 )
+_LABEL_AT = 5  # valid,reason come after the first five floats (pitch_deg .. norm)
 CROSSCHECK_COLUMN = "tilt_diff_deg"  # after OUTPUT_COLUMNS, when the .rrd holds the autopilot's ATTITUDEs
 STDOUT = "-"  # --out -: the rows go to stdout (logs and warnings stay on stderr)
 _DIAGNOSIS_SAMPLES = 4096  # raw samples kept to name the likely cause when every tick is rejected
@@ -463,38 +465,51 @@ def _concat_ticks(batches: list[TickBatch]) -> TickBatch:
 
 
 def format_ticks(ticks: TickBatch, difference_deg: np.ndarray | None = None) -> str:
-    """Output-CSV rows (docs/design.md §7) for a batch of ticks; ``difference_deg``: the tilt_diff_deg column."""
-    if len(ticks) == 0:
+    """Output-CSV rows (docs/design.md §7) for a batch of ticks; ``difference_deg``: the tilt_diff_deg column.
+
+    time_s as f"{t:.9f}", every other float as Python's repr (the shortest text that reads back to the
+    same float; "nan"), valid and reason as text: written by kernel.c ``tl_format_rows``.
+    """
+    rows = len(ticks)
+    if rows == 0:
         return ""
-    pitch = _numbers(ticks.pitch_deg)
-    columns = [
-        [f"{t / 1e9:.9f}" for t in ticks.t_mono_ns.tolist()],
-        pitch,
-        _numbers(ticks.roll_deg),
-        _numbers(np.degrees(ticks.mav_roll_rad)),
-        _numbers(np.degrees(ticks.mav_pitch_rad), ticks.pitch_deg, pitch),  # theta = alpha2 = alpha3 while mz >= 0
-        _numbers(ticks.norm),
-        ["1" if v else "0" for v in ticks.valid.tolist()],
-        [str(r) for r in ticks.reason.tolist()],
-        _numbers(np.degrees(ticks.rate_frd_rad_s[:, 0])),
-        _numbers(np.degrees(ticks.rate_frd_rad_s[:, 1])),
+    floats = [
+        ticks.pitch_deg,
+        ticks.roll_deg,
+        np.degrees(ticks.mav_roll_rad),
+        np.degrees(ticks.mav_pitch_rad),
+        ticks.norm,
+        np.degrees(ticks.rate_frd_rad_s[:, 0]),
+        np.degrees(ticks.rate_frd_rad_s[:, 1]),
     ]
     if difference_deg is not None:
-        columns.append(_numbers(np.asarray(difference_deg, np.float64)))
-    return "\n".join(map(",".join, zip(*columns))) + "\n"
-
-
-def _numbers(values: np.ndarray, known: np.ndarray | None = None, known_text: list[str] | None = None) -> list[str]:
-    """repr of each value: the shortest text that reads back to the same float (repr(nan) is "nan").
-
-    repr is most of the formatting cost (a fixed "%.6f" would halve it but loses that round trip),
-    so where a value has the same bits as ``known`` (whose text is ``known_text``) that text is taken.
-    """
-    if known is None or known_text is None:
-        return list(map(repr, values.tolist()))
-    values, known = np.asarray(values, np.float64), np.asarray(known, np.float64)
-    text = list(known_text)
-    other = np.flatnonzero(values.view(np.int64) != known.view(np.int64))  # bits: 0.0 and -0.0 differ
-    for i, value in zip(other.tolist(), values[other].tolist()):
-        text[i] = repr(value)
-    return text
+        floats.append(np.asarray(difference_deg, np.float64))
+    values = np.ascontiguousarray(np.column_stack(floats), dtype=np.float64)
+    # "valid,reason" as one label per row, numbered in the order first seen
+    numbers: dict[str, int] = {}
+    reason_number = np.fromiter(
+        (numbers.setdefault(r, len(numbers)) for r in ticks.reason.tolist()), dtype=np.int64, count=rows
+    )
+    label = 2 * reason_number + np.asarray(ticks.valid, bool)
+    texts = [f"{valid},{reason}".encode() for reason in numbers for valid in (0, 1)]
+    width = max(map(len, texts)) + 1
+    labels = b"".join(t.ljust(width, b"\0") for t in texts)
+    t_ns = np.ascontiguousarray(ticks.t_mono_ns, dtype=np.int64)
+    columns = values.shape[1]
+    capacity = rows * (48 + 26 * columns + width)
+    out = bytearray(capacity)
+    length = lib.tl_format_rows(
+        ffi.from_buffer("int64_t[]", t_ns),
+        ffi.from_buffer("double[]", values),
+        rows,
+        columns,
+        _LABEL_AT,
+        ffi.from_buffer("int64_t[]", label),
+        labels,
+        width,
+        ffi.from_buffer("char[]", out),
+        capacity,
+    )
+    if length < 0:  # not reached: the buffer is sized for the longest row
+        raise OutputError("tl_format_rows: output buffer too small")
+    return out[:length].decode("ascii")

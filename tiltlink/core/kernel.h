@@ -296,4 +296,8 @@ void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *re
 /* Decimal text lines, a whole read in one call: the CSV driver and the serial ascii lines (drivers/PROTOCOL.md) */
 int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows);
 
+/* The replay output rows (docs/design.md §7): time_s, then the values as Python's repr, a label text at label_at */
+int64_t tl_format_rows(const int64_t *t_ns, const double *values, int64_t rows, int64_t columns, int64_t label_at,
+                       const int64_t *label, const char *labels, int64_t label_width, char *out, int64_t capacity);
+
 #endif

@@ -485,13 +485,13 @@ def format_ticks(ticks: TickBatch, difference_deg: np.ndarray | None = None) -> 
     if difference_deg is not None:
         floats.append(np.asarray(difference_deg, np.float64))
     values = np.ascontiguousarray(np.column_stack(floats), dtype=np.float64)
-    # "valid,reason" as one label per row, numbered in the order first seen
-    numbers: dict[str, int] = {}
-    reason_number = np.fromiter(
-        (numbers.setdefault(r, len(numbers)) for r in ticks.reason.tolist()), dtype=np.int64, count=rows
-    )
+    # "valid,reason" as one label per row: 2 * the reason's number (in the order first seen) + valid
+    reasons = list(dict.fromkeys(ticks.reason.tolist()))
+    reason_number = np.zeros(rows, np.int64)
+    for number, reason in enumerate(reasons[1:], 1):
+        reason_number[ticks.reason == reason] = number
     label = 2 * reason_number + np.asarray(ticks.valid, bool)
-    texts = [f"{valid},{reason}".encode() for reason in numbers for valid in (0, 1)]
+    texts = [f"{valid},{reason}".encode() for reason in reasons for valid in (0, 1)]
     width = max(map(len, texts)) + 1
     labels = b"".join(t.ljust(width, b"\0") for t in texts)
     t_ns = np.ascontiguousarray(ticks.t_mono_ns, dtype=np.int64)

@@ -69,7 +69,7 @@ def test_no_ticks_no_rows():
     assert format_ticks(empty) == ""
 
 
-def test_a_replay_imports_neither_calibrate_nor_numpy_ma(tmp_path):
+def test_a_csv_replay_imports_neither_calibrate_nor_the_crosscheck_nor_numpy_ma(tmp_path):
     sim = SimSensor(Config().sensor.sim, realtime=False, clock_ns=lambda: 0)
     sim.open()
     block = sim.samples(0, 2000)
@@ -80,8 +80,9 @@ def test_a_replay_imports_neither_calibrate_nor_numpy_ma(tmp_path):
     code = (
         "import sys\n"
         "from tiltlink.app.cli import main\n"
+        "MODULES = ('tiltlink.app.calibrate', 'tiltlink.core.crosscheck', 'numpy.ma', 'scipy')\n"
         f"status = main(['-q', 'replay', {str(path)!r}, '--out', {str(tmp_path / 'out.csv')!r}])\n"
-        "print(status, sorted(m for m in ('tiltlink.app.calibrate', 'numpy.ma', 'scipy') if m in sys.modules))\n"
+        "print(status, sorted(m for m in MODULES if m in sys.modules))\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.split("\n")[-2] == "0 []", done.stdout + done.stderr

@@ -17,7 +17,6 @@ import numpy as np
 
 from tiltlink.config import Config, CrosscheckSettings
 from tiltlink.core._kernel import ffi, lib
-from tiltlink.core.crosscheck import CrossCheck
 from tiltlink.core.pipeline import Pipeline, PipelineCounters
 from tiltlink.drivers.csv_file import CsvSensor
 from tiltlink.errors import InputError, OutputError
@@ -397,6 +396,8 @@ class ReplayCrossCheck:
     def __init__(
         self, settings: CrosscheckSettings, t_ns: np.ndarray, roll_rad: np.ndarray, pitch_rad: np.ndarray
     ) -> None:
+        from tiltlink.core.crosscheck import CrossCheck  # only a .rrd with the autopilot's ATTITUDEs needs it
+
         self.check = CrossCheck(settings)
         self._t = np.asarray(t_ns, dtype=np.int64)
         self._roll, self._pitch = np.asarray(roll_rad, np.float64), np.asarray(pitch_rad, np.float64)

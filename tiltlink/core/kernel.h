@@ -298,11 +298,17 @@ void tl_predict_forward(double *m_tilt, const double *rate_frd, const double *ta
                         const tl_lag_settings *settings);
 void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *reason);
 
-/* The serial driver's ascii lines (drivers/PROTOCOL.md), a whole read in one call */
-int64_t tl_parse_ascii_integers(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows);
+/* The serial driver's binary frames (drivers/PROTOCOL.md) and counters, a whole read in one call */
 int64_t tl_parse_binary_frames(const uint8_t *buf, int64_t len, int64_t max_frames, int64_t *seq, int64_t *t_us,
                                double *raw, double *temp_c, double *gyro, int64_t *consumed);
 int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t modulus, int64_t *unwrapped,
                          int64_t *largest);
+
+/* Decimal text lines, a whole read in one call: the CSV driver and the serial ascii lines (drivers/PROTOCOL.md) */
+int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows);
+
+/* The replay output rows (docs/design.md §7): time_s, then the values as Python's repr, a label text at label_at */
+int64_t tl_format_rows(const int64_t *t_ns, const double *values, int64_t rows, int64_t columns, int64_t label_at,
+                       const int64_t *label, const char *labels, int64_t label_width, char *out, int64_t capacity);
 
 #endif

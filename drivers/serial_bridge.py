@@ -12,7 +12,7 @@ The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contra
 gx, gy, gz (either format) are multiplied by ``gyro_scale`` into rad/s, on the chip's axes.
 
 Decoding works on whole buffers, so the Python cost is per read, not per sample: the usual read
-(frames back to back, or lines of integers) is parsed by one kernel call (tiltlink/core/kernel.c);
+(frames back to back, or lines of integers) is parsed by one kernel call (tiltlink/core/codec.c);
 any other is searched with numpy (sync search, CRC and field extraction vectorised over the
 frames) or line by line. A read that continues the last one without an event (no repeat, loss,
 restart or jump) is timed as one clock segment; the others sample by sample.
@@ -258,7 +258,7 @@ def decode_binary(buffer: bytes) -> Decoded:
 
 
 def _clean_frames(buffer: bytes) -> Decoded | None:
-    """What ``buffer`` holds when it is valid frames back to back and the start of one (kernel.c), else None."""
+    """What ``buffer`` holds when it is valid frames back to back and the start of one (codec.c), else None."""
     most = len(buffer) // 17 + 1  # the shortest frame: 17 bytes
     seq, t_us, raw = np.empty(most, np.int64), np.empty(most, np.int64), np.empty((most, 3))
     temp, gyro, consumed = np.empty(most), np.empty((most, 3)), ffi.new("int64_t *")
@@ -330,7 +330,7 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
 
 
 def _decimal_lines(chunk: bytes, width: int) -> np.ndarray | None:
-    """(rows * width,) values when every line of ``chunk`` is ``width`` plain decimals (kernel.c), else None."""
+    """(rows * width,) values when every line of ``chunk`` is ``width`` plain decimals (codec.c), else None."""
     max_rows = chunk.count(b"\n")
     values = np.empty(max_rows * width)
     rows = lib.tl_parse_decimal_lines(chunk, len(chunk), width, ffi.from_buffer("double[]", values), max_rows)

@@ -53,7 +53,8 @@ def test_wheel_holds_every_module_of_the_checkout(wheel):
 def test_wheel_carries_the_compiled_kernel_and_its_source(wheel):
     names = set(wheel.namelist())
     assert any(re.fullmatch(r"tiltlink/core/_kernel\..*\.so", n) for n in names), sorted(names)
-    assert {"tiltlink/core/kernel.c", "tiltlink/core/kernel.h"} <= names  # an sdist rebuilds it from these
+    sources = {"tiltlink/core/kernel.c", "tiltlink/core/codec.c", "tiltlink/core/kernel.h"}
+    assert sources <= names  # an sdist rebuilds it from these
 
 
 def test_wheel_declares_the_dependencies_and_entry_point(wheel):

@@ -88,3 +88,20 @@ def test_the_fused_cost_table_shows_each_variant_and_both_ratios():
     assert header[2:7] == [f"{v} %" for v in FUSED_VARIANTS]
     assert header[7:9] == ["fused / accel-only", "fused / accel-only, Rerun on"]
     assert row == ["sim", "1000", "8.00", "8.40", "9.00", "10.00", "13.00", "1.12", "1.30", "67.7 / 67.7"]
+
+
+def test_the_streaming_children_never_import_a_checkout_in_the_working_folder(tmp_path, monkeypatch):
+    """`tiltlink bench` from a repository's root: `python -m` would take ./tiltlink (which has no
+    tiltlink.drivers: drivers/ is mapped there only when installed) over the installed package."""
+    from tiltlink.bench.serial_stream import SerialStreamCase, measure_serial_stream
+
+    shadow = tmp_path / "checkout"
+    (shadow / "tiltlink").mkdir(parents=True)
+    (shadow / "tiltlink" / "__init__.py").write_text('raise ImportError("the checkout, not the installed package")\n')
+    monkeypatch.chdir(shadow)
+    cost = measure_serial_stream(
+        SerialStreamCase("ascii", 1000.0), tmp_path / "work", seconds=0.5, warmup_s=0.2, rounds=1
+    )
+    assert all(len(v) == 1 for v in cost.cpu_pct_rounds.values()), cost
+    assert all(n > 0 for n in cost.attitude_bytes.values()), cost
+    assert not (shadow / "logs").exists()  # nothing written into the user's folder either

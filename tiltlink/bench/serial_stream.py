@@ -118,7 +118,9 @@ def _one_run(
     with contextlib.ExitStack() as closing:
         closing.callback(os.close, slave)
         closing.callback(os.close, master)
-        feed = subprocess.Popen(feed_cmd, pass_fds=(master,), stdout=subprocess.DEVNULL)
+        # cwd: `python -m` looks in the working folder first, and a checkout there (the repository's root,
+        # where a user runs the bench) would shadow the installed package, which alone has tiltlink.drivers
+        feed = subprocess.Popen(feed_cmd, pass_fds=(master,), stdout=subprocess.DEVNULL, cwd=work)
         closing.callback(_kill, feed)
         if estimator != SCRIPT:
 
@@ -127,14 +129,14 @@ def _one_run(
                 config = _tiltlink_config(work, tag, case, rerun, port_path, udp_port, gyro_use, extra_toml)
                 return [_tiltlink_exe(), "run", "--config", str(config), "--duration", str(run_s)]
 
-            return _measure(command, estimator, seconds, warmup_s)
+            return _measure(command, estimator, seconds, warmup_s, cwd=work)
 
         def script(udp_port: int) -> list[str]:
             cmd = [sys.executable, "-m", "tiltlink.bench.paced_script", "--port", port_path, "--format", case.fmt]
             cmd += ["--rate-hz", str(case.rate_hz), "--connect", f"udpout:127.0.0.1:{udp_port}"]
             return cmd + ["--seconds", str(run_s)]
 
-        return _measure(script, estimator, seconds, warmup_s, check=False)
+        return _measure(script, estimator, seconds, warmup_s, check=False, cwd=work)
 
 
 def _tiltlink_exe() -> str:
@@ -148,14 +150,19 @@ def _kill(proc: subprocess.Popen) -> None:
 
 
 def _measure(
-    command: Callable[[int], list[str]], name: str, seconds: float, warmup_s: float, check: bool = True
+    command: Callable[[int], list[str]],
+    name: str,
+    seconds: float,
+    warmup_s: float,
+    check: bool = True,
+    cwd: Path | None = None,
 ) -> tuple[float, int]:
     """Runs ``command(udp_port)`` with MAVLink to a local reader: its CPU % of one core over ``seconds``
     once ATTITUDE flows and ``warmup_s`` more have passed, and the MAVLink bytes it sent meanwhile;
-    then SIGTERM. ``check``: a non-zero exit is an error."""
+    then SIGTERM. ``check``: a non-zero exit is an error; ``cwd``: the child's working folder."""
     with udp_reader() as (udp_port, received):
         cmd = command(udp_port)
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=cwd)
         try:
             deadline = time.monotonic() + 60.0
             while received[0] < _STREAMING_BYTES and proc.poll() is None and time.monotonic() < deadline:

@@ -298,11 +298,17 @@ def run(
         summary.gap_lost_samples,
     )
     log.info(
-        "MAVLink input: received %d messages; handler errors %d; parameter sets refused %d; polls over budget %d",
+        "MAVLink input: received %d messages; handler errors %d; parameter sets refused %d; polls over budget %d; "
+        "longest poll %.2f ms (CPU %.2f ms), parameter apply %.2f ms (CPU %.2f ms); longest ATTITUDE interval %.1f ms",
         mc.received,
         mc.input_errors,
         mc.params_refused,
         mc.polls_over_budget,
+        mc.poll_max_ns / 1e6,
+        mc.poll_max_cpu_ns / 1e6,
+        mc.apply_max_ns / 1e6,
+        mc.apply_max_cpu_ns / 1e6,
+        mc.attitude_interval_max_ns / 1e6,
     )
     if mc.signature_rejected:
         log.info(

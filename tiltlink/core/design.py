@@ -12,6 +12,7 @@ Copyright (c) 2001-2002 Enthought, Inc., 2003-2024 SciPy Developers).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -84,7 +85,17 @@ def first_order_alpha(cutoff_hz: float, sample_rate_hz: float) -> float:
 
 
 def butter_lowpass_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:
-    """``scipy.signal.butter(order, cutoff_hz, btype="low", output="sos", fs=sample_rate_hz)``, the same bits."""
+    """``scipy.signal.butter(order, cutoff_hz, btype="low", output="sos", fs=sample_rate_hz)``, the same bits.
+
+    The last 64 designs are kept (a copy is returned): one is ~1 ms of Python, and a run's
+    parameter sets (a GCS toggling TILT_LPF_HZ, issue 16) and the tracked filter ask for the
+    same few again and again.
+    """
+    return _butter_lowpass_design(int(order), float(cutoff_hz), float(sample_rate_hz)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _butter_lowpass_design(order: int, cutoff_hz: float, sample_rate_hz: float) -> np.ndarray:
     if not 0 < cutoff_hz < sample_rate_hz / 2:
         raise ValueError(f"cutoff {cutoff_hz} Hz must be in (0, {sample_rate_hz / 2}) Hz")
     wn = np.asarray(cutoff_hz, dtype=np.float64) / (float(sample_rate_hz) / 2)
@@ -103,7 +114,9 @@ def butter_lowpass_sos(order: int, cutoff_hz: float, sample_rate_hz: float) -> n
     p_z = (fs2 + p) / (fs2 - p)
     z_z = np.concatenate((z_z, -np.ones(degree)))
     k_z = k * np.real(np.prod(fs2 - z) / np.prod(fs2 - p))
-    return _zpk2sos_nearest(z_z, p_z, k_z)
+    sos = _zpk2sos_nearest(z_z, p_z, k_z)
+    sos.flags.writeable = False  # kept: never changed in place
+    return sos
 
 
 def _zpk2sos_nearest(z: np.ndarray, p: np.ndarray, k: float) -> np.ndarray:

@@ -128,6 +128,12 @@ class MavlinkCounters:
     input_errors: int = 0  # received messages whose handler raised (logged, answered FAILED; the loop goes on)
     params_refused: int = 0  # PARAM_SETs refused (out of range, not a REAL32, not from a GCS, config check)
     polls_over_budget: int = 0  # polls that stopped at the time or message budget with input still waiting
+    # Where the main loop's time goes under input (issue 16's flood): the longest of each since start, ns.
+    poll_max_ns: int = 0  # one poll() by the wall clock: reading, handling, applying parameter sets
+    poll_max_cpu_ns: int = 0  # one poll() in this thread's CPU time (wall - CPU: the machine's other load)
+    apply_max_ns: int = 0  # applying one poll's parameter sets (filter redesign, pipeline reconfigure), wall
+    apply_max_cpu_ns: int = 0  # the same in CPU time
+    attitude_interval_max_ns: int = 0  # between two writes of a tick's ATTITUDE (stalls, rejected ticks, link down)
 
 
 class _Link:
@@ -442,6 +448,7 @@ class MavlinkOutput:
         self.intervals = MessageIntervals()  # per-tick message rates (MAV_CMD_SET_MESSAGE_INTERVAL)
         self._gcs_sources: set[tuple[int, int]] = set()  # (system, component) that sent a GCS HEARTBEAT
         self._last_tick: tuple[TickBatch, int, int] | None = None  # the last valid tick: (batch, index, epoch)
+        self._last_attitude_ns: int | None = None  # when a tick's ATTITUDE was last written
         self._last_critical = False
         self._tick_period_us = 0
         self._reconnect_at_s = 0.0  # while the link is down: when to try again
@@ -632,6 +639,7 @@ class MavlinkOutput:
             link = self._link
             if link is None:
                 return  # pending STATUSTEXTs wait for the link
+        start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         params = self._params
         if params is not None:
             params.begin_batch()  # the poll's parameter sets reach the running process once, at the end
@@ -643,6 +651,9 @@ class MavlinkOutput:
                 self._end_batch(params)
         if self._link is not None:
             self._flush_statustext()
+        c = self.counters
+        c.poll_max_ns = max(c.poll_max_ns, time.monotonic_ns() - start_ns)
+        c.poll_max_cpu_ns = max(c.poll_max_cpu_ns, time.thread_time_ns() - start_cpu_ns)
 
     def _drain(self, link: _Link) -> None:
         """Reads and handles messages until none is waiting, or the poll's message or time budget is spent."""
@@ -688,12 +699,16 @@ class MavlinkOutput:
             self._dispatch(msg)
 
     def _end_batch(self, params: ParamTable) -> None:
+        start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         try:
             params.end_batch()
         except Exception as exc:  # applying a set failed: the table is back as it was
             self._input_failed(None, exc)
             for index in range(params.count):  # what every GCS was told is not what runs: correct it
                 self._send_param(index)
+        c = self.counters
+        c.apply_max_ns = max(c.apply_max_ns, time.monotonic_ns() - start_ns)
+        c.apply_max_cpu_ns = max(c.apply_max_cpu_ns, time.thread_time_ns() - start_cpu_ns)
 
     def _input_failed(self, msg: Any | None, exc: Exception) -> None:
         """A handler (or the parser) raised: logged (one line, rate-limited), counted, answered; never raised."""
@@ -1022,9 +1037,17 @@ class MavlinkOutput:
             if intervals.intervals_us:
                 due = {m for m in TICK_MESSAGES if intervals.due(m, t_ns)}
             messages = self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due)
-            if messages:
-                published += self._send_together(messages)  # the tick's messages in one datagram or write
+            if messages and self._send_together(messages):  # the tick's messages in one datagram or write
+                published += 1
+                if messages[0].get_type() == "ATTITUDE":  # first when it is sent at all
+                    self._attitude_written(time.monotonic_ns())
         return published
+
+    def _attitude_written(self, now_ns: int) -> None:
+        last, self._last_attitude_ns = self._last_attitude_ns, now_ns
+        if last is not None:
+            c = self.counters
+            c.attitude_interval_max_ns = max(c.attitude_interval_max_ns, now_ns - last)
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:
         """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""

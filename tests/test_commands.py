@@ -9,7 +9,7 @@ from gcs_peer import GcsPeer
 from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltlink.config import Config, MavlinkSettings, replace
-from tiltlink.core import tilt
+from tiltlink.core import design, tilt
 from tiltlink.core.pipeline import Pipeline
 from tiltlink.mavlink import commands as cmd
 from tiltlink.mavlink.commands import Commands, MessageIntervals
@@ -204,6 +204,22 @@ def _run(pipeline: Pipeline, blocks: list[SampleBlock], change_at: int | None = 
     t = np.concatenate([k.t_mono_ns for k in out])
     roll = np.concatenate([np.degrees(k.mav_roll_rad) for k in out])
     return t, roll, np.concatenate([k.valid for k in out])
+
+
+def test_a_cutoff_toggled_by_parameter_sets_is_designed_once_per_value() -> None:
+    """Issue 16's flood: a rebuild designed the same Butterworth three times (~1.5 ms); now once per value, kept."""
+    a, b = _config(filter={"cutoff_hz": 6.0}), _config(filter={"cutoff_hz": 7.0})
+    pipeline = Pipeline(_config(), 400.0)
+    fresh = Pipeline(b, 400.0)
+    design._butter_lowpass_design.cache_clear()
+    for i in range(100):
+        pipeline.reconfigure(a if i % 2 == 0 else b)
+    assert design._butter_lowpass_design.cache_info().misses == 2  # 6 Hz and 7 Hz, one design each
+    ours, new = pipeline._state.lowpass.settings, fresh._state.lowpass.settings
+    assert [list(row) for row in ours.sos] == [list(row) for row in new.sos]  # what a new pipeline at 7 Hz has
+    sos = design.butter_lowpass_sos(2, 6.0, 400.0)
+    sos[:] = 0.0  # a copy: the kept design is not changed
+    assert np.array_equal(design.butter_lowpass_sos(2, 6.0, 400.0)[0, :3] > 0, [True, True, True])
 
 
 @pytest.mark.parametrize(

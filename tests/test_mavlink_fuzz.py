@@ -157,14 +157,17 @@ class Tiltlink:
                     window.sends = sent_s[(sent_s >= window.start) & (sent_s <= window.end)]
         return self.stderr
 
-    def input_accounting(self) -> dict[str, int]:
+    def input_accounting(self) -> dict[str, float]:
+        """The exit line's MAVLink input counts, and its longest poll, apply and ATTITUDE interval (ms)."""
         line = re.search(
             r"MAVLink input: received (\d+) messages; handler errors (\d+); parameter sets refused (\d+); "
-            r"polls over budget (\d+)",
+            r"polls over budget (\d+); longest poll ([\d.]+) ms \(CPU ([\d.]+) ms\), parameter apply ([\d.]+) ms "
+            r"\(CPU ([\d.]+) ms\); longest ATTITUDE interval ([\d.]+) ms",
             self.stderr,
         )
         assert line, self.stderr
-        return dict(zip(("received", "errors", "refused", "over_budget"), map(int, line.groups())))
+        names = ("received", "errors", "refused", "over_budget", "poll_ms", "poll_cpu_ms", "apply_ms", "apply_cpu_ms")
+        return dict(zip((*names, "attitude_interval_ms"), map(float, line.groups())))
 
 
 def _check_attitude(window: Window, max_gap_s: float) -> None:
@@ -203,6 +206,9 @@ def _clean_accounting(link: Tiltlink) -> dict[str, int]:
     accounting = link.input_accounting()
     assert accounting["errors"] == 0, stderr  # every input was handled, none by the last-resort guard
     print("tiltlink", accounting)
+    # Recorded, so a stall can be placed on any machine (judged by the send times, not by these)
+    assert accounting["poll_ms"] > 0 and accounting["poll_cpu_ms"] > 0, stderr
+    assert accounting["attitude_interval_ms"] >= TICK_MS / 2, stderr
     return accounting
 
 
@@ -251,7 +257,10 @@ def _floods(tmp_path: Path, kinds: list[str], count: int, rate_per_s: float, max
     for window in windows:
         _check_attitude(window, max_gap_s)
     _check_parameters(values)
-    return link, windows, _clean_accounting(link)
+    accounting = _clean_accounting(link)
+    if "TOGGLE" in kinds:  # accepted sets were applied: how long that took is recorded
+        assert accounting["apply_ms"] > 0 and accounting["apply_cpu_ms"] > 0, link.stderr
+    return link, windows, accounting
 
 
 def test_flood_of_each_handled_type_keeps_attitude_at_50_hz(tmp_path: Path) -> None:

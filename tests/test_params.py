@@ -414,12 +414,14 @@ def test_a_poll_applies_its_sets_once_and_answers_each() -> None:
         out.set_tick_period_us(20_000)
         try:
             _queue_sets(gcs, 40)  # all waiting in tiltlink's socket (sendto on 127.0.0.1 delivers at once)
-            polls = 0
-            while out.counters.received < 40 and polls < 1000:
+            reading_polls = 0  # polls that handled messages (the others: the tick's input budget was spent)
+            deadline = time.monotonic() + 30
+            while out.counters.received < 40 and time.monotonic() < deadline:
+                before = out.counters.received
                 out.poll()
-                polls += 1
+                reading_polls += out.counters.received > before
             assert out.counters.received == 40
-            assert len(calls) <= polls < 40 and calls[-1] == 7.0  # at most one rebuild per poll, the last value
+            assert len(calls) <= reading_polls < 40 and calls[-1] == 7.0  # at most one rebuild per poll, the last
             gcs.wait_for(lambda m: False, timeout_s=0.3)
             values = [m.param_value for m in gcs.received if m.get_type() == "PARAM_VALUE"]
             assert values == [6.0, 7.0] * 20  # each set answered with the value it left
@@ -437,9 +439,52 @@ def test_a_poll_stops_at_its_time_budget_and_the_rest_waits() -> None:
             out.poll()
             first = out.counters.received
             assert 0 < first < 1000 and out.counters.polls_over_budget == 1  # 1000 took tens of ms
-            for _ in range(100):
+            deadline = time.monotonic() + 30
+            while out.counters.received == first and time.monotonic() < deadline:
                 out.poll()
             assert out.counters.received > first  # the rest was waiting (what the socket buffer held)
+        finally:
+            out.close()
+
+
+def test_the_input_budget_is_shared_by_every_poll_of_one_tick_period() -> None:
+    """A loop waking more often than it ticks (short block_s, sensor down) gets 20 % of a tick in all, not per poll."""
+    table = ParamTable(Config(), 400.0)
+    with GcsPeer() as gcs:
+        out = _serve(table, gcs)
+        out.set_tick_period_us(1_000_000)  # 1 Hz output: a budget of 4 ms (the most) per second
+        try:
+            _queue_sets(gcs, 1500, values=(6.0, 7.0, 8.0))
+            out.poll()
+            first = out.counters.received
+            assert 0 < first < 1000 and out.counters.polls_over_budget == 1
+            for _ in range(20):  # within the same second: the budget is spent, nothing more is read
+                out.poll()
+            assert out.counters.received == first, out.counters
+            time.sleep(1.0)  # the next tick period: a new budget
+            out.poll()
+            assert out.counters.received > first
+        finally:
+            out.close()
+
+
+def test_a_flood_of_sets_records_the_longest_poll_and_apply() -> None:
+    """The counters that place a stall (issue 16): longest poll and apply, by the wall clock and in CPU time."""
+    calls = []
+    table = ParamTable(Config(), 400.0, on_change=lambda config, specs: calls.append(config.filter.cutoff_hz))
+    with GcsPeer() as gcs:
+        out = _serve(table, gcs)
+        out.set_tick_period_us(20_000)
+        try:
+            _queue_sets(gcs, 200)
+            deadline = time.monotonic() + 30
+            while not calls and time.monotonic() < deadline:
+                out.poll()
+            c = out.counters
+            assert calls and c.received > 0
+            assert c.poll_max_ns > 0 and c.poll_max_cpu_ns > 0
+            assert c.apply_max_ns > 0 and c.apply_max_cpu_ns > 0
+            assert c.poll_max_ns >= c.apply_max_ns  # an apply is part of its poll
         finally:
             out.close()
 

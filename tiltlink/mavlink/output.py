@@ -25,12 +25,15 @@ and this module owns everything after that:
   the wall clock, +1 per message), and a message received counts only when signed with that key,
   newer than its stream's last one (``_SigningMAVLink``); the others are counted in
   ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
-* **No packet stops the loop** (issue 16). poll() handles input for at most ``_POLL_BUDGET_NS``
-  (20 % of a tick, 1-4 ms) and ``_MAX_MESSAGES_PER_POLL`` messages; the rest waits in the socket
-  (a flood is shed by the kernel, not by the attitude). A handler that raises is logged (one line,
-  at most one per 10 s), counted in ``counters.input_errors`` and answered (COMMAND_ACK FAILED,
-  or the parameter's unchanged PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once
-  (``ParamTable.begin_batch``). A ``udpin:`` port another process has bound is an error, not shared.
+* **No packet stops the loop** (issue 16). Input takes at most ``_POLL_BUDGET_NS`` (20 % of a
+  tick, 1-4 ms) per tick period, shared by that period's polls, the apply of parameter sets
+  included (reading stops early by the last apply's time), and ``_MAX_MESSAGES_PER_POLL`` messages
+  per poll; the rest waits in the socket (a flood is shed by the kernel, not by the attitude). A
+  handler that raises is logged (one line, at most one per 10 s), counted in
+  ``counters.input_errors`` and answered (COMMAND_ACK FAILED, or the parameter's unchanged
+  PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once (``ParamTable.begin_batch``). The
+  counters keep the longest poll, apply and ATTITUDE interval, so a stall can be placed. A
+  ``udpin:`` port another process has bound is an error, not shared.
 """
 
 from __future__ import annotations
@@ -451,6 +454,9 @@ class MavlinkOutput:
         self._last_attitude_ns: int | None = None  # when a tick's ATTITUDE was last written
         self._last_critical = False
         self._tick_period_us = 0
+        self._budget_start_ns = 0  # the input budget's tick period: when it began, and what polls spent of it
+        self._budget_used_ns = 0
+        self._apply_reserve_ns = 0  # the last apply of parameter sets took this long (at most half the budget)
         self._reconnect_at_s = 0.0  # while the link is down: when to try again
         self._reconnect_delay_s = settings.reconnect_min_s
         self._listed: set[tuple[int, int]] = set()  # sources whose PARAM_REQUEST_LIST this poll answered
@@ -640,28 +646,47 @@ class MavlinkOutput:
             if link is None:
                 return  # pending STATUSTEXTs wait for the link
         start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        deadline_ns = self._input_deadline_ns(start_ns)
         params = self._params
         if params is not None:
             params.begin_batch()  # the poll's parameter sets reach the running process once, at the end
         self._listed.clear()
-        try:
-            self._drain(link)
+        try:  # reading stops early enough to leave the apply its time, as the last one took
+            self._drain(link, deadline_ns - (self._apply_reserve_ns if params is not None else 0))
         finally:
             if params is not None:
                 self._end_batch(params)
         if self._link is not None:
             self._flush_statustext()
+        end_ns = time.monotonic_ns()
+        self._budget_used_ns += end_ns - start_ns
         c = self.counters
-        c.poll_max_ns = max(c.poll_max_ns, time.monotonic_ns() - start_ns)
+        c.poll_max_ns = max(c.poll_max_ns, end_ns - start_ns)
         c.poll_max_cpu_ns = max(c.poll_max_cpu_ns, time.thread_time_ns() - start_cpu_ns)
 
-    def _drain(self, link: _Link) -> None:
-        """Reads and handles messages until none is waiting, or the poll's message or time budget is spent."""
+    def _input_deadline_ns(self, now_ns: int) -> int:
+        """When this poll must stop reading: the input budget is 20 % of a tick (1-4 ms) per tick period.
+
+        Shared by every poll() of one tick period, however often the loop wakes (a short
+        ``[sensor] block_s``, the sensor down), and spent by the whole poll: reading, handling,
+        applying parameter sets, flushing STATUSTEXT.
+        """
         low, high = _POLL_BUDGET_NS
-        deadline_ns = time.monotonic_ns() + min(high, max(low, self._tick_period_us * 200))  # 20 % of a tick
+        period_ns = self._tick_period_us * 1000
+        budget_ns = min(high, max(low, period_ns // 5))
+        if now_ns - self._budget_start_ns >= max(period_ns, budget_ns):  # a new tick period: the whole budget
+            self._budget_start_ns, self._budget_used_ns = now_ns, 0
+        return now_ns + budget_ns - self._budget_used_ns
+
+    def _drain(self, link: _Link, deadline_ns: int) -> None:
+        """Reads and handles messages until none is waiting, the message budget is spent or deadline_ns is reached.
+
+        The deadline is checked before every message; a poll whose budget is already spent reads none.
+        """
         for n in range(_MAX_MESSAGES_PER_POLL + 1):
-            if n == _MAX_MESSAGES_PER_POLL or (n and time.monotonic_ns() >= deadline_ns):
-                self.counters.polls_over_budget += 1  # the rest waits for the next poll (or is shed by the kernel)
+            if n == _MAX_MESSAGES_PER_POLL or time.monotonic_ns() >= deadline_ns:
+                if n:  # stopped with input (probably) still waiting: it waits for the next poll, or the kernel sheds it
+                    self.counters.polls_over_budget += 1
                 return
             try:
                 msg = link.recv()
@@ -701,13 +726,19 @@ class MavlinkOutput:
     def _end_batch(self, params: ParamTable) -> None:
         start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         try:
-            params.end_batch()
+            applied = params.end_batch()
         except Exception as exc:  # applying a set failed: the table is back as it was
+            applied = True
             self._input_failed(None, exc)
             for index in range(params.count):  # what every GCS was told is not what runs: correct it
                 self._send_param(index)
+        if not applied:
+            return
+        elapsed_ns = time.monotonic_ns() - start_ns
+        low, high = _POLL_BUDGET_NS
+        self._apply_reserve_ns = min(elapsed_ns, min(high, max(low, self._tick_period_us * 200)) // 2)
         c = self.counters
-        c.apply_max_ns = max(c.apply_max_ns, time.monotonic_ns() - start_ns)
+        c.apply_max_ns = max(c.apply_max_ns, elapsed_ns)
         c.apply_max_cpu_ns = max(c.apply_max_cpu_ns, time.thread_time_ns() - start_cpu_ns)
 
     def _input_failed(self, msg: Any | None, exc: Exception) -> None:

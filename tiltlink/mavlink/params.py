@@ -203,24 +203,25 @@ class ParamTable:
         if self._batch_start is None:
             self._batch_start = self.config
 
-    def end_batch(self) -> None:
-        """Calls on_change once for the parameters that differ from the batch's start (none: no call).
+    def end_batch(self) -> bool:
+        """Calls on_change once for the parameters that differ from the batch's start; whether it did.
 
         If on_change raises, ``config`` goes back to what it was at the batch's start (what the
         running process still has) and the error propagates.
         """
         start, self._batch_start = self._batch_start, None
         if start is None or start is self.config:
-            return
+            return False
         specs = tuple(s for s in self.specs if param_value(s, start) != param_value(s, self.config))
         if not specs:
             self.config = start  # toggled and back: the very same config the process runs with
-            return
+            return False
         try:
             self._changed(specs)
         except BaseException:
             self.config = start
             raise
+        return True
 
     def _changed(self, specs: tuple[ParamSpec, ...]) -> None:
         if self._change_log.due():

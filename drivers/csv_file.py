@@ -28,6 +28,8 @@ REQUIRED = ("time_s", "x", "y", "z")
 GYRO = ("gx", "gy", "gz")  # optional, rad/s on the chip's axes (docs/design.md §8)
 TIME_LIMIT_S = 9e9  # |time_s| below this: sample times are int64 nanoseconds (292 years)
 CHUNK_CHARS = 1 << 21  # text parsed at once by the vectorised path (~50 000 rows of a typical file)
+REALTIME_CHUNK_CHARS = 1 << 15  # ... when played in real time: ~500 rows, ~2 ms (2 MB took 100-140 ms of
+# CPU, a stall of the main loop every ~75 s at 400 Hz: issue 16's long flood test saw 190-590 ms gaps)
 
 # The decimal fast path (_decimal_rows): fields that are '-'? digits with at most one '.', read 8 bytes at a time.
 _DECIMAL_BYTES = b"0123456789.,\n-"  # the only bytes of a chunk it takes; anything else goes to the general path
@@ -195,12 +197,13 @@ class CsvSensor(Driver):
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def _read_text(self) -> str:
-        """The next complete lines of the file (up to about CHUNK_CHARS), '' at the end."""
+        """The next complete lines of the file (up to about CHUNK_CHARS, REALTIME_CHUNK_CHARS paced), '' at the end."""
         assert self._file is not None
         text = self._carry
+        chunk_chars = min(CHUNK_CHARS, REALTIME_CHUNK_CHARS) if self.realtime else CHUNK_CHARS
         try:
             while True:
-                more = self._file.read(CHUNK_CHARS)
+                more = self._file.read(chunk_chars)
                 text += more
                 cut = text.rfind("\n") + 1
                 if not more:  # end of file: the last line may lack its newline

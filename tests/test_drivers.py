@@ -153,6 +153,32 @@ def test_csv_in_blocks(tmp_path):
     assert sizes == [3000, 3000, 3000, 1000]
 
 
+def test_csv_in_real_time_parses_a_little_text_per_read(tmp_path):
+    """Issue 16: played in real time, a read parsed 2 MB at once (~30 000 rows, 100-140 ms of CPU) every ~75 s
+    at 400 Hz, a stall of tiltlink's main loop. Now at most REALTIME_CHUNK_CHARS of text per parse, the same rows."""
+    from tiltlink.drivers import csv_file
+
+    n = 40_000
+    rows = "".join(f"{i / 400:.6f},0.0523359562429438,-0.0348782368720627,0.9980267284282716\n" for i in range(n))
+    path = tmp_path / "long.csv"
+    path.write_text("time_s,x,y,z\n" + rows)
+    now = [0]
+    sensor = CsvSensor(CsvSettings(path=str(path)), realtime=True, clock_ns=lambda: now[0], sleep=lambda s: None)
+    sensor.open()
+    parsed: list[int] = []
+    read_text = sensor._read_text
+    sensor._read_text = lambda: parsed.append(len(text := read_text())) or text
+    times = []
+    while not sensor.exhausted:
+        block = sensor.read(1.0)
+        times.append(block.t_mono_ns)
+        now[0] = int(block.t_mono_ns[-1]) if len(block) else now[0]
+    sensor.close()
+    line_chars = len(rows) // n
+    assert parsed and max(parsed) <= csv_file.REALTIME_CHUNK_CHARS + line_chars <= 1 << 16, max(parsed)
+    assert sum(map(len, times)) == n
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [

@@ -162,12 +162,12 @@ class Tiltlink:
         line = re.search(
             r"MAVLink input: received (\d+) messages; handler errors (\d+); parameter sets refused (\d+); "
             r"polls over budget (\d+); longest poll ([\d.]+) ms \(CPU ([\d.]+) ms\), parameter apply ([\d.]+) ms "
-            r"\(CPU ([\d.]+) ms\); longest ATTITUDE interval ([\d.]+) ms",
+            r"\(CPU ([\d.]+) ms\); longest ATTITUDE interval ([\d.]+) ms \(CPU ([\d.]+) ms\)",
             self.stderr,
         )
         assert line, self.stderr
         names = ("received", "errors", "refused", "over_budget", "poll_ms", "poll_cpu_ms", "apply_ms", "apply_cpu_ms")
-        return dict(zip((*names, "attitude_interval_ms"), map(float, line.groups())))
+        return dict(zip((*names, "attitude_interval_ms", "attitude_interval_cpu_ms"), map(float, line.groups())))
 
 
 def _check_attitude(window: Window, max_gap_s: float) -> None:
@@ -223,9 +223,9 @@ def _fuzz(tmp_path: Path, count: int, rate_per_s: float, max_gap_s: float, min_h
     print(window.describe())
     assert window.sent == dict.fromkeys(FUZZED, count)
     _check_exit(link)
+    accounting = _clean_accounting(link)  # first: a failure below then shows where tiltlink's time went
     _check_attitude(window, max_gap_s)
     _check_parameters(values)
-    accounting = _clean_accounting(link)
     # Most reached tiltlink: its socket sheds what arrives while its poll budget is spent, which on a
     # loaded machine can be a third (14 000 sent at 2000/s: 94 % handled at load 5, 70 % at load 8).
     assert accounting["received"] >= min_handled * len(FUZZED) * count, accounting
@@ -254,10 +254,10 @@ def _floods(tmp_path: Path, kinds: list[str], count: int, rate_per_s: float, max
     for window in windows:
         print(window.describe())
     _check_exit(link)
+    accounting = _clean_accounting(link)  # first: a failure below then shows where tiltlink's time went
     for window in windows:
         _check_attitude(window, max_gap_s)
     _check_parameters(values)
-    accounting = _clean_accounting(link)
     if "TOGGLE" in kinds:  # accepted sets were applied: how long that took is recorded
         assert accounting["apply_ms"] > 0 and accounting["apply_cpu_ms"] > 0, link.stderr
     return link, windows, accounting

@@ -299,7 +299,8 @@ def run(
     )
     log.info(
         "MAVLink input: received %d messages; handler errors %d; parameter sets refused %d; polls over budget %d; "
-        "longest poll %.2f ms (CPU %.2f ms), parameter apply %.2f ms (CPU %.2f ms); longest ATTITUDE interval %.1f ms",
+        "longest poll %.2f ms (CPU %.2f ms), parameter apply %.2f ms (CPU %.2f ms); "
+        "longest ATTITUDE interval %.1f ms (CPU %.1f ms)",
         mc.received,
         mc.input_errors,
         mc.params_refused,
@@ -309,6 +310,7 @@ def run(
         mc.apply_max_ns / 1e6,
         mc.apply_max_cpu_ns / 1e6,
         mc.attitude_interval_max_ns / 1e6,
+        mc.attitude_interval_cpu_ns / 1e6,
     )
     if mc.signature_rejected:
         log.info(

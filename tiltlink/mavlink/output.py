@@ -137,6 +137,7 @@ class MavlinkCounters:
     apply_max_ns: int = 0  # applying one poll's parameter sets (filter redesign, pipeline reconfigure), wall
     apply_max_cpu_ns: int = 0  # the same in CPU time
     attitude_interval_max_ns: int = 0  # between two writes of a tick's ATTITUDE (stalls, rejected ticks, link down)
+    attitude_interval_cpu_ns: int = 0  # this thread's CPU time in that interval (far less: it was not running)
 
 
 class _Link:
@@ -451,7 +452,7 @@ class MavlinkOutput:
         self.intervals = MessageIntervals()  # per-tick message rates (MAV_CMD_SET_MESSAGE_INTERVAL)
         self._gcs_sources: set[tuple[int, int]] = set()  # (system, component) that sent a GCS HEARTBEAT
         self._last_tick: tuple[TickBatch, int, int] | None = None  # the last valid tick: (batch, index, epoch)
-        self._last_attitude_ns: int | None = None  # when a tick's ATTITUDE was last written
+        self._last_attitude: tuple[int, int] | None = None  # a tick's ATTITUDE last written: (monotonic, CPU) ns
         self._last_critical = False
         self._tick_period_us = 0
         self._budget_start_ns = 0  # the input budget's tick period: when it began, and what polls spent of it
@@ -1071,14 +1072,15 @@ class MavlinkOutput:
             if messages and self._send_together(messages):  # the tick's messages in one datagram or write
                 published += 1
                 if messages[0].get_type() == "ATTITUDE":  # first when it is sent at all
-                    self._attitude_written(time.monotonic_ns())
+                    self._attitude_written()
         return published
 
-    def _attitude_written(self, now_ns: int) -> None:
-        last, self._last_attitude_ns = self._last_attitude_ns, now_ns
-        if last is not None:
-            c = self.counters
-            c.attitude_interval_max_ns = max(c.attitude_interval_max_ns, now_ns - last)
+    def _attitude_written(self) -> None:
+        now = (time.monotonic_ns(), time.thread_time_ns())
+        last, self._last_attitude = self._last_attitude, now
+        c = self.counters
+        if last is not None and now[0] - last[0] > c.attitude_interval_max_ns:
+            c.attitude_interval_max_ns, c.attitude_interval_cpu_ns = now[0] - last[0], now[1] - last[1]
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:
         """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""

@@ -489,6 +489,30 @@ def test_a_flood_of_sets_records_the_longest_poll_and_apply() -> None:
             out.close()
 
 
+def test_a_flood_from_many_systems_leaves_no_message_behind() -> None:
+    """pymavlink kept the last message of each type per source system: a fuzz left tens of thousands for
+    every full garbage collection to walk (a 104 ms ATTITUDE gap in issue 16's long fuzz). Nothing is kept."""
+    table = ParamTable(Config(), 400.0)
+    with GcsPeer() as gcs:
+        gcs.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        out = _serve(table, gcs)
+        conn = out._link.conn
+        at_open = (sum(len(state.messages) for state in conn.sysid_state.values()), len(conn.sysid_state))
+        try:
+            for system in range(1, 101):  # 200 datagrams: what tiltlink's socket buffer holds
+                gcs.mav.srcSystem = system
+                gcs.send(gcs.mav.param_request_read_encode(1, 191, b"TILT_LPF_HZ", -1))
+                gcs.send(gcs.mav.system_time_encode(system, system))
+            deadline = time.monotonic() + 30
+            while out.counters.received < 200 and time.monotonic() < deadline:
+                out.poll()
+            assert out.counters.received == 200
+            kept = (sum(len(state.messages) for state in conn.sysid_state.values()), len(conn.sysid_state))
+            assert kept == at_open  # (messages kept, systems known): what pymavlink made at open
+        finally:
+            out.close()
+
+
 def test_a_failing_apply_in_a_poll_is_counted_and_every_gcs_is_told_the_unchanged_values(caplog) -> None:
     def broken(config, specs):
         raise RuntimeError("the pipeline refused it")

@@ -283,6 +283,10 @@ def _refuse_shared_udp_port(connect: str) -> None:
         probe.close()
 
 
+def _keep_nothing(msg: Any) -> None:
+    """pymavlink's post_message hook: what the connection would remember of a message; nothing."""
+
+
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
@@ -588,6 +592,11 @@ class MavlinkOutput:
         conn.mav = mav
         conn.WIRE_PROTOCOL_VERSION = "2.0"  # so mavfile.auto_mavlink_version never sets MAVLINK20
         conn.first_byte = False
+        # mavfile.post_message keeps the last message of every type per source system and per instance
+        # value: a fuzzing peer leaves tens of thousands, and every full garbage collection walks them
+        # (43 ms of CPU after 35 000 fuzzed messages, one 104 ms ATTITUDE gap in issue 16's long fuzz).
+        # tiltlink reads none of it.
+        conn.post_message = _keep_nothing
         logger.info("MAVLink 2 on %s (%s) as system %d, component %d", connect, kind, system_id, component_id)
         return _Link(conn, kind, udp_destination, connect)
 

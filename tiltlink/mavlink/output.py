@@ -25,12 +25,15 @@ and this module owns everything after that:
   the wall clock, +1 per message), and a message received counts only when signed with that key,
   newer than its stream's last one (``_SigningMAVLink``); the others are counted in
   ``counters.signature_rejected`` and logged at most once per 10 s. The key is never logged.
-* **No packet stops the loop** (issue 16). poll() handles input for at most ``_POLL_BUDGET_NS``
-  (20 % of a tick, 1-4 ms) and ``_MAX_MESSAGES_PER_POLL`` messages; the rest waits in the socket
-  (a flood is shed by the kernel, not by the attitude). A handler that raises is logged (one line,
-  at most one per 10 s), counted in ``counters.input_errors`` and answered (COMMAND_ACK FAILED,
-  or the parameter's unchanged PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once
-  (``ParamTable.begin_batch``). A ``udpin:`` port another process has bound is an error, not shared.
+* **No packet stops the loop** (issue 16). Input takes at most ``_POLL_BUDGET_NS`` (20 % of a
+  tick, 1-4 ms) per tick period, shared by that period's polls, the apply of parameter sets
+  included (reading stops early by the last apply's time), and ``_MAX_MESSAGES_PER_POLL`` messages
+  per poll; the rest waits in the socket (a flood is shed by the kernel, not by the attitude). A
+  handler that raises is logged (one line, at most one per 10 s), counted in
+  ``counters.input_errors`` and answered (COMMAND_ACK FAILED, or the parameter's unchanged
+  PARAM_VALUE); PARAM_SETs of one poll rebuild the filters once (``ParamTable.begin_batch``). The
+  counters keep the longest poll, apply and ATTITUDE interval, so a stall can be placed. A
+  ``udpin:`` port another process has bound is an error, not shared.
 """
 
 from __future__ import annotations
@@ -128,6 +131,13 @@ class MavlinkCounters:
     input_errors: int = 0  # received messages whose handler raised (logged, answered FAILED; the loop goes on)
     params_refused: int = 0  # PARAM_SETs refused (out of range, not a REAL32, not from a GCS, config check)
     polls_over_budget: int = 0  # polls that stopped at the time or message budget with input still waiting
+    # Where the main loop's time goes under input (issue 16's flood): the longest of each since start, ns.
+    poll_max_ns: int = 0  # one poll() by the wall clock: reading, handling, applying parameter sets
+    poll_max_cpu_ns: int = 0  # one poll() in this thread's CPU time (wall - CPU: the machine's other load)
+    apply_max_ns: int = 0  # applying one poll's parameter sets (filter redesign, pipeline reconfigure), wall
+    apply_max_cpu_ns: int = 0  # the same in CPU time
+    attitude_interval_max_ns: int = 0  # between two writes of a tick's ATTITUDE (stalls, rejected ticks, link down)
+    attitude_interval_cpu_ns: int = 0  # this thread's CPU time in that interval (far less: it was not running)
 
 
 class _Link:
@@ -271,6 +281,10 @@ def _refuse_shared_udp_port(connect: str) -> None:
         ) from exc
     finally:
         probe.close()
+
+
+def _keep_nothing(msg: Any) -> None:
+    """pymavlink's post_message hook: what the connection would remember of a message; nothing."""
 
 
 def _one_line(exc: BaseException) -> str:
@@ -442,8 +456,12 @@ class MavlinkOutput:
         self.intervals = MessageIntervals()  # per-tick message rates (MAV_CMD_SET_MESSAGE_INTERVAL)
         self._gcs_sources: set[tuple[int, int]] = set()  # (system, component) that sent a GCS HEARTBEAT
         self._last_tick: tuple[TickBatch, int, int] | None = None  # the last valid tick: (batch, index, epoch)
+        self._last_attitude: tuple[int, int] | None = None  # a tick's ATTITUDE last written: (monotonic, CPU) ns
         self._last_critical = False
         self._tick_period_us = 0
+        self._budget_start_ns = 0  # the input budget's tick period: when it began, and what polls spent of it
+        self._budget_used_ns = 0
+        self._apply_reserve_ns = 0  # the last apply of parameter sets took this long (at most half the budget)
         self._reconnect_at_s = 0.0  # while the link is down: when to try again
         self._reconnect_delay_s = settings.reconnect_min_s
         self._listed: set[tuple[int, int]] = set()  # sources whose PARAM_REQUEST_LIST this poll answered
@@ -574,6 +592,11 @@ class MavlinkOutput:
         conn.mav = mav
         conn.WIRE_PROTOCOL_VERSION = "2.0"  # so mavfile.auto_mavlink_version never sets MAVLINK20
         conn.first_byte = False
+        # mavfile.post_message keeps the last message of every type per source system and per instance
+        # value: a fuzzing peer leaves tens of thousands, and every full garbage collection walks them
+        # (43 ms of CPU after 35 000 fuzzed messages, one 104 ms ATTITUDE gap in issue 16's long fuzz).
+        # tiltlink reads none of it.
+        conn.post_message = _keep_nothing
         logger.info("MAVLink 2 on %s (%s) as system %d, component %d", connect, kind, system_id, component_id)
         return _Link(conn, kind, udp_destination, connect)
 
@@ -632,25 +655,48 @@ class MavlinkOutput:
             link = self._link
             if link is None:
                 return  # pending STATUSTEXTs wait for the link
+        start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
+        deadline_ns = self._input_deadline_ns(start_ns)
         params = self._params
         if params is not None:
             params.begin_batch()  # the poll's parameter sets reach the running process once, at the end
         self._listed.clear()
-        try:
-            self._drain(link)
+        try:  # reading stops early enough to leave the apply its time, as the last one took
+            self._drain(link, deadline_ns - (self._apply_reserve_ns if params is not None else 0))
         finally:
             if params is not None:
                 self._end_batch(params)
         if self._link is not None:
             self._flush_statustext()
+        end_ns = time.monotonic_ns()
+        self._budget_used_ns += end_ns - start_ns
+        c = self.counters
+        c.poll_max_ns = max(c.poll_max_ns, end_ns - start_ns)
+        c.poll_max_cpu_ns = max(c.poll_max_cpu_ns, time.thread_time_ns() - start_cpu_ns)
 
-    def _drain(self, link: _Link) -> None:
-        """Reads and handles messages until none is waiting, or the poll's message or time budget is spent."""
+    def _input_deadline_ns(self, now_ns: int) -> int:
+        """When this poll must stop reading: the input budget is 20 % of a tick (1-4 ms) per tick period.
+
+        Shared by every poll() of one tick period, however often the loop wakes (a short
+        ``[sensor] block_s``, the sensor down), and spent by the whole poll: reading, handling,
+        applying parameter sets, flushing STATUSTEXT.
+        """
         low, high = _POLL_BUDGET_NS
-        deadline_ns = time.monotonic_ns() + min(high, max(low, self._tick_period_us * 200))  # 20 % of a tick
+        period_ns = self._tick_period_us * 1000
+        budget_ns = min(high, max(low, period_ns // 5))
+        if now_ns - self._budget_start_ns >= max(period_ns, budget_ns):  # a new tick period: the whole budget
+            self._budget_start_ns, self._budget_used_ns = now_ns, 0
+        return now_ns + budget_ns - self._budget_used_ns
+
+    def _drain(self, link: _Link, deadline_ns: int) -> None:
+        """Reads and handles messages until none is waiting, the message budget is spent or deadline_ns is reached.
+
+        The deadline is checked before every message; a poll whose budget is already spent reads none.
+        """
         for n in range(_MAX_MESSAGES_PER_POLL + 1):
-            if n == _MAX_MESSAGES_PER_POLL or (n and time.monotonic_ns() >= deadline_ns):
-                self.counters.polls_over_budget += 1  # the rest waits for the next poll (or is shed by the kernel)
+            if n == _MAX_MESSAGES_PER_POLL or time.monotonic_ns() >= deadline_ns:
+                if n:  # stopped with input (probably) still waiting: it waits for the next poll, or the kernel sheds it
+                    self.counters.polls_over_budget += 1
                 return
             try:
                 msg = link.recv()
@@ -688,12 +734,22 @@ class MavlinkOutput:
             self._dispatch(msg)
 
     def _end_batch(self, params: ParamTable) -> None:
+        start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         try:
-            params.end_batch()
+            applied = params.end_batch()
         except Exception as exc:  # applying a set failed: the table is back as it was
+            applied = True
             self._input_failed(None, exc)
             for index in range(params.count):  # what every GCS was told is not what runs: correct it
                 self._send_param(index)
+        if not applied:
+            return
+        elapsed_ns = time.monotonic_ns() - start_ns
+        low, high = _POLL_BUDGET_NS
+        self._apply_reserve_ns = min(elapsed_ns, min(high, max(low, self._tick_period_us * 200)) // 2)
+        c = self.counters
+        c.apply_max_ns = max(c.apply_max_ns, elapsed_ns)
+        c.apply_max_cpu_ns = max(c.apply_max_cpu_ns, time.thread_time_ns() - start_cpu_ns)
 
     def _input_failed(self, msg: Any | None, exc: Exception) -> None:
         """A handler (or the parser) raised: logged (one line, rate-limited), counted, answered; never raised."""
@@ -1022,9 +1078,18 @@ class MavlinkOutput:
             if intervals.intervals_us:
                 due = {m for m in TICK_MESSAGES if intervals.due(m, t_ns)}
             messages = self._tick_messages(ticks, i, _boot_ms(t_ns, epoch_ns), due)
-            if messages:
-                published += self._send_together(messages)  # the tick's messages in one datagram or write
+            if messages and self._send_together(messages):  # the tick's messages in one datagram or write
+                published += 1
+                if messages[0].get_type() == "ATTITUDE":  # first when it is sent at all
+                    self._attitude_written()
         return published
+
+    def _attitude_written(self) -> None:
+        now = (time.monotonic_ns(), time.thread_time_ns())
+        last, self._last_attitude = self._last_attitude, now
+        c = self.counters
+        if last is not None and now[0] - last[0] > c.attitude_interval_max_ns:
+            c.attitude_interval_max_ns, c.attitude_interval_cpu_ns = now[0] - last[0], now[1] - last[1]
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:
         """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""

@@ -84,7 +84,8 @@ def test_a_csv_replay_imports_neither_calibrate_nor_the_crosscheck_nor_numpy_ma(
         f"status = main(['-q', 'replay', {str(path)!r}, '--out', {str(tmp_path / 'out.csv')!r}])\n"
         "print(status, sorted(m for m in MODULES if m in sys.modules))\n"
     )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    # cwd: `python -c` looks in the working folder first, where a checkout would shadow the installed package
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=tmp_path)
     assert done.stdout.split("\n")[-2] == "0 []", done.stdout + done.stderr
 
 

@@ -64,6 +64,17 @@ def _accounting(stderr: str) -> tuple[int, int, dict[str, int]]:
     return ticks, accepted, rejected
 
 
+def _finish(proc: subprocess.Popen, autopilot: FakeAutopilot) -> tuple[int, str]:
+    """(returncode, stderr) of a run that should have ended, killed if not; the autopilot reads what is left."""
+    if proc.poll() is None:
+        proc.kill()
+    _, err = proc.communicate(timeout=10)
+    for _ in range(20):
+        autopilot.step()
+    autopilot.close()
+    return proc.returncode, err
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """Both runs at once: {name: (autopilot, returncode, stderr)}."""
@@ -86,16 +97,7 @@ def runs(tmp_path_factory):
     while time.monotonic() < deadline and any(p.poll() is None for _, p in started.values()):
         for autopilot, _ in started.values():
             autopilot.step()
-    results = {}
-    for name, (autopilot, proc) in started.items():
-        if proc.poll() is None:
-            proc.kill()
-        _, err = proc.communicate(timeout=10)
-        for _ in range(20):
-            autopilot.step()
-        autopilot.close()
-        results[name] = (autopilot, proc.returncode, err)
-    return results
+    return {name: (autopilot, *_finish(proc, autopilot)) for name, (autopilot, proc) in started.items()}
 
 
 def test_an_armed_quadrotor_in_air_has_every_accel_only_tick_rejected_as_airborne(runs):
@@ -138,13 +140,7 @@ def gyro_run(tmp_path_factory):
     deadline = time.monotonic() + GYRO_RUN_S + 40
     while time.monotonic() < deadline and proc.poll() is None:
         autopilot.step()
-    if proc.poll() is None:
-        proc.kill()
-    _, err = proc.communicate(timeout=10)
-    for _ in range(20):
-        autopilot.step()
-    autopilot.close()
-    return autopilot, proc.returncode, err, config
+    return autopilot, *_finish(proc, autopilot), config
 
 
 def _down_frd(roll_rad: np.ndarray, pitch_rad: np.ndarray) -> np.ndarray:

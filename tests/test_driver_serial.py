@@ -768,21 +768,29 @@ def _replug_run(tmp_path: Path, replugs: int, down_s: float = 0.0) -> dict:
     listener = Listener()
     player.start()
     duration_s = replugs * (player.session_s + down_s) + 3.0
-    proc = subprocess.Popen(
-        _tiltlink(
-            "run", "--config", str(cfg), "--duration", str(duration_s), "--connect", f"udpout:127.0.0.1:{listener.port}"
-        ),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        cwd=tmp_path,
-        text=True,
-    )
-    deadline = time.monotonic() + duration_s + 60
-    while proc.poll() is None and time.monotonic() < deadline:
-        listener.pump()
-    if proc.poll() is None:
-        proc.kill()
-    _, err = proc.communicate(timeout=10)
+    log = tmp_path / "tiltlink.log"  # a file, not a pipe: nobody reads a pipe until the run ends
+    with log.open("w") as err_file:
+        proc = subprocess.Popen(
+            _tiltlink(
+                "run",
+                "--config",
+                str(cfg),
+                "--duration",
+                str(duration_s),
+                "--connect",
+                f"udpout:127.0.0.1:{listener.port}",
+            ),
+            stdout=subprocess.DEVNULL,
+            stderr=err_file,
+            cwd=tmp_path,
+        )
+        deadline = time.monotonic() + duration_s + 60
+        while proc.poll() is None and time.monotonic() < deadline:
+            listener.pump()
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(10)
+    err = log.read_text()
     for _ in range(5):
         listener.pump()
     player.stop.set()

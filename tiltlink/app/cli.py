@@ -18,7 +18,7 @@ import sys
 import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO, cast
 
 from tiltlink import __version__
 from tiltlink.config import check_connect_target, check_regular_file, load_config, replace
@@ -179,6 +179,9 @@ def _main(argv: list[str]) -> int:
     raise AssertionError(f"unhandled command {args.command}")  # argparse only allows the ones above
 
 
+_handler: logging.StreamHandler | None = None  # the handler _setup_logging installed, if it did
+
+
 class _TerminalHandler(logging.StreamHandler):
     """On a terminal: clear the live status line before a log line, so the two never collide."""
 
@@ -200,6 +203,8 @@ def _setup_logging(level_name: str) -> None:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root.addHandler(handler)
     root.setLevel(level)
+    global _handler
+    _handler = handler
 
 
 def _error(message: str, prefix: str = "error: ") -> None:
@@ -219,16 +224,40 @@ def _run(args: argparse.Namespace) -> int:
     if args.latency_out is not None and not Path(args.latency_out).resolve().parent.is_dir():
         raise ConfigError(f"--latency-out {args.latency_out}: no such folder")
     stop = threading.Event()
-    with _stop_on_signals(stop):
+    with _stop_on_signals(stop), _console() as status:
         run(
             config,
             duration_s=args.duration,
             stop=stop,
-            status=sys.stderr,
+            status=status,
             config_path=args.config,
             latency_out=args.latency_out,
         )
     return EXIT_OK
+
+
+@contextlib.contextmanager
+def _console() -> Iterator[TextIO]:
+    """stderr for the loop's log lines and status line through a ConsoleWriter, so a paused terminal or an
+    unread pipe never stalls the output (at exit it waits up to 2 s for a reader, then goes)."""
+    from tiltlink.app.console import ConsoleWriter
+
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # stderr replaced in-process (embedded): write to it directly
+        yield sys.stderr
+        return
+    sys.stderr.flush()
+    console = ConsoleWriter(fd)
+    handler = _handler if _handler is not None and _handler.stream is sys.stderr else None
+    if handler is not None:
+        handler.setStream(cast(TextIO, console))
+    try:
+        yield cast(TextIO, console)
+    finally:
+        if handler is not None:
+            handler.setStream(sys.stderr)
+        console.close()
 
 
 @contextlib.contextmanager

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike
 
 from tiltlink.calibration.model import IDENTITY_AXES, CalibrationError, CalibrationModel
 from tiltlink.calibration.results import FitLimits, FitResult, residual_checks
-from tiltlink.core.tilt import mount_rotation
+from tiltlink.core.tilt import mav_roll_pitch_rad, mount_rotation
 
 MAX_SPREAD_DEG = 2.0  # the difference moving more than this (std) over the samples: not at rest
 _ITERATIONS = 20
@@ -58,10 +58,7 @@ def align_trim_deg(
     current = mount_rotation(IDENTITY_AXES, current_trim_roll_deg, current_trim_pitch_deg)
     u = m @ current  # rows of current.T @ m: the readings without the current trim
     mean_u, mean_a = u.mean(axis=0), a.mean(axis=0)
-    start = [
-        np.arctan2(mean_u[1], mean_u[2]) - np.arctan2(mean_a[1], mean_a[2]),
-        np.arctan2(mean_u[0], np.hypot(mean_u[1], mean_u[2])) - np.arctan2(mean_a[0], np.hypot(mean_a[1], mean_a[2])),
-    ]
+    start = np.subtract(mav_roll_pitch_rad(mean_u), mav_roll_pitch_rad(mean_a))  # roll and pitch differences
     trim = np.degrees(start)
     for _ in range(_ITERATIONS):
         r0 = _residuals(trim, u, a)

@@ -7,7 +7,7 @@ from numpy.typing import ArrayLike
 
 from tiltlink.calibration.model import IDENTITY_AXES, CalibrationError, CalibrationModel
 from tiltlink.calibration.results import FitLimits, FitResult, residual_checks
-from tiltlink.core.tilt import mount_rotation
+from tiltlink.core.tilt import mav_roll_pitch_rad, mount_rotation
 
 
 def level_trim_deg(
@@ -34,9 +34,8 @@ def level_trim_deg(
     if not np.all(np.isfinite(m)) or np.linalg.norm(m) < 1e-9:
         raise CalibrationError("level trim: the reading is not finite or is zero")
     current = mount_rotation(IDENTITY_AXES, current_trim_roll_deg, current_trim_pitch_deg)
-    mx, my, mz = current.T @ m  # the reading without the current trim
-    roll_deg = float(np.degrees(np.arctan2(my, mz)))
-    pitch_deg = float(np.degrees(np.arctan2(mx, np.hypot(my, mz))))
+    roll_rad, pitch_rad = mav_roll_pitch_rad(current.T @ m)  # of the reading without the current trim
+    roll_deg, pitch_deg = float(np.degrees(roll_rad)), float(np.degrees(pitch_rad))
     if abs(roll_deg) > 45 or abs(pitch_deg) > 45:
         raise CalibrationError(
             f"level trim: the vehicle reads roll {roll_deg:.1f} deg, pitch {pitch_deg:.1f} deg; a trim must be "
@@ -66,8 +65,7 @@ def fit_level(
     roll, pitch = level_trim_deg(m, current_trim_roll_deg, current_trim_pitch_deg)
     current = mount_rotation(IDENTITY_AXES, current_trim_roll_deg, current_trim_pitch_deg)
     raw = m @ current  # untrimmed rows
-    r_each = np.degrees(np.arctan2(raw[:, 1], raw[:, 2]))
-    p_each = np.degrees(np.arctan2(raw[:, 0], np.hypot(raw[:, 1], raw[:, 2])))
+    r_each, p_each = np.degrees(mav_roll_pitch_rad(raw))
     n = m.shape[0]
     values = {"trim_roll_deg": roll, "trim_pitch_deg": pitch}
     unc = {"trim_roll_deg": float(np.std(r_each) / np.sqrt(n)), "trim_pitch_deg": float(np.std(p_each) / np.sqrt(n))}

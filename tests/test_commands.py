@@ -431,7 +431,7 @@ def test_a_handler_that_raises_is_logged_once_counted_and_acked_failed(caplog) -
             out.send_heartbeat(critical=False)
             assert gcs.wait_for(lambda m: m.get_type() == "HEARTBEAT", out.poll)
             gcs.heartbeat()
-            with caplog.at_level("ERROR", logger="tiltlink.mavlink.output"):
+            with caplog.at_level("ERROR", logger="tiltlink.mavlink.input"):
                 for _ in range(3):
                     ack = _command(gcs, out, cmd.MAV_CMD_PREFLIGHT_CALIBRATION, 0, 0, 0, 0, 2, 0, 0)
                     assert ack.result == mavlink2.MAV_RESULT_FAILED

@@ -20,7 +20,7 @@ from tiltlink.core.crosscheck import (
 )
 from tiltlink.core.pipeline import Pipeline
 from tiltlink.core.tilt import gravity_from_roll_pitch
-from tiltlink.mavlink.output import STATUSTEXT_MAX_BYTES, STATUSTEXT_PREFIX
+from tiltlink.mavlink.wire import STATUSTEXT_MAX_BYTES, STATUSTEXT_PREFIX
 from tiltlink.samples import SampleBlock
 
 TICK_NS = 20_000_000  # tiltlink at 50 Hz

@@ -22,7 +22,9 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from tiltlink.config import MavlinkSettings
 from tiltlink.errors import OutputError
-from tiltlink.mavlink.output import MavlinkCounters, MavlinkOutput, statustext_bytes, time_boot_ms
+from tiltlink.mavlink.connection import MavlinkCounters
+from tiltlink.mavlink.output import MavlinkOutput
+from tiltlink.mavlink.wire import statustext_bytes, time_boot_ms
 from tiltlink.samples import TickBatch
 
 WAIT_S = 3.0  # upper bound for any single wait in these tests

@@ -521,7 +521,7 @@ def test_a_failing_apply_in_a_poll_is_counted_and_every_gcs_is_told_the_unchange
     with GcsPeer() as gcs:
         out = _serve(table, gcs)
         try:
-            with caplog.at_level("ERROR", logger="tiltlink.mavlink.output"):
+            with caplog.at_level("ERROR", logger="tiltlink.mavlink.input"):
                 _queue_sets(gcs, 1)
                 for _ in range(1000):
                     out.poll()

@@ -256,7 +256,8 @@ def test_run_sends_vibration_from_its_component_and_logs_it_to_rerun(tmp_path: P
 
 
 def test_watch_shows_tiltlinks_vibration_only() -> None:
-    from tiltlink.app.watch import Watch, render
+    from tiltlink.app.watch_model import Watch
+    from tiltlink.app.watch_render import render
 
     clock = [100.0]
     w = Watch(clock=lambda: clock[0])

@@ -20,7 +20,9 @@ from gcs_peer import free_udp_port
 from pymavlink.dialects.v20 import common as mavlink2
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink.app.watch import Watch, attitude_indicator, mavsdk_url, render
+from tiltlink.app.watch import mavsdk_url
+from tiltlink.app.watch_model import Watch
+from tiltlink.app.watch_render import attitude_indicator, render
 from tiltlink.config import load_config
 from tiltlink.core import tilt
 from tiltlink.errors import InputError
@@ -211,12 +213,12 @@ def test_rerun_stream_logs_what_a_tiltlink_component_sends(tmp_path: Path) -> No
     import pyarrow as pa
     import rerun as rr
 
-    from tiltlink.app.watch import _RerunStream
+    from tiltlink.app.watch_rerun import RerunStream
     from tiltlink.config import RerunSettings
 
     path = tmp_path / "watch.rrd"
     w = Watch()
-    stream = _RerunStream(RerunSettings(sink="file", path=str(path)))
+    stream = RerunStream(RerunSettings(sink="file", path=str(path)))
     w.listeners.append(stream)
     w.on_message("HEARTBEAT", 1, 191, {"type": 18, "autopilot": 8, "system_status": 4})
     w.on_message("HEARTBEAT", 1, 1, {"type": 2, "autopilot": 3, "system_status": 4})

@@ -275,7 +275,7 @@ def test_process_ticks_takes_the_pipelines_tick_batch():
 
 def test_the_replays_cross_check_gives_the_streaming_result_on_every_tick_in_order():
     """tiltlink replay's ReplayCrossCheck (blocks of any size, all ATTITUDEs known): the live result, tick by tick."""
-    from tiltlink.app.replay import ReplayCrossCheck
+    from tiltlink.app.replay_crosscheck import ReplayCrossCheck
     from tiltlink.core.pipeline import _empty_ticks
 
     tick_t, m, (ap_t, ap_roll, ap_pitch) = _streams(8.0, _departure(2.0, 5.0))

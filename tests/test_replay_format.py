@@ -9,7 +9,7 @@ import sys
 import numpy as np
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink.app.replay import format_ticks
+from tiltlink.app.replay_csv import format_ticks
 from tiltlink.config import Config
 from tiltlink.samples import TickBatch
 

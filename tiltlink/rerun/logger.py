@@ -7,7 +7,8 @@ the oldest has waited that long), concatenates them and sends each entity as one
 call — never a per-sample ``rr.log`` (~50-100 us each, where a column costs ~100 us per call
 whatever its length).
 
-What goes where (timelines, entity paths, styles, the blueprint): ``tiltlink.rerun.schema``.
+What goes where (timelines, entity paths, styles, the blueprint): ``tiltlink.rerun.schema``. How a batch is
+sent, entity by entity: ``tiltlink.rerun.columns``.
 
 Where it goes (a file in segments, or a live server): ``tiltlink.rerun.recording``; how a sink's faults
 are found and reported: ``tiltlink.rerun.faults``.
@@ -45,16 +46,10 @@ from tiltlink.config import RerunSettings
 from tiltlink.core.vibration import VibrationReport
 from tiltlink.errors import OutputError
 from tiltlink.rerun.block_queue import BoundedQueue
+from tiltlink.rerun.columns import EntityWriter
 from tiltlink.rerun.faults import SinkFaults
 from tiltlink.rerun.recording import Recording
-from tiltlink.rerun.schema import (
-    EVENT_LEVELS,
-    CrossCheckRows,
-    EntityWriter,
-    Event,
-    Vibration,
-    default_blueprint,
-)
+from tiltlink.rerun.schema import EVENT_LEVELS, CrossCheckRows, Event, Vibration, default_blueprint
 from tiltlink.samples import BlockResult
 
 _log = logging.getLogger(__name__)

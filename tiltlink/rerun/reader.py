@@ -34,12 +34,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from tiltlink.errors import InputError, OutputError
+from tiltlink.rerun.schema import TIMELINE_MONO, TIMELINE_T, time_indexes
 from tiltlink.samples import TickBatch
 
 logger = logging.getLogger(__name__)
 
-TIMELINE_T = "t"
-TIMELINE_MONO = "t_mono_ns"
 ESTIMATE_PATHS = (
     "angles/paper/pitch_deg",
     "angles/paper/roll_deg",
@@ -291,8 +290,7 @@ def write_comparison(
 
         def indexes(t_mono: np.ndarray) -> list[rr.TimeColumn]:
             t_mono = np.asarray(t_mono, dtype=np.int64)
-            t_ns = (t_mono - recording.epoch_ns).astype("timedelta64[ns]")
-            return [rr.TimeColumn(TIMELINE_T, duration=t_ns), rr.TimeColumn(TIMELINE_MONO, sequence=t_mono)]
+            return time_indexes(t_mono, np.full(len(t_mono), recording.epoch_ns, dtype=np.int64))
 
         rec.log("sensor/raw", rr.SeriesLines(names=["x", "y", "z"]), static=True)
         rec.send_columns("sensor/raw", indexes(recording.t_mono_ns), rr.Scalars.columns(scalars=recording.accel_raw))

@@ -26,13 +26,14 @@ import threading
 import time
 from typing import Any, TextIO
 
-from tiltlink.app.watch_model import DIFF_WAIT_S, ComponentState, Watch, autopilot_of
+from tiltlink.app.watch_model import ComponentState, Watch, autopilot_of
 from tiltlink.app.watch_render import render
 from tiltlink.app.watch_rerun import RerunStream
 from tiltlink.errors import InputError, OutputError
 
 logger = logging.getLogger(__name__)
 
+DIFF_WAIT_S = 3.0  # --once beside an autopilot: waits this long after tiltlink's first ATTITUDE for a TILT_DIFF
 _GCS_SYSTEM_ID = 245  # MAVSDK's ground-station ids
 _GCS_COMPONENT_ID = 190
 

@@ -17,7 +17,6 @@ MAV_STATE_ACTIVE = 4
 LINK_LOST_AFTER_S = 3.0  # no HEARTBEAT for this long: the link is shown as lost
 RATE_WINDOW_S = 2.0  # ATTITUDE rate and not-published share over this window
 STATUSTEXTS_SHOWN = 4
-DIFF_WAIT_S = 3.0  # --once beside an autopilot: waits this long after tiltlink's first ATTITUDE for a TILT_DIFF
 DIFF_STALE_S = 2.0  # TILT_DIFF comes at 1-5 Hz while tiltlink compares: older than this, it is not comparing now
 
 
@@ -171,7 +170,6 @@ def autopilot_of(tiltlink: ComponentState, states: list[ComponentState]) -> Comp
 
 __all__ = [
     "DIFF_STALE_S",
-    "DIFF_WAIT_S",
     "LINK_LOST_AFTER_S",
     "MAV_AUTOPILOT_INVALID",
     "MAV_STATE_ACTIVE",

@@ -161,7 +161,7 @@ def test_pipeline_report_levels_lines_and_clip_counts() -> None:
     # the tracked lines lie where the sim's lines (and their aliased harmonics) are
     lines = report.freq_hz[np.isfinite(report.freq_hz)]
     assert lines.size >= 2
-    sim_freqs = [f * k for f, *_ in sim._lines for k in (1, 2, 3)]
+    sim_freqs = [f * k for f, *_ in sim.vibration.lines for k in (1, 2, 3)]
     landed = alias_hz(np.array(sim_freqs), FS)
     assert all(np.min(np.abs(landed - f)) < 6.0 for f in lines), (lines, np.sort(landed))
     assert 5.0 <= report.cutoff_hz <= 20.0 and report.delay_s > 0

@@ -29,7 +29,6 @@ by the IIO ABI (Documentation/ABI/testing/sysfs-bus-iio), under ``[sensor.iio] r
 
 from __future__ import annotations
 
-import errno
 import logging
 import os
 import select
@@ -45,12 +44,12 @@ from tiltlink.drivers.iio_abi import (
     ScanElement,
     channel_number,
     device_rate,
-    layout,
     number_or,
     read_number,
     read_text,
     select_device,
 )
+from tiltlink.drivers.iio_setup import prepare_buffer, set_rate, write_attribute
 from tiltlink.drivers.iio_stamps import KernelStamps
 from tiltlink.drivers.timing import ClockMap, WakeMargin
 
@@ -121,20 +120,11 @@ class IioSensor(Driver):
         self._last_data_ns = self._clock_ns()
 
     def _write(self, relative: str, value: str) -> None:
-        assert self.device_dir is not None
-        path = self.device_dir / relative
-        try:
-            with open(path, "w", encoding="ascii") as f:
-                f.write(value)
-        except OSError as exc:
-            raise DriverError(
-                f"IIO {self.device_dir.name} ({self.device_name}): cannot write {value!r} to "
-                f"{relative}: {exc.strerror or exc}"
-            ) from exc
+        write_attribute(self._dir, self.device_name, relative, value)
 
     def _open_sysfs(self) -> None:
         if self.settings.rate_hz > 0 and device_rate(self._dir):
-            self._set_rate()
+            set_rate(self._dir, self.device_name, self.settings.rate_hz)
         rate = self.settings.rate_hz or device_rate(self._dir) or 100.0
         self.sample_rate_hz = float(rate)
         d = self._dir
@@ -149,80 +139,21 @@ class IioSensor(Driver):
             )
         self._next_poll_ns = self._clock_ns()
 
-    def _set_rate(self) -> None:
-        shared = (self._dir / "sampling_frequency").exists()
-        name = "sampling_frequency" if shared else "in_accel_sampling_frequency"
-        self._write(name, f"{self.settings.rate_hz:g}")
-        got = device_rate(self._dir)
-        if abs(got - self.settings.rate_hz) > 1e-6 * self.settings.rate_hz:
-            raise DriverError(
-                f"IIO {self.device_name}: sampling_frequency reads {got:g} Hz after writing "
-                f"{self.settings.rate_hz:g} Hz (see sampling_frequency_available)"
-            )
-
     def _open_buffered(self) -> None:
-        s, d = self.settings, self.device_dir
-        assert d is not None
-        scan = d / "scan_elements"
-        node = self.root / "dev" / d.name
-        if not scan.is_dir():
-            raise DriverError(
-                f'IIO {d.name} ({self.device_name}) has no scan_elements: use [sensor.iio] mode = "sysfs"'
-            )
-        buffer = "buffer" if (d / "buffer").is_dir() else "buffer0"
-        self._write(f"{buffer}/enable", "0")
-        channels = [f"in_accel_{a}" for a in AXES]
-        self._has_gyro = all((scan / f"{c}_en").exists() for c in GYRO_CHANNELS)
-        gyro = list(GYRO_CHANNELS) if self._has_gyro else []
-        extra = gyro + [c for c in ("in_temp", "in_timestamp") if (scan / f"{c}_en").exists()]
-        for entry in sorted(scan.glob("*_en")):  # only ours: not a magnetometer, not a lone gyro axis
-            self._write(f"scan_elements/{entry.name}", "1" if entry.name[:-3] in channels + extra else "0")
-        elements = [
-            ScanElement.parse(c, int(read_text(scan / f"{c}_index")), read_text(scan / f"{c}_type"))
-            for c in channels + extra
-        ]
-        self._elements, self._scan_bytes = layout(elements)
+        setup = prepare_buffer(self.root, self._dir, self.device_name, self.settings)
+        self._elements, self._scan_bytes = setup.elements, setup.scan_bytes
         self._by_name = {e.name: e for e in self._elements}
-        self._set_ranges([self._by_name[c] for c in channels])
-        if s.trigger:
-            if not (d / "trigger" / "current_trigger").exists():
-                raise DriverError(
-                    f"IIO {d.name} ({self.device_name}) takes no trigger; leave [sensor.iio] trigger empty"
-                )
-            self._write("trigger/current_trigger", s.trigger)
-        if s.rate_hz > 0:
-            self._set_rate()
-        self.sample_rate_hz = float(s.rate_hz or device_rate(self._dir))
-        if not self.sample_rate_hz > 0:
-            raise DriverError(f"IIO {self.device_name}: no sampling_frequency attribute; set [sensor.iio] rate_hz")
-        self._stamps.realtime = False
-        self._stamps.backlog_ns = round(1e9 * (s.buffer_samples / self.sample_rate_hz + 1.0))
-        if "in_timestamp" in self._by_name:
-            if (d / "current_timestamp_clock").exists():
-                self._write("current_timestamp_clock", "monotonic")
-            else:  # kernels before 4.10 stamp with CLOCK_REALTIME
-                self._stamps.realtime = True
-        self._write(f"{buffer}/length", str(s.buffer_samples))
-        if (d / buffer / "watermark").exists():  # wake up for ~5 ms of scans, not for every one
-            watermark = max(1, min(s.buffer_samples // 2, round(self.sample_rate_hz * 0.005)))
-            self._write(f"{buffer}/watermark", str(watermark))
-        self._buffer_attr = buffer
-        try:
-            self._fd = os.open(node, os.O_RDONLY | os.O_NONBLOCK)
-        except FileNotFoundError:
-            raise DriverError(
-                f'{node} does not exist (no buffered interface; try [sensor.iio] mode = "sysfs")'
-            ) from None
-        except OSError as exc:
-            if exc.errno == errno.EBUSY:
-                raise DriverError(f"{node} is busy: another program reads this IIO buffer") from exc
-            if exc.errno == errno.EACCES:
-                raise DriverError(f"{node}: permission denied (a udev rule or the iio group)") from exc
-            raise
-        self._write(f"{buffer}/enable", "1")
+        self._set_ranges([self._by_name[f"in_accel_{a}"] for a in AXES])
+        self._has_gyro = setup.has_gyro
+        self.sample_rate_hz = setup.sample_rate_hz
+        self._stamps.realtime = setup.realtime_stamps
+        self._stamps.backlog_ns = round(1e9 * (self.settings.buffer_samples / self.sample_rate_hz + 1.0))
+        self._buffer_attr = setup.buffer_attr
+        self._fd = setup.fd
+        self._write(f"{setup.buffer_attr}/enable", "1")
         log.info(
             "IIO %s (%s): %d-byte scans %s at %g Hz",
-            d.name,
+            self._dir.name,
             self.device_name,
             self._scan_bytes,
             ",".join(e.name for e in self._elements),

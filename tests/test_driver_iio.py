@@ -273,6 +273,30 @@ def test_device_selection_by_name_index_and_errors(tmp_path):
         IioSensor(IioSettings(root=str(tmp_path), device="bmi160", mode="buffered")).open()
 
 
+@pytest.mark.parametrize("fault", ["trigger", "length", "node", "rate"])
+def test_a_buffered_setup_fault_is_one_line_naming_the_device_and_what_is_wrong(tmp_path, fault):
+    types = {"in_accel_x": (0, "le:s16/16>>0"), "in_accel_y": (1, "le:s16/16>>0"), "in_accel_z": (2, "le:s16/16>>0")}
+    d = make_device(tmp_path, 0, "adxl345", types)
+    settings = IioSettings(root=str(tmp_path), trigger="trigger0" if fault == "trigger" else "")
+    expected = {
+        "trigger": "IIO iio:device0 (adxl345) takes no trigger; leave [sensor.iio] trigger empty",
+        "length": "IIO iio:device0 (adxl345): cannot write '1024' to buffer/length: Is a directory",
+        "node": f'{tmp_path}/dev/iio:device0 does not exist (no buffered interface; try [sensor.iio] mode = "sysfs")',
+        "rate": "IIO adxl345: no sampling_frequency attribute; set [sensor.iio] rate_hz",
+    }[fault]
+    if fault == "length":  # an attribute the driver cannot write
+        (d / "buffer" / "length").unlink()
+        (d / "buffer" / "length").mkdir()
+    elif fault == "node":
+        (tmp_path / "dev" / "iio:device0").unlink()
+    elif fault == "rate":
+        (d / "sampling_frequency").unlink()
+    with pytest.raises(DriverError) as exc:
+        IioSensor(settings).open()
+    assert str(exc.value) == expected
+    assert (d / "buffer" / "enable").read_text().strip() == "0"  # never left enabled
+
+
 def test_unplugged_device_raises_driver_error(tmp_path):
     types = {"in_accel_x": (0, "le:s16/16>>0"), "in_accel_y": (1, "le:s16/16>>0"), "in_accel_z": (2, "le:s16/16>>0")}
     d = make_device(tmp_path, 0, "adxl345", types)

@@ -544,9 +544,12 @@ void tl_motion_reset(tl_motion *g) {
 static void motion_resum(tl_motion *g) {
     int64_t n = g->settings.window, cap = g->capacity;
     g->sum[0] = g->sum[1] = g->sum[2] = 0.0;
+    int64_t slot = g->head - n;
+    if (slot < 0) slot += cap;
     for (int64_t k = n; k >= 1; k--) {
-        const double *v = g->ring + 3 * ((g->head - k + cap) % cap);
+        const double *v = g->ring + 3 * slot;
         for (int i = 0; i < 3; i++) g->sum[i] += v[i];
+        if (++slot == cap) slot = 0;
     }
     g->since_resum = 0;
 }
@@ -560,14 +563,15 @@ void tl_motion_step(tl_motion *g, const double *filtered) {
         u[0] = u[1] = u[2] = 0.0;
         g->finite_run = 0;
     }
-    int64_t n = g->settings.window, cap = g->capacity;
-    double *slot = g->ring + 3 * g->head, *leaving = g->ring + 3 * ((g->head - n + cap) % cap);
+    int64_t n = g->settings.window, cap = g->capacity, head = g->head, back = head - n;
+    if (back < 0) back += cap; /* 0 <= head < cap and 1 <= n <= cap: one wrap, no division */
+    double *slot = g->ring + 3 * head, *leaving = g->ring + 3 * back;
     for (int i = 0; i < 3; i++) {
         double out = leaving[i]; /* read before the write: with capacity == n it is the same slot */
         slot[i] = u[i];
         g->sum[i] += u[i] - out;
     }
-    g->head = (g->head + 1) % cap;
+    g->head = head + 1 < cap ? head + 1 : 0;
     if (++g->since_resum >= n) motion_resum(g);
     if (g->finite_run >= n) g->filled = 1;
 }

@@ -554,15 +554,18 @@ static void motion_resum(tl_motion *g) {
     g->since_resum = 0;
 }
 
-void tl_motion_step(tl_motion *g, const double *filtered) {
-    if (g->ring == NULL) return;
-    double norm = norm3(filtered), u[3] = {filtered[0] / norm, filtered[1] / norm, filtered[2] / norm};
-    if (finite3(u)) {
-        g->finite_run++;
-    } else {
-        u[0] = u[1] = u[2] = 0.0;
-        g->finite_run = 0;
-    }
+/** @brief The unit vector of one filtered sample (0, 0, 0 when not finite); 1 when finite. */
+static inline int motion_unit(const double *filtered, double *u) {
+    double norm = norm3(filtered);
+    u[0] = filtered[0] / norm, u[1] = filtered[1] / norm, u[2] = filtered[2] / norm;
+    if (finite3(u)) return 1;
+    u[0] = u[1] = u[2] = 0.0;
+    return 0;
+}
+
+/** @brief One unit vector into the ring and the window's running sum. */
+static inline void motion_push(tl_motion *g, const double *u, int finite) {
+    g->finite_run = finite ? g->finite_run + 1 : 0;
     int64_t n = g->settings.window, cap = g->capacity, head = g->head, back = head - n;
     if (back < 0) back += cap; /* 0 <= head < cap and 1 <= n <= cap: one wrap, no division */
     double *slot = g->ring + 3 * head, *leaving = g->ring + 3 * back;
@@ -574,6 +577,13 @@ void tl_motion_step(tl_motion *g, const double *filtered) {
     g->head = head + 1 < cap ? head + 1 : 0;
     if (++g->since_resum >= n) motion_resum(g);
     if (g->finite_run >= n) g->filled = 1;
+}
+
+void tl_motion_step(tl_motion *g, const double *filtered) {
+    if (g->ring == NULL) return;
+    double u[3];
+    int finite = motion_unit(filtered, u);
+    motion_push(g, u, finite);
 }
 
 double tl_motion_deg(const tl_motion *g) {
@@ -813,52 +823,80 @@ static void pipeline_start_filter(tl_pipeline *p, const double *m_tilt) {
     p->filter_started = 1;
 }
 
+/** @brief Calibration, hold, clips, fusion and the filter's start of sample j (m_tilt written); 1 if it is filtered. */
+static inline int pipeline_sample_intake(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt) {
+    const double *u = b->accel_raw + 3 * j;
+    int64_t t = b->t_mono_ns[j];
+    if (finite3(m_tilt)) {
+        for (int i = 0; i < 3; i++) p->hold[i] = m_tilt[i];
+        p->have_hold = 1;
+    } else if (t > p->last_nonfinite_ns) {
+        p->last_nonfinite_ns = t;
+    }
+    pipeline_count_clips(p, b, u, t);
+    if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt);
+    if (!p->filter_started && finite3(m_tilt)) pipeline_start_filter(p, m_tilt);
+    return p->filter_started;
+}
+
+/** @brief One held sample through VIBE, the notches, the notched VIBE and the low-pass. */
+static inline void pipeline_filter_sample(tl_pipeline *p, const double *held, double *filtered) {
+    double notched[3];
+    if (p->vibe.enabled) tl_vibe_step(&p->vibe, held);
+    if (p->notch.settings.sections > 0 || !p->notch.started)
+        tl_cascade_step(&p->notch, held, notched);
+    else /* no notch: a pass-through (its history is only read by a change, which starts it settled) */
+        memcpy(notched, held, sizeof notched);
+    if (p->notched_vibe.enabled) tl_vibe_step(&p->notched_vibe, notched);
+    tl_cascade_step(&p->lowpass, notched, filtered);
+}
+
+#define TL_RUN 64 /* samples a stage runs over before the next stage takes them (at most up to a tick) */
+
 void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_output *out) {
     /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, and the
-     * tick grid; returns early after a sample that completes an analysis window (out->analysis_due). */
+     * tick grid; returns early after a sample that completes an analysis window (out->analysis_due).
+     * The samples go in runs that end at a tick's sample: each stage takes the whole run before the
+     * next one (a stage's state is its own), so a tick sees every state as after its sample. */
     out->analysis_due = 0;
     p->fusion_in_use = b->gyro_rad_s != NULL;
     int64_t j = start, next_tick = tick_start_after(p, p->last_tick_index);
-    for (; j < b->n; j++) {
-        const double *u = b->accel_raw + 3 * j;
-        int64_t t = b->t_mono_ns[j];
-        double *m_tilt = out->m_tilt + 3 * j, *filtered = out->filtered + 3 * j;
-        pipeline_tilt_sample(p, u, b->temp_c ? b->temp_c + j : NULL, m_tilt);
-        if (finite3(m_tilt)) {
-            for (int i = 0; i < 3; i++) p->hold[i] = m_tilt[i];
-            p->have_hold = 1;
-        } else if (t > p->last_nonfinite_ns) {
-            p->last_nonfinite_ns = t;
-        }
-        pipeline_count_clips(p, b, u, t);
-        if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt);
-        if (!p->filter_started && finite3(m_tilt)) pipeline_start_filter(p, m_tilt);
-        if (p->filter_started) { /* non-finite samples repeat the last finite one */
-            double notched[3];
+    double held[TL_RUN][3], unit[TL_RUN][3];
+    int finite[TL_RUN];
+    while (j < b->n) {
+        int64_t end = j, limit = b->n - j < TL_RUN ? b->n : j + TL_RUN;
+        while (end < limit)
+            if (b->t_mono_ns[end++] >= next_tick) break;
+        for (int64_t k = j; k < end; k++)
+            pipeline_tilt_sample(p, b->accel_raw + 3 * k, b->temp_c ? b->temp_c + k : NULL, out->m_tilt + 3 * k);
+        int64_t first_filtered = end;
+        for (int64_t k = j; k < end; k++) {
+            if (!pipeline_sample_intake(p, b, k, out->m_tilt + 3 * k)) continue;
+            if (first_filtered == end) first_filtered = k;
+            memcpy(held[k - j], p->hold, sizeof p->hold); /* non-finite samples repeat the last finite one */
             if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, p->hold, sizeof p->hold);
-            if (p->vibe.enabled) tl_vibe_step(&p->vibe, p->hold);
-            if (p->notch.settings.sections > 0 || !p->notch.started)
-                tl_cascade_step(&p->notch, p->hold, notched);
-            else /* no notch: a pass-through (its history is only read by a change, which starts it settled) */
-                memcpy(notched, p->hold, sizeof notched);
-            if (p->notched_vibe.enabled) tl_vibe_step(&p->notched_vibe, notched);
-            tl_cascade_step(&p->lowpass, notched, filtered);
             p->filter_samples++;
-        } else {
-            filtered[0] = filtered[1] = filtered[2] = NAN;
+            if (p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
+                p->filter_samples % p->analysis_hop == 0) {
+                out->analysis_due = 1;
+                end = k + 1;
+                break;
+            }
         }
-        tl_motion_step(&p->motion, filtered);
+        for (int64_t k = j; k < first_filtered; k++) out->filtered[3 * k] = out->filtered[3 * k + 1] = out->filtered[3 * k + 2] = NAN;
+        for (int64_t k = first_filtered; k < end; k++) pipeline_filter_sample(p, held[k - j], out->filtered + 3 * k);
+        if (p->motion.ring != NULL) {
+            for (int64_t k = j; k < end; k++) finite[k - j] = motion_unit(out->filtered + 3 * k, unit[k - j]);
+            for (int64_t k = j; k < end; k++) motion_push(&p->motion, unit[k - j], finite[k - j]);
+        }
+        int64_t t = b->t_mono_ns[end - 1];
         if (t >= next_tick && out->ticks < out->max_ticks) {
             p->last_tick_index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
             next_tick = tick_start_after(p, p->last_tick_index);
-            pipeline_tick(p, t, filtered, out);
+            pipeline_tick(p, t, out->filtered + 3 * (end - 1), out);
         }
-        if (p->filter_started && p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
-            p->filter_samples % p->analysis_hop == 0) {
-            out->analysis_due = 1;
-            j++;
-            break;
-        }
+        j = end;
+        if (out->analysis_due) break;
     }
     out->consumed = j;
 }

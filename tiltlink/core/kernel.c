@@ -153,7 +153,7 @@ void tl_cascade_start_settled(tl_cascade *c, const double *value) {
     c->started = 1;
 }
 
-void tl_cascade_step(tl_cascade *c, const double *x, double *y) {
+static inline void cascade_step(tl_cascade *c, const double *x, double *y) {
     if (!c->started) tl_cascade_start_settled(c, x);
     int sections = c->settings.sections;
     for (int ch = 0; ch < 3; ch++) {
@@ -169,6 +169,37 @@ void tl_cascade_step(tl_cascade *c, const double *x, double *y) {
         c->x_prev[ch] = c->x_last[ch];
         c->x_last[ch] = x[ch];
         c->y_last[ch] = y[ch] = v;
+    }
+}
+
+void tl_cascade_step(tl_cascade *c, const double *x, double *y) { cascade_step(c, x, y); }
+
+/** @brief m samples (m, 3) through the cascade, section by section (sosfilt's order; the same sums per sample). */
+static void cascade_run(tl_cascade *c, const double *x, double *y, int64_t m) {
+    if (m <= 0) return;
+    if (!c->started) tl_cascade_start_settled(c, x);
+    int sections = c->settings.sections;
+    for (int ch = 0; ch < 3; ch++) {
+        const double *in = x + ch;
+        for (int s = 0; s < sections; s++) {
+            const double *k = c->settings.sos[s];
+            double k0 = k[0], k1 = k[1], k2 = k[2], k4 = k[4], k5 = k[5];
+            double z0 = c->z[ch][s][0], z1 = c->z[ch][s][1];
+            for (int64_t i = 0; i < m; i++) {
+                double v = in[3 * i], out = k0 * v + z0;
+                z0 = k1 * v - k4 * out + z1;
+                z1 = k2 * v - k5 * out;
+                y[3 * i + ch] = out;
+            }
+            c->z[ch][s][0] = z0;
+            c->z[ch][s][1] = z1;
+            in = y + ch;
+        }
+        if (sections == 0)
+            for (int64_t i = 0; i < m; i++) y[3 * i + ch] = x[3 * i + ch];
+        c->x_prev[ch] = m > 1 ? x[3 * (m - 2) + ch] : c->x_last[ch];
+        c->x_last[ch] = x[3 * (m - 1) + ch];
+        c->y_last[ch] = y[3 * (m - 1) + ch];
     }
 }
 
@@ -839,16 +870,22 @@ static inline int pipeline_sample_intake(tl_pipeline *p, const tl_block *b, int6
     return p->filter_started;
 }
 
-/** @brief One held sample through VIBE, the notches, the notched VIBE and the low-pass. */
-static inline void pipeline_filter_sample(tl_pipeline *p, const double *held, double *filtered) {
-    double notched[3];
-    if (p->vibe.enabled) tl_vibe_step(&p->vibe, held);
-    if (p->notch.settings.sections > 0 || !p->notch.started)
-        tl_cascade_step(&p->notch, held, notched);
-    else /* no notch: a pass-through (its history is only read by a change, which starts it settled) */
-        memcpy(notched, held, sizeof notched);
-    if (p->notched_vibe.enabled) tl_vibe_step(&p->notched_vibe, notched);
-    tl_cascade_step(&p->lowpass, notched, filtered);
+/** @brief m held samples (m, 3) through VIBE, the notches, the notched VIBE and the low-pass, stage by stage. */
+static void pipeline_filter_run(tl_pipeline *p, const double (*held)[3], double (*notched)[3], double *filtered, int64_t m) {
+    if (m <= 0) return;
+    if (p->vibe.enabled)
+        for (int64_t k = 0; k < m; k++) tl_vibe_step(&p->vibe, held[k]);
+    int64_t through = 0; /* samples the notch cascade takes */
+    if (p->notch.settings.sections > 0)
+        through = m;
+    else if (!p->notch.started) /* no notch: started on the first sample, then a pass-through (its history is
+                                 * only read by a change, which starts it settled) */
+        through = 1;
+    cascade_run(&p->notch, held[0], notched[0], through);
+    if (through < m) memcpy(notched[through], held[through], (size_t)(m - through) * sizeof held[0]);
+    if (p->notched_vibe.enabled)
+        for (int64_t k = 0; k < m; k++) tl_vibe_step(&p->notched_vibe, notched[k]);
+    cascade_run(&p->lowpass, notched[0], filtered, m);
 }
 
 #define TL_RUN 64 /* samples a stage runs over before the next stage takes them (at most up to a tick) */
@@ -861,7 +898,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
     out->analysis_due = 0;
     p->fusion_in_use = b->gyro_rad_s != NULL;
     int64_t j = start, next_tick = tick_start_after(p, p->last_tick_index);
-    double held[TL_RUN][3], unit[TL_RUN][3];
+    double held[TL_RUN][3], notched[TL_RUN][3], unit[TL_RUN][3];
     int finite[TL_RUN];
     while (j < b->n) {
         int64_t end = j, limit = b->n - j < TL_RUN ? b->n : j + TL_RUN;
@@ -884,7 +921,8 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
             }
         }
         for (int64_t k = j; k < first_filtered; k++) out->filtered[3 * k] = out->filtered[3 * k + 1] = out->filtered[3 * k + 2] = NAN;
-        for (int64_t k = first_filtered; k < end; k++) pipeline_filter_sample(p, held[k - j], out->filtered + 3 * k);
+        pipeline_filter_run(p, (const double(*)[3])held + (first_filtered - j), notched, out->filtered + 3 * first_filtered,
+                            end - first_filtered);
         if (p->motion.ring != NULL) {
             for (int64_t k = j; k < end; k++) finite[k - j] = motion_unit(out->filtered + 3 * k, unit[k - j]);
             for (int64_t k = j; k < end; k++) motion_push(&p->motion, unit[k - j], finite[k - j]);

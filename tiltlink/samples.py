@@ -95,8 +95,8 @@ class SampleBlock:
             if gyro.shape[0] != t.shape[0]:
                 raise ValueError(f"SampleBlock: {gyro.shape[0]} gyro samples for {t.shape[0]} timestamps")
             object.__setattr__(self, "gyro_rad_s", gyro)
-        object.__setattr__(self, "range_low", np.broadcast_to(np.asarray(self.range_low, np.float64), (3,)))
-        object.__setattr__(self, "range_high", np.broadcast_to(np.asarray(self.range_high, np.float64), (3,)))
+        object.__setattr__(self, "range_low", _axis_limits(self.range_low))
+        object.__setattr__(self, "range_high", _axis_limits(self.range_high))
 
     def __len__(self) -> int:
         return int(self.t_mono_ns.shape[0])
@@ -106,6 +106,17 @@ class SampleBlock:
         u = self.accel_raw
         with np.errstate(invalid="ignore"):
             return np.any(np.isfinite(u) & ((u <= self.range_low) | (u >= self.range_high)), axis=1)
+
+
+def _axis_limits(value: object) -> np.ndarray:
+    """(3,) float64 read-only: a limit per axis (a scalar applies to all three); a (3,) array is not copied."""
+    limits = np.asarray(value, np.float64)
+    if limits.shape != (3,):
+        return np.broadcast_to(limits, (3,))
+    if limits.flags.writeable:
+        limits = limits.view()
+        limits.flags.writeable = False
+    return limits
 
 
 @dataclass(frozen=True)

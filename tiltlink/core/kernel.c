@@ -129,6 +129,9 @@ static void predict_forward(double *m, const double *rate_frd, double tau_s, con
     double theta = shrunk * tau_s;
     if (theta > s->limit_rad) theta = s->limit_rad;
     double safe = speed > 0 ? speed : 1.0, ax = wx / safe, ay = wy / safe, az = wz / safe;
+    if (theta == 0.0 && isfinite(ax) && isfinite(ay) && isfinite(az) && finite3(m) && m[0] != 0.0 && m[1] != 0.0 &&
+        m[2] != 0.0)
+        return; /* cos 0 = 1, sin 0 = 0: m * 1 + (finite) * 0 is m itself for a finite, non-zero m */
     double c = cos(theta), sn = sin(theta), mx = m[0], my = m[1], mz = m[2];
     m[0] = mx * c + (my * az - mz * ay) * sn;
     m[1] = my * c + (mz * ax - mx * az) * sn;

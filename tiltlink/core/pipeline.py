@@ -115,7 +115,8 @@ class Pipeline:
         u = np.ascontiguousarray(block.accel_raw)
         temp = None if block.temp_c is None else np.ascontiguousarray(block.temp_c)
         k_max = lib.tl_pipeline_tick_bound(s, t_c, n)
-        m_tilt, filtered = np.empty((n, 3)), np.empty((n, 3))
+        samples = np.empty((2 * n, 3))  # m_tilt, then filtered: one buffer for the kernel
+        m_tilt, filtered = samples[:n], samples[n:]
         tick_t, tick_code, tick_float = np.empty(k_max, np.int64), np.empty(k_max, np.int8), np.empty((k_max, 15))
         tick_motion = np.empty(k_max)
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
@@ -125,7 +126,8 @@ class Pipeline:
         b.gyro_rad_s = ffi.NULL if gyro is None else ffi.from_buffer("double[]", gyro)
         tracker = self._tracking.tracker if self._tracking is not None else None
         filter_input = np.empty((n, 3)) if tracker is not None else None
-        out.m_tilt, out.filtered = ffi.from_buffer("double[]", m_tilt), ffi.from_buffer("double[]", filtered)
+        out.m_tilt = samples_c = ffi.from_buffer("double[]", samples)
+        out.filtered = samples_c + 3 * n
         out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
         out.tick_t_ns, out.tick_reason = ffi.from_buffer("int64_t[]", tick_t), ffi.from_buffer("int8_t[]", tick_code)
         out.tick_float, out.max_ticks = ffi.from_buffer("double[]", tick_float), k_max

@@ -576,15 +576,15 @@ void tl_motion_reset(tl_motion *g) {
 
 /** @brief The window's sum recomputed from the ring, oldest first (bounds the running sum's drift). */
 static void motion_resum(tl_motion *g) {
-    int64_t n = g->settings.window, cap = g->capacity;
-    g->sum[0] = g->sum[1] = g->sum[2] = 0.0;
-    int64_t slot = g->head - n;
-    if (slot < 0) slot += cap;
-    for (int64_t k = n; k >= 1; k--) {
+    int64_t n = g->settings.window, cap = g->capacity, first = g->head - n;
+    if (first < 0) first += cap;
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0; /* in registers: the ring cannot alias them */
+    for (int64_t k = 0, slot = first; k < n; k++) {
         const double *v = g->ring + 3 * slot;
-        for (int i = 0; i < 3; i++) g->sum[i] += v[i];
+        s0 += v[0], s1 += v[1], s2 += v[2];
         if (++slot == cap) slot = 0;
     }
+    g->sum[0] = s0, g->sum[1] = s1, g->sum[2] = s2;
     g->since_resum = 0;
 }
 
@@ -597,27 +597,35 @@ static inline int motion_unit(const double *filtered, double *u) {
     return 0;
 }
 
-/** @brief One unit vector into the ring and the window's running sum. */
-static inline void motion_push(tl_motion *g, const double *u, int finite) {
-    g->finite_run = finite ? g->finite_run + 1 : 0;
-    int64_t n = g->settings.window, cap = g->capacity, head = g->head, back = head - n;
-    if (back < 0) back += cap; /* 0 <= head < cap and 1 <= n <= cap: one wrap, no division */
-    double *slot = g->ring + 3 * head, *leaving = g->ring + 3 * back;
-    for (int i = 0; i < 3; i++) {
-        double out = leaving[i]; /* read before the write: with capacity == n it is the same slot */
-        slot[i] = u[i];
-        g->sum[i] += u[i] - out;
+/** @brief m unit vectors into the ring and the window's running sum (the running state in registers). */
+static void motion_push_run(tl_motion *g, const double (*u)[3], const int *finite, int64_t m) {
+    int64_t n = g->settings.window, cap = g->capacity, head = g->head, run = g->finite_run, since = g->since_resum;
+    double s0 = g->sum[0], s1 = g->sum[1], s2 = g->sum[2], *ring = g->ring;
+    for (int64_t k = 0; k < m; k++) {
+        run = finite[k] ? run + 1 : 0;
+        int64_t back = head - n;
+        if (back < 0) back += cap;
+        double *slot = ring + 3 * head, *leaving = ring + 3 * back;
+        double o0 = leaving[0], o1 = leaving[1], o2 = leaving[2]; /* before the write: the same slot if cap == n */
+        slot[0] = u[k][0], slot[1] = u[k][1], slot[2] = u[k][2];
+        s0 += u[k][0] - o0, s1 += u[k][1] - o1, s2 += u[k][2] - o2;
+        head = head + 1 < cap ? head + 1 : 0;
+        if (++since >= n) {
+            g->head = head;
+            motion_resum(g);
+            s0 = g->sum[0], s1 = g->sum[1], s2 = g->sum[2], since = 0;
+        }
+        if (run >= n) g->filled = 1;
     }
-    g->head = head + 1 < cap ? head + 1 : 0;
-    if (++g->since_resum >= n) motion_resum(g);
-    if (g->finite_run >= n) g->filled = 1;
+    g->sum[0] = s0, g->sum[1] = s1, g->sum[2] = s2;
+    g->head = head, g->finite_run = run, g->since_resum = since;
 }
 
 void tl_motion_step(tl_motion *g, const double *filtered) {
     if (g->ring == NULL) return;
-    double u[3];
-    int finite = motion_unit(filtered, u);
-    motion_push(g, u, finite);
+    double u[1][3];
+    int finite = motion_unit(filtered, u[0]);
+    motion_push_run(g, (const double(*)[3])u, &finite, 1);
 }
 
 double tl_motion_deg(const tl_motion *g) {
@@ -928,7 +936,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
                             end - first_filtered);
         if (p->motion.ring != NULL) {
             for (int64_t k = j; k < end; k++) finite[k - j] = motion_unit(out->filtered + 3 * k, unit[k - j]);
-            for (int64_t k = j; k < end; k++) motion_push(&p->motion, unit[k - j], finite[k - j]);
+            motion_push_run(&p->motion, (const double(*)[3])unit, finite, end - j);
         }
         int64_t t = b->t_mono_ns[end - 1];
         if (t >= next_tick && out->ticks < out->max_ticks) {

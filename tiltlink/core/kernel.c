@@ -813,6 +813,25 @@ static void pipeline_tilt_sample(const tl_pipeline *p, const double *u, const do
     mount_to_tilt(p->mount, m_sensor, m_tilt);
 }
 
+/** @brief Samples j..end-1 calibrated and mounted into m_tilt (eq. 8 with its constants in registers, when it applies). */
+static void pipeline_tilt_run(const tl_pipeline *p, const tl_block *b, int64_t j, int64_t end, double *m_tilt) {
+    const tl_calibration *c = &p->calibration;
+    if (!c->paper_eq8 || (b->temp_c != NULL && c->temp_terms > 0)) {
+        for (int64_t k = j; k < end; k++)
+            pipeline_tilt_sample(p, b->accel_raw + 3 * k, b->temp_c ? b->temp_c + k : NULL, m_tilt + 3 * k);
+        return;
+    }
+    double offset[3], gain[3], r[3][3]; /* copies: the stores to m_tilt cannot alias them */
+    memcpy(offset, c->offset, sizeof offset);
+    memcpy(gain, c->gain, sizeof gain);
+    memcpy(r, p->mount, sizeof r);
+    for (int64_t k = j; k < end; k++) {
+        double m_sensor[3];
+        luczak_eq8_normalise(b->accel_raw + 3 * k, offset, gain, m_sensor);
+        mount_to_tilt((const double(*)[3])r, m_sensor, m_tilt + 3 * k);
+    }
+}
+
 /** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail). */
 static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double *u, int64_t t) {
     int any = 0;
@@ -915,8 +934,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
         int64_t end = j, limit = b->n - j < TL_RUN ? b->n : j + TL_RUN;
         while (end < limit)
             if (b->t_mono_ns[end++] >= next_tick) break;
-        for (int64_t k = j; k < end; k++)
-            pipeline_tilt_sample(p, b->accel_raw + 3 * k, b->temp_c ? b->temp_c + k : NULL, out->m_tilt + 3 * k);
+        pipeline_tilt_run(p, b, j, end, out->m_tilt);
         int64_t first_filtered = end;
         for (int64_t k = j; k < end; k++) {
             if (!pipeline_sample_intake(p, b, k, out->m_tilt + 3 * k)) continue;

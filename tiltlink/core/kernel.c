@@ -177,29 +177,31 @@ static inline void cascade_step(tl_cascade *c, const double *x, double *y) {
 
 void tl_cascade_step(tl_cascade *c, const double *x, double *y) { cascade_step(c, x, y); }
 
-/** @brief m samples (m, 3) through the cascade, section by section (sosfilt's order; the same sums per sample). */
+/** @brief m samples (m, 3) through the cascade, section by section (sosfilt's order; the same sums per sample).
+ * The three channels go side by side: three independent recursions the core overlaps. */
 static void cascade_run(tl_cascade *c, const double *x, double *y, int64_t m) {
     if (m <= 0) return;
     if (!c->started) tl_cascade_start_settled(c, x);
     int sections = c->settings.sections;
-    for (int ch = 0; ch < 3; ch++) {
-        const double *in = x + ch;
-        for (int s = 0; s < sections; s++) {
-            const double *k = c->settings.sos[s];
-            double k0 = k[0], k1 = k[1], k2 = k[2], k4 = k[4], k5 = k[5];
-            double z0 = c->z[ch][s][0], z1 = c->z[ch][s][1];
-            for (int64_t i = 0; i < m; i++) {
-                double v = in[3 * i], out = k0 * v + z0;
-                z0 = k1 * v - k4 * out + z1;
-                z1 = k2 * v - k5 * out;
-                y[3 * i + ch] = out;
-            }
-            c->z[ch][s][0] = z0;
-            c->z[ch][s][1] = z1;
-            in = y + ch;
+    const double *in = x;
+    for (int s = 0; s < sections; s++) {
+        const double *k = c->settings.sos[s];
+        double k0 = k[0], k1 = k[1], k2 = k[2], k4 = k[4], k5 = k[5];
+        double a0 = c->z[0][s][0], a1 = c->z[0][s][1], b0 = c->z[1][s][0], b1 = c->z[1][s][1];
+        double c0 = c->z[2][s][0], c1 = c->z[2][s][1];
+        for (int64_t i = 0; i < m; i++) {
+            double vx = in[3 * i], vy = in[3 * i + 1], vz = in[3 * i + 2];
+            double ox = k0 * vx + a0, oy = k0 * vy + b0, oz = k0 * vz + c0;
+            a0 = k1 * vx - k4 * ox + a1, b0 = k1 * vy - k4 * oy + b1, c0 = k1 * vz - k4 * oz + c1;
+            a1 = k2 * vx - k5 * ox, b1 = k2 * vy - k5 * oy, c1 = k2 * vz - k5 * oz;
+            y[3 * i] = ox, y[3 * i + 1] = oy, y[3 * i + 2] = oz;
         }
-        if (sections == 0)
-            for (int64_t i = 0; i < m; i++) y[3 * i + ch] = x[3 * i + ch];
+        c->z[0][s][0] = a0, c->z[0][s][1] = a1, c->z[1][s][0] = b0, c->z[1][s][1] = b1;
+        c->z[2][s][0] = c0, c->z[2][s][1] = c1;
+        in = y;
+    }
+    if (sections == 0) memcpy(y, x, (size_t)m * 3 * sizeof y[0]);
+    for (int ch = 0; ch < 3; ch++) {
         c->x_prev[ch] = m > 1 ? x[3 * (m - 2) + ch] : c->x_last[ch];
         c->x_last[ch] = x[3 * (m - 1) + ch];
         c->y_last[ch] = y[3 * (m - 1) + ch];

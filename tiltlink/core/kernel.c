@@ -719,12 +719,20 @@ int64_t tl_pipeline_tick_bound(const tl_pipeline *p, const int64_t *t_mono_ns, i
     return bound < n ? bound : n;
 }
 
+/* What a tick reads of the intake, as after the tick's own sample (a run's intake goes ahead of its ticks). */
+typedef struct {
+    int64_t last_nonfinite_ns;
+    int64_t last_clip_ns;
+    int filter_started;
+} intake_view;
+
 /** @brief The rejection reason of a tick: airborne, else eq. 13, then the clip and non-finite holdoffs. */
-static int tick_reason(const tl_pipeline *p, const double *m, double norm, int64_t t, int64_t window_start) {
+static int tick_reason(const tl_pipeline *p, const intake_view *in, const double *m, double norm, int64_t t,
+                       int64_t window_start) {
     if (p->ticks.airborne) return TL_AIRBORNE; /* in flight the accelerometer measures thrust, not gravity */
     int reason = luczak_eq13_reason(m, norm, p->ticks.delta_u);
-    if (t - p->last_clip_ns < p->ticks.clip_holdoff_ns && reason != TL_NONFINITE) reason = TL_CLIPPED;
-    if (p->last_nonfinite_ns > window_start) reason = TL_NONFINITE;
+    if (t - in->last_clip_ns < p->ticks.clip_holdoff_ns && reason != TL_NONFINITE) reason = TL_CLIPPED;
+    if (in->last_nonfinite_ns > window_start) reason = TL_NONFINITE;
     return reason;
 }
 
@@ -732,10 +740,11 @@ static int tick_reason(const tl_pipeline *p, const double *m, double norm, int64
  *
  * Precedence: nonfinite (a raw sample since the previous tick) > starting (no filtered sample yet) >
  * clipped > norm_low, norm_high > starting (gate on, its window not yet full once) > moving > valid. */
-static int motion_gate_reason(const tl_pipeline *p, int reason, double motion_deg, int64_t window_start) {
+static int motion_gate_reason(const tl_pipeline *p, const intake_view *in, int reason, double motion_deg,
+                              int64_t window_start) {
     const tl_motion *g = &p->motion;
-    if (p->last_nonfinite_ns > window_start) return reason;
-    if (!p->filter_started) return TL_STARTING;
+    if (in->last_nonfinite_ns > window_start) return reason;
+    if (!in->filter_started) return TL_STARTING;
     if (reason != TL_VALID || !g->settings.enabled) return reason;
     if (!g->filled) return TL_STARTING;
     return motion_deg < g->settings.max_deg ? TL_VALID : TL_MOVING;
@@ -761,14 +770,14 @@ static int pipeline_fusion_tick(const tl_pipeline *p, double *m, double *rate_fr
     return f->reason;
 }
 
-/** @brief One output tick from the filtered sample m at time t (delay_s: the filter's group delay there). */
-static void pipeline_tick(tl_pipeline *p, int64_t t, const double *filtered, tl_output *out) {
+/** @brief One output tick from the filtered sample at time t (the intake `in` as after that sample). */
+static void pipeline_tick(tl_pipeline *p, const intake_view *in, int64_t t, const double *filtered, tl_output *out) {
     int first = !p->have_last_tick;
     int64_t previous = first ? t : p->last_tick_ns, window_start = first ? t - 1 : previous;
     double *row = out->tick_float + out->ticks * TL_TICK_FLOATS, m[3] = {filtered[0], filtered[1], filtered[2]};
     double norm = norm3(m);
     double motion_deg = tl_motion_deg(&p->motion);
-    int reason = motion_gate_reason(p, tick_reason(p, m, norm, t, window_start), motion_deg, window_start);
+    int reason = motion_gate_reason(p, in, tick_reason(p, in, m, norm, t, window_start), motion_deg, window_start);
     int valid = reason == TL_VALID;
     double *rate = row + TL_TICK_RATE;
     tl_rates_step(&p->rates, (double)(t - previous) / 1e9, m, valid, rate);
@@ -920,26 +929,60 @@ static void pipeline_filter_run(tl_pipeline *p, const double (*held)[3], double 
     cascade_run(&p->lowpass, notched[0], filtered, m);
 }
 
-#define TL_RUN 64 /* samples a stage runs over before the next stage takes them (at most up to a tick) */
+#define TL_RUN 64 /* samples each stage takes before the next stage takes them */
+
+/** @brief The ticks among samples j..end-1 (filtered), each after the motion gate has taken the samples up to it. */
+static void pipeline_ticks_run(tl_pipeline *p, const tl_block *b, int64_t j, int64_t end, const intake_view *views,
+                               tl_output *out) {
+    double unit[TL_RUN][3];
+    int finite[TL_RUN];
+    int gate = p->motion.ring != NULL;
+    if (gate)
+        for (int64_t k = j; k < end; k++) finite[k - j] = motion_unit(out->filtered + 3 * k, unit[k - j]);
+    int64_t next_tick = tick_start_after(p, p->last_tick_index);
+    for (int64_t k = j; k < end;) {
+        int64_t stop = k; /* the next sample that starts a tick, or end */
+        while (stop < end && b->t_mono_ns[stop] < next_tick) stop++;
+        int64_t upto = stop < end ? stop + 1 : end;
+        if (gate) motion_push_run(&p->motion, (const double(*)[3])unit + (k - j), finite + (k - j), upto - k);
+        if (stop < end && out->ticks < out->max_ticks) {
+            int64_t t = b->t_mono_ns[stop];
+            p->last_tick_index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
+            next_tick = tick_start_after(p, p->last_tick_index);
+            pipeline_tick(p, views + (stop - j), t, out->filtered + 3 * stop, out);
+        }
+        k = upto;
+    }
+}
 
 void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_output *out) {
-    /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, and the
-     * tick grid; returns early after a sample that completes an analysis window (out->analysis_due).
-     * The samples go in runs that end at a tick's sample: each stage takes the whole run before the
-     * next one (a stage's state is its own), so a tick sees every state as after its sample. */
+    /* Samples start..n-1: each through calibration, mount, hold, VIBE, notches, low-pass, the motion
+     * gate and the tick grid; returns early after a sample that completes an analysis window
+     * (out->analysis_due). The samples go in runs, each stage taking the whole run before the next
+     * (a stage's state is its own); a tick sees the intake as after its sample (intake_view). With a
+     * gyro a run ends at a tick's sample, since the fused tick reads the fusion's state there. */
     out->analysis_due = 0;
     p->fusion_in_use = b->gyro_rad_s != NULL;
-    int64_t j = start, next_tick = tick_start_after(p, p->last_tick_index);
-    double held[TL_RUN][3], notched[TL_RUN][3], unit[TL_RUN][3];
-    int finite[TL_RUN];
+    int64_t j = start;
+    double held[TL_RUN][3], notched[TL_RUN][3];
+    intake_view views[TL_RUN];
     while (j < b->n) {
-        int64_t end = j, limit = b->n - j < TL_RUN ? b->n : j + TL_RUN;
-        while (end < limit)
-            if (b->t_mono_ns[end++] >= next_tick) break;
+        int64_t end = b->n - j < TL_RUN ? b->n : j + TL_RUN;
+        if (p->fusion_in_use) {
+            int64_t next_tick = tick_start_after(p, p->last_tick_index), k = j;
+            while (k < end)
+                if (b->t_mono_ns[k++] >= next_tick) break;
+            end = k;
+        }
         pipeline_tilt_run(p, b, j, end, out->m_tilt);
         int64_t first_filtered = end;
         for (int64_t k = j; k < end; k++) {
-            if (!pipeline_sample_intake(p, b, k, out->m_tilt + 3 * k)) continue;
+            int filtered = pipeline_sample_intake(p, b, k, out->m_tilt + 3 * k);
+            intake_view *view = views + (k - j);
+            view->last_nonfinite_ns = p->last_nonfinite_ns;
+            view->last_clip_ns = p->last_clip_ns;
+            view->filter_started = p->filter_started;
+            if (!filtered) continue;
             if (first_filtered == end) first_filtered = k;
             memcpy(held[k - j], p->hold, sizeof p->hold); /* non-finite samples repeat the last finite one */
             if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, p->hold, sizeof p->hold);
@@ -954,16 +997,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
         for (int64_t k = j; k < first_filtered; k++) out->filtered[3 * k] = out->filtered[3 * k + 1] = out->filtered[3 * k + 2] = NAN;
         pipeline_filter_run(p, (const double(*)[3])held + (first_filtered - j), notched, out->filtered + 3 * first_filtered,
                             end - first_filtered);
-        if (p->motion.ring != NULL) {
-            for (int64_t k = j; k < end; k++) finite[k - j] = motion_unit(out->filtered + 3 * k, unit[k - j]);
-            motion_push_run(&p->motion, (const double(*)[3])unit, finite, end - j);
-        }
-        int64_t t = b->t_mono_ns[end - 1];
-        if (t >= next_tick && out->ticks < out->max_ticks) {
-            p->last_tick_index = floor_div(t - p->ticks.origin_ns, p->ticks.period_ns);
-            next_tick = tick_start_after(p, p->last_tick_index);
-            pipeline_tick(p, t, out->filtered + 3 * (end - 1), out);
-        }
+        pipeline_ticks_run(p, b, j, end, views, out);
         j = end;
         if (out->analysis_due) break;
     }

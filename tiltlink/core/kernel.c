@@ -843,16 +843,16 @@ static void pipeline_tilt_run(const tl_pipeline *p, const tl_block *b, int64_t j
     }
 }
 
+/** @brief 1 when axis i of the raw sample u is finite and at or beyond its rail (no branch). */
+static inline int sample_clipped(const tl_block *b, const double *u, int i) {
+    return isfinite(u[i]) & ((u[i] <= b->range_low[i]) | (u[i] >= b->range_high[i]));
+}
+
 /** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail). */
 static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double *u, int64_t t) {
-    int any = 0;
-    for (int i = 0; i < 3; i++) {
-        if (isfinite(u[i]) && (u[i] <= b->range_low[i] || u[i] >= b->range_high[i])) {
-            p->clip_count[i]++;
-            any = 1;
-        }
-    }
-    if (any) {
+    int c0 = sample_clipped(b, u, 0), c1 = sample_clipped(b, u, 1), c2 = sample_clipped(b, u, 2);
+    if (c0 | c1 | c2) { /* rare: one branch a sample */
+        p->clip_count[0] += c0, p->clip_count[1] += c1, p->clip_count[2] += c2;
         p->clip_total++;
         if (t > p->last_clip_ns) p->last_clip_ns = t;
     }
@@ -866,7 +866,7 @@ static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j,
     double w_tilt[3];
     mount_to_tilt(p->mount, gyro, w_tilt);
     int clipped = 0;
-    for (int i = 0; i < 3; i++) clipped |= isfinite(u[i]) && (u[i] <= b->range_low[i] || u[i] >= b->range_high[i]);
+    for (int i = 0; i < 3; i++) clipped |= sample_clipped(b, u, i);
     if (!p->have_fusion_epoch) {
         p->have_fusion_epoch = 1;
         p->fusion_epoch_ns = t;

@@ -1,4 +1,4 @@
-"""The compiled kernel (tiltlink/core/kernel.c) through cffi; everything else is in pyproject.toml."""
+"""The compiled kernel (tiltlink/core/*.c, built by tiltlink/core/_build.py) through cffi; everything else is in pyproject.toml."""
 
 from setuptools import setup
 

@@ -21,7 +21,7 @@ def _cascade(sos: np.ndarray) -> object:
 
 
 def _run(cascade: object, x: np.ndarray) -> np.ndarray:
-    """The kernel's cascade (kernel.c tl_cascade_step) sample by sample."""
+    """The kernel's cascade (filters.c tl_cascade_step) sample by sample."""
     y = np.empty_like(x)
     for j, row in enumerate(np.ascontiguousarray(x, dtype=np.float64)):
         out = ffi.new("double[3]")

@@ -144,7 +144,7 @@ def test_kernel_equals_the_reference_with_the_full_calibration_model() -> None:
 
 
 def test_the_gate_running_sum_agrees_with_full_sums_over_a_long_stream() -> None:
-    """kernel.c's running sum (recomputed every window) against the reference's sum of each window."""
+    """filters.c's running sum (recomputed every window) against the reference's sum of each window."""
     rng = np.random.default_rng(18)
     n_samples, window = 100_000, 500
     m = np.array([0.3, -0.2, 0.93]) + np.cumsum(rng.normal(0.0, 0.002, (n_samples, 3)), axis=0) * 0.01

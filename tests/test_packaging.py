@@ -53,7 +53,8 @@ def test_wheel_holds_every_module_of_the_checkout(wheel):
 def test_wheel_carries_the_compiled_kernel_and_its_source(wheel):
     names = set(wheel.namelist())
     assert any(re.fullmatch(r"tiltlink/core/_kernel\..*\.so", n) for n in names), sorted(names)
-    sources = {"tiltlink/core/kernel.c", "tiltlink/core/codec.c", "tiltlink/core/kernel.h"}
+    sources = {p.relative_to(ROOT).as_posix() for p in (ROOT / "tiltlink" / "core").glob("*.[ch]")}
+    assert {"tiltlink/core/kernel.h", "tiltlink/core/pipeline.c"} <= sources
     assert sources <= names  # an sdist rebuilds it from these
 
 

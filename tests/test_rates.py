@@ -1,4 +1,4 @@
-"""The kernel's rate Kalman filter (kernel.c tl_rates_step) equals filterpy's KalmanFilter tick by tick."""
+"""The kernel's rate Kalman filter (filters.c tl_rates_step) equals filterpy's KalmanFilter tick by tick."""
 
 from __future__ import annotations
 

@@ -89,7 +89,7 @@ def test_alias() -> None:
 
 
 def _kernel_vibe(x: np.ndarray) -> np.ndarray:
-    """The kernel's VIBE stage (kernel.c tl_vibe_step) sample by sample: the level after each, m/s^2."""
+    """The kernel's VIBE stage (filters.c tl_vibe_step) sample by sample: the level after each, m/s^2."""
     vibe = ffi.new("tl_vibe *")
     vibe.settings.floor_alpha = first_order_alpha(5.0, FS)
     vibe.settings.smooth_alpha = first_order_alpha(2.0, FS)

@@ -485,9 +485,9 @@ class Pipeline:
         code[(t - last_clip < self._clip_holdoff_ns) & (code != _CODE_NONFINITE)] = _CODE_CLIPPED
         raw_nonfinite = last_nonfinite > window_start
         code[raw_nonfinite] = _CODE_NONFINITE
-        if self._airborne and self.config.validity.airborne == "reject":  # kernel.c tick_reason: airborne first
+        if self._airborne and self.config.validity.airborne == "reject":  # pipeline.c tick_reason: airborne first
             code[:] = _CODE_AIRBORNE
-        # kernel.c motion_gate_reason: nonfinite > starting (no filtered sample) > clipped > eq. 13 >
+        # pipeline.c motion_gate_reason: nonfinite > starting (no filtered sample) > clipped > eq. 13 >
         # starting (the gate's window not yet full) > moving
         motion_deg, started, filled = gate
         code[~raw_nonfinite & ~started] = _CODE_STARTING

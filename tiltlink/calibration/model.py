@@ -96,7 +96,7 @@ class CalibrationModel:
         """m (g, sensor frame) for a sample (3,) or block (N, 3); temp_c None: at the reference temperature.
 
         With T = I and no temperature terms this is ``tilt.normalise`` (eq. 8). The kernel's model
-        (kernel.c calibrate_sample), as the pipeline runs it.
+        (tilt.h calibrate_sample), as the pipeline runs it.
         """
         return calibrate(self.kernel_struct(), u, temp_c)
 

@@ -1,4 +1,4 @@
-"""cffi (API mode) build of tiltlink.core._kernel from kernel.c and codec.c; run by setup.py's cffi_modules."""
+"""cffi (API mode) build of tiltlink.core._kernel from its C files; run by setup.py's cffi_modules."""
 
 import os
 from pathlib import Path
@@ -19,7 +19,7 @@ ffibuilder.cdef(_cdef())
 ffibuilder.set_source(
     "tiltlink.core._kernel",
     '#include "kernel.h"',
-    sources=[os.path.relpath(_HERE / name) for name in ("kernel.c", "codec.c")],
+    sources=[os.path.relpath(_HERE / name) for name in ("tilt.c", "filters.c", "fusion.c", "pipeline.c", "codec.c")],
     include_dirs=[str(_HERE)],
     extra_compile_args=["-O2", "-ffp-contract=off", "-fno-math-errno", "-std=c99"],  # no errno: sqrt inline
     libraries=["m"],

@@ -2,7 +2,7 @@
 
 ``Pipeline.process(block)`` takes a SampleBlock (any length, any split of the stream) and returns
 a BlockResult with the output ticks that fell in it. No I/O. The work per sample and per tick is
-the compiled kernel's (tiltlink/core/kernel.c), called once per block (and once more after each
+the compiled kernel's (tiltlink/core/pipeline.c), called once per block (and once more after each
 analysis of the tracked filter); this class designs the coefficients and owns the kernel's state.
 Splitting a stream into blocks differently gives the same ticks, bit for bit.
 """
@@ -349,7 +349,7 @@ class Pipeline:
             s.delay_s = group_delay_dc_s(f, fs)
 
     def _set_motion_gate(self, config: Config) -> None:
-        """[validity]: the motion gate's settings; a new window keeps the samples the gate holds (kernel.c)."""
+        """[validity]: the motion gate's settings; a new window keeps the samples the gate holds (filters.c)."""
         g, v = self._state.motion, config.validity
         window = max(1, round(v.motion_window_s * self.sample_rate_hz))
         g.settings.enabled = bool(v.motion_gate)
@@ -386,7 +386,7 @@ class Pipeline:
 def predict_forward(
     m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float = 0.0
 ) -> np.ndarray:
-    """Lag compensation (kernel.c predict_forward): m turned forward by the body rate over the delay, at most limit_deg.
+    """Lag compensation (tilt.h predict_forward): m turned forward by the body rate over the delay, at most limit_deg.
 
     dm/dt = -omega x m = m x omega, so over a delay tau the gravity direction moves by
     theta = |omega| tau about -omega_hat (Rodrigues), which keeps |m|. (K, 3) rows; omega FRD, rad/s.

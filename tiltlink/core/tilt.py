@@ -2,7 +2,7 @@
 
 Pure functions over numpy arrays: no I/O, no state. Each takes one sample ``(3,)`` or a block
 ``(N, 3)`` and returns arrays of the matching shape. The equations themselves are the kernel's
-(tiltlink/core/kernel.c), the one implementation the pipeline runs too. Frames are named in the
+(tiltlink/core/tilt.h), the one implementation the pipeline runs too. Frames are named in the
 arguments: ``*_sensor`` is the chip's own axes, ``*_tilt`` the vehicle's FLU tilt frame.
 """
 
@@ -52,7 +52,7 @@ def calibration_struct(
 
 
 def calibrate(calibration: object, u: ArrayLike, temp_c: ArrayLike | None = None) -> np.ndarray:
-    """m (g, sensor frame) of raw samples (3,) or (N, 3) through a ``calibration_struct`` (kernel.c)."""
+    """m (g, sensor frame) of raw samples (3,) or (N, 3) through a ``calibration_struct`` (tilt.h)."""
     raw = np.asarray(u, dtype=np.float64)
     rows = np.ascontiguousarray(raw.reshape(-1, 3))
     out = np.empty_like(rows)
@@ -113,7 +113,7 @@ def validity_reason(m: ArrayLike, delta_u: float) -> np.ndarray:
     """Paper eq. 13: valid when 1 - ΔU < |m| < 1 + ΔU (strict). Returns "" (valid) or the reason.
 
     Non-finite components are reason "nonfinite" (checked first). Returns a str array of
-    shape () for a sample, (N,) for a block (kernel.c luczak_eq13_reason).
+    shape () for a sample, (N,) for a block (tilt.h luczak_eq13_reason).
     """
     rows, shape = _rows(m)
     codes = np.empty(rows.shape[0], dtype=np.int8)
@@ -130,7 +130,7 @@ def _rows(m: ArrayLike) -> tuple[np.ndarray, tuple[int, ...]]:
 
 
 def _attitude(m_tilt: ArrayLike) -> tuple[tuple[int, ...], np.ndarray]:
-    """kernel.c tilt_attitude of each m: (shape, (5 + 4, N) rows: pitch_deg, roll_deg, mav roll, mav pitch, q)."""
+    """tilt.h tilt_attitude of each m: (shape, (5 + 4, N) rows: pitch_deg, roll_deg, mav roll, mav pitch, q)."""
     rows, shape = _rows(m_tilt)
     n = rows.shape[0]
     out = np.empty((4, n))
@@ -151,7 +151,7 @@ def seed_angles_deg(m_tilt: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     alpha3 = alpha2 if mz >= 0, 180 - alpha2 if mz < 0 and alpha2 >= 0, -180 - alpha2 otherwise (11)
     and beta3 the same with beta2 (12). With mz < 0 and alpha2 = 0 (also -0.0) the result is +180,
     as in eq. 11. Each angle is in [-180, 180]; they are not a rotation sequence (upside-down level
-    is (180, 180)). Computed by the kernel (kernel.c luczak_eq9_10, luczak_eq11_12_full_range).
+    is (180, 180)). Computed by the kernel (tilt.h luczak_eq9_10, luczak_eq11_12_full_range).
     """
     shape, out, _ = _attitude(m_tilt)
     return out[0].reshape(shape), out[1].reshape(shape)

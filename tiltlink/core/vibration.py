@@ -8,7 +8,7 @@
   which is exact for a Gaussian peak and within a few % of a bin for a Hann-windowed line. The
   tracker works on the sampled signal, so a line above Nyquist is found where it aliases to.
 * VIBE, ArduPilot's level (AP_InertialSensor::calc_vibration_and_clipping), runs in the kernel
-  (tiltlink/core/kernel.c, ``tl_vibe_step``): per axis, the sample minus a 5 Hz first-order
+  (tiltlink/core/filters.c, ``tl_vibe_step``): per axis, the sample minus a 5 Hz first-order
   low-pass of it (the "floor"), squared, smoothed by a 2 Hz first-order low-pass, square root: a
   high-passed RMS in m/s^2 like VIBE and MAVLink VIBRATION.
 

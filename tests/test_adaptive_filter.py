@@ -13,7 +13,8 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.config import Config, ConfigError, FilterSettings, config_from_dict
 from tiltlink.core.design import butterworth_sos, group_delay_dc_sos_s, notch_sos
-from tiltlink.core.pipeline import Pipeline, predict_forward
+from tiltlink.core.pipeline import Pipeline
+from tiltlink.core.tilt import predict_forward
 
 FS = 1000.0
 TRACKED = FilterSettings(notch=True, adaptive_cutoff=True, cutoff_ceiling_hz=20.0)

@@ -191,7 +191,7 @@ def test_settings_types_are_frozen():
 def test_lag_prediction_is_the_references_predict_forward():
     from reference.pipeline import predict_forward as reference_predict_forward
 
-    from tiltlink.core.pipeline import predict_forward
+    from tiltlink.core.tilt import predict_forward
 
     rng = np.random.default_rng(22)
     m = rng.normal(size=(2000, 3))

@@ -21,28 +21,16 @@ from tiltlink.core import tilt
 from tiltlink.core._kernel import ffi, lib
 from tiltlink.core.design import butterworth_sos, first_order_alpha, group_delay_dc_s, longest_delay_s, sosfilt_zi
 from tiltlink.core.fusion import kernel_settings as fusion_settings
+from tiltlink.core.ticks import REASON_OF_CODE, empty_ticks, tick_batch
 from tiltlink.core.tracking import FilterTracking, filter_structure
 from tiltlink.core.vibration import VIBE_FLOOR_HZ, VIBE_SMOOTH_HZ, VibrationReport
-from tiltlink.samples import REASON_VALID, REASONS, BlockResult, SampleBlock, TickBatch
+from tiltlink.samples import BlockResult, SampleBlock, TickBatch
 
-# The kernel's reason codes (kernel.h TL_VALID, TL_NONFINITE, ...) are indexes of this array.
-_REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)
 _PREDICTION_DELAY_TAU_S = 0.2  # lag compensation follows a change of filter delay with this time constant
 _MAX_SECTIONS = 40  # kernel.h tl_cascade_settings.sos's rows
 # Start-up (issue 16): a fresh pipeline's filter starts settled on the per-axis median of its first
 # _START_SAMPLES finite samples, not on the first one alone (a cut line's tail read at open, a glitch).
 _START_SAMPLES = 5
-
-
-def _read_only(array: np.ndarray) -> np.ndarray:
-    array.flags.writeable = False
-    return array
-
-
-# One-tick batches (a read per output tick) share these
-_ONE_VALID = {flag: _read_only(np.array([flag])) for flag in (False, True)}
-_ONE_REASON = [_read_only(_REASON_OF_CODE[code : code + 1].copy()) for code in range(len(_REASON_OF_CODE))]
-assert len(_REASON_OF_CODE) == lib.TL_REASONS
 
 
 @dataclass
@@ -105,7 +93,7 @@ class Pipeline:
         self.counters.samples += n
         if n == 0:
             empty = np.zeros((0, 3))
-            return BlockResult(block, empty, empty, _empty_ticks())
+            return BlockResult(block, empty, empty, empty_ticks())
         s, b, out = self._state, self._block, self._out
         t = block.t_mono_ns
         if self.epoch_ns is None:
@@ -117,8 +105,8 @@ class Pipeline:
         k_max = lib.tl_pipeline_tick_bound(s, t_c, n)
         samples = np.empty((2 * n, 3))  # m_tilt, then filtered: one buffer for the kernel
         m_tilt, filtered = samples[:n], samples[n:]
-        tick_t, tick_code, tick_float = np.empty(k_max, np.int64), np.empty(k_max, np.int8), np.empty((k_max, 15))
-        tick_motion = np.empty(k_max)
+        tick_t, tick_code = np.empty(k_max, np.int64), np.empty(k_max, np.int8)
+        tick_float, tick_motion = np.empty((k_max, lib.TL_TICK_FLOATS)), np.empty(k_max)
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
         b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
         b.range_low, b.range_high = block.range_low.tolist(), block.range_high.tolist()
@@ -149,37 +137,18 @@ class Pipeline:
     def _tick_batch(
         self, tick_t: np.ndarray, tick_code: np.ndarray, tick_float: np.ndarray, tick_motion: np.ndarray
     ) -> TickBatch:
+        """The block's ticks, counted by reason."""
         out, c = self._out, self.counters
         k = out.ticks
         if k == 0:
-            return _empty_ticks()
+            return empty_ticks()
         counts = out.reason_count
         c.ticks += k
         c.valid += counts[0]
         for code in range(1, lib.TL_REASONS):
             if counts[code]:
-                c.rejected[_REASON_OF_CODE[code]] += counts[code]
-        if k == 1:
-            code = int(tick_code[0])
-            valid, reason = _ONE_VALID[code == lib.TL_VALID], _ONE_REASON[code]
-        else:
-            codes = tick_code[:k]
-            valid, reason = codes == lib.TL_VALID, _REASON_OF_CODE[codes]
-        v = tick_float[:k]
-        return TickBatch(
-            t_mono_ns=tick_t[:k],
-            m_tilt=v[:, 0:3],
-            pitch_deg=v[:, 3],
-            roll_deg=v[:, 4],
-            mav_roll_rad=v[:, 5],
-            mav_pitch_rad=v[:, 6],
-            quaternion=v[:, 7:11],
-            rate_frd_rad_s=v[:, 11:14],
-            norm=v[:, 14],
-            valid=valid,
-            reason=reason,
-            motion_deg=tick_motion[:k],
-        )
+                c.rejected[REASON_OF_CODE[code]] += counts[code]
+        return tick_batch(tick_t, tick_code, tick_float, tick_motion, k)
 
     def _feed_tracker(self, filter_input: np.ndarray, fed: int) -> int:
         """The filter input since ``fed`` to the peak tracker; new notches go to the kernel."""
@@ -383,31 +352,6 @@ class Pipeline:
         s.rate_follower.alpha = dt / (dt + 1.0 / (2 * np.pi * fc)) if fc > 0 else 0.0
 
 
-def predict_forward(
-    m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float = 0.0
-) -> np.ndarray:
-    """Lag compensation (tilt.h predict_forward): m turned forward by the body rate over the delay, at most limit_deg.
-
-    dm/dt = -omega x m = m x omega, so over a delay tau the gravity direction moves by
-    theta = |omega| tau about -omega_hat (Rodrigues), which keeps |m|. (K, 3) rows; omega FRD, rad/s.
-    Below ``deadband_deg_s`` w0 the rate is shrunk to |omega| (1 - (w0 / |omega|)^2), zero at and below w0.
-    """
-    m = np.asarray(m_tilt, dtype=np.float64)
-    rows = np.array(np.atleast_2d(m), dtype=np.float64, order="C")
-    rates = np.ascontiguousarray(np.broadcast_to(np.asarray(rate_frd_rad_s, dtype=np.float64), rows.shape))
-    tau = np.ascontiguousarray(np.broadcast_to(np.asarray(delay_s, dtype=np.float64), rows.shape[:1]))
-    lag = ffi.new("tl_lag_settings *")
-    lag.enabled, lag.limit_rad, lag.deadband_rad_s = 1, math.radians(limit_deg), math.radians(deadband_deg_s)
-    lib.tl_predict_forward(
-        ffi.from_buffer("double[]", rows),
-        ffi.from_buffer("double[]", rates),
-        ffi.from_buffer("double[]", tau),
-        rows.shape[0],
-        lag,
-    )
-    return rows.reshape(m.shape)
-
-
 def _set_matrix(target: object, matrix: np.ndarray) -> None:
     for i in range(3):
         target[i] = [float(v) for v in matrix[i]]
@@ -426,20 +370,3 @@ def _cascade_settings(sos: np.ndarray) -> object:
         zi = np.ascontiguousarray(sosfilt_zi(sos))
         ffi.memmove(settings.zi_unit, zi, zi.nbytes)
     return settings
-
-
-def _empty_ticks() -> TickBatch:
-    z = np.zeros(0)
-    return TickBatch(
-        t_mono_ns=np.zeros(0, dtype=np.int64),
-        m_tilt=np.zeros((0, 3)),
-        pitch_deg=z,
-        roll_deg=z,
-        mav_roll_rad=z,
-        mav_pitch_rad=z,
-        quaternion=np.zeros((0, 4)),
-        rate_frd_rad_s=np.zeros((0, 3)),
-        norm=z,
-        valid=np.zeros(0, dtype=bool),
-        reason=np.zeros(0, dtype=object),
-    )

@@ -8,6 +8,8 @@ arguments: ``*_sensor`` is the chip's own axes, ``*_tilt`` the vehicle's FLU til
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -193,3 +195,28 @@ def gravity_from_roll_pitch(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> np.nda
     roll = np.asarray(roll_rad, dtype=np.float64)
     pitch = np.asarray(pitch_rad, dtype=np.float64)
     return np.stack([np.sin(pitch), np.sin(roll) * np.cos(pitch), np.cos(roll) * np.cos(pitch)], axis=-1)
+
+
+def predict_forward(
+    m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float = 0.0
+) -> np.ndarray:
+    """Lag compensation (tilt.h predict_forward): m turned forward by the body rate over the delay, at most limit_deg.
+
+    dm/dt = -omega x m = m x omega, so over a delay tau the gravity direction moves by
+    theta = |omega| tau about -omega_hat (Rodrigues), which keeps |m|. (K, 3) rows; omega FRD, rad/s.
+    Below ``deadband_deg_s`` w0 the rate is shrunk to |omega| (1 - (w0 / |omega|)^2), zero at and below w0.
+    """
+    m = np.asarray(m_tilt, dtype=np.float64)
+    rows = np.array(np.atleast_2d(m), dtype=np.float64, order="C")
+    rates = np.ascontiguousarray(np.broadcast_to(np.asarray(rate_frd_rad_s, dtype=np.float64), rows.shape))
+    tau = np.ascontiguousarray(np.broadcast_to(np.asarray(delay_s, dtype=np.float64), rows.shape[:1]))
+    lag = ffi.new("tl_lag_settings *")
+    lag.enabled, lag.limit_rad, lag.deadband_rad_s = 1, math.radians(limit_deg), math.radians(deadband_deg_s)
+    lib.tl_predict_forward(
+        ffi.from_buffer("double[]", rows),
+        ffi.from_buffer("double[]", rates),
+        ffi.from_buffer("double[]", tau),
+        rows.shape[0],
+        lag,
+    )
+    return rows.reshape(m.shape)

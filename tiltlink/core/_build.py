@@ -21,7 +21,7 @@ ffibuilder.set_source(
     '#include "kernel.h"',
     sources=[os.path.relpath(_HERE / name) for name in ("tilt.c", "filters.c", "fusion.c", "pipeline.c", "codec.c")],
     include_dirs=[str(_HERE)],
-    extra_compile_args=["-O2", "-ffp-contract=off", "-fno-math-errno", "-std=c99"],  # no errno: sqrt inline
+    extra_compile_args=["-O3", "-ffp-contract=off", "-fno-math-errno", "-std=c99"],  # no errno: sqrt inline
     libraries=["m"],
 )
 

@@ -6,6 +6,7 @@
 
 #define TL_STANDARD_GRAVITY_M_S2 9.80665
 #define TL_DT_TOLERANCE_S 1e-9 /* a tick interval this close to the last one keeps its F and Q */
+#define TL_UNIT_CHUNK 64       /* samples tl_motion_units takes a loop at a time */
 
 void tl_cascade_reset(tl_cascade *c) {
     c->started = 0;
@@ -234,6 +235,23 @@ static void motion_resum(tl_motion *g) {
     g->since_resum = 0;
 }
 
+void tl_motion_units(const double *filtered, int64_t m, double (*u)[3], int *finite) {
+    /* In chunks of plain loops (the compiler runs two samples a vector: square roots and divisions, each
+     * still correctly rounded); then the non-finite ones zeroed. */
+    for (int64_t start = 0; start < m; start += TL_UNIT_CHUNK) {
+        int64_t n = m - start < TL_UNIT_CHUNK ? m - start : TL_UNIT_CHUNK;
+        const double *f = filtered + 3 * start;
+        double (*v)[3] = u + start, norm[TL_UNIT_CHUNK];
+        for (int64_t k = 0; k < n; k++) norm[k] = sqrt(f[3 * k] * f[3 * k] + f[3 * k + 1] * f[3 * k + 1] + f[3 * k + 2] * f[3 * k + 2]);
+        for (int64_t k = 0; k < n; k++)
+            v[k][0] = f[3 * k] / norm[k], v[k][1] = f[3 * k + 1] / norm[k], v[k][2] = f[3 * k + 2] / norm[k];
+    }
+    for (int64_t k = 0; k < m; k++) {
+        finite[k] = finite3(u[k]);
+        if (!finite[k]) u[k][0] = u[k][1] = u[k][2] = 0.0;
+    }
+}
+
 /** @brief m unit vectors into the ring and the window's running sum (the running state in registers). */
 void tl_motion_push_run(tl_motion *g, const double (*u)[3], const int *finite, int64_t m) {
     int64_t n = g->settings.window, cap = g->capacity, head = g->head, run = g->finite_run, since = g->since_resum;
@@ -261,7 +279,8 @@ void tl_motion_push_run(tl_motion *g, const double (*u)[3], const int *finite, i
 void tl_motion_step(tl_motion *g, const double *filtered) {
     if (g->ring == NULL) return;
     double u[1][3];
-    int finite = motion_unit(filtered, u[0]);
+    int finite;
+    tl_motion_units(filtered, 1, u, &finite);
     tl_motion_push_run(g, (const double(*)[3])u, &finite, 1);
 }
 

@@ -163,9 +163,10 @@ static void pipeline_tilt_run(const tl_pipeline *p, const tl_block *b, int64_t j
     memcpy(offset, c->offset, sizeof offset);
     memcpy(gain, c->gain, sizeof gain);
     memcpy(r, p->mount, sizeof r);
+    for (int64_t k = j; k < end; k++) /* a plain loop: two samples a vector */
+        luczak_eq8_normalise(b->accel_raw + 3 * k, offset, gain, m_tilt + 3 * k);
     for (int64_t k = j; k < end; k++) {
-        double m_sensor[3];
-        luczak_eq8_normalise(b->accel_raw + 3 * k, offset, gain, m_sensor);
+        double m_sensor[3] = {m_tilt[3 * k], m_tilt[3 * k + 1], m_tilt[3 * k + 2]};
         mount_to_tilt((const double(*)[3])r, m_sensor, m_tilt + 3 * k);
     }
 }
@@ -265,7 +266,7 @@ static void pipeline_ticks_run(tl_pipeline *p, const tl_block *b, int64_t j, int
     int finite[TL_RUN];
     int gate = p->motion.ring != NULL;
     if (gate)
-        for (int64_t k = j; k < end; k++) finite[k - j] = motion_unit(out->filtered + 3 * k, unit[k - j]);
+        tl_motion_units(out->filtered + 3 * j, end - j, unit, finite);
     int64_t next_tick = tick_start_after(p, p->last_tick_index);
     for (int64_t k = j; k < end;) {
         int64_t stop = k; /* the next sample that starts a tick, or end */

@@ -172,13 +172,13 @@ static void pipeline_tilt_run(const tl_pipeline *p, const tl_block *b, int64_t j
 }
 
 /** @brief 1 when axis i of the raw sample u is finite and at or beyond its rail (no branch). */
-static inline int sample_clipped(const tl_block *b, const double *u, int i) {
-    return isfinite(u[i]) & ((u[i] <= b->range_low[i]) | (u[i] >= b->range_high[i]));
+static inline int sample_clipped(const double *low, const double *high, const double *u, int i) {
+    return isfinite(u[i]) & ((u[i] <= low[i]) | (u[i] >= high[i]));
 }
 
 /** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail). */
-static void pipeline_count_clips(tl_pipeline *p, const tl_block *b, const double *u, int64_t t) {
-    int c0 = sample_clipped(b, u, 0), c1 = sample_clipped(b, u, 1), c2 = sample_clipped(b, u, 2);
+static void pipeline_count_clips(tl_pipeline *p, const double *low, const double *high, const double *u, int64_t t) {
+    int c0 = sample_clipped(low, high, u, 0), c1 = sample_clipped(low, high, u, 1), c2 = sample_clipped(low, high, u, 2);
     if (c0 | c1 | c2) { /* rare: one branch a sample */
         p->clip_count[0] += c0, p->clip_count[1] += c1, p->clip_count[2] += c2;
         p->clip_total++;
@@ -194,7 +194,7 @@ static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j,
     double w_tilt[3];
     mount_to_tilt(p->mount, gyro, w_tilt);
     int clipped = 0;
-    for (int i = 0; i < 3; i++) clipped |= sample_clipped(b, u, i);
+    for (int i = 0; i < 3; i++) clipped |= sample_clipped(b->range_low, b->range_high, u, i);
     if (!p->have_fusion_epoch) {
         p->have_fusion_epoch = 1;
         p->fusion_epoch_ns = t;
@@ -223,19 +223,23 @@ static void pipeline_start_filter(tl_pipeline *p, const double *m_tilt) {
     p->filter_started = 1;
 }
 
-/** @brief Calibration, hold, clips, fusion and the filter's start of sample j (m_tilt written); 1 if it is filtered. */
-static inline int pipeline_sample_intake(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt) {
+/** @brief Hold, clips (rails low, high), fusion and the filter's start of sample j; 1 if it is filtered, and
+ * *held the sample the filter takes (m_tilt, or the last finite one). */
+static inline int pipeline_sample_intake(tl_pipeline *p, const tl_block *b, const double *low, const double *high,
+                                         int64_t j, const double *m_tilt, const double **held) {
     const double *u = b->accel_raw + 3 * j;
     int64_t t = b->t_mono_ns[j];
-    if (finite3(m_tilt)) {
+    int finite = finite3(m_tilt);
+    *held = finite ? m_tilt : p->hold; /* m_tilt itself: no reload of the stores to hold just made */
+    if (finite) {
         for (int i = 0; i < 3; i++) p->hold[i] = m_tilt[i];
         p->have_hold = 1;
     } else if (t > p->last_nonfinite_ns) {
         p->last_nonfinite_ns = t;
     }
-    pipeline_count_clips(p, b, u, t);
+    pipeline_count_clips(p, low, high, u, t);
     if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt);
-    if (!p->filter_started && finite3(m_tilt)) pipeline_start_filter(p, m_tilt);
+    if (!p->filter_started && finite) pipeline_start_filter(p, m_tilt);
     return p->filter_started;
 }
 
@@ -292,7 +296,9 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
     out->analysis_due = 0;
     p->fusion_in_use = b->gyro_rad_s != NULL;
     int64_t j = start;
-    double held[TL_RUN][3], notched[TL_RUN][3];
+    double held[TL_RUN][3], notched[TL_RUN][3], low[3], high[3]; /* the rails as locals: no reload a sample */
+    memcpy(low, b->range_low, sizeof low);
+    memcpy(high, b->range_high, sizeof high);
     intake_view views[TL_RUN];
     while (j < b->n) {
         int64_t end = b->n - j < TL_RUN ? b->n : j + TL_RUN;
@@ -305,15 +311,16 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
         pipeline_tilt_run(p, b, j, end, out->m_tilt);
         int64_t first_filtered = end;
         for (int64_t k = j; k < end; k++) {
-            int filtered = pipeline_sample_intake(p, b, k, out->m_tilt + 3 * k);
+            const double *in;
+            int filtered = pipeline_sample_intake(p, b, low, high, k, out->m_tilt + 3 * k, &in);
             intake_view *view = views + (k - j);
             view->last_nonfinite_ns = p->last_nonfinite_ns;
             view->last_clip_ns = p->last_clip_ns;
             view->filter_started = p->filter_started;
             if (!filtered) continue;
             if (first_filtered == end) first_filtered = k;
-            memcpy(held[k - j], p->hold, sizeof p->hold); /* non-finite samples repeat the last finite one */
-            if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, p->hold, sizeof p->hold);
+            memcpy(held[k - j], in, sizeof held[0]); /* non-finite samples repeat the last finite one */
+            if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, in, sizeof held[0]);
             p->filter_samples++;
             if (p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
                 p->filter_samples % p->analysis_hop == 0) {

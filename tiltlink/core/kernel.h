@@ -250,7 +250,7 @@ typedef struct {
     int8_t *tick_reason;          /* (max_ticks,) */
     double *tick_float;           /* (max_ticks, TL_TICK_FLOATS) */
     int64_t max_ticks;
-    /* written by tl_pipeline_process */
+    /* written by tl_pipeline_process (ticks, filter_inputs and reason_count zeroed by a call with start 0) */
     int64_t consumed;             /* block samples processed (up to an analysis) */
     int64_t ticks;
     int64_t filter_inputs;

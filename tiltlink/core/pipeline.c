@@ -294,6 +294,10 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
      * (a stage's state is its own); a tick sees the intake as after its sample (intake_view). With a
      * gyro a run ends at a tick's sample, since the fused tick reads the fusion's state there. */
     out->analysis_due = 0;
+    if (start == 0) { /* a new block: its counts start at zero (a call after an analysis adds to them) */
+        out->ticks = out->filter_inputs = 0;
+        memset(out->reason_count, 0, sizeof out->reason_count);
+    }
     p->fusion_in_use = b->gyro_rad_s != NULL;
     int64_t j = start;
     double held[TL_RUN][3], notched[TL_RUN][3], low[3], high[3]; /* the rails as locals: no reload a sample */

@@ -103,10 +103,12 @@ class Pipeline:
         u = np.ascontiguousarray(block.accel_raw)
         temp = None if block.temp_c is None else np.ascontiguousarray(block.temp_c)
         k_max = lib.tl_pipeline_tick_bound(s, t_c, n)
-        samples = np.empty((2 * n, 3))  # m_tilt, then filtered: one buffer for the kernel
-        m_tilt, filtered = samples[:n], samples[n:]
+        # One buffer for the kernel's float outputs: m_tilt, filtered, the tick rows, the ticks' motion_deg
+        rows_at, motion_at = 6 * n, 6 * n + k_max * lib.TL_TICK_FLOATS
+        floats = np.empty(motion_at + k_max)
+        m_tilt, filtered = floats[: 3 * n].reshape(n, 3), floats[3 * n : rows_at].reshape(n, 3)
+        tick_float, tick_motion = floats[rows_at:motion_at].reshape(k_max, lib.TL_TICK_FLOATS), floats[motion_at:]
         tick_t, tick_code = np.empty(k_max, np.int64), np.empty(k_max, np.int8)
-        tick_float, tick_motion = np.empty((k_max, lib.TL_TICK_FLOATS)), np.empty(k_max)
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
         b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
         b.range_low, b.range_high = block.range_low.tolist(), block.range_high.tolist()
@@ -114,14 +116,11 @@ class Pipeline:
         b.gyro_rad_s = ffi.NULL if gyro is None else ffi.from_buffer("double[]", gyro)
         tracker = self._tracking.tracker if self._tracking is not None else None
         filter_input = np.empty((n, 3)) if tracker is not None else None
-        out.m_tilt = samples_c = ffi.from_buffer("double[]", samples)
-        out.filtered = samples_c + 3 * n
+        out.m_tilt = floats_c = ffi.from_buffer("double[]", floats)
+        out.filtered, out.tick_float, out.tick_motion_deg = floats_c + 3 * n, floats_c + rows_at, floats_c + motion_at
         out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
         out.tick_t_ns, out.tick_reason = ffi.from_buffer("int64_t[]", tick_t), ffi.from_buffer("int8_t[]", tick_code)
-        out.tick_float, out.max_ticks = ffi.from_buffer("double[]", tick_float), k_max
-        out.tick_motion_deg = ffi.from_buffer("double[]", tick_motion)
-        out.ticks = out.filter_inputs = 0
-        out.reason_count = [0] * lib.TL_REASONS
+        out.max_ticks = k_max
         fed = 0
         lib.tl_pipeline_process(s, b, 0, out)
         while out.analysis_due:
@@ -142,7 +141,7 @@ class Pipeline:
         k = out.ticks
         if k == 0:
             return empty_ticks()
-        counts = out.reason_count
+        counts = ffi.unpack(out.reason_count, lib.TL_REASONS)
         c.ticks += k
         c.valid += counts[0]
         for code in range(1, lib.TL_REASONS):

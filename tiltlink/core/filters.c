@@ -24,26 +24,10 @@ void tl_cascade_start_settled(tl_cascade *c, const double *value) {
     c->started = 1;
 }
 
-static inline void cascade_step(tl_cascade *c, const double *x, double *y) {
-    if (!c->started) tl_cascade_start_settled(c, x);
-    int sections = c->settings.sections;
-    for (int ch = 0; ch < 3; ch++) {
-        double v = x[ch];
-        for (int s = 0; s < sections; s++) {
-            const double *k = c->settings.sos[s];
-            double *z = c->z[ch][s];
-            double out = k[0] * v + z[0];
-            z[0] = k[1] * v - k[4] * out + z[1];
-            z[1] = k[2] * v - k[5] * out;
-            v = out;
-        }
-        c->x_prev[ch] = c->x_last[ch];
-        c->x_last[ch] = x[ch];
-        c->y_last[ch] = y[ch] = v;
-    }
+void tl_cascade_step(tl_cascade *c, const double *x, double *y) {
+    double in[3] = {x[0], x[1], x[2]}; /* y may be x */
+    tl_cascade_run(c, in, y, 1);
 }
-
-void tl_cascade_step(tl_cascade *c, const double *x, double *y) { cascade_step(c, x, y); }
 
 /** @brief m samples (m, 3) through the cascade, section by section (sosfilt's order; the same sums per sample).
  * The three channels go side by side: three independent recursions the core overlaps. */

@@ -2,11 +2,13 @@
 
 Pure functions over numpy arrays: no I/O, no state. Each takes one sample ``(3,)`` or a block
 ``(N, 3)`` and returns arrays of the matching shape. The equations themselves are the kernel's
-(tiltlink/core/kernel.c), the one implementation the pipeline runs too. Frames are named in the
+(tiltlink/core/tilt.h), the one implementation the pipeline runs too. Frames are named in the
 arguments: ``*_sensor`` is the chip's own axes, ``*_tilt`` the vehicle's FLU tilt frame.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -52,7 +54,7 @@ def calibration_struct(
 
 
 def calibrate(calibration: object, u: ArrayLike, temp_c: ArrayLike | None = None) -> np.ndarray:
-    """m (g, sensor frame) of raw samples (3,) or (N, 3) through a ``calibration_struct`` (kernel.c)."""
+    """m (g, sensor frame) of raw samples (3,) or (N, 3) through a ``calibration_struct`` (tilt.h)."""
     raw = np.asarray(u, dtype=np.float64)
     rows = np.ascontiguousarray(raw.reshape(-1, 3))
     out = np.empty_like(rows)
@@ -113,7 +115,7 @@ def validity_reason(m: ArrayLike, delta_u: float) -> np.ndarray:
     """Paper eq. 13: valid when 1 - ΔU < |m| < 1 + ΔU (strict). Returns "" (valid) or the reason.
 
     Non-finite components are reason "nonfinite" (checked first). Returns a str array of
-    shape () for a sample, (N,) for a block (kernel.c luczak_eq13_reason).
+    shape () for a sample, (N,) for a block (tilt.h luczak_eq13_reason).
     """
     rows, shape = _rows(m)
     codes = np.empty(rows.shape[0], dtype=np.int8)
@@ -130,7 +132,7 @@ def _rows(m: ArrayLike) -> tuple[np.ndarray, tuple[int, ...]]:
 
 
 def _attitude(m_tilt: ArrayLike) -> tuple[tuple[int, ...], np.ndarray]:
-    """kernel.c tilt_attitude of each m: (shape, (5 + 4, N) rows: pitch_deg, roll_deg, mav roll, mav pitch, q)."""
+    """tilt.h tilt_attitude of each m: (shape, (5 + 4, N) rows: pitch_deg, roll_deg, mav roll, mav pitch, q)."""
     rows, shape = _rows(m_tilt)
     n = rows.shape[0]
     out = np.empty((4, n))
@@ -151,7 +153,7 @@ def seed_angles_deg(m_tilt: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     alpha3 = alpha2 if mz >= 0, 180 - alpha2 if mz < 0 and alpha2 >= 0, -180 - alpha2 otherwise (11)
     and beta3 the same with beta2 (12). With mz < 0 and alpha2 = 0 (also -0.0) the result is +180,
     as in eq. 11. Each angle is in [-180, 180]; they are not a rotation sequence (upside-down level
-    is (180, 180)). Computed by the kernel (kernel.c luczak_eq9_10, luczak_eq11_12_full_range).
+    is (180, 180)). Computed by the kernel (tilt.h luczak_eq9_10, luczak_eq11_12_full_range).
     """
     shape, out, _ = _attitude(m_tilt)
     return out[0].reshape(shape), out[1].reshape(shape)
@@ -193,3 +195,28 @@ def gravity_from_roll_pitch(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> np.nda
     roll = np.asarray(roll_rad, dtype=np.float64)
     pitch = np.asarray(pitch_rad, dtype=np.float64)
     return np.stack([np.sin(pitch), np.sin(roll) * np.cos(pitch), np.cos(roll) * np.cos(pitch)], axis=-1)
+
+
+def predict_forward(
+    m_tilt: np.ndarray, rate_frd_rad_s: np.ndarray, delay_s: np.ndarray, limit_deg: float, deadband_deg_s: float = 0.0
+) -> np.ndarray:
+    """Lag compensation (tilt.h predict_forward): m turned forward by the body rate over the delay, at most limit_deg.
+
+    dm/dt = -omega x m = m x omega, so over a delay tau the gravity direction moves by
+    theta = |omega| tau about -omega_hat (Rodrigues), which keeps |m|. (K, 3) rows; omega FRD, rad/s.
+    Below ``deadband_deg_s`` w0 the rate is shrunk to |omega| (1 - (w0 / |omega|)^2), zero at and below w0.
+    """
+    m = np.asarray(m_tilt, dtype=np.float64)
+    rows = np.array(np.atleast_2d(m), dtype=np.float64, order="C")
+    rates = np.ascontiguousarray(np.broadcast_to(np.asarray(rate_frd_rad_s, dtype=np.float64), rows.shape))
+    tau = np.ascontiguousarray(np.broadcast_to(np.asarray(delay_s, dtype=np.float64), rows.shape[:1]))
+    lag = ffi.new("tl_lag_settings *")
+    lag.enabled, lag.limit_rad, lag.deadband_rad_s = 1, math.radians(limit_deg), math.radians(deadband_deg_s)
+    lib.tl_predict_forward(
+        ffi.from_buffer("double[]", rows),
+        ffi.from_buffer("double[]", rates),
+        ffi.from_buffer("double[]", tau),
+        rows.shape[0],
+        lag,
+    )
+    return rows.reshape(m.shape)

@@ -127,6 +127,7 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     fused = next(rows for header, rows in by_header.items() if header[:3] == ("source", "rate Hz", "accel-only %"))
     assert [(r[0], r[1]) for r in fused] == [("serial ascii", "1000")]  # --quick: one stream, Rerun off
     assert all(_number(c) > 0 for r in fused for c in r[2:6])  # accel-only, gyro unused, fused: ran; the ratio
+    assert all(re.fullmatch(r"\d+\.\d\d – \d+\.\d\d", r[6]) for r in fused)  # the per-round ratios' range
     assert any(t[0].endswith("fused CPU ≤ 1.20 × accel-only, Rerun off") for t in targets)
     filters = [t[1:] for t in tables if tuple(t[0][:3]) == ("order", "cutoff Hz", "delay ms")]
     assert len(filters) == 2

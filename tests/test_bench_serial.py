@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from tiltlink.drivers.serial_bridge import decode_ascii, decode_binary
@@ -69,25 +72,75 @@ def test_the_fused_cost_variants_are_checked_before_anything_runs(tmp_path):
     for quick in (True, False):
         plan = Plan.make(quick)
         assert plan.fused_cases and set(plan.fused_variants) <= set(FUSED_VARIANTS)
-    with pytest.raises(ValueError, match="fused stream variants"):
-        measure_fused_stream(FusedCase("ascii", 1000.0), tmp_path, variants=("accel-only", "fast"))
+    for variants in (("accel-only", "fast"), ("accel-only", "fused", "fused + Rerun")):  # unknown; Rerun unpaired
+        with pytest.raises(ValueError, match="fused stream variants"):
+            measure_fused_stream(FusedCase("ascii", 1000.0), tmp_path, variants=variants)
     assert not any(tmp_path.iterdir())
 
 
-def test_the_fused_cost_table_shows_each_variant_and_both_ratios():
+def test_the_full_plan_judges_the_fused_target_on_more_and_longer_rounds_than_the_serial_section():
+    from tiltlink.bench.scenarios import Plan
+    from tiltlink.bench.serial_stream import ACCEL_ONLY, FUSED, GYRO_IGNORED
+
+    plan = Plan.make(False)
+    assert plan.fused_variants == (ACCEL_ONLY, GYRO_IGNORED, FUSED)  # Rerun off: the variants the target needs
+    assert plan.fused_rounds >= 5 and plan.fused_s >= 20.0
+    runs = len(plan.fused_cases) * len(plan.fused_variants) * plan.fused_rounds
+    runs_s = runs * (plan.fused_s + plan.serial_warmup_s)
+    assert runs_s <= 20 * 60  # about the bench time of 3 rounds of 15 s for 5 variants (16 min with start-up)
+
+
+def test_the_fused_ratio_is_the_median_of_the_rounds_paired_ratios_not_the_ratio_of_medians():
+    from tiltlink.bench.serial_stream import ACCEL_ONLY, FUSED, FusedCase, FusedCost
+
+    # the machine's load drifts between rounds: each round's pair sees the same load
+    rounds = {ACCEL_ONLY: [4.0, 8.0, 6.0], FUSED: [4.4, 8.8, 9.0]}
+    cost = FusedCost(FusedCase("ascii", 1000.0), rounds, dict.fromkeys(rounds, 1))
+    assert cost.ratio_rounds() == pytest.approx([1.1, 1.1, 1.5])
+    assert cost.ratio() == pytest.approx(1.1)  # the ratio of the medians would be 8.8 / 6.0 = 1.47
+    assert cost.cpu_pct == {ACCEL_ONLY: 6.0, FUSED: 8.8}
+
+
+def test_the_fused_cost_table_shows_each_variant_both_ratios_and_the_spread():
     from tiltlink.bench.report import _md_fused
     from tiltlink.bench.scenarios import Plan
     from tiltlink.bench.serial_stream import FUSED_VARIANTS, FusedCase, FusedCost
 
-    cpu = dict(zip(FUSED_VARIANTS, (8.0, 8.4, 9.0, 10.0, 13.0), strict=True))
+    first = dict(zip(FUSED_VARIANTS, (8.0, 8.4, 9.0, 10.0, 13.0), strict=True))
+    second = dict(zip(FUSED_VARIANTS, (10.0, 10.2, 12.0, 10.0, 12.0), strict=True))
     sent = dict.fromkeys(FUSED_VARIANTS, 67_700)
-    cost = FusedCost(FusedCase("sim", 1000.0), cpu, {v: [p] for v, p in cpu.items()}, sent)
-    assert cost.ratio() == 9.0 / 8.0 and cost.ratio("fused + Rerun") == 13.0 / 10.0  # each over its own Rerun
+    cost = FusedCost(FusedCase("sim", 1000.0), {v: [first[v], second[v]] for v in FUSED_VARIANTS}, sent)
+    assert cost.ratio() == pytest.approx((9.0 / 8.0 + 12.0 / 10.0) / 2)  # each round over its own accel-only
+    assert cost.ratio("fused + Rerun") == pytest.approx((13.0 / 10.0 + 12.0 / 10.0) / 2)  # ... with Rerun on
     lines = [line for line in _md_fused([cost], Plan.make(False)).splitlines() if line.startswith("|")]
     header, row = ([c.strip() for c in line.strip("|").split("|")] for line in (lines[0], lines[2]))
     assert header[2:7] == [f"{v} %" for v in FUSED_VARIANTS]
-    assert header[7:9] == ["fused / accel-only", "fused / accel-only, Rerun on"]
-    assert row == ["sim", "1000", "8.00", "8.40", "9.00", "10.00", "13.00", "1.12", "1.30", "67.7 / 67.7"]
+    assert header[7:10] == ["fused / accel-only", "per-round min – max", "fused / accel-only, Rerun on"]
+    medians = ["9.00", "9.30", "10.50", "10.00", "12.50"]
+    assert row == ["sim", "1000", *medians, "1.16", "1.12 – 1.20", "1.25", "67.7 / 67.7"]
+
+
+def test_a_childs_cpu_is_read_from_its_cpu_time_clock_finer_than_the_ticks_of_proc_stat():
+    from tiltlink.bench.cost import process_cpu_s, process_cpu_ticks_s
+
+    busy = (
+        "import sys, time\n"
+        "t = time.process_time()\n"
+        "while time.process_time() - t < 0.2:\n"
+        "    pass\n"
+        "print(time.process_time_ns(), flush=True)\n"
+        "sys.stdin.read()\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", busy], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        own_s = int(child.stdout.readline()) / 1e9  # the child's own clock, then it blocks on stdin
+        read_s, ticks_s = process_cpu_s(child.pid), process_cpu_ticks_s(child.pid)
+    finally:
+        child.stdin.close()
+        child.wait()
+        child.stdout.close()
+    assert own_s <= read_s < own_s + 0.005  # the same clock (the print and the read between: well under 5 ms)
+    assert ticks_s == pytest.approx(round(ticks_s * 100) / 100) and abs(ticks_s - read_s) <= 0.03  # 10 ms ticks
 
 
 def test_the_streaming_children_never_import_a_checkout_in_the_working_folder(tmp_path, monkeypatch):

@@ -236,7 +236,7 @@ class StreamCost:
     block_s: float
     aligned: bool  # [sensor] align_reads: each read ends on a tick's sample
     duration_s: float
-    cpu_pct: float  # steady state: /proc utime+stime over wall, after the warm-up
+    cpu_pct: float  # steady state: the process's CPU-time clock over wall, after the warm-up
     cpu_pct_lifetime: float  # whole process (start-up included), from wait4
     peak_rss_mb: float  # VmHWM shortly before the end of the run
     latency_ms: dict[str, float]  # processing: read done -> MAVLink sent
@@ -251,7 +251,20 @@ def default_loop(s: StreamCost) -> bool:
 
 
 def process_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system, the OS's clock ticks) of a running process, from /proc/<pid>/stat."""
+    """CPU seconds (user + system, every thread) of a running process: its CPU-time clock (ns), else /proc ticks."""
+    try:
+        return time.clock_gettime_ns(_process_cpu_clock(pid)) / 1e9
+    except (OSError, AttributeError):  # not Linux (no clock_gettime_ns, or no such clock)
+        return process_cpu_ticks_s(pid)
+
+
+def _process_cpu_clock(pid: int) -> int:
+    """clock_getcpuclockid(pid) as Linux builds it: ~pid << 3 | CPUCLOCK_SCHED (2), the whole thread group."""
+    return (~pid << 3) | 2
+
+
+def process_cpu_ticks_s(pid: int) -> float:
+    """CPU seconds (user + system) of a running process in the OS's clock ticks (10 ms), from /proc/<pid>/stat."""
     with open(f"/proc/{pid}/stat", encoding="ascii") as f:
         fields = f.read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)

@@ -158,9 +158,9 @@ def bench(out_dir: str | Path, *, quick: bool = False, stream: TextIO | None = N
             measure_fused_stream(
                 FusedCase(source, rate),
                 work / "fused",
-                seconds=plan.serial_s,
+                seconds=plan.fused_s,
                 warmup_s=plan.serial_warmup_s,
-                rounds=plan.serial_rounds,
+                rounds=plan.fused_rounds,
                 variants=plan.fused_variants,
             )
             for source, rate in plan.fused_cases
@@ -219,7 +219,8 @@ def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
     for f in r.fused:
         where = f"{_fused_source(f.case)} {f.case.rate_hz:g} Hz"
         ratio = f.ratio(FUSED)
-        out.append((f"{where}: fused CPU ≤ 1.20 × accel-only, Rerun off", f"{ratio:.2f} ×", ratio <= 1.20))
+        measured = f"{ratio:.2f} × (rounds {_spread(f.ratio_rounds(FUSED))})"
+        out.append((f"{where}: fused CPU ≤ 1.20 × accel-only, Rerun off", measured, ratio <= 1.20))
     defaults = [s for s in r.streams if default_loop(s)]
     off = [s for s in r.streams if not s.rerun] or r.streams
     rss = max(s.peak_rss_mb for s in off)
@@ -505,6 +506,11 @@ def _fused_source(case: FusedCase) -> str:
     return "sim" if case.source == "sim" else f"serial {case.source}"
 
 
+def _spread(ratios: list[float]) -> str:
+    """The range of per-round ratios, as min – max."""
+    return f"{min(ratios):.2f} – {max(ratios):.2f}"
+
+
 def _md_fused(fused: list[FusedCost], plan: Plan) -> str:
     text = (
         "## Streaming with a gyro (the fused path)\n\n`tiltlink run` Rerun off (and on, where shown) on the same "
@@ -513,19 +519,22 @@ def _md_fused(fused: list[FusedCost], plan: Plan) -> str:
         f"fused. The serial runs read the rocking pty stream of the section above, with `[validity] motion_gate "
         f"= false` in every variant (it rejects most of the rocking, so accel-only would send almost nothing) and "
         f"`[gyro] settle_s = {FUSED_SETTLE_S:g}` (the stream is never at rest): every variant sends every tick. "
-        f"The sim runs are its defaults at the rate shown. CPU % of one core over {plan.serial_s:g} s after start-up "
-        f"and a warm-up; medians of {plan.serial_rounds} rounds; ratio: over accel-only with the same Rerun "
-        "setting.\n\n"
+        f"The sim runs are its defaults at the rate shown. CPU % of one core (the process's CPU-time clock, ns) "
+        f"over {plan.fused_s:g} s after start-up and a warm-up, medians of {plan.fused_rounds} rounds, the variants "
+        "in turn in each round (the order reversed every other round). Ratio: fused over accel-only with the same "
+        "Rerun setting measured in the same round, the median over the rounds, so that the machine's load drift "
+        "between rounds cancels; its spread is the range of the per-round ratios.\n\n"
     )
     shown = [v for v in FUSED_VARIANTS if any(v in f.cpu_pct for f in fused)]
-    header = ["source", "rate Hz", *(f"{v} %" for v in shown), "fused / accel-only"]
+    header = ["source", "rate Hz", *(f"{v} %" for v in shown), "fused / accel-only", "per-round min – max"]
     rerun = FUSED_RERUN in shown and ACCEL_ONLY_RERUN in shown
     header += ["fused / accel-only, Rerun on"] if rerun else []
     header += ["MAVLink kB in the window, accel-only / fused"]
     rows = []
     for f in fused:
-        row = [_fused_source(f.case), f"{f.case.rate_hz:g}", *(f"{f.cpu_pct[v]:.2f}" for v in shown)]
-        row.append(f"{f.ratio(FUSED):.2f}")
+        cpu = f.cpu_pct
+        row = [_fused_source(f.case), f"{f.case.rate_hz:g}", *(f"{cpu[v]:.2f}" for v in shown)]
+        row += [f"{f.ratio(FUSED):.2f}", _spread(f.ratio_rounds(FUSED))]
         row += [f"{f.ratio(FUSED_RERUN):.2f}"] if rerun else []
         row.append(f"{f.attitude_bytes[ACCEL_ONLY] / 1e3:.1f} / {f.attitude_bytes[FUSED] / 1e3:.1f}")
         rows.append(row)

@@ -2,13 +2,15 @@
 
 Each measured process reads a pseudo-terminal that its own feed process (``tiltlink.bench.pty_feed``)
 writes at the sensor rate in 2 ms bursts, as USB CDC delivers a bridge's data, and sends MAVLink to
-a local UDP reader. CPU is the process's own (/proc/<pid>/stat, user + system) over the steady part
-of the run. tiltlink and the paced script (``tiltlink.bench.paced_script``) are run in turn, round
+a local UDP reader. CPU is the process's own (its CPU-time clock, ns, user + system) over the steady
+part of the run. tiltlink and the paced script (``tiltlink.bench.paced_script``) are run in turn, round
 after round, so that the machine's drift lands on both; the figures are medians over rounds.
 
 The fused path's cost (``measure_fused_stream``) is measured the same way: tiltlink on a stream
 without a gyro, on the same stream with ``gx,gy,gz`` (or gyro frames) but ``[gyro] use = "off"``
-(what parsing and carrying the gyro costs), and fused; on the serial path or the sim.
+(what parsing and carrying the gyro costs), and fused; on the serial path or the sim. Its ratio is
+the median over rounds of fused over accel-only measured in the same round, so that the machine's
+load drift between rounds cancels; the order of the variants is reversed every other round.
 """
 
 from __future__ import annotations
@@ -219,14 +221,22 @@ class FusedCase:
 @dataclass
 class FusedCost:
     case: FusedCase
-    cpu_pct: dict[str, float]  # variant -> median % of one core over the rounds
-    cpu_pct_rounds: dict[str, list[float]]
+    cpu_pct_rounds: dict[str, list[float]]  # variant -> % of one core in each round
     attitude_bytes: dict[str, int]  # variant -> MAVLink bytes received over the last round's measured window
 
-    def ratio(self, variant: str = FUSED) -> float:
-        """``variant``'s CPU over accel-only's with the same Rerun setting (target for fused: <= 1.20)."""
+    @property
+    def cpu_pct(self) -> dict[str, float]:
+        """Variant -> median % of one core over the rounds."""
+        return {v: statistics.median(p) for v, p in self.cpu_pct_rounds.items()}
+
+    def ratio_rounds(self, variant: str = FUSED) -> list[float]:
+        """``variant``'s CPU over accel-only's with the same Rerun setting, in each round (paired)."""
         base = ACCEL_ONLY_RERUN if variant == FUSED_RERUN else ACCEL_ONLY
-        return self.cpu_pct[variant] / self.cpu_pct[base]
+        return [v / b for v, b in zip(self.cpu_pct_rounds[variant], self.cpu_pct_rounds[base], strict=True)]
+
+    def ratio(self, variant: str = FUSED) -> float:
+        """The median of ``ratio_rounds(variant)`` (target for fused: <= 1.20)."""
+        return statistics.median(self.ratio_rounds(variant))
 
 
 def _sim_config(work: Path, tag: str, rate_hz: float, rerun: bool, udp_port: int, gyro_use: str | None) -> Path:
@@ -264,25 +274,28 @@ def measure_fused_stream(
     *,
     seconds: float = 20.0,
     warmup_s: float = 4.0,
-    rounds: int = 3,
+    rounds: int = 5,
     variants: tuple[str, ...] = FUSED_VARIANTS,
 ) -> FusedCost:
-    """tiltlink accel-only, with the gyro sent but not used, and fused (each variant in turn, ``rounds``
-    times, on the same stream); medians. ACCEL_ONLY and FUSED must be among ``variants``."""
+    """tiltlink accel-only, with the gyro sent but not used, and fused: each variant in turn, ``rounds`` times,
+    on the same stream, the order reversed every other round. ACCEL_ONLY and FUSED must be among ``variants``,
+    and ACCEL_ONLY_RERUN with FUSED_RERUN (each is paired with the other)."""
     unknown = [v for v in variants if v not in FUSED_VARIANTS]
-    if unknown or ACCEL_ONLY not in variants or FUSED not in variants:
+    unpaired = (FUSED_RERUN in variants) != (ACCEL_ONLY_RERUN in variants)
+    if unknown or unpaired or ACCEL_ONLY not in variants or FUSED not in variants:
         raise ValueError(
-            f"fused stream variants {variants!r}: each one of {FUSED_VARIANTS!r}, with accel-only and fused"
+            f"fused stream variants {variants!r}: each one of {FUSED_VARIANTS!r}, with accel-only and fused "
+            "(and the Rerun-on pair both or neither)"
         )
     work.mkdir(parents=True, exist_ok=True)
     per: dict[str, list[float]] = {v: [] for v in variants}
     sent: dict[str, int] = {}
-    for _ in range(rounds):
-        for variant in variants:
+    for n in range(rounds):
+        for variant in variants if n % 2 == 0 else variants[::-1]:
             tag = f"fused_{case.source}_{int(case.rate_hz)}_{variants.index(variant)}_{len(per[variant])}"
             pct, sent[variant] = _fused_run(work, tag, variant, case, seconds, warmup_s)
             per[variant].append(pct)
-    return FusedCost(case, {v: statistics.median(p) for v, p in per.items()}, per, sent)
+    return FusedCost(case, per, sent)
 
 
 __all__ = [

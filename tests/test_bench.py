@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from tiltlink.drivers.sim import SimSensor
 
-from tiltlink.bench import filter_table, scenarios
+from tiltlink.bench import baselines, filter_table, scenarios
+from tiltlink.bench.plan import Plan
 from tiltlink.config import Config, FilterSettings
 from tiltlink.core import tilt
 from tiltlink.core.design import butterworth_sos, group_delay_dc_s, group_delay_dc_sos_s
@@ -69,7 +70,7 @@ def test_quick_report_has_every_section_and_plot(quick_report: Path) -> None:
     assert headings == list(SECTIONS)
     assert "machine:" in text and "`tiltlink bench --quick`" in text
     images = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", text)
-    keys = [s.key for s in scenarios.scenarios(scenarios.Plan.make(True))[0]]
+    keys = [s.key for s in scenarios.scenarios(Plan.make(True))[0]]
     from tiltlink.bench.crosscheck_report import PX4_PLOT, shared_data_dir
 
     data = shared_data_dir()
@@ -91,7 +92,7 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     assert len(targets) >= 10 and {row[2] for row in targets} <= {"met", "**not met**"}
 
     accuracy = by_header[("scenario", "estimator", "RMS °", "p95 °", "available %", "false accepts %")]
-    keys = [s.key for s in scenarios.scenarios(scenarios.Plan.make(True))[0]]
+    keys = [s.key for s in scenarios.scenarios(Plan.make(True))[0]]
     assert [row[0] for row in accuracy] == [k for k in keys for _ in scenarios.ESTIMATORS]
     for row in accuracy:
         available = _number(row[4])
@@ -138,14 +139,14 @@ def test_ahrs_baseline_convention_on_known_attitudes() -> None:
     roll = np.radians([0.0, 10.0, 120.0, -30.0, 179.0, -90.0])
     pitch = np.radians([0.0, 20.0, -40.0, 60.0, 5.0, 10.0])
     m = tilt.gravity_from_roll_pitch(roll, pitch)
-    np.testing.assert_allclose(scenarios.ahrs_gravity(m * 1.3), m, atol=1e-12)  # scale does not matter
+    np.testing.assert_allclose(baselines.ahrs_gravity(m * 1.3), m, atol=1e-12)  # scale does not matter
 
 
 def test_script_baseline_gate_and_angles() -> None:
     fs = 400.0
     m = np.tile(tilt.gravity_from_roll_pitch(np.radians(30.0), np.radians(-20.0)), (4000, 1))
     m[2000:] *= 1.06  # outside the ±5 % gate
-    g, published = scenarios.script_baseline(m, fs, np.array([1999, 3999]))
+    g, published = baselines.script_baseline(m, fs, np.array([1999, 3999]))
     np.testing.assert_allclose(g[0], m[0], atol=1e-9)
     assert published.tolist() == [True, False]
 
@@ -237,3 +238,12 @@ def test_missing_bench_extra_is_one_line_and_exit_2(tmp_path: Path) -> None:
         "tiltlink: error: bench needs the bench extra (ahrs not installed): pip install 'tiltlink[bench]'"
     ]
     assert not (tmp_path / "out").exists()
+
+
+def test_no_bench_module_is_over_about_400_lines() -> None:
+    """Issue 17's layout: the bench split by job (running the parts, the markdown, the plots, the plan ...)."""
+    import tiltlink.bench
+
+    folder = Path(tiltlink.bench.__file__).parent
+    sizes = {p.name: len(p.read_text(encoding="utf-8").splitlines()) for p in folder.glob("*.py")}
+    assert {name: n for name, n in sizes.items() if n > 420} == {}

@@ -66,7 +66,7 @@ def test_the_feeds_gyro_is_the_rate_of_its_rocking():
 
 
 def test_the_fused_cost_variants_are_checked_before_anything_runs(tmp_path):
-    from tiltlink.bench.scenarios import Plan
+    from tiltlink.bench.plan import Plan
     from tiltlink.bench.serial_stream import FUSED_VARIANTS, FusedCase, measure_fused_stream
 
     for quick in (True, False):
@@ -79,7 +79,7 @@ def test_the_fused_cost_variants_are_checked_before_anything_runs(tmp_path):
 
 
 def test_the_full_plan_judges_the_fused_target_on_more_and_longer_rounds_than_the_serial_section():
-    from tiltlink.bench.scenarios import Plan
+    from tiltlink.bench.plan import Plan
     from tiltlink.bench.serial_stream import ACCEL_ONLY, FUSED, GYRO_IGNORED
 
     plan = Plan.make(False)
@@ -102,8 +102,8 @@ def test_the_fused_ratio_is_the_median_of_the_rounds_paired_ratios_not_the_ratio
 
 
 def test_the_fused_cost_table_shows_each_variant_both_ratios_and_the_spread():
-    from tiltlink.bench.report import _md_fused
-    from tiltlink.bench.scenarios import Plan
+    from tiltlink.bench.markdown import md_fused
+    from tiltlink.bench.plan import Plan
     from tiltlink.bench.serial_stream import FUSED_VARIANTS, FusedCase, FusedCost
 
     first = dict(zip(FUSED_VARIANTS, (8.0, 8.4, 9.0, 10.0, 13.0), strict=True))
@@ -112,7 +112,7 @@ def test_the_fused_cost_table_shows_each_variant_both_ratios_and_the_spread():
     cost = FusedCost(FusedCase("sim", 1000.0), {v: [first[v], second[v]] for v in FUSED_VARIANTS}, sent)
     assert cost.ratio() == pytest.approx((9.0 / 8.0 + 12.0 / 10.0) / 2)  # each round over its own accel-only
     assert cost.ratio("fused + Rerun") == pytest.approx((13.0 / 10.0 + 12.0 / 10.0) / 2)  # ... with Rerun on
-    lines = [line for line in _md_fused([cost], Plan.make(False)).splitlines() if line.startswith("|")]
+    lines = [line for line in md_fused([cost], Plan.make(False)).splitlines() if line.startswith("|")]
     header, row = ([c.strip() for c in line.strip("|").split("|")] for line in (lines[0], lines[2]))
     assert header[2:7] == [f"{v} %" for v in FUSED_VARIANTS]
     assert header[7:10] == ["fused / accel-only", "per-round min – max", "fused / accel-only, Rerun on"]

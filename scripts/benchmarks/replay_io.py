@@ -1,6 +1,6 @@
 """The I/O of `tiltlink replay` on a large CSV: the input parse and the output writing, this tree against a baseline.
 
-Writes the sim CSV that tiltlink/bench.py measure_replay plays (1 M samples by default, same
+Writes the sim CSV that tiltlink.bench.cost.measure_replay plays (1 M samples by default, same
 generator, same "%.6f" text) and times, runs interleaved, median of --runs:
 
   parse   CsvSensor over the whole file, unpaced, as replay reads it
@@ -51,7 +51,7 @@ sys.exit(main(sys.argv[1:]))
 
 
 def write_input(path: Path, samples: int) -> None:
-    """The CSV of tiltlink/bench.py measure_replay."""
+    """The CSV of tiltlink.bench.cost.measure_replay."""
     from tiltlink.drivers.sim import SimSensor
 
     from tiltlink.config import Config

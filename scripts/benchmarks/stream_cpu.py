@@ -1,6 +1,6 @@
 """Where `tiltlink run` spends its CPU while streaming: per thread, over the steady part of a run.
 
-Runs the configuration `tiltlink bench` streams (tiltlink/bench.py measure_stream: the sim at the
+Runs the configuration `tiltlink bench` streams (tiltlink.bench.cost.measure_stream: the sim at the
 given rate, MAVLink to a local UDP reader, Rerun to a file or off, --latency-out) for --seconds,
 reads /proc/<pid>/task/*/stat after the warm-up and before the end, and prints the CPU % of one
 core of the whole process and of each thread (rerun's Rust threads have names; Python threads are

@@ -21,7 +21,7 @@ best of those that keep the fixed filter's throughput (a target).
 
 Cost: pipeline throughput in memory against ``ahrs.filters.Tilt`` on the same samples (medians of
 repeated runs in the same process, as ratios); ``tiltlink replay`` wall time; ``tiltlink run`` as a
-child process (CPU from /proc/<pid>/stat over the steady part of the run, peak RSS from wait4,
+child process (CPU from its CPU-time clock over the steady part of the run, peak RSS from wait4,
 read-to-MAVLink latency from the run's ``--latency-out`` probe); the filter design table.
 
 matplotlib (Agg) and ahrs are imported here only, lazily: they are the ``bench`` extra.

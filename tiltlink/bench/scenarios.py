@@ -12,63 +12,16 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
+from tiltlink.bench.baselines import ahrs_gravity, script_baseline
+from tiltlink.bench.plan import Plan
 from tiltlink.config import Config, config_from_dict, mount_matrix
 from tiltlink.core import tilt
 from tiltlink.core.pipeline import Pipeline
 from tiltlink.samples import SampleBlock
 
 FALSE_ACCEPT_DEG = 2.0  # a published tick further off than this is a false accept
-BASELINE_GATE = 0.05  # baseline (b): |a| within 1 +/- 5 %
-BASELINE_CUTOFF_HZ = 5.0
-BASELINE_ORDER = 2
 ESTIMATORS = ("tiltlink", "ahrs Tilt (a)", "script (b)")
 _WIDE_PART = {"range_g": 8.0, "gain": (0.18, 0.178, 0.182)}  # a ±8 g part for 3 g RMS vibration (fits the 3 V ADC)
-
-
-# ----------------------------------------------------------------------------- plan
-
-
-@dataclass(frozen=True)
-class Plan:
-    """How long each part runs. ``quick``: a structure check for CI, not figures to quote."""
-
-    quick: bool
-    scale_s: float  # accuracy scenario length multiplier
-    throughput_samples: int
-    throughput_repeats: int
-    replay_samples: int
-    replay_repeats: int
-    stream_s: float
-    stream_warmup_s: float
-    stream_rates_hz: tuple[float, ...]
-    stream_block_variants: tuple[tuple[float, float, bool], ...]  # (rate Hz, [sensor] block_s, align_reads), Rerun on
-    serial_cases: tuple[tuple[str, float], ...] = ()  # (bridge format, rate Hz) on a pty, against the paced script
-    serial_s: float = 15.0  # each serial run's measured window, after start-up and warm-up
-    serial_rounds: int = 3  # tiltlink, tiltlink + Rerun and the paced script in turn, this many times
-    serial_warmup_s: float = 4.0  # after each process's first datagram, before its CPU is measured
-    # The fused path's cost: (source, rate Hz), source "ascii" | "binary" (serial on a pty) or "sim";
-    # each the variants of serial_stream.FUSED_VARIANTS named here, fused_s each, fused_rounds rounds
-    fused_cases: tuple[tuple[str, float], ...] = ()
-    fused_variants: tuple[str, ...] = ()
-    fused_s: float = 20.0  # each fused-cost run's measured window, after start-up and serial_warmup_s
-    fused_rounds: int = 5  # the variants in turn, this many times; the target is the median paired ratio
-
-    @classmethod
-    def make(cls, quick: bool) -> Plan:
-        if quick:
-            serial_quick = (("ascii", 1000.0),)
-            fused_quick = ("accel-only", 'gyro sent, use = "off"', "fused")  # serial_stream's, Rerun off
-            quick_run = (True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0,), (), serial_quick, 1.0, 1, 0.5)
-            return cls(*quick_run, fused_cases=serial_quick, fused_variants=fused_quick, fused_s=1.0, fused_rounds=1)
-        variants = ((1000.0, 0.01, False), (3200.0, 0.01, False))  # the loop before aligned reads: 100 wake-ups/s
-        serial = tuple((fmt, rate) for fmt in ("ascii", "binary") for rate in (1000.0, 3200.0))
-        fused = (("ascii", 1000.0), ("binary", 1000.0), ("sim", 1000.0))
-        fused_variants = ("accel-only", 'gyro sent, use = "off"', "fused")  # Rerun off: what the target needs
-        full_run = (False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants, serial)
-        return cls(*full_run, fused_cases=fused, fused_variants=fused_variants)
-
-
-# ----------------------------------------------------------------------------- accuracy
 
 
 @dataclass(frozen=True)
@@ -440,27 +393,6 @@ def _attenuation_db(m_in: np.ndarray, m_out: np.ndarray, sim: Any) -> float:
     vib_in = signal.sosfiltfilt(sos, m_in[ok], axis=0)[skip:]
     vib_out = signal.sosfiltfilt(sos, m_out[ok], axis=0)[skip:]
     return float(20 * np.log10(np.sqrt(np.mean(vib_in**2)) / max(np.sqrt(np.mean(vib_out**2)), 1e-300)))
-
-
-def ahrs_gravity(m_tilt: np.ndarray) -> np.ndarray:
-    """Baseline (a): ahrs.filters.Tilt per sample; its (roll, pitch) back to a gravity direction.
-
-    ahrs's roll is docs/design.md §5's roll; its pitch is the negative of §5's (checked on known attitudes).
-    """
-    from ahrs.filters import Tilt
-
-    angles = Tilt(acc=m_tilt, representation="angles").Q  # (N, 3) roll, pitch, yaw in radians
-    return tilt.gravity_from_roll_pitch(angles[:, 0], -angles[:, 1])
-
-
-def script_baseline(m_tilt: np.ndarray, fs: float, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Baseline (b): butter(2, 5 Hz) + lfilter, atan2 roll and pitch, |a| within ±5 % of 1 g."""
-    b, a = signal.butter(BASELINE_ORDER, BASELINE_CUTOFF_HZ, fs=fs)
-    f = signal.lfilter(b, a, m_tilt, axis=0)[at]
-    roll = np.arctan2(f[:, 1], f[:, 2])
-    pitch = np.arctan2(f[:, 0], np.hypot(f[:, 1], f[:, 2]))
-    norm = np.linalg.norm(f, axis=1)
-    return tilt.gravity_from_roll_pitch(roll, pitch), np.abs(norm - 1.0) < BASELINE_GATE
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -85,9 +85,22 @@ def test_the_full_plan_judges_the_fused_target_on_more_and_longer_rounds_than_th
     plan = Plan.make(False)
     assert plan.fused_variants == (ACCEL_ONLY, GYRO_IGNORED, FUSED)  # Rerun off: the variants the target needs
     assert plan.fused_rounds >= 5 and plan.fused_s >= 20.0
-    runs = len(plan.fused_cases) * len(plan.fused_variants) * plan.fused_rounds
-    runs_s = runs * (plan.fused_s + plan.serial_warmup_s)
-    assert runs_s <= 20 * 60  # about the bench time of 3 rounds of 15 s for 5 variants (16 min with start-up)
+    rounds_s = len(plan.fused_cases) * plan.fused_rounds * (plan.fused_s + plan.serial_warmup_s)  # side by side
+    assert rounds_s <= 16 * 60  # at most the bench time of 3 rounds of 15 s for 5 variants in turn (16 min)
+
+
+def test_the_fused_variants_of_a_round_run_side_by_side_over_the_same_window(tmp_path, monkeypatch):
+    from tiltlink.bench import serial_stream
+    from tiltlink.bench.serial_stream import ACCEL_ONLY, FUSED, FusedCase, measure_fused_stream
+
+    reads: list[int] = []  # the pids whose CPU clock is read, in order (the real clock, read through)
+    real = serial_stream.process_cpu_s
+    monkeypatch.setattr(serial_stream, "process_cpu_s", lambda pid: reads.append(pid) or real(pid))
+    case = FusedCase("ascii", 1000.0)
+    cost = measure_fused_stream(case, tmp_path, seconds=0.5, warmup_s=0.2, rounds=1, variants=(ACCEL_ONLY, FUSED))
+    assert len(set(reads)) == 2 and reads[:2] == reads[2:]  # both window starts, then both ends: one window
+    assert all(len(v) == 1 and v[0] > 0 for v in cost.cpu_pct_rounds.values()), cost
+    assert all(n > 0 for n in cost.attitude_bytes.values()), cost
 
 
 def test_the_fused_ratio_is_the_median_of_the_rounds_paired_ratios_not_the_ratio_of_medians():

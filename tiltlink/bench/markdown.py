@@ -246,11 +246,11 @@ def md_fused(fused: list[FusedCost], plan: Plan) -> str:
         f"fused. The serial runs read the rocking pty stream of the section above, with `[validity] motion_gate "
         f"= false` in every variant (it rejects most of the rocking, so accel-only would send almost nothing) and "
         f"`[gyro] settle_s = {FUSED_SETTLE_S:g}` (the stream is never at rest): every variant sends every tick. "
-        f"The sim runs are its defaults at the rate shown. CPU % of one core (the process's CPU-time clock, ns) "
-        f"over {plan.fused_s:g} s after start-up and a warm-up, medians of {plan.fused_rounds} rounds, the variants "
-        "in turn in each round (the order reversed every other round). Ratio: fused over accel-only with the same "
-        "Rerun setting measured in the same round, the median over the rounds, so that the machine's load drift "
-        "between rounds cancels; its spread is the range of the per-round ratios.\n\n"
+        f"The sim runs are its defaults at the rate shown. In each round the variants run side by side, each on a "
+        f"stream of its own, so that the machine's load lands on all alike; CPU % of one core (each process's "
+        f"CPU-time clock, ns) over the same {plan.fused_s:g} s once all stream and a warm-up has passed; medians of "
+        f"{plan.fused_rounds} rounds. Ratio: fused over accel-only with the same Rerun setting in the same round, "
+        "the median over the rounds; its spread is the range of the per-round ratios.\n\n"
     )
     shown = [v for v in FUSED_VARIANTS if any(v in f.cpu_pct for f in fused)]
     header = ["source", "rate Hz", *(f"{v} %" for v in shown), "fused / accel-only", "per-round min – max"]

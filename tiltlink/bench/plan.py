@@ -28,7 +28,7 @@ class Plan:
     fused_cases: tuple[tuple[str, float], ...] = ()
     fused_variants: tuple[str, ...] = ()
     fused_s: float = 20.0  # each fused-cost run's measured window, after start-up and serial_warmup_s
-    fused_rounds: int = 5  # the variants in turn, this many times; the target is the median paired ratio
+    fused_rounds: int = 5  # the variants side by side, this many times; the target is the median paired ratio
 
     @classmethod
     def make(cls, quick: bool) -> Plan:

@@ -6,11 +6,11 @@ a local UDP reader. CPU is the process's own (its CPU-time clock, ns, user + sys
 part of the run. tiltlink and the paced script (``tiltlink.bench.paced_script``) are run in turn, round
 after round, so that the machine's drift lands on both; the figures are medians over rounds.
 
-The fused path's cost (``measure_fused_stream``) is measured the same way: tiltlink on a stream
-without a gyro, on the same stream with ``gx,gy,gz`` (or gyro frames) but ``[gyro] use = "off"``
-(what parsing and carrying the gyro costs), and fused; on the serial path or the sim. Its ratio is
-the median over rounds of fused over accel-only measured in the same round, so that the machine's
-load drift between rounds cancels; the order of the variants is reversed every other round.
+The fused path's cost (``measure_fused_stream``): tiltlink on a stream without a gyro, on the same
+stream with ``gx,gy,gz`` (or gyro frames) but ``[gyro] use = "off"`` (what parsing and carrying the
+gyro costs), and fused; on the serial path or the sim. In each round the variants run side by side,
+each on a stream of its own, measured over the same window, so that the machine's load lands on all
+alike; the ratio is the median over rounds of fused over accel-only in the same round.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import subprocess
 import sys
 import time
 import tty
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,43 +102,67 @@ def _one_run(
     case: SerialStreamCase,
     seconds: float,
     warmup_s: float,
+):
+    """CPU % of one core of ``estimator`` over the steady part of one run, and the MAVLink bytes it sent."""
+    with contextlib.ExitStack() as closing:
+        run = closing.enter_context(_serial_started(closing, work, tag, estimator, case, warmup_s + seconds))
+        return _measure_together([run], seconds, warmup_s)[0]
+
+
+@dataclass
+class _Running:
+    """A measured child process, streaming MAVLink to its own local reader."""
+
+    name: str
+    proc: subprocess.Popen
+    received: list[int]  # MAVLink bytes received so far
+    cmd: list[str]
+    check: bool  # a non-zero exit is an error
+
+
+def _serial_started(
+    closing: contextlib.ExitStack,
+    work: Path,
+    tag: str,
+    estimator: str,
+    case: SerialStreamCase,
+    measured_s: float,
     gyro_use: str | None = None,
     extra_toml: str = "",
-):
-    """CPU % of one core of ``estimator`` over the steady part of one run, and the MAVLink bytes it sent.
+) -> contextlib.AbstractContextManager[_Running]:
+    """``estimator`` on a pty that a feed process of its own writes (both ended by ``closing``), to be started.
 
     ``gyro_use`` (tiltlink only): the feed sends the gyro too, and tiltlink's [gyro] use is this;
     ``extra_toml``: more of tiltlink's config.
     """
     master, slave = os.openpty()
+    closing.callback(os.close, master)
+    closing.callback(os.close, slave)
     tty.setraw(slave)
     port_path = os.ttyname(slave)
     feed_cmd = [sys.executable, "-m", "tiltlink.bench.pty_feed", "--fd", str(master), "--rate-hz", str(case.rate_hz)]
-    run_s = warmup_s + seconds + 60.0  # ended by SIGTERM once measured; start-up may take a while on a loaded machine
+    run_s = measured_s + 60.0  # ended by SIGTERM once measured; start-up may take a while on a loaded machine
     feed_cmd += ["--format", case.fmt, "--seconds", str(run_s + 5.0), "--burst-ms", str(BURST_MS)]
     feed_cmd += ["--gyro"] if gyro_use is not None else []
-    with contextlib.ExitStack() as closing:
-        closing.callback(os.close, slave)
-        closing.callback(os.close, master)
-        # cwd: `python -m` looks in the working folder first, and a checkout there (the repository's root,
-        # where a user runs the bench) would shadow the installed package, which alone has tiltlink.drivers
-        feed = subprocess.Popen(feed_cmd, pass_fds=(master,), stdout=subprocess.DEVNULL, cwd=work)
-        closing.callback(_kill, feed)
-        if estimator != SCRIPT:
+    # cwd: `python -m` looks in the working folder first, and a checkout there (the repository's root,
+    # where a user runs the bench) would shadow the installed package, which alone has tiltlink.drivers
+    feed = subprocess.Popen(feed_cmd, pass_fds=(master,), stdout=subprocess.DEVNULL, cwd=work)
+    closing.callback(_kill, feed)
+    if estimator != SCRIPT:
 
-            def command(udp_port: int) -> list[str]:
-                rerun = estimator == TILTLINK_RERUN
-                config = _tiltlink_config(work, tag, case, rerun, port_path, udp_port, gyro_use, extra_toml)
-                return [_tiltlink_exe(), "run", "--config", str(config), "--duration", str(run_s)]
+        def command(udp_port: int) -> list[str]:
+            rerun = estimator == TILTLINK_RERUN
+            config = _tiltlink_config(work, tag, case, rerun, port_path, udp_port, gyro_use, extra_toml)
+            return [_tiltlink_exe(), "run", "--config", str(config), "--duration", str(run_s)]
 
-            return _measure(command, estimator, seconds, warmup_s, cwd=work)
+        return _started(command, estimator, cwd=work)
 
-        def script(udp_port: int) -> list[str]:
-            cmd = [sys.executable, "-m", "tiltlink.bench.paced_script", "--port", port_path, "--format", case.fmt]
-            cmd += ["--rate-hz", str(case.rate_hz), "--connect", f"udpout:127.0.0.1:{udp_port}"]
-            return cmd + ["--seconds", str(run_s)]
+    def script(udp_port: int) -> list[str]:
+        cmd = [sys.executable, "-m", "tiltlink.bench.paced_script", "--port", port_path, "--format", case.fmt]
+        cmd += ["--rate-hz", str(case.rate_hz), "--connect", f"udpout:127.0.0.1:{udp_port}"]
+        return cmd + ["--seconds", str(run_s)]
 
-        return _measure(script, estimator, seconds, warmup_s, check=False, cwd=work)
+    return _started(script, estimator, check=False, cwd=work)
 
 
 def _tiltlink_exe() -> str:
@@ -151,40 +175,47 @@ def _kill(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
-def _measure(
-    command: Callable[[int], list[str]],
-    name: str,
-    seconds: float,
-    warmup_s: float,
-    check: bool = True,
-    cwd: Path | None = None,
-) -> tuple[float, int]:
-    """Runs ``command(udp_port)`` with MAVLink to a local reader: its CPU % of one core over ``seconds``
-    once ATTITUDE flows and ``warmup_s`` more have passed, and the MAVLink bytes it sent meanwhile;
-    then SIGTERM. ``check``: a non-zero exit is an error; ``cwd``: the child's working folder."""
+@contextlib.contextmanager
+def _started(
+    command: Callable[[int], list[str]], name: str, check: bool = True, cwd: Path | None = None
+) -> Iterator[_Running]:
+    """Runs ``command(udp_port)`` with MAVLink to a local reader (killed on leaving, if still running).
+
+    ``check``: a non-zero exit is an error; ``cwd``: the child's working folder."""
     with udp_reader() as (udp_port, received):
         cmd = command(udp_port)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=cwd)
         try:
-            deadline = time.monotonic() + 60.0
-            while received[0] < _STREAMING_BYTES and proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.05)  # start-up (imports, the rate probe) is not what is measured
-            if received[0] < _STREAMING_BYTES:
-                if proc.poll() is not None:
-                    tail = proc.communicate()[1].decode(errors="replace")[-500:]
-                    raise RuntimeError(f"{name} exited with {proc.returncode} before ATTITUDE flowed: {tail}")
-                raise RuntimeError(f"{name}: no ATTITUDE within 60 s ({received[0]} bytes): {' '.join(cmd)}")
-            time.sleep(warmup_s)
-            cpu0, wall0, sent0 = process_cpu_s(proc.pid), time.monotonic(), received[0]
-            time.sleep(seconds)
-            cpu1, wall1, sent = process_cpu_s(proc.pid), time.monotonic(), received[0] - sent0
-            proc.send_signal(signal.SIGTERM)
-            _, stderr = proc.communicate(timeout=30)
+            yield _Running(name, proc, received, cmd, check)
         finally:
             _kill(proc)
-    if check and proc.returncode != 0:
-        raise RuntimeError(f"{name} exited with {proc.returncode}: {stderr.decode(errors='replace')[-500:]}")
-    return 100.0 * (cpu1 - cpu0) / (wall1 - wall0), sent
+
+
+def _measure_together(runs: list[_Running], seconds: float, warmup_s: float) -> list[tuple[float, int]]:
+    """Each run's CPU % of one core over the same ``seconds``, once ATTITUDE flows from all and ``warmup_s``
+    more have passed, and the MAVLink bytes each sent meanwhile; then SIGTERM to all."""
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline and any(r.received[0] < _STREAMING_BYTES and r.proc.poll() is None for r in runs):
+        time.sleep(0.05)  # start-up (imports, the rate probe) is not what is measured
+    for r in runs:
+        if r.received[0] < _STREAMING_BYTES:
+            if r.proc.poll() is not None:
+                tail = r.proc.communicate()[1].decode(errors="replace")[-500:]
+                raise RuntimeError(f"{r.name} exited with {r.proc.returncode} before ATTITUDE flowed: {tail}")
+            raise RuntimeError(f"{r.name}: no ATTITUDE within 60 s ({r.received[0]} bytes): {' '.join(r.cmd)}")
+    time.sleep(warmup_s)
+    first = [(process_cpu_s(r.proc.pid), r.received[0]) for r in runs]
+    wall0 = time.monotonic()
+    time.sleep(seconds)
+    last = [(process_cpu_s(r.proc.pid), r.received[0]) for r in runs]
+    wall = time.monotonic() - wall0
+    for r in runs:
+        r.proc.send_signal(signal.SIGTERM)
+    for r in runs:
+        _, stderr = r.proc.communicate(timeout=30)
+        if r.check and r.proc.returncode != 0:
+            raise RuntimeError(f"{r.name} exited with {r.proc.returncode}: {stderr.decode(errors='replace')[-500:]}")
+    return [(100.0 * (c1 - c0) / wall, s1 - s0) for (c0, s0), (c1, s1) in zip(first, last, strict=True)]
 
 
 def measure_serial_stream(
@@ -252,20 +283,22 @@ def _sim_config(work: Path, tag: str, rate_hz: float, rerun: bool, udp_port: int
     return path
 
 
-def _fused_run(work: Path, tag: str, variant: str, case: FusedCase, seconds: float, warmup_s: float):
+def _fused_started(
+    closing: contextlib.ExitStack, work: Path, tag: str, variant: str, case: FusedCase, measured_s: float
+) -> contextlib.AbstractContextManager[_Running]:
     rerun = variant in (ACCEL_ONLY_RERUN, FUSED_RERUN)
     gyro_use = _GYRO_USE[variant]
     if case.source != "sim":
         estimator = TILTLINK_RERUN if rerun else TILTLINK
         serial = SerialStreamCase(case.source, case.rate_hz)
-        return _one_run(work, tag, estimator, serial, seconds, warmup_s, gyro_use, SAME_OUTPUT_TOML)
-    run_s = warmup_s + seconds + 60.0
+        return _serial_started(closing, work, tag, estimator, serial, measured_s, gyro_use, SAME_OUTPUT_TOML)
+    run_s = measured_s + 60.0
 
     def command(udp_port: int) -> list[str]:
         config = _sim_config(work, tag, case.rate_hz, rerun, udp_port, gyro_use)
         return [_tiltlink_exe(), "run", "--config", str(config), "--duration", str(run_s)]
 
-    return _measure(command, f"tiltlink ({variant}, sim)", seconds, warmup_s)
+    return _started(command, f"tiltlink ({variant}, sim)")
 
 
 def measure_fused_stream(
@@ -277,9 +310,10 @@ def measure_fused_stream(
     rounds: int = 5,
     variants: tuple[str, ...] = FUSED_VARIANTS,
 ) -> FusedCost:
-    """tiltlink accel-only, with the gyro sent but not used, and fused: each variant in turn, ``rounds`` times,
-    on the same stream, the order reversed every other round. ACCEL_ONLY and FUSED must be among ``variants``,
-    and ACCEL_ONLY_RERUN with FUSED_RERUN (each is paired with the other)."""
+    """tiltlink accel-only, with the gyro sent but not used, and fused, ``rounds`` times: in each round every
+    variant at once, each on a stream of its own, measured over the same window (the machine's load lands on
+    all alike). ACCEL_ONLY and FUSED must be among ``variants``, and ACCEL_ONLY_RERUN with FUSED_RERUN (each
+    is paired with the other)."""
     unknown = [v for v in variants if v not in FUSED_VARIANTS]
     unpaired = (FUSED_RERUN in variants) != (ACCEL_ONLY_RERUN in variants)
     if unknown or unpaired or ACCEL_ONLY not in variants or FUSED not in variants:
@@ -291,10 +325,16 @@ def measure_fused_stream(
     per: dict[str, list[float]] = {v: [] for v in variants}
     sent: dict[str, int] = {}
     for n in range(rounds):
-        for variant in variants if n % 2 == 0 else variants[::-1]:
-            tag = f"fused_{case.source}_{int(case.rate_hz)}_{variants.index(variant)}_{len(per[variant])}"
-            pct, sent[variant] = _fused_run(work, tag, variant, case, seconds, warmup_s)
+        with contextlib.ExitStack() as closing:
+            runs = []
+            for i, variant in enumerate(variants):
+                tag = f"fused_{case.source}_{int(case.rate_hz)}_{i}_{n}"
+                started = _fused_started(closing, work, tag, variant, case, warmup_s + seconds)
+                runs.append(closing.enter_context(started))
+            measured = _measure_together(runs, seconds, warmup_s)
+        for variant, (pct, window_bytes) in zip(variants, measured, strict=True):
             per[variant].append(pct)
+            sent[variant] = window_bytes
     return FusedCost(case, per, sent)
 
 

@@ -102,7 +102,7 @@ def _one_run(
     case: SerialStreamCase,
     seconds: float,
     warmup_s: float,
-):
+) -> tuple[float, int]:
     """CPU % of one core of ``estimator`` over the steady part of one run, and the MAVLink bytes it sent."""
     with contextlib.ExitStack() as closing:
         run = closing.enter_context(_serial_started(closing, work, tag, estimator, case, warmup_s + seconds))

@@ -271,13 +271,14 @@ class FusedCost:
 
 
 def _sim_config(work: Path, tag: str, rate_hz: float, rerun: bool, udp_port: int, gyro_use: str | None) -> Path:
-    """tiltlink on the sim at rate_hz (its other defaults), with its gyro when ``gyro_use`` is not None."""
+    """tiltlink on the sim at rate_hz (its other defaults; no external acceleration and the motion gate off, so
+    that every variant sends every tick), with its gyro when ``gyro_use`` is not None."""
     path = work / f"sim_{tag}.toml"
     rrd = (work / f"sim_{tag}.rrd").as_posix()
     path.write_text(
-        f"[sensor.sim]\nrate_hz = {rate_hz!r}\ngyro = {'false' if gyro_use is None else 'true'}\n"
+        f"[sensor.sim]\nrate_hz = {rate_hz!r}\next_accel = false\ngyro = {'false' if gyro_use is None else 'true'}\n"
         f'[mavlink]\nconnect = "udpout:127.0.0.1:{udp_port}"\n'
-        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{rrd}"\n' + _gyro_toml(gyro_use),
+        f'[rerun]\nsink = "{"file" if rerun else "off"}"\npath = "{rrd}"\n' + SAME_OUTPUT_TOML + _gyro_toml(gyro_use),
         encoding="utf-8",
     )
     return path

@@ -24,7 +24,7 @@ the skew, never the reads' jitter.
 
 from __future__ import annotations
 
-from collections import deque
+import math
 
 import numpy as np
 
@@ -37,7 +37,14 @@ class ClockMap:
     def __init__(self, *, bin_s: float = 0.1, bins: int = 600, min_span_s: float = 1.0) -> None:
         self.bin_s = bin_s
         self.min_span_s = min_span_s
-        self._closed: deque[tuple[float, float]] = deque(maxlen=bins)
+        # The closed bins' events, oldest first, in a ring stored twice over (slot i and i + bins), so that
+        # the window is always the contiguous slice [_head, _head + _count) and the open bin's event can
+        # follow it at _head + _count: the fit reads views, nothing is rebuilt per refit.
+        self._bins = bins
+        self._device_buf = np.zeros(2 * bins + 1)
+        self._host_buf = np.zeros(2 * bins + 1)
+        self._head = 0
+        self._count = 0
         self._current: tuple[float, float] | None = None  # (device_s, host_s) with the least delay in this bin
         self._current_bin = -1
         self._host0_ns: int | None = None
@@ -45,6 +52,7 @@ class ClockMap:
         self._last_ns: int | None = None
         self._last_device_s: float | None = None
         self._last_emitted_s: float | None = None
+        self._steps = np.arange(0, dtype=np.int64)  # 0, 1, 2, ... for the longest block yet (sliced)
         self.slew = 0.05
         self.skew = 1.0
         self.offset_s = 0.0
@@ -60,25 +68,40 @@ class ClockMap:
         closed = False
         if index != self._current_bin:
             if self._current is not None:
-                self._closed.append(self._current)
+                self._close_bin(*self._current)
                 closed = True
             self._current, self._current_bin = (d, h), index
         elif h - d < self._current[1] - self._current[0]:  # type: ignore[index]
             self._current = (d, h)
-        if closed or len(self._closed) < 3:  # refit once per bin (at start-up, on every read)
+        if closed or self._count < 3:  # refit once per bin (at start-up, on every read)
             self._fit()
         else:  # between refits, only a read that beats the fit lowers the offset
             self.offset_s = min(self.offset_s, h - self.skew * d)
 
+    def _close_bin(self, d: float, h: float) -> None:
+        """Appends a closed bin's event to the window (the oldest leaves once ``bins`` are held)."""
+        bins = self._bins
+        if self._count < bins:
+            slot = (self._head + self._count) % bins
+            self._count += 1
+        else:
+            slot = self._head
+            self._head = (self._head + 1) % bins
+        self._device_buf[slot] = self._device_buf[slot + bins] = d
+        self._host_buf[slot] = self._host_buf[slot + bins] = h
+
     def _fit(self) -> None:
-        points = [*self._closed, self._current] if self._current is not None else list(self._closed)
-        device = np.array([p[0] for p in points])
-        host = np.array([p[1] for p in points])
-        if len(points) >= 4 and device[-1] - device[0] >= self.min_span_s:
+        n = self._count
+        if self._current is not None:  # the open bin's event after the closed ones (a slot no view reads)
+            self._device_buf[self._head + n], self._host_buf[self._head + n] = self._current
+            n += 1
+        device = self._device_buf[self._head : self._head + n]
+        host = self._host_buf[self._head : self._head + n]
+        if n >= 4 and device[-1] - device[0] >= self.min_span_s:
             skew, error = _slope(device, host)
-            if len(points) >= 8:  # refit on the lower half: the least delayed reads
+            if n >= 8:  # refit on the lower half: the least delayed reads
                 residual = host - skew * device
-                low = residual <= np.median(residual)
+                low = residual <= _median(residual)
                 skew, error = _slope(device[low], host[low])
             # Take the fit when it is precise (20 ppm), or when the clock is clearly off nominal
             # (the error is small beside the offset); a clock 10 % off is not a clock.
@@ -104,23 +127,38 @@ class ClockMap:
         if self._host0_ns is None:
             raise RuntimeError("ClockMap.to_host_ns before any observe()")  # a driver bug, not a user's
         d = np.asarray(device_s, dtype=np.float64) - self._device0_s
-        if d.size == 0:
+        n = d.size
+        if n == 0:
             return np.zeros(0, np.int64)
-        pure_s = self.offset_s + self.skew * d
-        if self._last_device_s is not None and self._last_emitted_s is not None:
-            elapsed_s = self.skew * (d - self._last_device_s)  # since the last sample handed out
-            carry_s = self._last_emitted_s + elapsed_s[0] - pure_s[0]
-            decay_s = np.maximum(np.abs(carry_s) - self.slew * elapsed_s, 0.0)
-            pure_s = pure_s + np.sign(carry_s) * decay_s
+        skew = self.skew
+        pure_s = skew * d
+        pure_s += self.offset_s
+        last_device_s = self._last_device_s
+        if last_device_s is not None and self._last_emitted_s is not None:
+            carry_s = self._last_emitted_s + skew * (float(d[0]) - last_device_s) - float(pure_s[0])
+            # The difference decays by slew x the time elapsed since the last sample handed out; once
+            # it is below that at the block's earliest sample (after a fit has settled), nothing is left.
+            if abs(carry_s) - self.slew * (skew * (float(d.min()) - last_device_s)) > 0.0:
+                elapsed_s = skew * (d - last_device_s)
+                decay_s = np.maximum(abs(carry_s) - self.slew * elapsed_s, 0.0)
+                pure_s += (1.0 if carry_s > 0 else -1.0 if carry_s < 0 else 0.0) * decay_s  # np.sign's
         self._last_emitted_s = float(pure_s[-1])
-        t = self._host0_ns + np.round(pure_s * 1e9).astype(np.int64)
-        steps = np.arange(t.size, dtype=np.int64)
+        pure_s *= 1e9
+        t = np.round(pure_s, out=pure_s).astype(np.int64)
+        t += self._host0_ns
+        if self._steps.shape[0] < n:
+            self._steps = np.arange(n, dtype=np.int64)
+        steps = self._steps[:n]
         if not_after_ns is not None and t[-1] > not_after_ns:  # the block moved back: its last sample at the read
-            t = t - (int(t[-1]) - int(not_after_ns))
+            t -= int(t[-1]) - int(not_after_ns)
             self._last_emitted_s = (int(t[-1]) - self._host0_ns) / 1e9  # the next block slews on from there
-        if self._last_ns is not None:
-            t = np.maximum(t, self._last_ns + 1 + steps)
-        t = np.maximum.accumulate(t - steps) + steps  # strictly increasing within the block too
+        # Strictly increasing, within the block and after the last sample handed out: t - steps made
+        # non-decreasing from _last_ns + 1 on.
+        t -= steps
+        if self._last_ns is not None and t[0] <= self._last_ns:
+            t[0] = self._last_ns + 1
+        np.maximum.accumulate(t, out=t)
+        t += steps
         self._last_device_s = float(d[-1])
         self._last_ns = int(t[-1])
         return t
@@ -160,12 +198,23 @@ class WakeMargin:
 
 def _slope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """Least-squares slope of y on x and its standard error."""
-    xc, yc = x - x.mean(), y - y.mean()
+    n = x.shape[0]
+    xc, yc = x - x.sum() / n, y - y.sum() / n  # the sum over n: ndarray.mean's arithmetic, without its overhead
     sxx = float(np.dot(xc, xc))
     slope = float(np.dot(xc, yc)) / sxx
     residual = yc - slope * xc
-    dof = max(len(x) - 2, 1)
-    return slope, float(np.sqrt(np.dot(residual, residual) / dof / sxx))
+    dof = max(n - 2, 1)
+    return slope, math.sqrt(float(np.dot(residual, residual)) / dof / sxx)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of finite (N,) ``x``, N >= 1 (the middle value, or the mean of the two), without its overhead."""
+    n = x.shape[0]
+    half = n // 2
+    if n % 2:
+        return float(np.partition(x, half)[half])
+    part = np.partition(x, (half - 1, half))
+    return float((part[half - 1] + part[half]) / 2)
 
 
 def unwrap_counter(values: np.ndarray, last: int | None, modulus: int) -> np.ndarray:

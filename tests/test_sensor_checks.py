@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from installed import tiltlink_argv as _tiltlink
+from reference.stream_checks import StuckDetector as ReferenceStuckDetector
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty
 from test_reliability import ThreadedListener
 from tiltlink.drivers.sim import SimSensor
@@ -56,6 +57,27 @@ def test_stuck_detector_flags_only_runs_longer_than_stuck_s_however_the_stream_i
         np.testing.assert_array_equal(np.concatenate(parts), want)
     assert not StuckDetector(0.0).update(t, np.zeros((n, 3))).any()  # 0: off
     assert rate_hz
+
+
+def test_stuck_detector_equals_the_reference_on_quantised_streams_in_random_splits():
+    # A slow signal quantised to counts repeats for a few samples at a time; runs of 0.05-0.3 s against
+    # stuck_s = 0.1 s: every branch (no repeat, short repeats only, a run crossing stuck_s within a block
+    # and across blocks, a block that is all one run) against tests/reference/stream_checks.py's.
+    rng = np.random.default_rng(4)
+    n = 20_000
+    t = np.cumsum(rng.integers(900_000, 1_100_000, n)).astype(np.int64)  # ~1 kHz with jitter
+    u = np.round(rng.normal(0, 0.6, (n, 3)).cumsum(axis=0) / 4) + [0, 0, 4096]
+    for start in rng.choice(n - 400, 25, replace=False):
+        u[start : start + int(rng.integers(50, 300))] = u[start]
+    u[5000:5100] = [np.nan, -0.0, 1.0]
+    for stuck_s in (0.1, 0.02):
+        new, old = StuckDetector(stuck_s), ReferenceStuckDetector(stuck_s)
+        a = 0
+        while a < n:
+            b = min(n, a + int(rng.choice([1, 2, 20, 64, 500])))
+            np.testing.assert_array_equal(new.update(t[a:b], u[a:b]), old.update(t[a:b], u[a:b]))
+            a = b
+        assert new._run_start_ns == old._run_start_ns
 
 
 def _blocks(u: np.ndarray, block: int, rate_hz: float = 1000.0):

@@ -95,8 +95,8 @@ class SampleBlock:
             if gyro.shape[0] != t.shape[0]:
                 raise ValueError(f"SampleBlock: {gyro.shape[0]} gyro samples for {t.shape[0]} timestamps")
             object.__setattr__(self, "gyro_rad_s", gyro)
-        object.__setattr__(self, "range_low", np.broadcast_to(np.asarray(self.range_low, np.float64), (3,)))
-        object.__setattr__(self, "range_high", np.broadcast_to(np.asarray(self.range_high, np.float64), (3,)))
+        object.__setattr__(self, "range_low", _read_only_3(self.range_low))
+        object.__setattr__(self, "range_high", _read_only_3(self.range_high))
 
     def __len__(self) -> int:
         return int(self.t_mono_ns.shape[0])
@@ -106,6 +106,15 @@ class SampleBlock:
         u = self.accel_raw
         with np.errstate(invalid="ignore"):
             return np.any(np.isfinite(u) & ((u <= self.range_low) | (u >= self.range_high)), axis=1)
+
+
+def _read_only_3(value: object) -> np.ndarray:
+    """(3,) float64 read-only view of ``value`` (broadcast from a scalar); a (3,) float64 array is viewed as is."""
+    if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (3,):
+        view = value.view()  # what broadcast_to gives for it, without its cost (most of a block's build)
+        view.flags.writeable = False
+        return view
+    return np.broadcast_to(np.asarray(value, np.float64), (3,))
 
 
 @dataclass(frozen=True)

@@ -59,8 +59,9 @@ class Health:
             n_valid = int(np.count_nonzero(ticks.valid))
             if n_valid:
                 self._last_valid_ns = now_ns
-            rejected = ticks.reason[~ticks.valid] if n_valid < k else np.zeros(0, dtype=object)
-            n_starting = int(np.count_nonzero(rejected == "starting"))
+            # A block holds a tick or two: plain lists, not numpy on arrays of one.
+            rejected = [r for r, v in zip(ticks.reason.tolist(), ticks.valid.tolist()) if not v] if n_valid < k else []
+            n_starting = rejected.count("starting")
             k_judged, n_rejected = k - n_starting, k - n_valid - n_starting
             self._window.append((now_ns, k_judged, n_rejected))
             self._window_ticks += k_judged

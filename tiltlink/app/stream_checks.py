@@ -48,7 +48,7 @@ class StuckDetector:
 
     def __init__(self, stuck_s: float) -> None:
         self._stuck_ns = round(stuck_s * 1e9)
-        self._last: np.ndarray | None = None  # (3,) int64 bit patterns of the last sample
+        self._last: bytes | None = None  # the bit patterns of the last sample's three axes
         self._run_start_ns = 0  # time of the first sample of the current run of equal samples
 
     @property
@@ -61,13 +61,21 @@ class StuckDetector:
         if self._stuck_ns <= 0 or n == 0:
             return np.zeros(n, dtype=bool)
         bits = np.ascontiguousarray(accel_raw, dtype=np.float64).view(np.int64)  # NaN == NaN, -0.0 != 0.0
-        previous = np.vstack([self._last if self._last is not None else ~bits[0], bits[:-1]])
-        same = np.all(bits == previous, axis=1)
-        self._last = bits[-1].copy()
+        same = np.empty(n, dtype=bool)
+        same[0] = bits[0].tobytes() == self._last
+        (bits[1:] == bits[:-1]).all(axis=1, out=same[1:])
+        self._last = bits[-1].tobytes()
         if not same.any():  # every sample differs from the one before it (the usual block): no run goes on
             self._run_start_ns = int(t_mono_ns[-1])
             return same
         # The run each sample belongs to starts at the latest sample that differed from its predecessor.
+        if int(t_mono_ns.max()) - min(self._run_start_ns, int(t_mono_ns.min())) <= self._stuck_ns:
+            # No run can have lasted stuck_s yet (the usual repeat of a slow or quantised signal): only
+            # where the last one started is needed.
+            last_differs = n - 1 - int(same[::-1].argmin())  # the last False (or the last sample: all True)
+            if not same[last_differs]:
+                self._run_start_ns = int(t_mono_ns[last_differs])
+            return np.zeros(n, dtype=bool)
         index = np.arange(n)
         start_index = np.maximum.accumulate(np.where(same, -1, index))
         start_ns = np.where(start_index >= 0, t_mono_ns[np.maximum(start_index, 0)], self._run_start_ns)
@@ -199,7 +207,8 @@ class SensorWatch:
         held = 0
         # Off (sim, csv, stuck_s = 0): no mask to build and look at, block after block.
         mask = self._stuck.update(block.t_mono_ns, block.accel_raw) if self._stuck.enabled else None
-        if mask is not None and mask.any():
+        flagged = mask is not None and bool(mask.any())
+        if flagged:
             first, last = int(np.argmax(mask)), len(mask) - 1 - int(np.argmax(mask[::-1]))
             if not self.stuck:
                 self.stuck = True
@@ -217,7 +226,7 @@ class SensorWatch:
         if resumed:
             self.stuck = False
             events.append(Event("notice", "sensor back"))
-        if mask is not None:
+        if flagged:
             held = int(mask.sum())
         if resumed and out is not block:
             held = len(block) - len(out)  # stuck samples, and good ones before them in the same block (rare)

@@ -114,6 +114,29 @@ def test_rejected_share_is_the_share_of_the_ticks_inside_the_window():
         assert health.rejected_percent() == expected
 
 
+def test_the_dominant_reason_is_the_most_frequent_in_the_window_ties_to_the_first_seen():
+    # Blocks of 0-4 ticks with mixed reasons, `starting` among them (left out), and gaps past the window:
+    # after every block, the reason counted from scratch over the window's ticks, a tie going to the
+    # reason seen first in the window (Counter.most_common's order).
+    rng = np.random.default_rng(3)
+    health = Health(MavlinkSettings(reject_window_s=1.0), start_ns=0)
+    seen: list[tuple[int, list[str]]] = []
+    t = 0
+    for _ in range(2000):
+        t += int(rng.choice([S // 50, S // 10, 2 * S], p=[0.8, 0.18, 0.02]))
+        reasons = [
+            str(r) for r in rng.choice(["", "moving", "norm_low", "norm_high", "starting"], int(rng.integers(0, 5)))
+        ]
+        ticks = _ticks([r == "" for r in reasons])
+        ticks.reason[:] = np.array(reasons, dtype=object)
+        health.update(ticks, t)
+        seen.append((t, reasons))
+        window = [r for when, block in seen if t - when <= S for r in block if r not in ("", "starting")]
+        counts = {r: window.count(r) for r in dict.fromkeys(window)}  # first seen first
+        expected = max(counts, key=lambda r: counts[r]) if counts else ""
+        assert health.dominant_reason() == expected
+
+
 def test_the_warning_and_the_status_line_name_the_dominant_reason(caplog):
     from tiltlink.app.run import _StatusLine
     from tiltlink.config import Config

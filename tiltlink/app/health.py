@@ -34,7 +34,7 @@ class Health:
         self._start_ns = start_ns
         self._last_valid_ns = start_ns  # host clock; the grace period starts at start-up
         self._window: deque[tuple[int, int, int]] = deque()  # (host ns, ticks, rejected)
-        self._window_reasons: deque[Counter | None] = deque()  # None: a block with nothing rejected
+        self._window_reasons: deque[tuple[str, ...]] = deque()  # each block's rejection reasons ("starting" left out)
         self._window_ticks = 0  # running totals over _window (ints: exact, the same as summing it)
         self._window_rejected = 0
         self._rejecting = False
@@ -49,7 +49,7 @@ class Health:
 
     def dominant_reason(self) -> str:
         """The most frequent rejection reason over the window ("" when nothing was rejected)."""
-        reasons = sum((c for c in self._window_reasons if c is not None), Counter())
+        reasons = Counter(reason for block in self._window_reasons for reason in block)
         return reasons.most_common(1)[0][0] if reasons else ""
 
     def update(self, ticks: TickBatch, now_ns: int) -> list[Event]:
@@ -66,8 +66,7 @@ class Health:
             self._window.append((now_ns, k_judged, n_rejected))
             self._window_ticks += k_judged
             self._window_rejected += n_rejected
-            reasons = Counter(str(r) for r in rejected if r != "starting") if n_rejected else None
-            self._window_reasons.append(reasons)
+            self._window_reasons.append(tuple(str(r) for r in rejected if r != "starting") if n_rejected else ())
         while self._window and now_ns - self._window[0][0] > self._window_ns:
             _, old_k, old_rejected = self._window.popleft()
             self._window_ticks -= old_k

@@ -626,6 +626,7 @@ class _CrossCheckOut:
 
     def __init__(self, config: Config) -> None:
         self._check = CrossCheck(config.crosscheck) if config.crosscheck.enabled else None
+        self._rerun = config.rerun.sink != "off"  # off: the Rerun rows are not made (log_crosscheck drops them)
 
     def after_block(self, ticks: TickBatch, hold: bool, epoch_ns: int, mav: MavlinkOutput, rerun: RerunLogger) -> None:
         check = self._check
@@ -642,7 +643,7 @@ class _CrossCheckOut:
             _announce(mav, rerun, time.monotonic_ns(), Event(event.severity, event.text))
         for t_ns, difference_deg in out.reports:
             mav.send_tilt_diff(t_ns, epoch_ns, difference_deg)
-        if len(out) or taken is not None:  # the ATTITUDEs too, so that a replay of the .rrd redoes the cross-check
+        if self._rerun and (len(out) or taken is not None):  # the ATTITUDEs too: a replay of the .rrd redoes it
             with np.errstate(invalid="ignore"):
                 roll, pitch = mav_roll_pitch_rad(out.autopilot_tilt)
             rerun.log_crosscheck(out.t_ns, epoch_ns, np.degrees(roll), np.degrees(pitch), out.difference_deg, taken)

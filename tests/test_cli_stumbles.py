@@ -24,7 +24,7 @@ from tiltlink.drivers.sim import SimSensor
 
 from tiltlink.app.cli import build_parser, main
 from tiltlink.app.health import Health
-from tiltlink.app.run import _StatusLine
+from tiltlink.app.status_line import StatusLine
 from tiltlink.config import Config, SerialSettings, SimSettings, config_from_dict
 from tiltlink.core.pipeline import Pipeline
 from tiltlink.errors import DriverError
@@ -413,7 +413,7 @@ def test_the_status_line_shows_dashes_and_the_reason_while_no_tick_is_valid():
     pipeline = Pipeline(config, RATE_HZ)
     health = Health(config.mavlink, 0)
     term = _Terminal()
-    line = _StatusLine(term, None)
+    line = StatusLine(term, None)
     shown: list[str] = []
 
     def refresh(now_ns: int) -> str:

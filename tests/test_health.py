@@ -138,7 +138,7 @@ def test_the_dominant_reason_is_the_most_frequent_in_the_window_ties_to_the_firs
 
 
 def test_the_warning_and_the_status_line_name_the_dominant_reason(caplog):
-    from tiltlink.app.run import _StatusLine
+    from tiltlink.app.status_line import StatusLine
     from tiltlink.config import Config
     from tiltlink.core.pipeline import Pipeline
 
@@ -152,7 +152,7 @@ def test_the_warning_and_the_status_line_name_the_dominant_reason(caplog):
         events += health.update(ticks, i * S // 10)
     assert health.dominant_reason() == "moving"
     assert [e.text for e in events] == ["rejecting 63% (moving)"]
-    status = _StatusLine(None, None)  # not a terminal: a log line a minute, from the second one on
+    status = StatusLine(None, None)  # not a terminal: a log line a minute, from the second one on
     pipeline = Pipeline(Config(), 400.0)
     with caplog.at_level("INFO", logger="tiltlink.app.run"):
         status.update(0, pipeline, health)

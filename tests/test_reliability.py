@@ -285,10 +285,10 @@ def test_a_sensor_missing_at_start_is_waited_for_and_a_config_error_still_exits_
 
 
 def test_gap_bursts_are_counted_and_warned_once_per_burst():
-    from tiltlink.app.run import _GapLog, _lost_text
+    from tiltlink.app.sensor_link import GapLog, lost_text
     from tiltlink.samples import GAP_DEVICE_RESTART, GAP_LOST_FRAMES, Gap
 
-    log = _GapLog(burst_s=1.0)
+    log = GapLog(burst_s=1.0)
     s = 1_000_000_000
     events = [
         log.observe((Gap(10 * s, 3, GAP_LOST_FRAMES),)),
@@ -302,10 +302,10 @@ def test_gap_bursts_are_counted_and_warned_once_per_burst():
     ]
     assert (log.gaps, log.lost) == (4, 6)
     long = "serial port /dev/ttyACM0: no valid binary samples in 2.0 s (check the baud rate (230400), format)"
-    assert _lost_text(long) == "sensor lost: no valid binary samples in 2.0 s"
-    assert len(_lost_text("x" * 200)) == 50
+    assert lost_text(long) == "sensor lost: no valid binary samples in 2.0 s"
+    assert len(lost_text("x" * 200)) == 50
     missing = "serial port /dev/ttyACM0 does not exist (hint)"
-    assert _lost_text(missing) == "sensor lost: serial port ttyACM0 does not exist"
+    assert lost_text(missing) == "sensor lost: serial port ttyACM0 does not exist"
 
 
 # ----------------------------------------------------------------------------- MAVLink link faults

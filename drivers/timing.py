@@ -138,13 +138,13 @@ class ClockMap:
             carry_s = self._last_emitted_s + skew * (float(d[0]) - last_device_s) - float(pure_s[0])
             # The difference decays by slew x the time elapsed since the last sample handed out; once
             # it is below that at the block's earliest sample (after a fit has settled), nothing is left.
-            if abs(carry_s) - self.slew * (skew * (float(d.min()) - last_device_s)) > 0.0:
+            if abs(carry_s) - self.slew * (skew * (float(np.minimum.reduce(d)) - last_device_s)) > 0.0:
                 elapsed_s = skew * (d - last_device_s)
                 decay_s = np.maximum(abs(carry_s) - self.slew * elapsed_s, 0.0)
                 pure_s += (1.0 if carry_s > 0 else -1.0 if carry_s < 0 else 0.0) * decay_s  # np.sign's
         self._last_emitted_s = float(pure_s[-1])
         pure_s *= 1e9
-        t = np.round(pure_s, out=pure_s).astype(np.int64)
+        t = np.rint(pure_s, out=pure_s).astype(np.int64)  # np.round's half to even, without its wrapper
         t += self._host0_ns
         if self._steps.shape[0] < n:
             self._steps = np.arange(n, dtype=np.int64)

@@ -276,7 +276,7 @@ def test_process_ticks_takes_the_pipelines_tick_batch():
 def test_the_replays_cross_check_gives_the_streaming_result_on_every_tick_in_order():
     """tiltlink replay's ReplayCrossCheck (blocks of any size, all ATTITUDEs known): the live result, tick by tick."""
     from tiltlink.app.replay_crosscheck import ReplayCrossCheck
-    from tiltlink.core.pipeline import _empty_ticks
+    from tiltlink.core.ticks import empty_ticks
 
     tick_t, m, (ap_t, ap_roll, ap_pitch) = _streams(8.0, _departure(2.0, 5.0))
     keep = (ap_t < 3_000_000_000) | (ap_t > 4_000_000_000)  # a 1 s gap: stale (stale_s = 0.5 s)
@@ -284,7 +284,7 @@ def test_the_replays_cross_check_gives_the_streaming_result_on_every_tick_in_ord
     valid = np.ones(tick_t.size, bool)
     valid[100:130] = False
     live, _ = _run(tick_t, m, ap, valid)
-    base = _empty_ticks()
+    base = empty_ticks()
     k = tick_t.size
     ticks = dataclasses.replace(
         base,

@@ -8,7 +8,7 @@ import numpy as np
 
 from tiltlink.app.health import Health
 from tiltlink.config import MavlinkSettings
-from tiltlink.core.pipeline import _empty_ticks
+from tiltlink.core.ticks import empty_ticks
 from tiltlink.samples import TickBatch
 
 S = 1_000_000_000
@@ -16,7 +16,7 @@ S = 1_000_000_000
 
 def _ticks(valid: list[bool], reason: str = "norm_high") -> TickBatch:
     k = len(valid)
-    base = _empty_ticks()
+    base = empty_ticks()
     v = np.array(valid, dtype=bool)
     return TickBatch(
         **{

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tiltlink.core.pipeline import PipelineCounters
-from tiltlink.mavlink.output import MavlinkCounters
+from tiltlink.mavlink.connection import MavlinkCounters
 
 log = logging.getLogger("tiltlink.app.run")  # the name `tiltlink run` logs under, whichever of its modules logs
 

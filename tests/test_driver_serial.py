@@ -819,6 +819,8 @@ def _check_replug_run(run: dict, replugs: int) -> None:
     assert "Traceback" not in err
     assert player.replugs == replugs and player.cut_pieces > player.pieces // 2  # most writes end inside a line
     assert len(re.findall(r"sensor back", err)) >= replugs - 1, err[-3000:]
+    back_lines = [line for line in err.splitlines() if "sensor back" in line]
+    assert all("sensor back: serial " in line for line in back_lines), back_lines[:4]  # one line each, naming it
     error_deg, t_ms = run["error_deg"], run["t_ms"]
     assert len(t_ms) >= replugs * 10  # ATTITUDE from every session
     assert np.max(error_deg) < 0.5  # no ATTITUDE from a cut line's tail (or from one sample at a start)

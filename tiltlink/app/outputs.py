@@ -19,12 +19,13 @@ from tiltlink.samples import SampleBlock, TickBatch
 log = logging.getLogger("tiltlink.app.run")  # the name `tiltlink run` logs under, whichever of its modules logs
 
 
-def announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event, lost: str | None = None) -> None:
-    """Logs, sends (STATUSTEXT) and records an event; ``lost``: the full reason for the log ("sensor lost: ...")."""
+def announce(mav: MavlinkOutput, rerun: RerunLogger, now_ns: int, event: Event, log_text: str | None = None) -> None:
+    """Logs, sends (STATUSTEXT) and records an event; ``log_text``: a fuller text for the log (it has room for a
+    path or a device's description; STATUSTEXT has 50 characters)."""
     level = {"critical": logging.CRITICAL, "error": logging.ERROR, "warning": logging.WARNING}.get(
         event.severity, logging.INFO
     )
-    log.log(level, "%s", event.text if lost is None else f"sensor lost: {lost}")  # the log has room for the path
+    log.log(level, "%s", event.text if log_text is None else log_text)
     mav.send_statustext(event.severity, event.text)
     rerun.event(
         now_ns, "warning" if level == logging.WARNING else ("error" if level > logging.WARNING else "info"), event.text

@@ -117,7 +117,9 @@ def run(
                     if down_reason is None and sensor.error is not None:
                         down_reason = sensor.error
                         summary.sensor_lost += 1
-                        announce(mav, rerun, now, Event("critical", lost_text(down_reason)), down_reason)
+                        announce(
+                            mav, rerun, now, Event("critical", lost_text(down_reason)), f"sensor lost: {down_reason}"
+                        )
                     _poll(mav, services)
                     continue
                 # Connected (again): a fresh pipeline, settled on its first sample, on the same time_boot epoch.
@@ -160,8 +162,7 @@ def run(
                     services.reconnected(pipeline, health)
                 if down_reason is not None:
                     down_reason = None
-                    announce(mav, rerun, now, Event("notice", "sensor back"))
-                    log.info("sensor back: %s", driver.describe())
+                    announce(mav, rerun, now, Event("notice", "sensor back"), f"sensor back: {driver.describe()}")
             if driver.exhausted:
                 break
             try:

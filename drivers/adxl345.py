@@ -98,3 +98,24 @@ class Adxl345Sensor(FifoChipDriver):
 
     def _standby(self) -> None:
         self._bus.write_byte_data(self.address, POWER_CTL, 0x00)
+
+
+__all__ = [
+    "BW_RATE",
+    "DATAX0",
+    "DATA_FORMAT",
+    "DEVID",
+    "DEVID_ADXL345",
+    "FIFO_CTL",
+    "FIFO_STATUS",
+    "FIFO_STREAM",
+    "FULL_RES",
+    "INT_ENABLE",
+    "INT_SOURCE",
+    "LEVELS_PER_TRANSFER",
+    "LSB_PER_G",
+    "MEASURE",
+    "POWER_CTL",
+    "WATERMARK",
+    "Adxl345Sensor",
+]

@@ -22,3 +22,8 @@ def decimal_rows(raw: bytes, width: int) -> np.ndarray | None:
     if lib.tl_parse_decimal_lines(raw, len(raw), width, ffi.from_buffer("double[]", values), rows) != rows:
         return None
     return values
+
+
+__all__ = [
+    "decimal_rows",
+]

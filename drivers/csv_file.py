@@ -335,3 +335,13 @@ def _median(values: np.ndarray) -> float:
     ordered = np.sort(values)
     half = len(ordered) // 2
     return float(ordered[half]) if len(ordered) % 2 else float((ordered[half - 1] + ordered[half]) / 2)
+
+
+__all__ = [
+    "CHUNK_CHARS",
+    "GYRO",
+    "REALTIME_CHUNK_CHARS",
+    "REQUIRED",
+    "TIME_LIMIT_S",
+    "CsvSensor",
+]

@@ -292,3 +292,15 @@ class FifoChipDriver(Driver):
 
     def _standby(self) -> None:
         raise NotImplementedError
+
+
+__all__ = [
+    "FIFO_FILL",
+    "KNOWN_CHIPS",
+    "POLL_MARGIN_S",
+    "FifoChipDriver",
+    "bus_error",
+    "check_chip",
+    "identify",
+    "open_bus",
+]

@@ -348,3 +348,8 @@ class IioSensor(Driver):
             gaps=gaps,
             gyro_rad_s=gyro,
         )
+
+
+__all__ = [
+    "IioSensor",
+]

@@ -153,3 +153,19 @@ def select_device(root: str | Path, want: str) -> tuple[Path, str]:
             return path, name
     listing = ", ".join(f"{name} ({path.name})" for path, name in devices)
     raise DriverError(f"[sensor.iio] device {want!r}: no such IIO accelerometer; found: {listing}")
+
+
+__all__ = [
+    "AXES",
+    "GYRO_CHANNELS",
+    "ScanElement",
+    "channel_number",
+    "device_rate",
+    "has_gyro",
+    "layout",
+    "list_devices",
+    "number_or",
+    "read_number",
+    "read_text",
+    "select_device",
+]

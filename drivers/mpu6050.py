@@ -144,3 +144,29 @@ class Mpu6050Sensor(FifoChipDriver):
     def _standby(self) -> None:
         self._bus.write_byte_data(self.address, USER_CTRL, 0x00)
         self._bus.write_byte_data(self.address, PWR_MGMT_1, 0x40)  # SLEEP
+
+
+__all__ = [
+    "ACCEL_CONFIG",
+    "CONFIG",
+    "DLPF_CFG",
+    "FIFO_BYTES",
+    "FIFO_COUNTH",
+    "FIFO_EN",
+    "FIFO_EN_ACCEL",
+    "FIFO_EN_GYRO",
+    "FIFO_EN_TEMP",
+    "FIFO_OFLOW",
+    "FIFO_R_W",
+    "FS_SEL",
+    "GYRO_CONFIG",
+    "GYRO_LSB_PER_DEG_S",
+    "INT_ENABLE",
+    "INT_STATUS",
+    "PWR_MGMT_1",
+    "SMPLRT_DIV",
+    "USER_CTRL",
+    "WHO_AM_I",
+    "WHO_AM_I_MPU6050",
+    "Mpu6050Sensor",
+]

@@ -119,10 +119,13 @@ def test_dependencies_point_inward():
 
 
 def test_no_module_imports_another_modules_private_names():
-    """A name with a leading underscore is its module's own: no runtime module imports one from another."""
+    """A name with a leading underscore is its module's own: no runtime module or script imports one."""
     import ast
 
-    for name, text in _runtime_modules():
+    scripts = [
+        (str(p.relative_to(ROOT)), p.read_text(encoding="utf-8")) for p in sorted((ROOT / "scripts").rglob("*.py"))
+    ]
+    for name, text in _runtime_modules() + scripts:
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("tiltlink"):
                 private = [a.name for a in node.names if a.name.startswith("_") and not a.name.endswith("__")]

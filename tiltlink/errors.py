@@ -19,3 +19,12 @@ class DriverError(TiltlinkError):
 
 class OutputError(TiltlinkError):
     """An output (MAVLink link, Rerun sink) cannot be opened."""
+
+
+__all__ = [
+    "ConfigError",
+    "DriverError",
+    "InputError",
+    "OutputError",
+    "TiltlinkError",
+]

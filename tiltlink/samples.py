@@ -168,3 +168,27 @@ class BlockResult:
     accel_tilt_g: np.ndarray  # (N, 3) normalised, mounted, before the low-pass
     filtered_tilt_g: np.ndarray  # (N, 3) after the low-pass
     ticks: TickBatch
+
+
+__all__ = [
+    "GAP_CLOCK_JUMP",
+    "GAP_DEVICE_RESTART",
+    "GAP_FIFO_OVERRUN",
+    "GAP_LOST_FRAMES",
+    "REASONS",
+    "REASON_ACCEL_UNTRUSTED",
+    "REASON_AIRBORNE",
+    "REASON_CLIPPED",
+    "REASON_GYRO_SATURATED",
+    "REASON_MOVING",
+    "REASON_NONFINITE",
+    "REASON_NORM_HIGH",
+    "REASON_NORM_LOW",
+    "REASON_NOT_CONVERGED",
+    "REASON_STARTING",
+    "REASON_VALID",
+    "BlockResult",
+    "Gap",
+    "SampleBlock",
+    "TickBatch",
+]

@@ -92,3 +92,9 @@ class Health:
             events.append(Event("notice", "valid tilt again"))
         self._critical = critical
         return events
+
+
+__all__ = [
+    "Event",
+    "Health",
+]

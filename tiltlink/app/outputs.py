@@ -98,3 +98,10 @@ class CrossCheckOut:
             with np.errstate(invalid="ignore"):
                 roll, pitch = mav_roll_pitch_rad(out.autopilot_tilt)
             rerun.log_crosscheck(out.t_ns, epoch_ns, np.degrees(roll), np.degrees(pitch), out.difference_deg, taken)
+
+
+__all__ = [
+    "CrossCheckOut",
+    "VibrationOut",
+    "announce",
+]

@@ -95,3 +95,10 @@ def log_summary(summary: RunSummary, mc: MavlinkCounters, queue_blocks: int) -> 
             "MAVLink signing: %d received message(s) ignored in all (unsigned, another key or replayed)",
             mc.signature_rejected,
         )
+
+
+__all__ = [
+    "RunSummary",
+    "log_summary",
+    "merge_counters",
+]

@@ -70,3 +70,8 @@ class SystemdNotifier:
 
     def close(self) -> None:
         self._sock.close()
+
+
+__all__ = [
+    "SystemdNotifier",
+]

@@ -162,3 +162,10 @@ def lost_text(reason: str) -> str:
     last = parts[-1]  # too long even alone: keep its start and its end ("... does not exist")
     head = room // 2
     return "sensor lost: " + last[:head] + "~" + last[len(last) - (room - head - 1) :]
+
+
+__all__ = [
+    "GapLog",
+    "SensorLink",
+    "lost_text",
+]

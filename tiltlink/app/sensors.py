@@ -170,3 +170,11 @@ def format_report(found: list[Found]) -> str:
             lines.extend(f"      {line}" for line in item.config.splitlines())
         lines.append("")
     return "\n".join(lines)
+
+
+__all__ = [
+    "PROBE_ADDRESSES",
+    "Found",
+    "discover",
+    "format_report",
+]

@@ -119,3 +119,8 @@ class Services:
         for outcome in (roll, pitch):  # the protocol: a changed parameter is announced to every GCS
             self._mav.send_param(outcome.index)
         return cmd.MAV_RESULT_ACCEPTED
+
+
+__all__ = [
+    "Services",
+]

@@ -76,3 +76,8 @@ class StatusLine:
         if self._stream is not None and self._shown:
             self._stream.write("\n")
             self._stream.flush()
+
+
+__all__ = [
+    "StatusLine",
+]

@@ -231,3 +231,13 @@ class SensorWatch:
         if resumed and out is not block:
             held = len(block) - len(out)  # stuck samples, and good ones before them in the same block (rare)
         return WatchStep(out, tuple(events), resumed, self.stuck, self.down, held)
+
+
+__all__ = [
+    "RateMonitor",
+    "RateVerdict",
+    "SensorWatch",
+    "StuckDetector",
+    "WatchStep",
+    "slice_block",
+]

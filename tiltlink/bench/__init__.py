@@ -26,3 +26,5 @@ read-to-MAVLink latency from the run's ``--latency-out`` probe); the filter desi
 
 matplotlib (Agg) and ahrs are imported here only, lazily: they are the ``bench`` extra.
 """
+
+__all__: list[str] = []

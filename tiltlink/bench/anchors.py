@@ -163,3 +163,18 @@ def cost_per_sample(trial: BroadTrial, anchors: list[Anchor], repeats: int = 5) 
     for anchor in anchors:
         rows.append((anchor.name, median_us_per_sample(lambda _, a=anchor: a.run(trial), len(trial.moving), repeats)))
     return rows
+
+
+__all__ = [
+    "ANCHORS",
+    "COMPLEMENTARY_TAU_S",
+    "MADGWICK_BETA",
+    "Anchor",
+    "available",
+    "cost_per_sample",
+    "median_us_per_sample",
+    "run_complementary",
+    "run_fusion",
+    "run_madgwick",
+    "run_vqf",
+]

@@ -245,3 +245,27 @@ def score_moving(trial: BroadTrial, run: TrialRun) -> MovingScore:
         valid_share=float(np.mean(valid[converged])) if converged.any() else float("nan"),
         first_valid_s=float(i[first] / trial.sample_rate_hz) if first < len(valid) else float("nan"),
     )
+
+
+__all__ = [
+    "FAR_OFF_DEG",
+    "SCRIPT_CUTOFF_HZ",
+    "SCRIPT_GATE",
+    "SCRIPT_ORDER",
+    "STANDARD_GRAVITY_MS2",
+    "BroadTrial",
+    "MovingScore",
+    "PhaseScore",
+    "Scored",
+    "TrialRun",
+    "angle_deg",
+    "at_ticks",
+    "broad_config",
+    "pool",
+    "read_broad",
+    "run_pipeline",
+    "run_script",
+    "score",
+    "score_moving",
+    "up_from_quat_wxyz",
+]

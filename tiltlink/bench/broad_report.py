@@ -369,3 +369,34 @@ def bench_broad(
         print_summary(report, stream)
         stream.write(f"\nwrote {out / 'report.md'}\n")
     return report
+
+
+__all__ = [
+    "COST_REPEATS",
+    "COST_SAMPLES",
+    "FUSED",
+    "GATE_SWEEP_DEG",
+    "HALF_A",
+    "HALF_B",
+    "QUICK_COST",
+    "SCRIPT_SWEEP",
+    "SECTION",
+    "TARGET_FUSED_RMSE_DEG",
+    "TARGET_MOVING_FAR_OFF",
+    "TARGET_MOVING_RMSE_DEG",
+    "TARGET_MOVING_VALID",
+    "TARGET_REST_RMSE_DEG",
+    "TARGET_REST_VALID",
+    "BroadReport",
+    "TrialResult",
+    "bench_broad",
+    "broad_files",
+    "fused_rows",
+    "fused_targets",
+    "groups",
+    "print_summary",
+    "render_section",
+    "run_broad",
+    "targets",
+    "write_section",
+]

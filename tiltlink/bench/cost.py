@@ -271,3 +271,18 @@ def _percentiles(x: np.ndarray) -> dict[str, float]:
         return {k: float("nan") for k in ("p50", "p95", "p99", "max")}
     p50, p95, p99 = np.percentile(x, [50, 95, 99])
     return {"p50": float(p50), "p95": float(p95), "p99": float(p99), "max": float(x.max())}
+
+
+__all__ = [
+    "ReplayCost",
+    "StageCost",
+    "StreamCost",
+    "default_loop",
+    "measure_replay",
+    "measure_stages",
+    "measure_stream",
+    "process_cpu_s",
+    "process_cpu_ticks_s",
+    "udp_reader",
+    "write_stream_config",
+]

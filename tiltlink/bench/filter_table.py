@@ -42,3 +42,13 @@ def filter_table(sample_rate_hz: float) -> list[FilterRow]:
                 att = {f: float(-20 * np.log10(max(abs(x), 1e-300))) for f, x in zip(freqs, h)}
             rows.append(FilterRow(order, cutoff, 1e3 * delay, att, {r: r * delay for r in LAG_AT_DEG_S}))
     return rows
+
+
+__all__ = [
+    "ATTENUATION_AT_HZ",
+    "FILTER_CUTOFFS_HZ",
+    "FILTER_ORDERS",
+    "LAG_AT_DEG_S",
+    "FilterRow",
+    "filter_table",
+]

@@ -108,3 +108,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+__all__ = [
+    "COUNTS_PER_G",
+    "GATE",
+    "SYNC",
+    "TICK_HZ",
+    "main",
+    "parse_ascii",
+    "parse_binary",
+]

@@ -108,3 +108,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+__all__ = [
+    "COUNTS_PER_G",
+    "ROCK_DEG",
+    "ROCK_HZ",
+    "burst_bytes",
+    "counts_at",
+    "feed",
+    "gyro_counts_at",
+    "main",
+    "stream_bytes",
+]

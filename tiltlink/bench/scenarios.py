@@ -401,3 +401,20 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         cross = np.linalg.norm(np.cross(a, b), axis=1)
         dot = np.sum(a * b, axis=1)
         return np.degrees(np.arctan2(cross, dot))
+
+
+__all__ = [
+    "ADAPTIVE",
+    "CONFIGURATIONS",
+    "ESTIMATORS",
+    "FALSE_ACCEPT_DEG",
+    "FIXED",
+    "VIBRATION_HIGHPASS_HZ",
+    "ConfigScored",
+    "Scenario",
+    "ScenarioResult",
+    "Scored",
+    "angle_deg",
+    "run_scenario",
+    "scenarios",
+]

@@ -90,3 +90,10 @@ def fit_gyro_bias(
                 "a turn, not a bias; keep it still"
             )
     return GyroBiasResult(bias, uncertainty, gyro_std, accel_std, n, duration_s, tuple(refusals))
+
+
+__all__ = [
+    "GyroBiasLimits",
+    "GyroBiasResult",
+    "fit_gyro_bias",
+]

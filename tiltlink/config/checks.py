@@ -144,3 +144,19 @@ def check_backoff(key: str, min_s: float, max_s: float) -> None:
     """A reconnect backoff: reconnect_min_s in (0, 60], reconnect_max_s in [reconnect_min_s, 60]."""
     check_in(f"{key}.reconnect_min_s", min_s, 0.01, 60, "s")
     check(min_s <= max_s <= 60, f"{key}.reconnect_max_s", max_s, "must be in [reconnect_min_s, 60] s")
+
+
+__all__ = [
+    "CONNECT_SCHEMES",
+    "MAX_TEXT_CHARS",
+    "check",
+    "check_all_in",
+    "check_backoff",
+    "check_connect",
+    "check_connect_target",
+    "check_host",
+    "check_in",
+    "check_regular_file",
+    "check_text",
+    "shown",
+]

@@ -147,3 +147,10 @@ def load_config(path: str | Path | None) -> Config:
         return config_from_dict(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+__all__ = [
+    "MAX_NESTING",
+    "config_from_dict",
+    "load_config",
+]

@@ -107,3 +107,10 @@ class CrosscheckSettings:
         check(0 < self.stale_s <= 60, f"{key}.stale_s", self.stale_s, "must be in (0, 60] s")
         check(1 <= self.report_hz <= 5, f"{key}.report_hz", self.report_hz, "must be in [1, 5] Hz")
         check(0 <= self.min_interval_s <= 3600, f"{key}.min_interval_s", self.min_interval_s, "must be in [0, 3600] s")
+
+
+__all__ = [
+    "CrosscheckSettings",
+    "MavlinkSettings",
+    "RerunSettings",
+]

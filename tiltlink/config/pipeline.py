@@ -281,3 +281,19 @@ class ValiditySettings:
             "must be in [0.05, 10] s",
         )
         check(0 < self.motion_max_deg <= 90, f"{key}.motion_max_deg", self.motion_max_deg, "must be in (0, 90] degrees")
+
+
+__all__ = [
+    "CHIP_TEMP_RANGE_C",
+    "MIN_GAIN_SCALE",
+    "MOUNT_LETTERS",
+    "CalibrationSettings",
+    "FilterSettings",
+    "GyroSettings",
+    "Matrix3",
+    "MountSettings",
+    "OutputSettings",
+    "RatesSettings",
+    "ValiditySettings",
+    "mount_matrix",
+]

@@ -381,3 +381,15 @@ class SensorSettings:
         self.iio.validate(f"{key}.iio")
         self.adxl345.validate(f"{key}.adxl345")
         self.mpu6050.validate(f"{key}.mpu6050")
+
+
+__all__ = [
+    "DRIVERS",
+    "Adxl345Settings",
+    "CsvSettings",
+    "IioSettings",
+    "Mpu6050Settings",
+    "SensorSettings",
+    "SerialSettings",
+    "SimSettings",
+]

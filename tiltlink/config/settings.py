@@ -103,3 +103,9 @@ def replace(config: Config, **sections: dict[str, Any]) -> Config:
     new = dataclasses.replace(config, **changes)
     new.validate()
     return new
+
+
+__all__ = [
+    "Config",
+    "replace",
+]

@@ -37,3 +37,9 @@ def write_text_atomically(path: Path, text: str) -> None:
     finally:
         if partial.exists():
             partial.unlink()
+
+
+__all__ = [
+    "updated_toml",
+    "write_text_atomically",
+]

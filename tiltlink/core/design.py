@@ -277,3 +277,17 @@ def sosfilt_zi(sos: np.ndarray) -> np.ndarray:
         zi[section, ...] = scale * lfilter_zi(b, a)
         scale *= np.sum(b) / np.sum(a)
     return zi
+
+
+__all__ = [
+    "IDENTITY_SECTION",
+    "butter_lowpass_sos",
+    "butterworth_sos",
+    "first_order_alpha",
+    "group_delay_dc_s",
+    "group_delay_dc_sos_s",
+    "lfilter_zi",
+    "longest_delay_s",
+    "notch_sos",
+    "sosfilt_zi",
+]

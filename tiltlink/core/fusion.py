@@ -93,3 +93,9 @@ class GyroFusion:
             ffi.from_buffer("int8_t[]", code),
         )
         return up, rates, code == lib.TL_VALID, _REASON_OF_CODE[code]
+
+
+__all__ = [
+    "GyroFusion",
+    "kernel_settings",
+]

@@ -369,3 +369,9 @@ def _cascade_settings(sos: np.ndarray) -> object:
         zi = np.ascontiguousarray(sosfilt_zi(sos))
         ffi.memmove(settings.zi_unit, zi, zi.nbytes)
     return settings
+
+
+__all__ = [
+    "Pipeline",
+    "PipelineCounters",
+]

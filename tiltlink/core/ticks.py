@@ -65,3 +65,10 @@ def empty_ticks() -> TickBatch:
         valid=np.zeros(0, dtype=bool),
         reason=np.zeros(0, dtype=object),
     )
+
+
+__all__ = [
+    "REASON_OF_CODE",
+    "empty_ticks",
+    "tick_batch",
+]

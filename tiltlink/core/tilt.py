@@ -220,3 +220,21 @@ def predict_forward(
         lag,
     )
     return rows.reshape(m.shape)
+
+
+__all__ = [
+    "calibrate",
+    "calibration_struct",
+    "gravity_from_roll_pitch",
+    "mav_roll_pitch_rad",
+    "mount_rotation",
+    "norm",
+    "normalise",
+    "normalise_matrix",
+    "predict_forward",
+    "seed_angles_deg",
+    "tilt_to_frd",
+    "to_tilt_frame",
+    "validity_reason",
+    "zero_yaw_quaternion",
+]

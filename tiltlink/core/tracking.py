@@ -207,3 +207,9 @@ class FilterTracking:
     def _chain_delay_s(self) -> float:
         """Group delay at DC of notches + low-pass in use, s."""
         return group_delay_dc_sos_s(np.vstack([self.lowpass_sos, self.notch_sos]), self.sample_rate_hz)
+
+
+__all__ = [
+    "FilterTracking",
+    "filter_structure",
+]

@@ -169,3 +169,15 @@ class VibrationReport:
     clip_total: int  # samples with any axis clipped, since start (MAVLink VIBRATION clipping_0)
     cutoff_hz: float  # the low-pass cutoff in use
     delay_s: float  # the filter chain's group delay at DC in use
+
+
+__all__ = [
+    "STANDARD_GRAVITY_M_S2",
+    "VIBE_FLOOR_HZ",
+    "VIBE_SMOOTH_HZ",
+    "Frames",
+    "PeakTracker",
+    "VibrationReport",
+    "alias_hz",
+    "periodic_hann",
+]

@@ -69,3 +69,9 @@ def live_align(config: Config, connect: str | None, seconds: float, limits: FitL
     return cal.fit_align(
         np.concatenate(pairs_m), np.concatenate(pairs_a), mount.trim_roll_deg, mount.trim_pitch_deg, limits=limits
     )
+
+
+__all__ = [
+    "ALIGN_READ_S",
+    "live_align",
+]

@@ -63,3 +63,10 @@ def write_recording(path: Path, header: list[str], rows: Iterable[list[Any]]) ->
             writer.writerows(rows)
     except OSError as exc:
         raise InputError(f"{path}: cannot write the recording: {exc.strerror}") from exc
+
+
+__all__ = [
+    "LiveReader",
+    "progress_bar",
+    "write_recording",
+]

@@ -117,3 +117,10 @@ def command(
         lambda config_path: write_config(config_path, result, keep_delta_u=args.keep_delta_u, source=source),
     )
     return 0
+
+
+__all__ = [
+    "METHODS",
+    "add_arguments",
+    "command",
+]

@@ -87,3 +87,9 @@ def read_input(path: Path, method: str) -> CalibrationData:
         else None,
         col("time_s"),
     )
+
+
+__all__ = [
+    "CalibrationData",
+    "read_input",
+]

@@ -67,3 +67,8 @@ def fit(method: str, data: CalibrationData, config: Config, args: argparse.Names
     else:  # pragma: no cover - argparse restricts the choices
         raise ConfigError(f"unknown method {method!r}")
     return result
+
+
+__all__ = [
+    "fit",
+]

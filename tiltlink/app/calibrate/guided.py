@@ -253,3 +253,10 @@ class GuidedSession:
 
     def _progress(self, fraction: float, extra: str = "") -> None:
         self._say(f"{progress_bar(fraction)} {extra}")
+
+
+__all__ = [
+    "GuidedSession",
+    "Step",
+    "plan",
+]

@@ -107,3 +107,8 @@ def _gyro_of(block: SampleBlock, driver: Any) -> np.ndarray:
             "(an accelerometer alone, or its gyro is off in the config); nothing written"
         )
     return block.gyro_rad_s
+
+
+__all__ = [
+    "gyro_command",
+]

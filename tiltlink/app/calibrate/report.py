@@ -55,3 +55,9 @@ def _with_verdict(lines: list[str], refusals: Sequence[str]) -> str:
     """The report's lines, then the verdict: accepted, or REFUSED with each reason."""
     verdict = ["  verdict: REFUSED", *(f"    - {r}" for r in refusals)] if refusals else ["  verdict: accepted"]
     return "\n".join([*lines, *verdict]) + "\n"
+
+
+__all__ = [
+    "format_gyro_report",
+    "format_report",
+]

@@ -193,3 +193,13 @@ def _check_and_write(path: Path, doc: Any) -> Path:
     except OSError as exc:
         raise ConfigError(f"{path}: cannot write: {exc.strerror}") from exc
     return backup
+
+
+__all__ = [
+    "fitted_comment",
+    "refuse_or_write",
+    "updates_for",
+    "utc_stamp",
+    "write_config",
+    "write_gyro_config",
+]

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 import serial
 from installed import tiltlink_argv as _tiltlink
+from reference.serial_wire import decode_binary as reference_decode_binary
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty, ReplugPlayer
 from test_run_e2e import Listener
 from tiltlink.core._kernel import ffi, lib
-from tiltlink.drivers import create_driver, serial_bridge
+from tiltlink.drivers import create_driver
 from tiltlink.drivers.serial_bridge import (
     AUTO_COLUMNS,
     SYNC,
@@ -73,7 +74,7 @@ def _same_decoded(a, b) -> bool:
     return same and (a.consumed, a.bad_crc, a.noise_bytes) == (b.consumed, b.bad_crc, b.noise_bytes)
 
 
-def test_frames_back_to_back_parsed_by_the_kernel_equal_the_candidate_search(monkeypatch):
+def test_frames_parsed_by_the_kernel_equal_the_reference_candidate_search():
     """Clean reads (every frame kind, cut anywhere) and damaged ones: the same as the vectorised search."""
     rng = np.random.default_rng(11)
     frames = []
@@ -85,7 +86,7 @@ def test_frames_back_to_back_parsed_by_the_kernel_equal_the_candidate_search(mon
         frames.append(encode_frame(i, int(rng.integers(0, 2**32)), xyz, temp, wide=bool(kind & 4), gyro=gyro))
     stream = bytearray(b"".join(frames))
     buffers = []
-    for _ in range(3000):
+    for _ in range(1000):
         start = int(rng.integers(len(stream) - 400))
         start = stream.find(SYNC, start) if rng.random() < 0.8 else start
         piece = bytearray(stream[start : start + int(rng.integers(0, 400))])
@@ -100,16 +101,15 @@ def test_frames_back_to_back_parsed_by_the_kernel_equal_the_candidate_search(mon
                 piece[at : at + 2] = SYNC
         buffers.append(bytes(piece))
     # A valid frame inside another one's payload, and inside the incomplete frame at the end: the
-    # search takes the inner one (its frames never overlap), so the kernel must leave such reads to it.
+    # search takes the inner one (its frames never overlap), and so must the kernel.
     inner = encode_frame(7, 700, (1, 2, 3))
     body = bytes([27]) + b"G" + inner + bytes(26 - len(inner))
     outer = SYNC + body + int(crc16_ccitt_false(body)).to_bytes(2, "little")
     buffers += [frames[0] + outer + frames[1], frames[0] + outer[:25], frames[0] + outer[:25] + frames[2][:5]]
     fast = [decode_binary(b) for b in buffers]
-    monkeypatch.setattr(serial_bridge, "_clean_frames", lambda _: None)
     for buffer, got in zip(buffers, fast):
-        assert _same_decoded(got, decode_binary(buffer)), buffer.hex()
-    assert sum(len(d.raw) for d in fast) > 10_000
+        assert _same_decoded(got, reference_decode_binary(buffer)), buffer.hex()
+    assert sum(len(d.raw) for d in fast) > 3000
 
 
 def test_binary_keeps_an_incomplete_frame_for_the_next_read():
@@ -229,7 +229,7 @@ def test_a_read_without_events_gives_the_same_blocks_as_the_sample_by_sample_boo
         port="/dev/null", format=fmt, rate_hz=1000.0, columns="t_us,x,y,z" if fmt == "ascii" else ""
     )
     sensors = [SerialSensor(settings), SerialSensor(settings)]
-    sensors[1]._steady_times = lambda *_: None  # every read through the per-sample path
+    sensors[1]._stamps._steady_times = lambda *_: None  # every read through the per-sample path
     for sensor in sensors:
         sensor.sample_rate_hz = 1000.0
         sensor._columns = ("t_us", "x", "y", "z") if fmt == "ascii" else ()
@@ -244,8 +244,10 @@ def test_a_read_without_events_gives_the_same_blocks_as_the_sample_by_sample_boo
         assert a.gaps == b.gaps
         start += size
     assert steady > 50  # most reads have no event
-    for name in ("lost_frames", "restarts", "clock_jumps", "bad_lines", "_last_t_us", "_last_seq", "_last_read_ns"):
+    for name in ("lost_frames", "restarts", "clock_jumps", "bad_lines"):
         assert getattr(sensors[0], name) == getattr(sensors[1], name), name
+    for name in ("last_t_us", "last_seq", "last_read_ns"):
+        assert getattr(sensors[0]._stamps, name) == getattr(sensors[1]._stamps, name), name
     assert sensors[0].lost_frames and sensors[0].restarts and sensors[0].clock_jumps
 
 

@@ -12,31 +12,104 @@
 
 /* ================================================================ decimal text (the CSV and serial ascii drivers) */
 
-#define TL_FIELD_CHARS 400 /* a longer field is left to the caller's general path */
+#define TL_FIELD_CHARS 400 /* the CSV form: a longer field is left to the caller's general path */
 #define TL_EXACT_DOUBLE_ARITHMETIC (FLT_EVAL_METHOD == 0) /* no x87 extended precision: a division rounds once */
+#define TL_EXPONENT_CAP INT64_C(1000000000000) /* |exponent| beyond it: 0 or inf all the same (no overflow) */
 
 static const double TL_POW10[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,  1e8,  1e9,  1e10, 1e11,
                                     1e12, 1e13, 1e14, 1e15, 1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22};
 
-/** @brief The double nearest digits[0..n) * 10^-fraction (digits: ASCII '0'-'9' and at most one '.'), by strtod.
+/** @brief The double nearest digits[0..n) * 10^(exponent - fraction), exactly as Python's float() of the text.
  *
- * strtod is correctly rounded (glibc); the text has an exponent instead of the '.', so the locale's
- * decimal point plays no part.
+ * digits: ASCII '0'-'9' and at most one '.'; fraction: the digits after the '.'; mantissa: their
+ * value when it fits 19 significant digits, else UINT64_MAX. Clinger's fast path (M <= 2^53 and
+ * 10^k, k <= 22, are exact doubles, so one rounded product or quotient is nearest), else strtod
+ * (correctly rounded, glibc) of the digits with an exponent and no '.': the locale plays no part.
  */
-static double decimal_value_strtod(const char *digits, int64_t n, int64_t fraction) {
-    char text[TL_FIELD_CHARS + 8];
+static double decimal_value(const char *digits, int64_t n, int64_t fraction, int64_t exponent, uint64_t mantissa) {
+    int64_t power = exponent - fraction;
+    if (TL_EXACT_DOUBLE_ARITHMETIC && mantissa <= (UINT64_C(1) << 53)) {
+        if (power <= 0 && power >= -22) return (double)mantissa / TL_POW10[-power];
+        if (power > 0 && power <= 22) return (double)mantissa * TL_POW10[power];
+    }
+    char stack[TL_FIELD_CHARS + 32];
+    char *text = n + 32 <= (int64_t)sizeof stack ? stack : malloc((size_t)n + 32);
+    if (text == NULL) return NAN; /* out of memory for a field of megabytes: not a number */
     int64_t m = 0;
     for (int64_t k = 0; k < n; k++)
         if (digits[k] != '.') text[m++] = digits[k];
-    snprintf(text + m, sizeof text - (size_t)m, "e-%d", (int)fraction);
-    return strtod(text, NULL);
+    snprintf(text + m, 32, "e%" PRId64, power);
+    double value = strtod(text, NULL);
+    if (text != stack) free(text);
+    return value;
+}
+
+static int lower_equal(const char *buf, int64_t end, int64_t i, const char *word) {
+    for (; *word; word++, i++)
+        if (i >= end || (buf[i] | 0x20) != *word) return 0;
+    return 1;
+}
+
+/** @brief One number at buf[i..end): its value in *value and the index after it, or -1 when there is none.
+ *
+ * An optional sign, then digits with at most one '.' and at least one digit ("5.", ".5"). The CSV form
+ * (general = 0) ends there and is at most TL_FIELD_CHARS long; the serial ascii form (general = 1,
+ * drivers/PROTOCOL.md) also takes an exponent ("1.2e-3") and nan, inf, infinity in any case.
+ */
+static int64_t scan_number(const char *buf, int64_t i, int64_t end, int general, double *value) {
+    int negative = 0;
+    if (i < end && (buf[i] == '-' || buf[i] == '+')) negative = buf[i++] == '-';
+    if (general && i < end && ((buf[i] | 0x20) == 'n' || (buf[i] | 0x20) == 'i')) {
+        int64_t after = -1;
+        if (lower_equal(buf, end, i, "nan")) {
+            *value = negative ? -NAN : NAN;
+            after = i + 3;
+        } else if (lower_equal(buf, end, i, "inf")) {
+            *value = negative ? -INFINITY : INFINITY;
+            after = lower_equal(buf, end, i, "infinity") ? i + 8 : i + 3;
+        }
+        return after;
+    }
+    int64_t start = i, dot = -1;
+    uint64_t mantissa = 0;
+    int significant = 0; /* digits from the first non-zero one, counted up to 19 */
+    for (; i < end; i++) {
+        unsigned digit = (unsigned char)buf[i] - '0';
+        if (digit <= 9) {
+            if (significant < 19) {
+                mantissa = 10 * mantissa + digit;
+                significant += mantissa != 0;
+            } else {
+                mantissa = UINT64_MAX; /* a 20th digit: more than a 64-bit word holds, so not the fast path */
+            }
+        } else if (buf[i] == '.' && dot < 0) {
+            dot = i;
+        } else {
+            break;
+        }
+    }
+    int64_t n = i - start, exponent = 0;
+    if (n == (dot >= 0) || (!general && n > TL_FIELD_CHARS)) return -1; /* no digit, or too long */
+    if (general && i < end && (buf[i] | 0x20) == 'e') {
+        int64_t k = i + 1;
+        int exponent_negative = 0;
+        if (k < end && (buf[k] == '-' || buf[k] == '+')) exponent_negative = buf[k++] == '-';
+        int64_t first = k;
+        for (; k < end && (unsigned)((unsigned char)buf[k] - '0') <= 9; k++)
+            if (exponent < TL_EXPONENT_CAP) exponent = 10 * exponent + (buf[k] - '0');
+        if (k == first) return -1; /* "1e": an exponent without digits is not a number */
+        if (exponent_negative) exponent = -exponent;
+        i = k;
+    }
+    double magnitude = decimal_value(buf + start, n, dot >= 0 ? start + n - dot - 1 : 0, exponent, mantissa);
+    *value = negative ? -magnitude : magnitude;
+    return i;
 }
 
 /** @brief Lines of `columns` comma-separated decimals into values, row-major: each exactly Python's float() of its field.
  *
- * A field is an optional sign, then digits with at most one '.' and at least one digit ("5.", ".5"),
- * at most TL_FIELD_CHARS long. buf holds whole lines, each ending in '\n' (a '\r' just before it is
- * allowed). Returns the rows, or -1 when any line is anything else (a space, an exponent, nan, an
+ * A field is scan_number's CSV form. buf holds whole lines, each ending in '\n' (a '\r' just before it
+ * is allowed). Returns the rows, or -1 when any line is anything else (a space, an exponent, nan, an
  * empty field, a wrong field count, more than max_rows lines): the caller then takes another path.
  */
 int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows) {
@@ -44,43 +117,69 @@ int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, do
     while (i < len) {
         if (rows >= max_rows) return -1;
         for (int64_t c = 0; c < columns; c++) {
-            int negative = 0;
-            if (i < len && (buf[i] == '-' || buf[i] == '+')) negative = buf[i++] == '-';
-            int64_t start = i, dot = -1;
-            uint64_t mantissa = 0;
-            int significant = 0; /* digits from the first non-zero one, counted up to 19 */
-            for (; i < len; i++) {
-                unsigned digit = (unsigned char)buf[i] - '0';
-                if (digit <= 9) {
-                    if (significant < 19) {
-                        mantissa = 10 * mantissa + digit;
-                        significant += mantissa != 0;
-                    } else {
-                        mantissa = UINT64_MAX; /* a 20th digit: more than a 64-bit word holds, so not the fast path */
-                    }
-                } else if (buf[i] == '.' && dot < 0) {
-                    dot = i;
-                } else {
-                    break;
-                }
-            }
-            int64_t n = i - start;
-            if (n == (dot >= 0) || n > TL_FIELD_CHARS) return -1; /* no digit, or too long */
-            if (i < len && buf[i] == '\r') i++;                  /* only just before the line end (checked below) */
+            i = scan_number(buf, i, len, 0, &values[rows * columns + c]);
+            if (i < 0) return -1;
+            if (i < len && buf[i] == '\r') i++; /* only just before the line end (checked below) */
             char expected = c + 1 < columns ? ',' : '\n';
             if (i >= len || buf[i] != expected || (buf[i - 1] == '\r' && expected != '\n')) return -1;
             i++;
-            int64_t fraction = dot >= 0 ? start + n - dot - 1 : 0;
-            double value;
-            /* Clinger's fast path: M <= 2^53 and 10^k (k <= 22) are exact doubles, so one rounded division is nearest. */
-            if (TL_EXACT_DOUBLE_ARITHMETIC && mantissa <= (UINT64_C(1) << 53) && fraction <= 22)
-                value = (double)mantissa / TL_POW10[fraction];
-            else
-                value = decimal_value_strtod(buf + start, n, fraction);
-            values[rows * columns + c] = negative ? -value : value;
         }
         rows++;
     }
+    return rows;
+}
+
+static int blank(char c) { return c == ' ' || c == '\t'; }
+
+/** @brief The serial bridge's ascii lines (drivers/PROTOCOL.md): samples, comments and bad lines, a whole read.
+ *
+ * Takes the complete lines of buf (up to its last '\n'), each stripped of spaces, tabs and '\r' at
+ * both ends: empty ones are skipped, one starting with '#' is a comment (its stripped span into
+ * comments, two indices each), one of `columns` fields, each a number (scan_number's ascii form)
+ * with spaces or tabs around it, is a row of values; any other is a bad line. counts: [0] bad
+ * lines, [1] comments, [2] the bytes taken (to the last line end). Returns the rows, or -1 when
+ * max_rows or max_comments is too small.
+ */
+int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows,
+                             int64_t *comments, int64_t max_comments, int64_t *counts) {
+    int64_t rows = 0, bad = 0, notes = 0, s = 0;
+    for (;;) {
+        const char *newline = memchr(buf + s, '\n', (size_t)(len - s));
+        if (newline == NULL) break;
+        int64_t e = newline - buf, a = s, b = e;
+        s = e + 1;
+        while (a < b && (blank(buf[a]) || buf[a] == '\r')) a++;
+        while (b > a && (blank(buf[b - 1]) || buf[b - 1] == '\r')) b--;
+        if (a == b) continue;
+        if (buf[a] == '#') {
+            if (notes >= max_comments) return -1;
+            comments[2 * notes] = a;
+            comments[2 * notes + 1] = b;
+            notes++;
+            continue;
+        }
+        if (rows >= max_rows) return -1;
+        int64_t i = a, c = 0;
+        for (; c < columns; c++) {
+            while (i < b && blank(buf[i])) i++;
+            i = scan_number(buf, i, b, 1, &values[rows * columns + c]);
+            if (i < 0) break;
+            while (i < b && blank(buf[i])) i++;
+            if (c + 1 < columns) {
+                if (i >= b || buf[i] != ',') break;
+                i++;
+            } else if (i != b) {
+                break;
+            }
+        }
+        if (c == columns)
+            rows++;
+        else
+            bad++;
+    }
+    counts[0] = bad;
+    counts[1] = notes;
+    counts[2] = s;
     return rows;
 }
 
@@ -101,12 +200,15 @@ int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t
     return low;
 }
 
-/** @brief CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) of n bytes. */
-static uint16_t crc16_ccitt_false(const uint8_t *data, int64_t n) {
+/* ================================================================ binary frames (the serial bridge, drivers/PROTOCOL.md) */
+
+/** @brief CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, xorout 0) of n bytes; "123456789" -> 0x29B1. */
+uint16_t tl_crc16_ccitt_false(const uint8_t *data, int64_t n) {
     uint16_t crc = 0xFFFF;
-    for (int64_t i = 0; i < n; i++) {
-        crc ^= (uint16_t)(data[i] << 8);
-        for (int bit = 0; bit < 8; bit++) crc = (uint16_t)((crc & 0x8000) ? (crc << 1) ^ 0x1021 : crc << 1);
+    for (int64_t i = 0; i < n; i++) { /* a byte at a time: x^16 + x^12 + x^5 + 1 as shifts of the top nibble */
+        uint16_t x = (uint16_t)((crc >> 8) ^ data[i]);
+        x ^= x >> 4;
+        crc = (uint16_t)((crc << 8) ^ (x << 12) ^ (x << 5) ^ x);
     }
     return crc;
 }
@@ -126,7 +228,9 @@ static int binary_frame_kind(int length) {
     }
 }
 
-static int sync_at(const uint8_t *buf, int64_t len, int64_t k) { return k + 1 < len && buf[k] == 0xA5 && buf[k + 1] == 0x5A; }
+#define TL_GYRO_FRAME_TYPE 0x47 /* 'G': a gyro frame's first payload byte */
+
+enum { CANDIDATE_NONE, CANDIDATE_PENDING, CANDIDATE_VALID, CANDIDATE_BAD };
 
 static int64_t read_le(const uint8_t *p, int bytes) {
     uint64_t v = 0;
@@ -134,55 +238,109 @@ static int64_t read_le(const uint8_t *p, int bytes) {
     return (int64_t)v;
 }
 
-/** @brief Binary frames (drivers/PROTOCOL.md) back to back from buf[0], and an incomplete frame's start after them.
+/** @brief What the sync pattern at buf[k] starts: no frame (an unknown length, or an odd one without the
+ * type byte), an incomplete one (*end past len), a frame whose CRC holds, or one whose CRC fails. */
+static int candidate_at(const uint8_t *buf, int64_t len, int64_t k, int64_t *end) {
+    if (k + 2 >= len) return CANDIDATE_PENDING; /* no length byte yet */
+    int length = buf[k + 2], kind = binary_frame_kind(length);
+    if (kind < 0 || ((kind & 2) && k + 3 < len && buf[k + 3] != TL_GYRO_FRAME_TYPE)) return CANDIDATE_NONE;
+    *end = k + 5 + length;
+    if (*end > len) return CANDIDATE_PENDING;
+    uint16_t received = (uint16_t)read_le(buf + k + 3 + length, 2);
+    return tl_crc16_ccitt_false(buf + k + 2, length + 1) == received ? CANDIDATE_VALID : CANDIDATE_BAD;
+}
+
+static int sync_at(const uint8_t *buf, int64_t len, int64_t k) { return k + 1 < len && buf[k] == 0xA5 && buf[k + 1] == 0x5A; }
+
+/** @brief The fields of the valid frame at p (after the sync bytes) into row j; temp_c and gyro NaN where it has none. */
+static void frame_fields(const uint8_t *frame, int64_t j, int64_t *seq, int64_t *t_us, double *raw, double *temp_c,
+                         double *gyro, int64_t *counts) {
+    int kind = binary_frame_kind(frame[2]), with_gyro = kind & 2, width = (kind & 4) ? 4 : 2;
+    const uint8_t *p = frame + 3 + (with_gyro ? 1 : 0);
+    seq[j] = read_le(p, 2);
+    t_us[j] = read_le(p + 2, 4);
+    for (int a = 0; a < 3; a++) {
+        int64_t v = read_le(p + 6 + a * width, width);
+        raw[3 * j + a] = (double)(width == 2 ? (int16_t)v : (int32_t)v);
+    }
+    p += 6 + 3 * width;
+    for (int a = 0; a < 3; a++) gyro[3 * j + a] = with_gyro ? (double)(int16_t)read_le(p + 2 * a, 2) : NAN;
+    if (with_gyro) p += 6;
+    temp_c[j] = (kind & 1) ? (double)(int16_t)read_le(p, 2) / 100.0 : NAN;
+    counts[3] += (kind & 1) != 0;
+    counts[4] += with_gyro != 0;
+}
+
+/** @brief Every valid binary frame in buf (drivers/PROTOCOL.md), in order, and what is left for the next read.
  *
- * Writes each frame's fields (temp_c and gyro NaN in frames without them) and *consumed, the bytes
- * before the incomplete frame. Returns the frames, or -1 when the buffer holds anything else (noise,
- * a bad CRC, an unknown length, a sync pattern inside a frame, more than max_frames frames): the
- * caller then searches it frame candidate by candidate.
+ * Every A5 5A is a candidate. One with a known length (the type byte 'G' for an odd one) and the
+ * bytes for it is a frame when its CRC holds, a bad frame when not. A frame is taken unless it
+ * starts inside an earlier frame whose CRC held (taken or not); a bad frame overlapping a taken
+ * one was a false sync, not a bad frame. The read stops before an incomplete candidate after the
+ * last frame taken, or before a lone A5 at the end; a bad frame reaching past that point is kept
+ * with it, to be judged with the next bytes. Writes each frame's fields (temp_c and gyro NaN in
+ * frames without them) and counts: [0] the bytes consumed, [1] the noise bytes among them (in no
+ * frame taken), [2] the bad frames among them, [3] frames with a temperature, [4] with a gyro.
+ * Returns the frames, or -1 when more than max_frames (len / 17 + 1 is always enough).
  */
 int64_t tl_parse_binary_frames(const uint8_t *buf, int64_t len, int64_t max_frames, int64_t *seq, int64_t *t_us,
-                               double *raw, double *temp_c, double *gyro, int64_t *consumed) {
-    int64_t i = 0, frames = 0;
-    if (len < 2) return -1;
-    while (i + 3 <= len && sync_at(buf, len, i)) {
-        int length = buf[i + 2], kind = binary_frame_kind(length);
-        if (kind < 0) return -1;
-        int with_gyro = kind & 2;
-        if (with_gyro && i + 3 < len && buf[i + 3] != 0x47) return -1;
-        int64_t end = i + 5 + length;
-        if (end > len) break; /* the incomplete frame */
-        if (frames >= max_frames) return -1;
-        if (crc16_ccitt_false(buf + i + 2, length + 1) != (uint16_t)read_le(buf + i + 3 + length, 2)) return -1;
-        for (int64_t k = i + 1; k < end; k++)
-            if (sync_at(buf, len, k)) return -1;
-        const uint8_t *p = buf + i + 3 + (with_gyro ? 1 : 0);
-        int width = (kind & 4) ? 4 : 2;
-        seq[frames] = read_le(p, 2);
-        t_us[frames] = read_le(p + 2, 4);
-        for (int a = 0; a < 3; a++) {
-            int64_t v = read_le(p + 6 + a * width, width);
-            raw[3 * frames + a] = (double)(width == 2 ? (int16_t)v : (int32_t)v);
+                               double *raw, double *temp_c, double *gyro, int64_t *counts) {
+    int64_t frames = 0, kept_bytes = 0, bad = 0, valid_end = -1, last_end = 0, first_pending = -1;
+    int64_t open_bad[32]; /* ends of bad frames a later frame may yet overlap (sync patterns are >= 2 bytes apart) */
+    int n_open = 0;
+    for (int k = 0; k < 5; k++) counts[k] = 0;
+    for (int64_t k = 0; k + 1 < len; k++) {
+        const uint8_t *next = memchr(buf + k, 0xA5, (size_t)(len - 1 - k));
+        if (next == NULL) break;
+        k = next - buf;
+        if (buf[k + 1] != 0x5A) continue;
+        int w = 0;
+        for (int q = 0; q < n_open; q++) {
+            if (open_bad[q] <= k)
+                bad++; /* no frame can overlap it any more */
+            else
+                open_bad[w++] = open_bad[q];
         }
-        p += 6 + 3 * width;
-        for (int a = 0; a < 3; a++) gyro[3 * frames + a] = with_gyro ? (double)(int16_t)read_le(p + 2 * a, 2) : NAN;
-        if (with_gyro) p += 6;
-        temp_c[frames] = (kind & 1) ? (double)(int16_t)read_le(p, 2) / 100.0 : NAN;
-        frames++;
-        i = end;
+        n_open = w;
+        int64_t end = 0;
+        switch (candidate_at(buf, len, k, &end)) {
+            case CANDIDATE_VALID:
+                if (k >= valid_end) {
+                    if (frames >= max_frames) return -1;
+                    frame_fields(buf + k, frames++, seq, t_us, raw, temp_c, gyro, counts);
+                    kept_bytes += end - k;
+                    last_end = end;
+                    n_open = 0; /* the open bad frames all overlap this one: false syncs */
+                    first_pending = -1;
+                }
+                if (end > valid_end) valid_end = end;
+                break;
+            case CANDIDATE_BAD:
+                if (k >= last_end) open_bad[n_open++] = end; /* else inside the last frame taken: a false sync */
+                break;
+            case CANDIDATE_PENDING:
+                if (k >= last_end && first_pending < 0) first_pending = k;
+                break;
+            default:
+                break;
+        }
     }
-    int64_t rest = len - i;
-    if (rest == 0) {
-        if (buf[len - 1] == 0xA5) return -1;
-    } else if (rest == 1) {
-        if (buf[i] != 0xA5) return -1;
-    } else {
-        if (!sync_at(buf, len, i)) return -1;
-        if (rest >= 3 && binary_frame_kind(buf[i + 2]) < 0) return -1;
-        for (int64_t k = i + 1; k < len; k++)
-            if (sync_at(buf, len, k)) return -1;
+    bad += n_open;
+    int64_t consumed = first_pending >= 0 ? first_pending
+                       : (len > 0 && buf[len - 1] == 0xA5 && len - 1 >= last_end) ? len - 1
+                                                                                   : len;
+    /* A bad frame reaching past the cut is kept too, and so is one reaching past that one's start. */
+    for (int64_t k = consumed - 1; k >= last_end; k--) {
+        int64_t end = 0;
+        if (sync_at(buf, len, k) && candidate_at(buf, len, k, &end) == CANDIDATE_BAD && end > consumed) consumed = k;
     }
-    *consumed = i;
+    for (int64_t k = consumed; k + 1 < len; k++) { /* bad frames kept for the next read count with it */
+        int64_t end = 0;
+        if (sync_at(buf, len, k) && candidate_at(buf, len, k, &end) == CANDIDATE_BAD) bad--;
+    }
+    counts[0] = consumed;
+    counts[1] = consumed - kept_bytes;
+    counts[2] = bad;
     return frames;
 }
 

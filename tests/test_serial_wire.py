@@ -171,3 +171,37 @@ def test_ascii_kernel_equals_the_reference_on_damaged_streams_in_random_splits()
         cuts = sorted(int(c) for c in rng.integers(0, len(damaged) + 1, int(rng.integers(0, 4))))
         _feed(decode_ascii, reference.decode_ascii, damaged, cuts, totals, columns)
     assert min(totals[k] for k in ("samples", "bad_lines", "comments", "kept", "nonfinite")) > 50, totals
+
+
+def test_the_kernel_call_alone_takes_noise_bad_crcs_and_a_cut_frame():
+    """One C call does the whole job on a damaged read (no second path to fall back to)."""
+    from tiltlink.core._kernel import ffi, lib
+
+    good = [encode_frame(i, 1000 * i, (i, -i, 4096)) for i in range(3)]
+    bad = bytearray(encode_frame(9, 9000, (1, 2, 3)))
+    bad[9] ^= 0x01  # a payload bit: the CRC fails
+    buffer = b"\x00\xa5\x13" + good[0] + bytes(bad) + good[1] + b"junk" + good[2][:7]
+    seq, t_us, floats = np.empty(8, np.int64), np.empty(8, np.int64), np.empty(56)
+    counts = ffi.new("int64_t[5]")
+    frames = lib.tl_parse_binary_frames(
+        buffer,
+        len(buffer),
+        8,
+        ffi.from_buffer("int64_t[]", seq),
+        ffi.from_buffer("int64_t[]", t_us),
+        ffi.from_buffer("double[]", floats[:24]),
+        ffi.from_buffer("double[]", floats[48:]),
+        ffi.from_buffer("double[]", floats[24:48]),
+        counts,
+    )
+    assert frames == 2 and seq[:2].tolist() == [0, 1]
+    consumed = len(buffer) - 7
+    assert list(counts) == [consumed, consumed - 2 * len(good[0]), 1, 0, 0]
+
+    lines = b"# v1\n1,2,3\n 4 ,\t5e1,nan\r\n1,2\n\n7,8,"
+    values, spans, counts = np.empty(12), np.empty(2, np.int64), ffi.new("int64_t[3]")
+    rows = lib.tl_parse_ascii_lines(
+        lines, len(lines), 3, ffi.from_buffer("double[]", values), 4, ffi.from_buffer("int64_t[]", spans), 1, counts
+    )
+    assert rows == 2 and values[:5].tolist() == [1, 2, 3, 4, 50] and np.isnan(values[5])
+    assert list(counts) == [1, 1, len(lines) - 4] and lines[spans[0] : spans[1]] == b"# v1"

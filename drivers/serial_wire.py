@@ -134,34 +134,32 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
         return out
     values = np.empty(max_rows * width)
     max_comments = buffer.count(b"#")
-    spans = np.empty(2 * max_comments, np.int64)
+    spans = np.empty(2 * max_comments, np.int64) if max_comments else None
     counts = ffi.new("int64_t[3]")
     rows = lib.tl_parse_ascii_lines(
         buffer,
         len(buffer),
         width,
+        columns.index("t_us") if "t_us" in columns else -1,
         ffi.from_buffer("double[]", values),
         max_rows,
-        ffi.from_buffer("int64_t[]", spans) if max_comments else ffi.NULL,
+        ffi.NULL if spans is None else ffi.from_buffer("int64_t[]", spans),
         max_comments,
         counts,
     )
     if rows < 0:  # cannot happen: a row or a comment is a line, a comment holds a '#'
         raise RuntimeError("tl_parse_ascii_lines: more rows or comments than the buffer holds")
-    out.consumed, out.bad_lines = int(counts[2]), int(counts[0])
-    for start, end in spans[: 2 * counts[1]].reshape(-1, 2).tolist():
-        out.comments.append(buffer[start:end].decode("utf-8", "replace"))
+    bad_lines, comments, out.consumed = counts
+    out.bad_lines = bad_lines
+    if comments:
+        ends = spans[: 2 * comments].tolist()
+        out.comments = [buffer[a:b].decode("utf-8", "replace") for a, b in zip(ends[::2], ends[1::2])]
     return ascii_columns(out, values[: rows * width].reshape(rows, width), columns)
 
 
 def ascii_columns(out: Decoded, table: np.ndarray, columns: tuple[str, ...]) -> Decoded:
-    """The parsed (N, width) table's columns into ``out``; lines whose t_us is not a sample time are bad."""
+    """The (N, width) table of sample lines (each t_us a sample time) into ``out``'s fields, by column name."""
     if "t_us" in columns:
-        t = table[:, columns.index("t_us")]
-        sample_time = (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer (not NaN or inf)
-        if not sample_time.all():
-            out.bad_lines += int(np.sum(~sample_time))
-            table = table[sample_time]
         out.t_us = table[:, columns.index("t_us")].astype(np.int64) % T_US_MODULUS
     x = columns.index("x")
     xyz = slice(x, x + 3) if columns[x : x + 3] == ("x", "y", "z") else [x, columns.index("y"), columns.index("z")]

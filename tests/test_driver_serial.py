@@ -42,6 +42,28 @@ PROTOCOL = Path(__file__).resolve().parents[1] / "drivers" / "PROTOCOL.md"
 # ----------------------------------------------------------------------------- the wire format
 
 
+def test_the_serial_driver_pins_its_public_names():
+    """``tiltlink.drivers.serial_bridge`` is the driver's one public path; its job modules' names resolve from it."""
+    from tiltlink.drivers import serial_bridge, serial_port, serial_stamps, serial_wire
+
+    assert sorted(serial_bridge.__all__) == [
+        "AUTO_COLUMNS",
+        "CLOCK_JUMP_MARGIN_S",
+        "Decoded",
+        "FRAME_LENGTHS",
+        "GYRO_FRAME_TYPE",
+        "SYNC",
+        "SerialSensor",
+        "crc16_ccitt_false",
+        "decode_ascii",
+        "decode_binary",
+        "encode_frame",
+    ]
+    for module in (serial_bridge, serial_port, serial_stamps, serial_wire):
+        assert all(hasattr(module, name) for name in module.__all__), module.__name__
+    assert serial_bridge.decode_binary is serial_wire.decode_binary
+
+
 def test_crc_test_vector_and_the_documented_frame():
     assert crc16_ccitt_false(b"123456789") == 0x29B1
     frame = encode_frame(1, 1000, (100, -200, 4096), 25.5)

@@ -146,8 +146,9 @@ def _ascii_lines(rng: np.random.Generator, columns: tuple[str, ...], n: int) -> 
             continue
         fields = []
         for c in columns:
-            if c == "t_us":
-                fields.append(str(t_us))
+            if c == "t_us":  # now and then not a sample time: negative, fractional, non-finite, 2^53
+                odd = ["-5", "1.5", "nan", "9007199254740992", "-0", "4e3"][int(rng.integers(6))]
+                fields.append(odd if rng.random() < 0.05 else str(t_us))
                 t_us += 1000
             else:
                 fields.append(forms[int(rng.integers(len(forms)))]() if rng.random() < 0.3 else forms[0]())
@@ -201,7 +202,7 @@ def test_the_kernel_call_alone_takes_noise_bad_crcs_and_a_cut_frame():
     lines = b"# v1\n1,2,3\n 4 ,\t5e1,nan\r\n1,2\n\n7,8,"
     values, spans, counts = np.empty(12), np.empty(2, np.int64), ffi.new("int64_t[3]")
     rows = lib.tl_parse_ascii_lines(
-        lines, len(lines), 3, ffi.from_buffer("double[]", values), 4, ffi.from_buffer("int64_t[]", spans), 1, counts
+        lines, len(lines), 3, -1, ffi.from_buffer("double[]", values), 4, ffi.from_buffer("int64_t[]", spans), 1, counts
     )
     assert rows == 2 and values[:5].tolist() == [1, 2, 3, 4, 50] and np.isnan(values[5])
     assert list(counts) == [1, 1, len(lines) - 4] and lines[spans[0] : spans[1]] == b"# v1"

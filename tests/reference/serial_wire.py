@@ -166,4 +166,10 @@ def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
             out.bad_lines += 1
     if not cut:
         return out
-    return ascii_columns(out, np.array(rows, dtype=np.float64).reshape(-1, width), columns)
+    table = np.array(rows, dtype=np.float64).reshape(-1, width)
+    if "t_us" in columns:  # a line whose t_us is not a sample time is bad
+        t = table[:, columns.index("t_us")]
+        sample_time = (t >= 0) & (t < 2.0**53) & (t == np.floor(t))  # an exact integer (not NaN or inf)
+        out.bad_lines += int(np.sum(~sample_time))
+        table = table[sample_time]
+    return ascii_columns(out, table, columns)

@@ -136,12 +136,13 @@ static int blank(char c) { return c == ' ' || c == '\t'; }
  * Takes the complete lines of buf (up to its last '\n'), each stripped of spaces, tabs and '\r' at
  * both ends: empty ones are skipped, one starting with '#' is a comment (its stripped span into
  * comments, two indices each), one of `columns` fields, each a number (scan_number's ascii form)
- * with spaces or tabs around it, is a row of values; any other is a bad line. counts: [0] bad
- * lines, [1] comments, [2] the bytes taken (to the last line end). Returns the rows, or -1 when
- * max_rows or max_comments is too small.
+ * with spaces or tabs around it, is a row of values; any other is a bad line, and so is a row
+ * whose column t_us_column (if >= 0) is not a sample time, an integer in [0, 2^53). counts: [0]
+ * bad lines, [1] comments, [2] the bytes taken (to the last line end). Returns the rows, or -1
+ * when max_rows or max_comments is too small.
  */
-int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows,
-                             int64_t *comments, int64_t max_comments, int64_t *counts) {
+int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, int64_t t_us_column, double *values,
+                             int64_t max_rows, int64_t *comments, int64_t max_comments, int64_t *counts) {
     int64_t rows = 0, bad = 0, notes = 0, s = 0;
     for (;;) {
         const char *newline = memchr(buf + s, '\n', (size_t)(len - s));
@@ -172,7 +173,8 @@ int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, doub
                 break;
             }
         }
-        if (c == columns)
+        double t = c == columns && t_us_column >= 0 ? values[rows * columns + t_us_column] : 0.0;
+        if (c == columns && t >= 0.0 && t < 9007199254740992.0 && t == floor(t)) /* NaN fails every test */
             rows++;
         else
             bad++;

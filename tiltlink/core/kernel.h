@@ -302,8 +302,8 @@ void tl_tilt_reasons(const double *m_tilt, int64_t n, double delta_u, int8_t *re
 uint16_t tl_crc16_ccitt_false(const uint8_t *data, int64_t n);
 int64_t tl_parse_binary_frames(const uint8_t *buf, int64_t len, int64_t max_frames, int64_t *seq, int64_t *t_us,
                                double *raw, double *temp_c, double *gyro, int64_t *counts);
-int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows,
-                             int64_t *comments, int64_t max_comments, int64_t *counts);
+int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, int64_t t_us_column, double *values,
+                             int64_t max_rows, int64_t *comments, int64_t max_comments, int64_t *counts);
 int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t modulus, int64_t *unwrapped,
                          int64_t *largest);
 

@@ -202,7 +202,7 @@ int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t
     return low;
 }
 
-/* ================================================================ binary frames (the serial bridge, drivers/PROTOCOL.md) */
+/* ================================================================ binary frames (the serial bridge's, PROTOCOL.md) */
 
 /** @brief CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, xorout 0) of n bytes; "123456789" -> 0x29B1. */
 uint16_t tl_crc16_ccitt_false(const uint8_t *data, int64_t n) {
@@ -252,9 +252,11 @@ static int candidate_at(const uint8_t *buf, int64_t len, int64_t k, int64_t *end
     return tl_crc16_ccitt_false(buf + k + 2, length + 1) == received ? CANDIDATE_VALID : CANDIDATE_BAD;
 }
 
-static int sync_at(const uint8_t *buf, int64_t len, int64_t k) { return k + 1 < len && buf[k] == 0xA5 && buf[k + 1] == 0x5A; }
+static int sync_at(const uint8_t *buf, int64_t len, int64_t k) {
+    return k + 1 < len && buf[k] == 0xA5 && buf[k + 1] == 0x5A;
+}
 
-/** @brief The fields of the valid frame at p (after the sync bytes) into row j; temp_c and gyro NaN where it has none. */
+/** @brief The fields of the valid frame at `frame` (sync bytes first) into row j; temp_c, gyro NaN if it has none. */
 static void frame_fields(const uint8_t *frame, int64_t j, int64_t *seq, int64_t *t_us, double *raw, double *temp_c,
                          double *gyro, int64_t *counts) {
     int kind = binary_frame_kind(frame[2]), with_gyro = kind & 2, width = (kind & 4) ? 4 : 2;

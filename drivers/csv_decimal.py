@@ -13,7 +13,7 @@ def decimal_rows(raw: bytes, width: int) -> np.ndarray | None:
 
     None unless every line has ``width`` fields and every field is a plain decimal: an optional
     leading '-', digits with at most one '.', at least one digit (no spaces, exponents, '+', CR).
-    codec.c ``tl_parse_decimal_lines`` reads them.
+    decimal_text.c ``tl_parse_decimal_lines`` reads them.
     """
     if not raw or raw.translate(None, _DECIMAL_BYTES):
         return None

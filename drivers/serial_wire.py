@@ -96,7 +96,7 @@ def encode_frame(
 
 
 def decode_binary(buffer: bytes) -> Decoded:
-    """Every valid frame in ``buffer``, the rest kept for the next read (codec.c ``tl_parse_binary_frames``)."""
+    """Every valid frame in ``buffer``, the rest kept for the next read (binary_frames.c ``tl_parse_binary_frames``)."""
     most = len(buffer) // _SHORTEST_FRAME + 1
     ints, floats = np.empty(2 * most, np.int64), np.empty(7 * most)  # seq, t_us | raw, gyro, temp_c
     counts = ffi.new("int64_t[5]")
@@ -126,7 +126,7 @@ def decode_binary(buffer: bytes) -> Decoded:
 
 
 def decode_ascii(buffer: bytes, columns: tuple[str, ...]) -> Decoded:
-    """The complete lines of ``buffer`` with the given column names (codec.c ``tl_parse_ascii_lines``)."""
+    """The complete lines of ``buffer`` with the given column names (decimal_text.c ``tl_parse_ascii_lines``)."""
     width = len(columns)
     max_rows = buffer.count(b"\n")
     out = Decoded(raw=np.zeros((0, 3)))

@@ -121,7 +121,7 @@ def format_ticks(ticks: TickBatch, difference_deg: np.ndarray | None = None) -> 
     """Output-CSV rows (docs/design.md §7) for a batch of ticks; ``difference_deg``: the tilt_diff_deg column.
 
     time_s as f"{t:.9f}", every other float as Python's repr (the shortest text that reads back to the
-    same float; "nan"), valid and reason as text: written by codec.c ``tl_format_rows``.
+    same float; "nan"), valid and reason as text: written by float_text.c ``tl_format_rows``.
     """
     rows = len(ticks)
     if rows == 0:

@@ -100,9 +100,7 @@ class BridgeStamps:
 
     def restart_clock(self) -> None:
         """Maps the clock afresh (a restart or a jump); times still never go back."""
-        old = self.clock
-        self.clock = ClockMap(bin_s=old.bin_s, min_span_s=old.min_span_s)
-        self.clock._last_ns = old._last_ns  # keep times increasing across the restart
+        self.clock = self.clock.restarted()
 
     def _steady_times(
         self, t_us: np.ndarray | None, seq: np.ndarray | None, host_ns: int, rate: float

@@ -36,7 +36,7 @@ FRAME_LENGTHS = {
 }
 SEQ_MODULUS = 1 << 16
 T_US_MODULUS = 1 << 32
-_SHORTEST_FRAME = 17
+_SHORTEST_FRAME = 5 + min(FRAME_LENGTHS)  # sync (2), len, the payload, CRC (2)
 
 # The column sets told apart by the field count (PROTOCOL.md, ascii); each count names one set.
 AUTO_COLUMNS = {

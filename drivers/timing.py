@@ -57,6 +57,14 @@ class ClockMap:
         self.skew = 1.0
         self.offset_s = 0.0
 
+    def restarted(self) -> ClockMap:
+        """A fresh map with the same settings, for a device restart or a clock jump: nothing of the old fit is
+        kept but its last host time, so the times still never go back."""
+        fresh = ClockMap(bin_s=self.bin_s, bins=self._bins, min_span_s=self.min_span_s)
+        fresh.slew = self.slew
+        fresh._last_ns = self._last_ns
+        return fresh
+
     def observe(self, device_s: float, host_ns: int) -> None:
         """A read event: the sample at ``device_s`` had happened by host time ``host_ns``."""
         if self._host0_ns is None:

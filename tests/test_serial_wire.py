@@ -1,4 +1,5 @@
-"""The kernel's serial parsers (binary_frames.c, decimal_text.c) against the numpy / plain-Python reference (tests/reference/serial_wire.py):
+"""The kernel's serial parsers (binary_frames.c, decimal_text.c) against the numpy / plain-Python reference
+(tests/reference/serial_wire.py):
 random streams with noise, cut frames or lines, bad CRCs and damage, fed in random splits as the driver feeds
 them; every field bit for bit and the same counts."""
 

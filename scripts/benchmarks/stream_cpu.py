@@ -2,7 +2,7 @@
 
 Runs the configuration `tiltlink bench` streams (tiltlink.bench.cost.measure_stream: the sim at the
 given rate, MAVLink to a local UDP reader, Rerun to a file or off, --latency-out) for --seconds,
-reads /proc/<pid>/task/*/stat after the warm-up and before the end, and prints the CPU % of one
+reads /proc/<pid>/task/*/schedstat (ns) after the warm-up and before the end, and prints the CPU % of one
 core of the whole process and of each thread (rerun's Rust threads have names; Python threads are
 matched by the order they start: main, sensor, rerun worker), plus the processing latency
 percentiles from the probe. Several runs of each case are interleaved; medians are printed.

@@ -1,5 +1,6 @@
 """The serial bridge's two wire formats (drivers/PROTOCOL.md) decoded in numpy and plain Python: the test
-reference for the kernel's parsers (binary_frames.c ``tl_parse_binary_frames``, decimal_text.c ``tl_parse_ascii_lines``).
+reference for the kernel's parsers (binary_frames.c ``tl_parse_binary_frames``, decimal_text.c
+``tl_parse_ascii_lines``).
 
 ``decode_binary`` searches every sync candidate at once (length check, CRC, field extraction
 vectorised over the frames); ``decode_ascii`` goes line by line against the grammar's regular

@@ -179,7 +179,7 @@ def _main(argv: list[str]) -> int:
     raise AssertionError(f"unhandled command {args.command}")  # argparse only allows the ones above
 
 
-_handler: logging.StreamHandler | None = None  # the handler _setup_logging installed, if it did
+_HANDLER_NAME = "tiltlink-stderr"  # the handler _setup_logging installs (none when embedded)
 
 
 class _TerminalHandler(logging.StreamHandler):
@@ -201,10 +201,9 @@ def _setup_logging(level_name: str) -> None:
     else:  # a service: journald adds its own timestamps, but a plain log file needs them
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.set_name(_HANDLER_NAME)  # so that `run` finds it to route through its console writer
     root.addHandler(handler)
     root.setLevel(level)
-    global _handler
-    _handler = handler
 
 
 def _error(message: str, prefix: str = "error: ") -> None:
@@ -249,7 +248,7 @@ def _console() -> Iterator[TextIO]:
         return
     sys.stderr.flush()
     console = ConsoleWriter(fd)
-    handler = _handler if _handler is not None and _handler.stream is sys.stderr else None
+    handler = next((h for h in logging.getLogger().handlers if h.name == _HANDLER_NAME), None)
     if handler is not None:
         handler.setStream(cast(TextIO, console))
     try:

@@ -33,7 +33,6 @@ class ConsoleWriter:
         self._broken = False  # the reader is gone (EPIPE, EBADF): text is discarded from then on
         self._unreported = 0  # writes dropped since the last note about it
         self.dropped_writes = 0
-        self.dropped_bytes = 0
         self._thread = threading.Thread(target=self._drain, name="tiltlink-console", daemon=True)
         self._thread.start()
 
@@ -46,7 +45,6 @@ class ConsoleWriter:
                 return len(text)
             if self._pending_bytes + len(data) > self._limit:
                 self.dropped_writes += 1
-                self.dropped_bytes += len(data)
                 self._unreported += 1
                 return len(text)
             self._pending.append(data)
@@ -59,9 +57,6 @@ class ConsoleWriter:
 
     def isatty(self) -> bool:
         return self._tty
-
-    def fileno(self) -> int:
-        return self._fd
 
     @property
     def pending_bytes(self) -> int:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tiltlink.config import MavlinkSettings
-from tiltlink.samples import TickBatch
+from tiltlink.samples import REASON_STARTING, TickBatch
 
 
 @dataclass(frozen=True)
@@ -61,12 +61,12 @@ class Health:
                 self._last_valid_ns = now_ns
             # A block holds a tick or two: plain lists, not numpy on arrays of one.
             rejected = [r for r, v in zip(ticks.reason.tolist(), ticks.valid.tolist()) if not v] if n_valid < k else []
-            n_starting = rejected.count("starting")
+            n_starting = rejected.count(REASON_STARTING)
             k_judged, n_rejected = k - n_starting, k - n_valid - n_starting
             self._window.append((now_ns, k_judged, n_rejected))
             self._window_ticks += k_judged
             self._window_rejected += n_rejected
-            self._window_reasons.append(tuple(str(r) for r in rejected if r != "starting") if n_rejected else ())
+            self._window_reasons.append(tuple(r for r in rejected if r != REASON_STARTING) if n_rejected else ())
         while self._window and now_ns - self._window[0][0] > self._window_ns:
             _, old_k, old_rejected = self._window.popleft()
             self._window_ticks -= old_k

@@ -78,12 +78,7 @@ class ReplayCrossCheck:
 
 
 def _slice_ticks(ticks: TickBatch, start: int, stop: int) -> TickBatch:
-    return TickBatch(
-        **{
-            f.name: None if getattr(ticks, f.name) is None else getattr(ticks, f.name)[start:stop]
-            for f in dataclasses.fields(TickBatch)
-        }
-    )
+    return TickBatch(**{f.name: getattr(ticks, f.name)[start:stop] for f in dataclasses.fields(TickBatch)})
 
 
 __all__ = ["ReplayCrossCheck"]

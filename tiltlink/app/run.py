@@ -148,7 +148,7 @@ def run(
                 live = current.sensor.driver not in ("sim", "csv")  # hardware can get stuck; a recording cannot
                 watch = SensorWatch(current.sensor, driver.sample_rate_hz, paced=_paced(current), live=live)
                 if services is None:
-                    services = Services(config, config_path, driver.sample_rate_hz, pipeline, mav, rerun, health)
+                    services = Services(config, config_path, driver.sample_rate_hz, pipeline, mav, health)
                     at_exit.callback(services.close)  # persisted parameters written, however the loop ends
                     announce(mav, rerun, now, Event("info", f"tiltlink started: {driver.describe()}"))
                     log.info(
@@ -224,7 +224,6 @@ def run(
             notifier.close()
         if driver is not None:
             sensor.release(driver)
-        summary.rerun_dropped = rerun.dropped_samples
     # Closed now: the Rerun counters include what was still queued, the MAVLink ones are final.
     summary.rerun_dropped, summary.rerun_logged, summary.rerun_queue_peak = (
         rerun.dropped_samples,

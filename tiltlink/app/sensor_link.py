@@ -11,11 +11,10 @@ import time
 from tiltlink.app.health import Event
 from tiltlink.config import Config
 from tiltlink.drivers import Driver, DriverError, create_driver
+from tiltlink.mavlink.wire import STATUSTEXT_MAX_BYTES
 from tiltlink.samples import GAP_CLOCK_JUMP, Gap
 
 log = logging.getLogger("tiltlink.app.run")  # the name `tiltlink run` logs under, whichever of its modules logs
-
-_STATUSTEXT_CHARS = 50
 
 
 class SensorLink:
@@ -154,7 +153,7 @@ def lost_text(reason: str) -> str:
         reason = re.sub(r"\s*\([^()]*\)", "", reason)
     reason = re.sub(r"(?<!\S)/\S*/(\S+)", r"\1", reason)  # /dev/serial/by-id/usb-X -> usb-X
     parts = reason.split(": ")
-    room = _STATUSTEXT_CHARS - len("sensor lost: ")
+    room = STATUSTEXT_MAX_BYTES - len("sensor lost: ")
     for first in range(len(parts)):  # the most specific tail that fits
         tail = ": ".join(parts[first:])
         if len(tail) <= room:

@@ -16,7 +16,6 @@ from tiltlink.mavlink import commands as cmd
 from tiltlink.mavlink.commands import Commands
 from tiltlink.mavlink.output import MavlinkOutput
 from tiltlink.mavlink.params import ParamSpec, ParamTable, Persister, config_change
-from tiltlink.rerun.logger import RerunLogger
 
 log = logging.getLogger("tiltlink.app.run")  # the name `tiltlink run` logs under, whichever of its modules logs
 
@@ -39,11 +38,10 @@ class Services:
         sample_rate_hz: float,
         pipeline: Pipeline,
         mav: MavlinkOutput,
-        rerun: RerunLogger,
         health: Health,
     ) -> None:
         self._config_path = Path(config_path) if config_path is not None else None
-        self._pipeline, self._mav, self._rerun, self._health = pipeline, mav, rerun, health
+        self._pipeline, self._mav, self._health = pipeline, mav, health
         self._recent: deque[np.ndarray] = deque()
         self._recent_samples = 0
         self._window = max(1, round(self._LEVEL_WINDOW_S * sample_rate_hz))

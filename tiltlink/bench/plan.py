@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+# serial_stream's fused-cost variants with Rerun off, what the target needs (its names: importing them would cycle)
+_FUSED_RERUN_OFF = ("accel-only", 'gyro sent, use = "off"', "fused")
+
 
 @dataclass(frozen=True)
 class Plan:
@@ -34,15 +37,15 @@ class Plan:
     def make(cls, quick: bool) -> Plan:
         if quick:
             serial_quick = (("ascii", 1000.0),)
-            fused_quick = ("accel-only", 'gyro sent, use = "off"', "fused")  # serial_stream's, Rerun off
             quick_run = (True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0,), (), serial_quick, 1.0, 1, 0.5)
-            return cls(*quick_run, fused_cases=serial_quick, fused_variants=fused_quick, fused_s=1.0, fused_rounds=1)
+            return cls(
+                *quick_run, fused_cases=serial_quick, fused_variants=_FUSED_RERUN_OFF, fused_s=1.0, fused_rounds=1
+            )
         variants = ((1000.0, 0.01, False), (3200.0, 0.01, False))  # the loop before aligned reads: 100 wake-ups/s
         serial = tuple((fmt, rate) for fmt in ("ascii", "binary") for rate in (1000.0, 3200.0))
         fused = (("ascii", 1000.0), ("binary", 1000.0), ("sim", 1000.0))
-        fused_variants = ("accel-only", 'gyro sent, use = "off"', "fused")  # Rerun off: what the target needs
         full_run = (False, 1.0, 10_000_000, 5, 1_000_000, 3, 60.0, 5.0, (400.0, 1000.0, 3200.0), variants, serial)
-        return cls(*full_run, fused_cases=fused, fused_variants=fused_variants)
+        return cls(*full_run, fused_cases=fused, fused_variants=_FUSED_RERUN_OFF)
 
 
 __all__ = ["Plan"]

@@ -19,7 +19,18 @@ ffibuilder.cdef(_cdef())
 ffibuilder.set_source(
     "tiltlink.core._kernel",
     '#include "kernel.h"',
-    sources=[os.path.relpath(_HERE / name) for name in ("tilt.c", "filters.c", "fusion.c", "pipeline.c", "decimal_text.c", "binary_frames.c", "float_text.c")],
+    sources=[
+        os.path.relpath(_HERE / name)
+        for name in (
+            "tilt.c",
+            "filters.c",
+            "fusion.c",
+            "pipeline.c",
+            "decimal_text.c",
+            "binary_frames.c",
+            "float_text.c",
+        )
+    ],
     include_dirs=[str(_HERE)],
     extra_compile_args=["-O3", "-ffp-contract=off", "-fno-math-errno", "-std=c99"],  # no errno: sqrt inline
     libraries=["m"],

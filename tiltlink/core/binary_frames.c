@@ -2,13 +2,8 @@
  * resync after noise, length, CRC-16/CCITT-FALSE, every frame kind (drivers/PROTOCOL.md). */
 #include "kernel.h"
 
-#include <float.h>
-#include <inttypes.h>
 #include <math.h>
-#include <stdio.h>
-#include <stdlib.h>
 #include <string.h>
-
 
 /* ================================================================ binary frames (the serial bridge's, PROTOCOL.md) */
 

@@ -10,7 +10,6 @@
 #include <stdlib.h>
 #include <string.h>
 
-
 /* ================================================================ decimal text (the CSV and serial ascii drivers) */
 
 #define TL_FIELD_CHARS 400 /* the CSV form: a longer field is left to the caller's general path */

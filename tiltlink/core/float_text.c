@@ -2,13 +2,11 @@
  * (kernel.h): each float as Python's repr() writes it, the shortest text that reads back exactly. */
 #include "kernel.h"
 
-#include <float.h>
 #include <inttypes.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-
 
 /* ================================================================ float text (the replay output CSV) */
 

@@ -13,9 +13,7 @@ from numpy.typing import ArrayLike
 
 from tiltlink.config import GyroSettings
 from tiltlink.core._kernel import ffi, lib
-from tiltlink.samples import REASON_VALID, REASONS
-
-_REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)  # kernel.h TL_VALID, TL_NONFINITE, ...
+from tiltlink.core.ticks import REASON_OF_CODE
 
 
 def kernel_settings(gyro: GyroSettings, mount_rotation: ArrayLike | None = None) -> object:
@@ -92,7 +90,7 @@ class GyroFusion:
             ffi.from_buffer("double[]", rates),
             ffi.from_buffer("int8_t[]", code),
         )
-        return up, rates, code == lib.TL_VALID, _REASON_OF_CODE[code]
+        return up, rates, code == lib.TL_VALID, REASON_OF_CODE[code]
 
 
 __all__ = [

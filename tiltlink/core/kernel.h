@@ -307,7 +307,7 @@ int64_t tl_parse_ascii_lines(const char *buf, int64_t len, int64_t columns, int6
 int64_t tl_counter_steps(const int64_t *values, int64_t n, int64_t last, int64_t modulus, int64_t *unwrapped,
                          int64_t *largest);
 
-/* Decimal text lines, a whole read in one call: the CSV driver and the serial ascii lines (drivers/PROTOCOL.md) */
+/* Decimal text lines, a whole read in one call: the CSV driver's plain rows (drivers/csv_decimal.py) */
 int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, double *values, int64_t max_rows);
 
 /* The replay output rows (docs/design.md §7): time_s, then the values as Python's repr, a label text at label_at */

@@ -176,25 +176,24 @@ static inline int sample_clipped(const double *low, const double *high, const do
     return isfinite(u[i]) & ((u[i] <= low[i]) | (u[i] >= high[i]));
 }
 
-/** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail). */
-static void pipeline_count_clips(tl_pipeline *p, const double *low, const double *high, const double *u, int64_t t) {
+/** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail); whether it was. */
+static int pipeline_count_clips(tl_pipeline *p, const double *low, const double *high, const double *u, int64_t t) {
     int c0 = sample_clipped(low, high, u, 0), c1 = sample_clipped(low, high, u, 1), c2 = sample_clipped(low, high, u, 2);
     if (c0 | c1 | c2) { /* rare: one branch a sample */
         p->clip_count[0] += c0, p->clip_count[1] += c1, p->clip_count[2] += c2;
         p->clip_total++;
         if (t > p->last_clip_ns) p->last_clip_ns = t;
     }
+    return c0 | c1 | c2;
 }
 
 /** @brief The fused estimator's sample: the gyro mounted with the accelerometer; the accelerometer trusted unless
  * clipped or airborne (in flight it reads the thrust, not gravity: the gyro holds the tilt, for gyro_hold_s). */
-static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt) {
-    const double *u = b->accel_raw + 3 * j, *gyro = b->gyro_rad_s + 3 * j;
+static void pipeline_fusion_sample(tl_pipeline *p, const tl_block *b, int64_t j, const double *m_tilt, int clipped) {
+    const double *gyro = b->gyro_rad_s + 3 * j;
     int64_t t = b->t_mono_ns[j];
     double w_tilt[3];
     mount_to_tilt(p->mount, gyro, w_tilt);
-    int clipped = 0;
-    for (int i = 0; i < 3; i++) clipped |= sample_clipped(b->range_low, b->range_high, u, i);
     if (!p->have_fusion_epoch) {
         p->have_fusion_epoch = 1;
         p->fusion_epoch_ns = t;
@@ -237,8 +236,8 @@ static inline int pipeline_sample_intake(tl_pipeline *p, const tl_block *b, cons
     } else if (t > p->last_nonfinite_ns) {
         p->last_nonfinite_ns = t;
     }
-    pipeline_count_clips(p, low, high, u, t);
-    if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt);
+    int clipped = pipeline_count_clips(p, low, high, u, t);
+    if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt, clipped);
     if (!p->filter_started && finite) pipeline_start_filter(p, m_tilt);
     return p->filter_started;
 }

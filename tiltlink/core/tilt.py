@@ -14,9 +14,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tiltlink.core._kernel import ffi, lib
-from tiltlink.samples import REASON_VALID, REASONS
+from tiltlink.core.ticks import REASON_OF_CODE
 
-_REASON_OF_CODE = np.array([REASON_VALID, *REASONS], dtype=object)  # kernel.h TL_VALID, TL_NONFINITE, ...
 _MAX_TEMP_TERMS = 4  # kernel.h tl_calibration.offset_temp's columns
 
 
@@ -122,7 +121,7 @@ def validity_reason(m: ArrayLike, delta_u: float) -> np.ndarray:
     lib.tl_tilt_reasons(
         ffi.from_buffer("double[]", rows), rows.shape[0], float(delta_u), ffi.from_buffer("int8_t[]", codes)
     )
-    return _REASON_OF_CODE[codes].reshape(shape)
+    return REASON_OF_CODE[codes].reshape(shape)
 
 
 def _rows(m: ArrayLike) -> tuple[np.ndarray, tuple[int, ...]]:

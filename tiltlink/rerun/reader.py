@@ -34,6 +34,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from tiltlink.errors import InputError, OutputError
+from tiltlink.rerun.recording import one_line
 from tiltlink.rerun.schema import TIMELINE_MONO, TIMELINE_T, time_indexes
 from tiltlink.samples import TickBatch
 
@@ -135,7 +136,7 @@ def _chunks(path: Path) -> Iterator[rr.chunk.Chunk]:
     size = path.stat().st_size
     if prefix is None or prefix <= _STREAM_HEADER or prefix >= size:
         if done:  # rerun read some of it: keep that
-            logger.warning("%s: read %d chunks, the rest is unreadable: %s", path, done, _one_line(failure))
+            logger.warning("%s: read %d chunks, the rest is unreadable: %s", path, done, one_line(failure))
             return
         raise failure
     logger.warning(
@@ -159,10 +160,6 @@ def _chunks(path: Path) -> Iterator[rr.chunk.Chunk]:
             for i, chunk in enumerate(rr.chunk.RrdReader(copy).stream()):
                 if i >= done:  # the ones before were already given
                     yield chunk
-
-
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split())
 
 
 def read_rrd(path: str | Path) -> RrdRecording:

@@ -50,6 +50,7 @@ class StuckDetector:
         self._stuck_ns = round(stuck_s * 1e9)
         self._last: bytes | None = None  # the bit patterns of the last sample's three axes
         self._run_start_ns = 0  # time of the first sample of the current run of equal samples
+        self.flagged = 0  # samples the last update flagged
 
     @property
     def enabled(self) -> bool:
@@ -58,16 +59,20 @@ class StuckDetector:
     def update(self, t_mono_ns: np.ndarray, accel_raw: np.ndarray) -> np.ndarray:
         """(N,) bool: True where the sample repeats the one before it and the run has lasted > stuck_s."""
         n = t_mono_ns.shape[0]
+        self.flagged = 0
         if self._stuck_ns <= 0 or n == 0:
             return np.zeros(n, dtype=bool)
         bits = np.ascontiguousarray(accel_raw, dtype=np.float64).view(np.int64)  # NaN == NaN, -0.0 != 0.0
-        same = np.empty(n, dtype=bool)
-        same[0] = bits[0].tobytes() == self._last
-        (bits[1:] == bits[:-1]).all(axis=1, out=same[1:])
+        first_same = bits[0].tobytes() == self._last
         self._last = bits[-1].tobytes()
-        if not same.any():  # every sample differs from the one before it (the usual block): no run goes on
+        xor = bits[1:] ^ bits[:-1]
+        changed = xor[:, 0] | xor[:, 1] | xor[:, 2]  # nonzero where a sample differs from the one before it
+        if not first_same and np.count_nonzero(changed) == n - 1:  # the usual block: no run goes on
             self._run_start_ns = int(t_mono_ns[-1])
-            return same
+            return np.zeros(n, dtype=bool)
+        same = np.empty(n, dtype=bool)
+        same[0] = first_same
+        np.equal(changed, 0, out=same[1:])
         # The run each sample belongs to starts at the latest sample that differed from its predecessor.
         if int(t_mono_ns.max()) - min(self._run_start_ns, int(t_mono_ns.min())) <= self._stuck_ns:
             # No run can have lasted stuck_s yet (the usual repeat of a slow or quantised signal): only
@@ -80,7 +85,9 @@ class StuckDetector:
         start_index = np.maximum.accumulate(np.where(same, -1, index))
         start_ns = np.where(start_index >= 0, t_mono_ns[np.maximum(start_index, 0)], self._run_start_ns)
         self._run_start_ns = int(start_ns[-1])
-        return same & (t_mono_ns - start_ns > self._stuck_ns)
+        stuck = same & (t_mono_ns - start_ns > self._stuck_ns)
+        self.flagged = int(np.count_nonzero(stuck))
+        return stuck
 
 
 @dataclass(frozen=True)
@@ -207,7 +214,7 @@ class SensorWatch:
         held = 0
         # Off (sim, csv, stuck_s = 0): no mask to build and look at, block after block.
         mask = self._stuck.update(block.t_mono_ns, block.accel_raw) if self._stuck.enabled else None
-        flagged = mask is not None and bool(mask.any())
+        flagged = self._stuck.flagged > 0
         if flagged:
             first, last = int(np.argmax(mask)), len(mask) - 1 - int(np.argmax(mask[::-1]))
             if not self.stuck:
@@ -227,7 +234,7 @@ class SensorWatch:
             self.stuck = False
             events.append(Event("notice", "sensor back"))
         if flagged:
-            held = int(mask.sum())
+            held = self._stuck.flagged
         if resumed and out is not block:
             held = len(block) - len(out)  # stuck samples, and good ones before them in the same block (rare)
         return WatchStep(out, tuple(events), resumed, self.stuck, self.down, held)

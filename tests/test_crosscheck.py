@@ -227,8 +227,16 @@ def test_bad_attitudes_are_dropped_and_counted():
 
 def test_ticks_before_any_attitude_are_stale_and_never_wait():
     check = CrossCheck(SETTINGS)
-    out = check.process(np.arange(3) * TICK_NS, np.tile([0.0, 0.0, 1.0], (3, 1)), np.ones(3, bool))
-    assert len(out) == 3 and not out.compared.any() and check.counters.stale == 3
+    t = np.arange(3) * TICK_NS
+    out = check.process(t, np.tile([0.0, 0.0, 1.0], (3, 1)), np.array([True, False, True]))
+    assert len(out) == 3 and not out.compared.any() and (check.counters.stale, check.counters.invalid) == (2, 1)
+    assert np.isnan(out.difference_deg).all() and np.isnan(out.autopilot_tilt).all()
+    t[0] = -1  # the caller's array, reused: the output is not a view of it
+    assert out.t_ns.tolist() == [0, TICK_NS, 2 * TICK_NS]
+    # Then the ATTITUDEs: ticks are compared from the first one on, as though the first ticks had not been
+    check.attitude([3 * TICK_NS, 5 * TICK_NS], [0.0, 0.0], [0.0, 0.0])
+    later = check.process([4 * TICK_NS], [[0.0, 0.0, 1.0]], [True])
+    assert later.compared.tolist() == [True] and later.difference_deg.tolist() == [0.0]
 
 
 @pytest.mark.parametrize(

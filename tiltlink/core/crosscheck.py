@@ -181,14 +181,17 @@ class CrossCheck:
         if not (t.shape[0] == m.shape[0] == ok.shape[0]):
             raise ValueError(f"process: {t.shape[0]} times, {m.shape[0]} directions and {ok.shape[0]} flags")
         if t.size:
+            newest = int(t.max())
+            self._now_ns = newest if self._now_ns is None else max(self._now_ns, newest)
+        if not self._ap_t.size:  # no ATTITUDE heard, so none waits (see _judge): each tick is decided now
+            return self._unheard(t, ok)
+        if t.size:
             if self._pending_t.size:
                 self._pending_t = np.concatenate([self._pending_t, t])
                 self._pending_m = np.concatenate([self._pending_m, m])
                 self._pending_valid = np.concatenate([self._pending_valid, ok])
             else:  # copies: the caller may reuse its arrays
                 self._pending_t, self._pending_m, self._pending_valid = t.copy(), m.copy(), ok.copy()
-            newest = int(t.max())
-            self._now_ns = newest if self._now_ns is None else max(self._now_ns, newest)
         return self._judge()
 
     def process_ticks(self, ticks: TickBatch) -> CrossCheckOutput:
@@ -197,25 +200,29 @@ class CrossCheck:
 
     # ------------------------------------------------------------------ judging
 
+    def _unheard(self, t: np.ndarray, ok: np.ndarray) -> CrossCheckOutput:
+        """Ticks while no ATTITUDE has been heard: each is invalid or stale, none compared."""
+        k = t.shape[0]
+        n_valid = int(np.count_nonzero(ok))
+        self.counters.invalid += k - n_valid
+        self.counters.stale += n_valid
+        if k:
+            self._since_ns = None
+        difference, up, compared = _UNCOMPARED[k] if k < len(_UNCOMPARED) else _uncompared(k)
+        return CrossCheckOutput(t.copy(), difference, up, compared, (), ())  # a copy: the caller may reuse t
+
     def _judge(self) -> CrossCheckOutput:
+        """The pending ticks that can be judged against the ATTITUDEs heard (at least one)."""
         t, m, ok = self._pending_t, self._pending_m, self._pending_valid
         ap_t, ap_up = self._ap_t, self._ap_up
         n_ap = ap_t.size
-        if not n_ap:  # no ATTITUDE heard: every tick is decided (stale or invalid) and none compared
-            self.counters.invalid += int((~ok).sum())
-            self.counters.stale += int(ok.sum())
-            if t.size:
-                self._since_ns = None
-            self._pending_t, self._pending_m, self._pending_valid = t[:0], m[:0], ok[:0]
-            k = t.size
-            return CrossCheckOutput(t, np.full(k, np.nan), np.full((k, 3), np.nan), np.zeros(k, bool), (), ())
         j = np.searchsorted(ap_t, t, side="left")  # first message at or after each tick
         has_next = j < n_ap
-        exact = has_next & (ap_t[np.minimum(j, n_ap - 1)] == t) if n_ap else np.zeros(t.shape, dtype=bool)
+        exact = has_next & (ap_t[np.minimum(j, n_ap - 1)] == t)
         i = j - 1  # last message before
         has_prev = i >= 0
-        t0 = np.where(has_prev, ap_t[np.maximum(i, 0)] if n_ap else 0, 0)
-        t1 = np.where(has_next, ap_t[np.minimum(j, n_ap - 1)] if n_ap else 0, 0)
+        t0 = np.where(has_prev, ap_t[np.maximum(i, 0)], 0)
+        t1 = np.where(has_next, ap_t[np.minimum(j, n_ap - 1)], 0)
         now = self._now_ns if self._now_ns is not None else 0
         bracketed = has_prev & has_next & (t1 - t0 <= self._stale_ns)
         fresh = exact | bracketed
@@ -294,6 +301,17 @@ class CrossCheck:
         first = max(0, int(np.searchsorted(self._ap_t, oldest, side="right")) - 1)
         if first:
             self._ap_t, self._ap_up = self._ap_t[first:], self._ap_up[first:]
+
+
+def _uncompared(k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """difference_deg, autopilot_tilt and compared of ``k`` ticks not compared (read-only)."""
+    arrays = np.full(k, np.nan), np.full((k, 3), np.nan), np.zeros(k, dtype=bool)
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays
+
+
+_UNCOMPARED = [_uncompared(k) for k in range(5)]  # a read holds a tick or two: these are shared
 
 
 def crosscheck_recorded(

@@ -73,18 +73,22 @@ class SampleBlock:
     t_mono_ns: np.ndarray
     accel_raw: np.ndarray
     temp_c: np.ndarray | None = None
-    range_low: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
-    range_high: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
+    range_low: np.ndarray = field(default_factory=lambda: _NO_LIMIT_LOW)
+    range_high: np.ndarray = field(default_factory=lambda: _NO_LIMIT_HIGH)
     gaps: tuple[Gap, ...] = ()
     gyro_rad_s: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        t = np.asarray(self.t_mono_ns, dtype=np.int64).reshape(-1)
-        u = np.asarray(self.accel_raw, dtype=np.float64).reshape(-1, 3)
+        # A driver's arrays are already int64 (N,) and float64 (N, 3): taken as they are (one block per tick).
+        t, u = self.t_mono_ns, self.accel_raw
+        if not (type(t) is np.ndarray and t.dtype is _INT64 and t.ndim == 1):
+            t = np.asarray(t, dtype=np.int64).reshape(-1)
+            object.__setattr__(self, "t_mono_ns", t)
+        if not (type(u) is np.ndarray and u.dtype is _FLOAT64 and u.ndim == 2 and u.shape[1] == 3):
+            u = np.asarray(u, dtype=np.float64).reshape(-1, 3)
+            object.__setattr__(self, "accel_raw", u)
         if t.shape[0] != u.shape[0]:
             raise ValueError(f"SampleBlock: {t.shape[0]} timestamps for {u.shape[0]} samples")
-        object.__setattr__(self, "t_mono_ns", t)
-        object.__setattr__(self, "accel_raw", u)
         if self.temp_c is not None:
             temp = np.asarray(self.temp_c, dtype=np.float64).reshape(-1)
             if temp.shape[0] != t.shape[0]:
@@ -110,13 +114,21 @@ class SampleBlock:
 
 def _axis_limits(value: object) -> np.ndarray:
     """(3,) float64 read-only: a limit per axis (a scalar applies to all three); a (3,) array is not copied."""
-    limits = np.asarray(value, np.float64)
-    if limits.shape != (3,):
-        return np.broadcast_to(limits, (3,))
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (3,):
+        limits = value
+    else:
+        limits = np.asarray(value, np.float64)
+        if limits.shape != (3,):
+            return np.broadcast_to(limits, (3,))
     if limits.flags.writeable:
         limits = limits.view()
         limits.flags.writeable = False
     return limits
+
+
+_INT64, _FLOAT64 = np.dtype(np.int64), np.dtype(np.float64)
+_NO_LIMIT_LOW = _axis_limits(np.full(3, -np.inf))  # the defaults, shared (read-only)
+_NO_LIMIT_HIGH = _axis_limits(np.full(3, np.inf))
 
 
 @dataclass(frozen=True)

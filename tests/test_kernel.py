@@ -249,3 +249,41 @@ def test_fused_gyro_ticks_are_exempt_from_the_airborne_guard() -> None:
         reasons = set(pipeline.process(source).ticks.reason)
         assert (reasons - {"starting"} == {"airborne"}) == airborne_expected, reasons  # the first tick: start-up
         assert ("airborne" in reasons) == airborne_expected, reasons
+
+
+def test_blocks_with_and_without_temperature_and_other_limits_equal_the_reference() -> None:
+    """What a block brings besides its samples (temp_c, the clipping limits) is the kernel's for that block only."""
+    config = replace(
+        Config(),
+        calibration={"offset_temp_coeffs": [[1e-3, 2e-5, 0.0], [-5e-4, 0.0, 1e-7], [2e-4, 1e-5, 0.0]]},
+    )
+    stream = _stream(config, 3.0, 400.0, 5)
+    temp = 25.0 + 10.0 * np.sin(np.arange(len(stream)) / 300.0)
+    bounds = [0, 40, 41, 300, 305, 600, 700, 1000, len(stream)]
+    low = stream.range_low
+
+    def blocks():
+        for n, (i, j) in enumerate(zip(bounds[:-1], bounds[1:])):
+            high = stream.range_high if n % 3 else np.full(3, 0.999)  # every third block clips at 0.999 g
+            with_temp = temp[i:j] if n % 2 else None
+            yield SampleBlock(stream.t_mono_ns[i:j], stream.accel_raw[i:j], with_temp, range_low=low, range_high=high)
+
+    def run(cls):
+        pipeline = cls(config, 400.0)
+        return [pipeline.process(block) for block in blocks()]
+
+    got = run(Pipeline)
+    assert any(r.ticks.reason.tolist().count("clipped") for r in got)
+    _compare(got, run(ReferencePipeline))
+
+
+def test_an_accel_only_block_after_a_gyro_block_is_accel_only() -> None:
+    config = Config()
+    settings = dataclasses.replace(config.sensor.sim, rate_hz=200.0, gyro=True, profile="flight")
+    sim = SimSensor(settings, realtime=False, clock_ns=lambda: 0)
+    sim.open()
+    first, second = sim.read(1.0), sim.read(1.0)
+    pipeline = Pipeline(config, 200.0)
+    pipeline.set_airborne(True)
+    assert "airborne" not in set(pipeline.process(first).ticks.reason)  # fused: exempt
+    assert set(pipeline.process(dataclasses.replace(second, gyro_rad_s=None)).ticks.reason) == {"airborne"}

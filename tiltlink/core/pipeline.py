@@ -31,6 +31,9 @@ _MAX_SECTIONS = 40  # kernel.h tl_cascade_settings.sos's rows
 # Start-up (issue 16): a fresh pipeline's filter starts settled on the per-axis median of its first
 # _START_SAMPLES finite samples, not on the first one alone (a cut line's tail read at open, a glitch).
 _START_SAMPLES = 5
+_TICK_FLOATS, _REASONS = lib.TL_TICK_FLOATS, lib.TL_REASONS  # kernel.h's sizes, looked up once
+_NO_ROWS = np.zeros((0, 3))  # an empty block's samples (shared, read-only)
+_NO_ROWS.flags.writeable = False
 
 
 @dataclass
@@ -58,6 +61,8 @@ class Pipeline:
         self._state = s = ffi.new("tl_pipeline *")
         self._out = ffi.new("tl_output *")
         self._block = ffi.new("tl_block *")
+        # What the kernel's tl_block and tl_output point to besides the samples (alive while it does): process()
+        self._block_kept: list = [None] * 5
         lib.tl_pipeline_reset(s)
         s.start_samples = _START_SAMPLES
         s.calibration = CalibrationModel.from_settings(config.calibration).kernel_struct()[0]
@@ -89,36 +94,46 @@ class Pipeline:
     # ------------------------------------------------------------------ streaming
 
     def process(self, block: SampleBlock) -> BlockResult:
-        n = len(block)
+        n = block.t_mono_ns.shape[0]
         self.counters.samples += n
         if n == 0:
-            empty = np.zeros((0, 3))
-            return BlockResult(block, empty, empty, empty_ticks())
+            return BlockResult(block, _NO_ROWS, _NO_ROWS, empty_ticks())
         s, b, out = self._state, self._block, self._out
         t = block.t_mono_ns
         if self.epoch_ns is None:
             self.epoch_ns = int(t[0])
             s.ticks.origin_ns = self.epoch_ns
         t_c = ffi.from_buffer("int64_t[]", t)
-        u = np.ascontiguousarray(block.accel_raw)
-        temp = None if block.temp_c is None else np.ascontiguousarray(block.temp_c)
         k_max = lib.tl_pipeline_tick_bound(s, t_c, n)
         # One buffer for the kernel's float outputs: m_tilt, filtered, the tick rows, the ticks' motion_deg
-        rows_at, motion_at = 6 * n, 6 * n + k_max * lib.TL_TICK_FLOATS
+        rows_at, motion_at = 6 * n, 6 * n + k_max * _TICK_FLOATS
         floats = np.empty(motion_at + k_max)
         m_tilt, filtered = floats[: 3 * n].reshape(n, 3), floats[3 * n : rows_at].reshape(n, 3)
-        tick_float, tick_motion = floats[rows_at:motion_at].reshape(k_max, lib.TL_TICK_FLOATS), floats[motion_at:]
+        tick_float, tick_motion = floats[rows_at:motion_at].reshape(k_max, _TICK_FLOATS), floats[motion_at:]
         tick_t, tick_code = np.empty(k_max, np.int64), np.empty(k_max, np.int8)
+        u = np.ascontiguousarray(block.accel_raw)  # alive until the kernel is done with it
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
-        b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
-        b.range_low, b.range_high = block.range_low.tolist(), block.range_high.tolist()
-        gyro = np.ascontiguousarray(block.gyro_rad_s) if block.gyro_rad_s is not None and self._use_gyro else None
-        b.gyro_rad_s = ffi.NULL if gyro is None else ffi.from_buffer("double[]", gyro)
+        # The block's other inputs, set when they differ from the last block's (the usual block: none do)
+        keep = self._block_kept  # (temp_c, gyro_rad_s, filter_input, range_low, range_high) as the kernel has them
+        if block.temp_c is not None or keep[0] is not None:
+            temp = None if block.temp_c is None else np.ascontiguousarray(block.temp_c)
+            b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
+            keep[0] = temp
+        gyro = block.gyro_rad_s if self._use_gyro else None
+        if gyro is not None or keep[1] is not None:
+            gyro = None if gyro is None else np.ascontiguousarray(gyro)
+            b.gyro_rad_s = ffi.NULL if gyro is None else ffi.from_buffer("double[]", gyro)
+            keep[1] = gyro
+        low, high = block.range_low.tolist(), block.range_high.tolist()
+        if low != keep[3] or high != keep[4]:
+            b.range_low, b.range_high = keep[3], keep[4] = low, high
         tracker = self._tracking.tracker if self._tracking is not None else None
         filter_input = np.empty((n, 3)) if tracker is not None else None
+        if filter_input is not None or keep[2] is not None:
+            out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
+            keep[2] = filter_input
         out.m_tilt = floats_c = ffi.from_buffer("double[]", floats)
         out.filtered, out.tick_float, out.tick_motion_deg = floats_c + 3 * n, floats_c + rows_at, floats_c + motion_at
-        out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
         out.tick_t_ns, out.tick_reason = ffi.from_buffer("int64_t[]", tick_t), ffi.from_buffer("int8_t[]", tick_code)
         out.max_ticks = k_max
         fed = 0
@@ -141,12 +156,14 @@ class Pipeline:
         k = out.ticks
         if k == 0:
             return empty_ticks()
-        counts = ffi.unpack(out.reason_count, lib.TL_REASONS)
         c.ticks += k
-        c.valid += counts[0]
-        for code in range(1, lib.TL_REASONS):
-            if counts[code]:
-                c.rejected[REASON_OF_CODE[code]] += counts[code]
+        counts = out.reason_count
+        valid = counts[0]
+        c.valid += valid
+        if valid != k:  # some rejected: by reason
+            for code, count in enumerate(ffi.unpack(counts, _REASONS)[1:], start=1):
+                if count:
+                    c.rejected[REASON_OF_CODE[code]] += count
         return tick_batch(tick_t, tick_code, tick_float, tick_motion, k)
 
     def _feed_tracker(self, filter_input: np.ndarray, fed: int) -> int:

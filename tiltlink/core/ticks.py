@@ -28,43 +28,58 @@ def tick_batch(
     """The first ``k`` ticks the kernel wrote: times (K,), reason codes (K,), rows (K, TL_TICK_FLOATS), motion (K,)."""
     if k == 1:
         code = int(tick_code[0])
-        valid, reason = _ONE_VALID[code == lib.TL_VALID], _ONE_REASON[code]
+        valid, reason = _ONE_VALID[code == _VALID], _ONE_REASON[code]
     else:
         codes = tick_code[:k]
-        valid, reason = codes == lib.TL_VALID, REASON_OF_CODE[codes]
+        valid, reason = codes == _VALID, REASON_OF_CODE[codes]
     v = tick_float[:k]
+    columns = v.T  # column j of the rows is row j of this view
     return TickBatch(
         t_mono_ns=tick_t[:k],
-        m_tilt=v[:, lib.TL_TICK_M : lib.TL_TICK_M + 3],
-        pitch_deg=v[:, lib.TL_TICK_PITCH_DEG],
-        roll_deg=v[:, lib.TL_TICK_ROLL_DEG],
-        mav_roll_rad=v[:, lib.TL_TICK_MAV_ROLL],
-        mav_pitch_rad=v[:, lib.TL_TICK_MAV_PITCH],
-        quaternion=v[:, lib.TL_TICK_QUAT : lib.TL_TICK_QUAT + 4],
-        rate_frd_rad_s=v[:, lib.TL_TICK_RATE : lib.TL_TICK_RATE + 3],
-        norm=v[:, lib.TL_TICK_NORM],
+        m_tilt=v[:, _M : _M + 3],
+        pitch_deg=columns[_PITCH_DEG],
+        roll_deg=columns[_ROLL_DEG],
+        mav_roll_rad=columns[_MAV_ROLL],
+        mav_pitch_rad=columns[_MAV_PITCH],
+        quaternion=v[:, _QUAT : _QUAT + 4],
+        rate_frd_rad_s=v[:, _RATE : _RATE + 3],
+        norm=columns[_NORM],
         valid=valid,
         reason=reason,
         motion_deg=tick_motion[:k],
     )
 
 
+# kernel.h's row layout, looked up once (a cffi lib attribute is a dictionary lookup and a call)
+_VALID, _M, _QUAT, _RATE, _NORM = lib.TL_VALID, lib.TL_TICK_M, lib.TL_TICK_QUAT, lib.TL_TICK_RATE, lib.TL_TICK_NORM
+_PITCH_DEG, _ROLL_DEG = lib.TL_TICK_PITCH_DEG, lib.TL_TICK_ROLL_DEG
+_MAV_ROLL, _MAV_PITCH = lib.TL_TICK_MAV_ROLL, lib.TL_TICK_MAV_PITCH
+
+
 def empty_ticks() -> TickBatch:
-    """No ticks."""
-    z = np.zeros(0)
+    """No ticks (one shared, read-only batch)."""
+    return _EMPTY
+
+
+def _no_ticks() -> TickBatch:
+    z = _read_only(np.zeros(0))
     return TickBatch(
-        t_mono_ns=np.zeros(0, dtype=np.int64),
-        m_tilt=np.zeros((0, 3)),
+        t_mono_ns=_read_only(np.zeros(0, dtype=np.int64)),
+        m_tilt=_read_only(np.zeros((0, 3))),
         pitch_deg=z,
         roll_deg=z,
         mav_roll_rad=z,
         mav_pitch_rad=z,
-        quaternion=np.zeros((0, 4)),
-        rate_frd_rad_s=np.zeros((0, 3)),
+        quaternion=_read_only(np.zeros((0, 4))),
+        rate_frd_rad_s=_read_only(np.zeros((0, 3))),
         norm=z,
-        valid=np.zeros(0, dtype=bool),
-        reason=np.zeros(0, dtype=object),
+        valid=_read_only(np.zeros(0, dtype=bool)),
+        reason=_read_only(np.zeros(0, dtype=object)),
+        motion_deg=z,
     )
+
+
+_EMPTY = _no_ticks()
 
 
 __all__ = [

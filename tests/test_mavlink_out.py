@@ -405,6 +405,29 @@ def test_system_id_adopted_from_autopilot_heartbeat_only() -> None:
     assert dict(os.environ) == environ_before  # receiving MAVLink 2 did not make pymavlink set MAVLINK20
 
 
+def test_a_poll_with_nothing_waiting_returns_at_once_and_what_arrives_next_is_read() -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        with MavlinkOutput(settings(f"udpin:127.0.0.1:{port}")) as out:
+            for _ in range(3):
+                out.poll()
+            assert (out.counters.received, out.counters.poll_max_ns, out.counters.poll_max_cpu_ns) == (0, 0, 0)
+            # two packets in one datagram: after the first, the second is in the parser, not in the socket
+            two = heartbeat_bytes(77, 191, mavlink2.MAV_AUTOPILOT_INVALID) + heartbeat_bytes(
+                78, 191, mavlink2.MAV_AUTOPILOT_INVALID
+            )
+            peer.sendto(two, ("127.0.0.1", port))
+            assert wait_until(lambda: out.counters.received >= 2, out.poll)
+            assert out.counters.poll_max_ns > 0
+            out.send_statustext("info", "one")
+            out.send_statustext("info", "two")  # rate-limited: it waits for a poll, which flushes it
+            assert out.counters.sent.get("STATUSTEXT") == 1
+            assert wait_until(lambda: out.counters.sent.get("STATUSTEXT") == 2, out.poll)
+    finally:
+        peer.close()
+
+
 def test_explicit_system_id_is_never_changed() -> None:
     with (
         udp_listener() as listener,

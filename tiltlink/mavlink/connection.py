@@ -57,7 +57,7 @@ class MavlinkCounters:
     params_refused: int = 0  # PARAM_SETs refused (out of range, not a REAL32, not from a GCS, config check)
     polls_over_budget: int = 0  # polls that stopped at the time or message budget with input still waiting
     # Where the main loop's time goes under input (issue 16's flood): the longest of each since start, ns.
-    poll_max_ns: int = 0  # one poll() by the wall clock: reading, handling, applying parameter sets
+    poll_max_ns: int = 0  # one poll() with input, by the wall clock: reading, handling, applying parameter sets
     poll_max_cpu_ns: int = 0  # one poll() in this thread's CPU time (wall - CPU: the machine's other load)
     apply_max_ns: int = 0  # applying one poll's parameter sets (filter redesign, pipeline reconfigure), wall
     apply_max_cpu_ns: int = 0  # the same in CPU time

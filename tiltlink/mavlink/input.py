@@ -75,13 +75,19 @@ class MavlinkInput(MavlinkConnection):
     # ------------------------------------------------------------------ receiving
 
     def poll(self) -> None:
-        """Reads every message waiting (bounded), adopts the autopilot's system id, flushes STATUSTEXT."""
+        """Reads every message waiting (bounded), adopts the autopilot's system id, flushes STATUSTEXT.
+
+        With nothing to read (``Link.idle``) and no STATUSTEXT waiting, it returns at once: no budget
+        spent, not timed in the counters.
+        """
         link, _ = self._require_open()
         if link is None:
             self._maybe_reconnect()
             link = self._link
             if link is None:
                 return  # pending STATUSTEXTs wait for the link
+        if not self._pending and link.idle():  # the usual tick: nothing to read, handle, apply or flush
+            return
         start_ns, start_cpu_ns = time.monotonic_ns(), time.thread_time_ns()
         deadline_ns = self._input_deadline_ns(start_ns)
         params = self._params

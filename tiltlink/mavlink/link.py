@@ -133,12 +133,17 @@ class Link:
             return FAILED
         return SENT
 
+    def idle(self) -> bool:
+        """Known to have nothing to read: a UDP link with no datagram waiting and no bytes left in the parser.
+
+        False where it cannot be known without reading (serial, TCP: their recv reads what is there).
+        """
+        return self._readable is not None and not self.conn.mav.buf_len() and not self._readable.poll(0)
+
     def recv(self) -> Any:
         """The next parsed message, or None when nothing is waiting. Raises OSError on a read failure."""
-        if self.peer_closed:
-            return None
-        if self._readable is not None and not self.conn.mav.buf_len() and not self._readable.poll(0):
-            return None  # no datagram waiting and no bytes left in the parser: what recv_msg would return
+        if self.peer_closed or self.idle():
+            return None  # nothing waiting: what recv_msg would return
         return self.conn.recv_msg()
 
     def close(self) -> None:

@@ -14,8 +14,6 @@ from __future__ import annotations
 from collections import Counter, deque
 from dataclasses import dataclass
 
-import numpy as np
-
 from tiltlink.config import MavlinkSettings
 from tiltlink.samples import REASON_STARTING, TickBatch
 
@@ -54,43 +52,48 @@ class Health:
 
     def update(self, ticks: TickBatch, now_ns: int) -> list[Event]:
         events: list[Event] = []
-        k = len(ticks)
-        if k:
-            n_valid = int(np.count_nonzero(ticks.valid))
+        valid = ticks.valid.tolist()  # a block holds a tick or two: plain lists, not numpy on arrays of one
+        if valid:
+            k, n_valid = len(valid), valid.count(True)
             if n_valid:
                 self._last_valid_ns = now_ns
-            # A block holds a tick or two: plain lists, not numpy on arrays of one.
-            rejected = [r for r, v in zip(ticks.reason.tolist(), ticks.valid.tolist()) if not v] if n_valid < k else []
-            n_starting = rejected.count(REASON_STARTING)
+            if n_valid < k:
+                rejected = [r for r, v in zip(ticks.reason.tolist(), valid) if not v]
+                n_starting = rejected.count(REASON_STARTING)
+            else:
+                rejected, n_starting = [], 0
             k_judged, n_rejected = k - n_starting, k - n_valid - n_starting
             self._window.append((now_ns, k_judged, n_rejected))
             self._window_ticks += k_judged
             self._window_rejected += n_rejected
             self._window_reasons.append(tuple(r for r in rejected if r != REASON_STARTING) if n_rejected else ())
-        while self._window and now_ns - self._window[0][0] > self._window_ns:
-            _, old_k, old_rejected = self._window.popleft()
+        window = self._window
+        while window and now_ns - window[0][0] > self._window_ns:
+            _, old_k, old_rejected = window.popleft()
             self._window_ticks -= old_k
             self._window_rejected -= old_rejected
             self._window_reasons.popleft()
 
-        share = self.rejected_percent()
-        threshold = self.settings.reject_warn_percent
-        # Judge the share only once the window holds enough of it (not the filter's first ticks).
-        filled = bool(self._window) and now_ns - self._start_ns >= self._window_ns // 2
-        if not self._rejecting and filled and share > threshold:
-            self._rejecting = True
-            top = self.dominant_reason() or "?"
-            events.append(Event("warning", f"rejecting {share:.0f}% ({top})"))
-        elif self._rejecting and share < threshold / 2:  # hysteresis: no flapping at the threshold
-            self._rejecting = False
-            events.append(Event("info", f"rejections back to {share:.0f}%"))
+        if self._rejecting or self._window_rejected:  # nothing rejected, nothing was: no share to judge
+            share = self.rejected_percent()
+            threshold = self.settings.reject_warn_percent
+            # Judge the share only once the window holds enough of it (not the filter's first ticks).
+            filled = bool(window) and now_ns - self._start_ns >= self._window_ns // 2
+            if not self._rejecting and filled and share > threshold:
+                self._rejecting = True
+                top = self.dominant_reason() or "?"
+                events.append(Event("warning", f"rejecting {share:.0f}% ({top})"))
+            elif self._rejecting and share < threshold / 2:  # hysteresis: no flapping at the threshold
+                self._rejecting = False
+                events.append(Event("info", f"rejections back to {share:.0f}%"))
 
         critical = self.critical(now_ns)
-        if critical and not self._critical:
-            events.append(Event("critical", f"no valid tilt for {self.settings.critical_after_s:g} s"))
-        elif self._critical and not critical:
-            events.append(Event("notice", "valid tilt again"))
-        self._critical = critical
+        if critical != self._critical:
+            if critical:
+                events.append(Event("critical", f"no valid tilt for {self.settings.critical_after_s:g} s"))
+            else:
+                events.append(Event("notice", "valid tilt again"))
+            self._critical = critical
         return events
 
 

@@ -62,25 +62,24 @@ class StuckDetector:
         self.flagged = 0
         if self._stuck_ns <= 0 or n == 0:
             return np.zeros(n, dtype=bool)
-        bits = np.ascontiguousarray(accel_raw, dtype=np.float64).view(np.int64)  # NaN == NaN, -0.0 != 0.0
-        first_same = bits[0].tobytes() == self._last
-        self._last = bits[-1].tobytes()
-        xor = bits[1:] ^ bits[:-1]
-        changed = xor[:, 0] | xor[:, 1] | xor[:, 2]  # nonzero where a sample differs from the one before it
-        if not first_same and np.count_nonzero(changed) == n - 1:  # the usual block: no run goes on
+        # Each sample's three axes as 24 bytes: bitwise equality (NaN == NaN, -0.0 != 0.0), compared in plain
+        # Python: a read holds a tick's few samples, and numpy's calls cost more than they save there.
+        raw = np.ascontiguousarray(accel_raw, dtype=np.float64).tobytes()
+        rows = [raw[i : i + 24] for i in range(0, 24 * n, 24)]
+        repeats = [rows[0] == self._last, *map(bytes.__eq__, rows[1:], rows)]
+        self._last = rows[-1]
+        if True not in repeats:  # every sample differs from the one before it (the usual block): no run goes on
             self._run_start_ns = int(t_mono_ns[-1])
             return np.zeros(n, dtype=bool)
-        same = np.empty(n, dtype=bool)
-        same[0] = first_same
-        np.equal(changed, 0, out=same[1:])
         # The run each sample belongs to starts at the latest sample that differed from its predecessor.
-        if int(t_mono_ns.max()) - min(self._run_start_ns, int(t_mono_ns.min())) <= self._stuck_ns:
+        times = t_mono_ns.tolist()
+        if max(times) - min(self._run_start_ns, *times) <= self._stuck_ns:
             # No run can have lasted stuck_s yet (the usual repeat of a slow or quantised signal): only
             # where the last one started is needed.
-            last_differs = n - 1 - int(same[::-1].argmin())  # the last False (or the last sample: all True)
-            if not same[last_differs]:
-                self._run_start_ns = int(t_mono_ns[last_differs])
+            if False in repeats:
+                self._run_start_ns = times[n - 1 - repeats[::-1].index(False)]  # the last sample that differs
             return np.zeros(n, dtype=bool)
+        same = np.array(repeats)
         index = np.arange(n)
         start_index = np.maximum.accumulate(np.where(same, -1, index))
         start_ns = np.where(start_index >= 0, t_mono_ns[np.maximum(start_index, 0)], self._run_start_ns)

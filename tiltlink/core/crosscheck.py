@@ -175,13 +175,14 @@ class CrossCheck:
 
     def process(self, t_ns: ArrayLike, m_tilt: ArrayLike, valid: ArrayLike) -> CrossCheckOutput:
         """Ticks (K,) host ns, (K, 3) tiltlink's m_tilt, (K,) valid; the ticks that can be judged now are."""
-        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        t = np.asarray(t_ns, dtype=np.int64)
         m = np.asarray(m_tilt, dtype=np.float64).reshape(-1, 3)
-        ok = np.atleast_1d(np.asarray(valid, dtype=bool))
+        ok = np.asarray(valid, dtype=bool)
+        t, ok = (t.reshape(1) if t.ndim == 0 else t), (ok.reshape(1) if ok.ndim == 0 else ok)  # np.atleast_1d
         if not (t.shape[0] == m.shape[0] == ok.shape[0]):
             raise ValueError(f"process: {t.shape[0]} times, {m.shape[0]} directions and {ok.shape[0]} flags")
         if t.size:
-            newest = int(t.max())
+            newest = max(t.tolist())  # a tick or two: numpy's reduction costs more than the list
             self._now_ns = newest if self._now_ns is None else max(self._now_ns, newest)
         if not self._ap_t.size:  # no ATTITUDE heard, so none waits (see _judge): each tick is decided now
             return self._unheard(t, ok)
@@ -203,7 +204,7 @@ class CrossCheck:
     def _unheard(self, t: np.ndarray, ok: np.ndarray) -> CrossCheckOutput:
         """Ticks while no ATTITUDE has been heard: each is invalid or stale, none compared."""
         k = t.shape[0]
-        n_valid = int(np.count_nonzero(ok))
+        n_valid = ok.tolist().count(True)  # a tick or two: a list, not numpy
         self.counters.invalid += k - n_valid
         self.counters.stale += n_valid
         if k:

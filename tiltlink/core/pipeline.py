@@ -189,8 +189,10 @@ class Pipeline:
     def set_airborne(self, airborne: bool) -> None:
         """From the next sample on: the vehicle flies (the autopilot's word), so accel-only ticks are
         rejected as ``airborne`` unless [validity] airborne = "ignore"; fused (gyro) ticks are exempt."""
-        self._airborne = bool(airborne)
-        self._state.ticks.airborne = int(self._airborne and self.config.validity.airborne == "reject")
+        airborne = bool(airborne)
+        if airborne != self._airborne:  # the kernel's flag follows _airborne and the config (_set_tick_settings)
+            self._airborne = airborne
+            self._state.ticks.airborne = int(airborne and self.config.validity.airborne == "reject")
 
     # ------------------------------------------------------------------ state and diagnostics
 

@@ -101,15 +101,15 @@ class MavlinkOutput(MavlinkInput):
         Returns the number of ticks whose messages were written.
         """
         self._require_open()
-        valid = np.flatnonzero(np.asarray(ticks.valid, dtype=bool))
-        if valid.size == 0:
+        valid = [i for i, v in enumerate(ticks.valid.tolist()) if v]  # a tick or two: a list, not numpy
+        if not valid:
             return 0
-        self._last_tick = (ticks, int(valid[-1]), epoch_ns)  # a batch's arrays are never changed later
+        self._last_tick = (ticks, valid[-1], epoch_ns)  # a batch's arrays are never changed later
         published = 0
-        t_mono_ns = ticks.t_mono_ns
+        t_mono_ns = ticks.t_mono_ns.tolist()
         intervals = self.intervals
-        for i in valid.tolist():
-            t_ns = int(t_mono_ns[i])
+        for i in valid:
+            t_ns = t_mono_ns[i]
             due = _ALL_TICK_MESSAGES  # no interval set (the usual case): all due, and due() records nothing
             if intervals.intervals_us:
                 due = {m for m in TICK_MESSAGES if intervals.due(m, t_ns)}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from tiltlink.core._kernel import lib
@@ -17,20 +19,24 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
-# One-tick batches (a read per output tick) share these
-_ONE_VALID = {flag: _read_only(np.array([flag])) for flag in (False, True)}
-_ONE_REASON = [_read_only(REASON_OF_CODE[code : code + 1].copy()) for code in range(len(REASON_OF_CODE))]
+@functools.lru_cache(maxsize=512)
+def _flags(codes: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """valid (K,) and reason (K,) of a few ticks' reason codes (int8 bytes): shared, read-only."""
+    code = np.frombuffer(codes, dtype=np.int8)
+    return _read_only(code == _VALID), _read_only(REASON_OF_CODE[code])
+
+
+_SHARED_FLAGS_MAX = 4  # batches of up to this many ticks (a read holds one or two) share their flags
 
 
 def tick_batch(
     tick_t: np.ndarray, tick_code: np.ndarray, tick_float: np.ndarray, tick_motion: np.ndarray, k: int
 ) -> TickBatch:
     """The first ``k`` ticks the kernel wrote: times (K,), reason codes (K,), rows (K, TL_TICK_FLOATS), motion (K,)."""
-    if k == 1:
-        code = int(tick_code[0])
-        valid, reason = _ONE_VALID[code == _VALID], _ONE_REASON[code]
+    codes = tick_code[:k]
+    if k <= _SHARED_FLAGS_MAX:
+        valid, reason = _flags(codes.tobytes())
     else:
-        codes = tick_code[:k]
         valid, reason = codes == _VALID, REASON_OF_CODE[codes]
     v = tick_float[:k]
     columns = v.T  # column j of the rows is row j of this view

@@ -33,15 +33,16 @@ def tick_batch(
     tick_t: np.ndarray, tick_code: np.ndarray, tick_float: np.ndarray, tick_motion: np.ndarray, k: int
 ) -> TickBatch:
     """The first ``k`` ticks the kernel wrote: times (K,), reason codes (K,), rows (K, TL_TICK_FLOATS), motion (K,)."""
-    codes = tick_code[:k]
+    if k < tick_t.shape[0]:  # fewer than the kernel's bound (which it usually is): its first k
+        tick_t, tick_code, tick_float, tick_motion = tick_t[:k], tick_code[:k], tick_float[:k], tick_motion[:k]
     if k <= _SHARED_FLAGS_MAX:
-        valid, reason = _flags(codes.tobytes())
+        valid, reason = _flags(tick_code.tobytes())
     else:
-        valid, reason = codes == _VALID, REASON_OF_CODE[codes]
-    v = tick_float[:k]
+        valid, reason = tick_code == _VALID, REASON_OF_CODE[tick_code]
+    v = tick_float
     columns = v.T  # column j of the rows is row j of this view
     return TickBatch(
-        t_mono_ns=tick_t[:k],
+        t_mono_ns=tick_t,
         m_tilt=v[:, _M : _M + 3],
         pitch_deg=columns[_PITCH_DEG],
         roll_deg=columns[_ROLL_DEG],
@@ -52,7 +53,7 @@ def tick_batch(
         norm=columns[_NORM],
         valid=valid,
         reason=reason,
-        motion_deg=tick_motion[:k],
+        motion_deg=tick_motion,
     )
 
 

@@ -239,3 +239,39 @@ def test_kernel_angles_match_the_numpy_reference():
             np.testing.assert_array_equal(np.signbit(g[g == 0]), np.signbit(r[g == 0]))  # signed zeros too
     for delta_u in (0.0, 0.05, 0.5):
         np.testing.assert_array_equal(tilt.validity_reason(m, delta_u), reference_tilt.validity_reason(m, delta_u))
+
+
+def test_the_ticks_quaternion_from_m_is_that_of_the_angles():
+    """tilt.h zero_yaw_quaternion_of (half-angle formulas, no trig) against the reference quaternion of the
+    reference roll and pitch: random m, every quadrant, roll near and at +-180 (my = +-0 with mz < 0), pitch
+    near +-90, tiny and huge magnitudes, and the non-direction cases it hands to the angles' form."""
+    rng = np.random.default_rng(12)
+    m = rng.normal(size=(20000, 3)) * rng.choice([1e-200, 1e-6, 1.0, 1e6, 1e200], size=(20000, 1))
+    roll = rng.uniform(-np.pi, np.pi, 4000)
+    pitch = rng.uniform(-np.pi / 2, np.pi / 2, 4000)
+    edges = [
+        [0.0, 1e-17, -1.0],  # roll just short of +180
+        [0.0, -1e-17, -1.0],  # ... of -180
+        [0.3, 0.0, -1.0],  # roll +180 (my = +0)
+        [0.3, -0.0, -1.0],  # roll +180 (my = -0: atan2 gives -pi, mapped to +pi)
+        [1.0, 1e-9, 1e-9],  # pitch near +90
+        [-1.0, 1e-9, -1e-9],  # pitch near -90, upside down
+        [0.5, -0.0, 0.0],
+        [0.5, 0.0, -0.0],
+    ]
+    special = [0.0, -0.0, 1.0, -1.0, 1e-300, np.nan, np.inf, -np.inf]
+    m = np.vstack(
+        [
+            m,
+            reference_tilt.gravity_from_roll_pitch(roll, pitch),
+            np.array(edges),
+            np.array([[a, b, c] for a in special for b in special for c in special]),
+        ]
+    )
+    expected = reference_tilt.zero_yaw_quaternion(*reference_tilt.mav_roll_pitch_rad(m))
+    got = tilt.attitude_quaternion(m)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+    finite = np.isfinite(got).all(axis=1)
+    np.testing.assert_allclose(np.linalg.norm(got[finite], axis=1), 1.0, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(tilt.attitude_quaternion(m[7]), got[7])  # one sample as a block's row

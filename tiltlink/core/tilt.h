@@ -68,10 +68,20 @@ static inline int luczak_eq13_reason(const double *m, double norm, double delta_
     return TL_VALID;
 }
 
-/** @brief Paper eq. 9-10: alpha2 = atan(mx / sqrt(my^2 + mz^2)), beta2 = atan(my / sqrt(mx^2 + mz^2)), rad. */
-static inline void luczak_eq9_10(const double *m, double *alpha2, double *beta2) {
-    *alpha2 = atan2(m[0], hypot(m[1], m[2]));
-    *beta2 = atan2(m[1], hypot(m[0], m[2]));
+/** @brief sqrt(a^2 + b^2) as hypot gives it, for less: a square root where the squares neither overflow nor
+ * underflow, else hypot (which also keeps hypot(inf, nan) = inf). */
+static inline double root_sum_squares(double a, double b) {
+    double r = sqrt(a * a + b * b);
+    return (r < 0x1p500 && r > 0x1p-500) ? r : hypot(a, b);
+}
+
+/** @brief Paper eq. 9-10: alpha2 = atan(mx / sqrt(my^2 + mz^2)), beta2 = atan(my / sqrt(mx^2 + mz^2)), rad;
+ * r_yz = sqrt(my^2 + mz^2), which the quaternion reuses. (atan2 of a non-negative second argument is the
+ * paper's atan, and is defined at a zero root.) */
+static inline void luczak_eq9_10(const double *m, double *alpha2, double *beta2, double *r_yz) {
+    *r_yz = root_sum_squares(m[1], m[2]);
+    *alpha2 = atan2(m[0], *r_yz);
+    *beta2 = atan2(m[1], root_sum_squares(m[0], m[2]));
 }
 
 /** @brief Paper eq. 11-12: the full-range angle from eq. 9 or 10's and the sign of mz (+180 at mz < 0, angle 0). */
@@ -95,16 +105,41 @@ static inline void zero_yaw_quaternion(double roll_rad, double pitch_rad, double
     q[3] = -sr * sp;
 }
 
+/** @brief The same quaternion from m itself, for roll = atan2(my, mz) and pitch = atan2(mx, r_yz): the half
+ * angles' cosines and sines from the full angles' (cos = mz / r_yz, ...) by the half-angle formulas, the
+ * larger of each pair by its square root and the other from sin x = 2 sin(x/2) cos(x/2) (no cancellation).
+ * Where the angles are not those of a direction (my = mz = 0, or m not finite), from the angles. */
+static inline void zero_yaw_quaternion_of(const double *m, double r_yz, double roll_rad, double pitch_rad, double *q) {
+    double mx = m[0], my = m[1], mz = m[2], n = root_sum_squares(mx, r_yz);
+    if (!(r_yz > 0.0) || !(n < INFINITY)) {
+        zero_yaw_quaternion(roll_rad, pitch_rad, q);
+        return;
+    }
+    double cr, sr, cp = sqrt((n + r_yz) / (2.0 * n)), sp = mx / (2.0 * n * cp); /* |pitch| <= 90: cos >= 0 */
+    if (mz >= 0.0) {
+        cr = sqrt((r_yz + mz) / (2.0 * r_yz));
+        sr = my / (2.0 * r_yz * cr);
+    } else { /* |roll| > 90: the sign of the half angle is roll's (+180 where atan2 gives -180, mav_roll_rad) */
+        sr = sqrt((r_yz - mz) / (2.0 * r_yz));
+        if (roll_rad < 0.0) sr = -sr;
+        cr = my / (2.0 * r_yz * sr);
+    }
+    q[0] = cr * cp;
+    q[1] = sr * cp;
+    q[2] = cr * sp;
+    q[3] = -sr * sp;
+}
+
 /** @brief eq. 9-12 and the attitude of one m: pitch_deg, roll_deg, mav roll and pitch (rad), quaternion. */
 static inline void tilt_attitude(const double *m, double *pitch_deg, double *roll_deg, double *roll_rad, double *pitch_rad,
                                  double *q) {
-    double alpha2, beta2;
-    luczak_eq9_10(m, &alpha2, &beta2);
+    double alpha2, beta2, r_yz;
+    luczak_eq9_10(m, &alpha2, &beta2, &r_yz);
     *pitch_deg = luczak_eq11_12_full_range(alpha2, m[2]) * TL_DEG_PER_RAD;
     *roll_deg = luczak_eq11_12_full_range(beta2, m[2]) * TL_DEG_PER_RAD;
     *roll_rad = mav_roll_rad(m);
     *pitch_rad = alpha2;
-    zero_yaw_quaternion(*roll_rad, alpha2, q);
+    zero_yaw_quaternion_of(m, r_yz, *roll_rad, alpha2, q);
 }
 
 /** @brief The body rate perpendicular to gravity, FRD: (dm/dt x m) / |m|^2, then FLU -> FRD. */

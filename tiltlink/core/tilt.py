@@ -168,6 +168,15 @@ def mav_roll_pitch_rad(m_tilt: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     return out[2].reshape(shape), out[3].reshape(shape)
 
 
+def attitude_quaternion(m_tilt: ArrayLike) -> np.ndarray:
+    """The zero-yaw quaternion of each m (tilt frame), as a tick computes it: that of
+    ``zero_yaw_quaternion(*mav_roll_pitch_rad(m_tilt))``, from m's components by the half-angle formulas
+    (tilt.h zero_yaw_quaternion_of). Shape (..., 4).
+    """
+    shape, _, q = _attitude(m_tilt)
+    return q.reshape((*shape, 4))
+
+
 def zero_yaw_quaternion(roll_rad: ArrayLike, pitch_rad: ArrayLike) -> np.ndarray:
     """docs/design.md §5: (w, x, y, z) = [c(phi/2)c(th/2), s(phi/2)c(th/2), c(phi/2)s(th/2), -s(phi/2)s(th/2)].
 
@@ -222,6 +231,7 @@ def predict_forward(
 
 
 __all__ = [
+    "attitude_quaternion",
     "calibrate",
     "calibration_struct",
     "gravity_from_roll_pitch",

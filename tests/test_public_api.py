@@ -448,6 +448,7 @@ PUBLIC_API: dict[str, list[str]] = {
     "tiltlink.core.pipeline": ["Pipeline", "PipelineCounters"],
     "tiltlink.core.ticks": ["REASON_OF_CODE", "empty_ticks", "tick_batch"],
     "tiltlink.core.tilt": [
+        "attitude_quaternion",
         "calibrate",
         "calibration_struct",
         "gravity_from_roll_pitch",

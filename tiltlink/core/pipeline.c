@@ -45,15 +45,13 @@ static inline int64_t tick_start_after(const tl_pipeline *p, int64_t index) {
 }
 
 int64_t tl_pipeline_tick_bound(const tl_pipeline *p, const int64_t *t_mono_ns, int64_t n) {
-    int64_t top = p->last_tick_index, next = tick_start_after(p, top);
-    for (int64_t j = 0; j < n; j++) {
-        if (t_mono_ns[j] >= next) {
-            top = floor_div(t_mono_ns[j] - p->ticks.origin_ns, p->ticks.period_ns);
-            next = tick_start_after(p, top);
-        }
-    }
-    int64_t bound = top - p->last_tick_index;
-    return bound < n ? bound : n;
+    /* A sample starts a tick when it is at or after the start of the tick after the last one, so the ticks
+     * reach the tick index of the latest sample time, and no further: one max a sample, no branch. */
+    if (n <= 0) return 0;
+    int64_t latest = t_mono_ns[0];
+    for (int64_t j = 1; j < n; j++) latest = t_mono_ns[j] > latest ? t_mono_ns[j] : latest;
+    int64_t bound = floor_div(latest - p->ticks.origin_ns, p->ticks.period_ns) - p->last_tick_index;
+    return bound < 0 ? 0 : (bound < n ? bound : n);
 }
 
 /* What a tick reads of the intake, as after the tick's own sample (a run's intake goes ahead of its ticks). */
@@ -144,10 +142,10 @@ static void pipeline_tick(tl_pipeline *p, const intake_view *in, int64_t t, cons
     out->ticks++;
 }
 
-/** @brief Calibration and mount of one raw sample: m in the tilt frame, g. */
-static void pipeline_tilt_sample(const tl_pipeline *p, const double *u, const double *temp_c, double *m_tilt) {
+/** @brief Calibration and mount of raw sample k: m in the tilt frame, g. */
+static void pipeline_tilt_sample(const tl_pipeline *p, const tl_block *b, int64_t k, double *m_tilt) {
     double m_sensor[3];
-    calibrate_sample(&p->calibration, u, temp_c, m_sensor);
+    calibrate_sample(&p->calibration, b->accel_raw + 3 * k, b->temp_c ? b->temp_c + k : NULL, m_sensor);
     mount_to_tilt(p->mount, m_sensor, m_tilt);
 }
 
@@ -156,7 +154,7 @@ static void pipeline_tilt_run(const tl_pipeline *p, const tl_block *b, int64_t j
     const tl_calibration *c = &p->calibration;
     if (!c->paper_eq8 || (b->temp_c != NULL && c->temp_terms > 0)) {
         for (int64_t k = j; k < end; k++)
-            pipeline_tilt_sample(p, b->accel_raw + 3 * k, b->temp_c ? b->temp_c + k : NULL, m_tilt + 3 * k);
+            pipeline_tilt_sample(p, b, k, m_tilt + 3 * k);
         return;
     }
     double offset[3], gain[3], r[3][3]; /* copies: the stores to m_tilt cannot alias them */
@@ -176,13 +174,15 @@ static inline int sample_clipped(const double *low, const double *high, const do
     return isfinite(u[i]) & ((u[i] <= low[i]) | (u[i] >= high[i]));
 }
 
-/** @brief Clip counts and the time of the last clipped sample (a finite axis at or beyond its rail); whether it was. */
-static int pipeline_count_clips(tl_pipeline *p, const double *low, const double *high, const double *u, int64_t t) {
+/** @brief Clip counts and *last_clip_ns, the time of the last clipped sample (a finite axis at or beyond its
+ * rail); whether it was. */
+static inline int pipeline_count_clips(tl_pipeline *p, const double *low, const double *high, const double *u,
+                                       int64_t t, int64_t *last_clip_ns) {
     int c0 = sample_clipped(low, high, u, 0), c1 = sample_clipped(low, high, u, 1), c2 = sample_clipped(low, high, u, 2);
     if (c0 | c1 | c2) { /* rare: one branch a sample */
         p->clip_count[0] += c0, p->clip_count[1] += c1, p->clip_count[2] += c2;
         p->clip_total++;
-        if (t > p->last_clip_ns) p->last_clip_ns = t;
+        if (t > *last_clip_ns) *last_clip_ns = t;
     }
     return c0 | c1 | c2;
 }
@@ -222,24 +222,55 @@ static void pipeline_start_filter(tl_pipeline *p, const double *m_tilt) {
     p->filter_started = 1;
 }
 
-/** @brief Hold, clips (rails low, high), fusion and the filter's start of sample j; 1 if it is filtered, and
- * *held the sample the filter takes (m_tilt, or the last finite one). */
-static inline int pipeline_sample_intake(tl_pipeline *p, const tl_block *b, const double *low, const double *high,
-                                         int64_t j, const double *m_tilt, const double **held) {
-    const double *u = b->accel_raw + 3 * j;
-    int64_t t = b->t_mono_ns[j];
-    int finite = finite3(m_tilt);
-    *held = finite ? m_tilt : p->hold; /* m_tilt itself: no reload of the stores to hold just made */
-    if (finite) {
-        for (int i = 0; i < 3; i++) p->hold[i] = m_tilt[i];
-        p->have_hold = 1;
-    } else if (t > p->last_nonfinite_ns) {
-        p->last_nonfinite_ns = t;
+/** @brief The intake of samples j..end-1 (m_tilt): the hold, the clips, the fusion and the filter's start; what
+ * each tick may read of it (views), and the samples the filter takes (held: non-finite ones repeat the last
+ * finite one) from *first_filtered on. Returns the run's end: after the sample that completes an analysis
+ * window (out->analysis_due), else end. The intake's state is in locals for the run, stored back after it. */
+static int64_t pipeline_intake_run(tl_pipeline *p, const tl_block *b, int64_t j, int64_t end, intake_view *views,
+                                   double (*held)[3], int64_t *first_filtered, tl_output *out) {
+    double low[3], high[3], hold[3]; /* the rails and the hold as locals: no reload a sample */
+    memcpy(low, b->range_low, sizeof low);
+    memcpy(high, b->range_high, sizeof high);
+    memcpy(hold, p->hold, sizeof hold);
+    int64_t last_nonfinite = p->last_nonfinite_ns, last_clip = p->last_clip_ns, samples = p->filter_samples;
+    int64_t hop = p->analysis_hop, first = end;
+    int started = p->filter_started, have_hold = p->have_hold;
+    for (int64_t k = j; k < end; k++) {
+        const double *m = out->m_tilt + 3 * k;
+        int64_t t = b->t_mono_ns[k];
+        int finite = finite3(m);
+        if (finite) {
+            hold[0] = m[0], hold[1] = m[1], hold[2] = m[2];
+            have_hold = 1;
+        } else if (t > last_nonfinite) {
+            last_nonfinite = t;
+        }
+        int clipped = pipeline_count_clips(p, low, high, b->accel_raw + 3 * k, t, &last_clip);
+        if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, k, m, clipped);
+        if (!started && finite) {
+            pipeline_start_filter(p, m);
+            started = p->filter_started;
+        }
+        intake_view *view = views + (k - j);
+        view->last_nonfinite_ns = last_nonfinite;
+        view->last_clip_ns = last_clip;
+        view->filter_started = started;
+        if (!started) continue;
+        if (first == end) first = k;
+        held[k - j][0] = hold[0], held[k - j][1] = hold[1], held[k - j][2] = hold[2];
+        if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, hold, sizeof hold);
+        samples++;
+        if (hop > 0 && samples >= p->analysis_first && samples % hop == 0) {
+            out->analysis_due = 1;
+            end = k + 1;
+            break;
+        }
     }
-    int clipped = pipeline_count_clips(p, low, high, u, t);
-    if (b->gyro_rad_s != NULL) pipeline_fusion_sample(p, b, j, m_tilt, clipped);
-    if (!p->filter_started && finite) pipeline_start_filter(p, m_tilt);
-    return p->filter_started;
+    memcpy(p->hold, hold, sizeof hold);
+    p->have_hold = have_hold;
+    p->last_nonfinite_ns = last_nonfinite, p->last_clip_ns = last_clip, p->filter_samples = samples;
+    *first_filtered = first;
+    return end;
 }
 
 /** @brief m held samples (m, 3) through VIBE, the notches, the notched VIBE and the low-pass, stage by stage. */
@@ -299,9 +330,7 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
     }
     p->fusion_in_use = b->gyro_rad_s != NULL;
     int64_t j = start;
-    double held[TL_RUN][3], notched[TL_RUN][3], low[3], high[3]; /* the rails as locals: no reload a sample */
-    memcpy(low, b->range_low, sizeof low);
-    memcpy(high, b->range_high, sizeof high);
+    double held[TL_RUN][3], notched[TL_RUN][3];
     intake_view views[TL_RUN];
     while (j < b->n) {
         int64_t end = b->n - j < TL_RUN ? b->n : j + TL_RUN;
@@ -312,26 +341,8 @@ void tl_pipeline_process(tl_pipeline *p, const tl_block *b, int64_t start, tl_ou
             end = k;
         }
         pipeline_tilt_run(p, b, j, end, out->m_tilt);
-        int64_t first_filtered = end;
-        for (int64_t k = j; k < end; k++) {
-            const double *in;
-            int filtered = pipeline_sample_intake(p, b, low, high, k, out->m_tilt + 3 * k, &in);
-            intake_view *view = views + (k - j);
-            view->last_nonfinite_ns = p->last_nonfinite_ns;
-            view->last_clip_ns = p->last_clip_ns;
-            view->filter_started = p->filter_started;
-            if (!filtered) continue;
-            if (first_filtered == end) first_filtered = k;
-            memcpy(held[k - j], in, sizeof held[0]); /* non-finite samples repeat the last finite one */
-            if (out->filter_input != NULL) memcpy(out->filter_input + 3 * out->filter_inputs++, in, sizeof held[0]);
-            p->filter_samples++;
-            if (p->analysis_hop > 0 && p->filter_samples >= p->analysis_first &&
-                p->filter_samples % p->analysis_hop == 0) {
-                out->analysis_due = 1;
-                end = k + 1;
-                break;
-            }
-        }
+        int64_t first_filtered;
+        end = pipeline_intake_run(p, b, j, end, views, held, &first_filtered, out);
         for (int64_t k = j; k < first_filtered; k++) out->filtered[3 * k] = out->filtered[3 * k + 1] = out->filtered[3 * k + 2] = NAN;
         pipeline_filter_run(p, (const double(*)[3])held + (first_filtered - j), notched, out->filtered + 3 * first_filtered,
                             end - first_filtered);

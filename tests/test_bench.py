@@ -120,11 +120,12 @@ def test_quick_report_tables_parse(quick_report: Path) -> None:
     for row in streaming:
         assert row[3] in ("yes", "no")
         assert all(_number(c) >= 0 for c in [row[2], *row[4:]])
-    serial = by_header[
-        ("format", "rate Hz", "tiltlink %", "tiltlink + Rerun %", "paced script %", "ratio", "ratio, Rerun on")
-    ]
+    serial = next(rows for header, rows in by_header.items() if header[:3] == ("format", "rate Hz", "tiltlink %"))
     assert [(r[0], r[1]) for r in serial] == [("ascii", "1000")]  # --quick: one stream
-    assert all(_number(c) > 0 for r in serial for c in r[2:])  # each process ran and used the CPU
+    assert all(_number(c) > 0 for r in serial for c in (*r[2:6], r[7]))  # each process ran and used the CPU
+    assert all(re.fullmatch(r"\d+\.\d\d – \d+\.\d\d", c) for r in serial for c in (r[6], r[8]))  # per-round ranges
+    serial_targets = [t for t in targets if t[0].startswith("serial ascii 1000 Hz: CPU ≤")]
+    assert len(serial_targets) == 2 and all(re.search(r"\(rounds \d+\.\d\d – ", t[1]) for t in serial_targets)
     fused = next(rows for header, rows in by_header.items() if header[:3] == ("source", "rate Hz", "accel-only %"))
     assert [(r[0], r[1]) for r in fused] == [("serial ascii", "1000")]  # --quick: one stream, Rerun off
     assert all(_number(c) > 0 for r in fused for c in r[2:6])  # accel-only, gyro unused, fused: ran; the ratio

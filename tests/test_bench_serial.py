@@ -78,15 +78,23 @@ def test_the_fused_cost_variants_are_checked_before_anything_runs(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
-def test_the_full_plan_judges_the_fused_target_on_more_and_longer_rounds_than_the_serial_section():
+def test_the_full_plans_streaming_sections_run_side_by_side_in_no_more_time_than_the_old_in_turn_plan():
     from tiltlink.bench.plan import Plan
-    from tiltlink.bench.serial_stream import ACCEL_ONLY, FUSED, GYRO_IGNORED
+    from tiltlink.bench.serial_stream import ACCEL_ONLY, ESTIMATORS, FUSED, GYRO_IGNORED
 
     plan = Plan.make(False)
     assert plan.fused_variants == (ACCEL_ONLY, GYRO_IGNORED, FUSED)  # Rerun off: the variants the target needs
     assert plan.fused_rounds >= 5 and plan.fused_s >= 20.0
-    rounds_s = len(plan.fused_cases) * plan.fused_rounds * (plan.fused_s + plan.serial_warmup_s)  # side by side
-    assert rounds_s <= 16 * 60  # at most the bench time of 3 rounds of 15 s for 5 variants in turn (16 min)
+    assert plan.serial_rounds >= 5 and plan.serial_s >= 15.0  # a median of paired ratios, and their range
+    # the old plan: 3 rounds of 15 s (and the warm-up) for each process in turn, 5 fused variants or 3 serial ones
+    for cases, rounds, seconds, in_turn in (
+        (plan.fused_cases, plan.fused_rounds, plan.fused_s, 5),
+        (plan.serial_cases, plan.serial_rounds, plan.serial_s, len(ESTIMATORS)),
+    ):
+        side_by_side_s = len(cases) * rounds * (seconds + plan.serial_warmup_s)
+        assert side_by_side_s <= len(cases) * 3 * in_turn * (15.0 + plan.serial_warmup_s), cases
+    quick = Plan.make(True)
+    assert quick.serial_cases and quick.serial_rounds >= 1 and quick.serial_s <= 1.0  # --quick: briefly
 
 
 def test_the_fused_variants_of_a_round_run_side_by_side_over_the_same_window(tmp_path, monkeypatch):
@@ -112,6 +120,56 @@ def test_the_fused_ratio_is_the_median_of_the_rounds_paired_ratios_not_the_ratio
     assert cost.ratio_rounds() == pytest.approx([1.1, 1.1, 1.5])
     assert cost.ratio() == pytest.approx(1.1)  # the ratio of the medians would be 8.8 / 6.0 = 1.47
     assert cost.cpu_pct == {ACCEL_ONLY: 6.0, FUSED: 8.8}
+
+
+def test_the_serial_processes_of_a_round_run_side_by_side_over_the_same_window(tmp_path, monkeypatch):
+    from tiltlink.bench import serial_stream
+    from tiltlink.bench.serial_stream import SerialStreamCase, measure_serial_stream
+
+    reads: list[int] = []  # the pids whose CPU clock is read, in order (the real clock, read through)
+    real = serial_stream.process_cpu_s
+    monkeypatch.setattr(serial_stream, "process_cpu_s", lambda pid: reads.append(pid) or real(pid))
+    cost = measure_serial_stream(SerialStreamCase("binary", 1000.0), tmp_path, seconds=0.5, warmup_s=0.2, rounds=1)
+    assert len(set(reads)) == 3 and reads[:3] == reads[3:]  # the three window starts, then the three ends
+    assert all(len(v) == 1 and v[0] > 0 for v in cost.cpu_pct_rounds.values()), cost
+    assert all(n > 0 for n in cost.attitude_bytes.values()), cost
+
+
+def test_the_serial_ratios_are_the_median_of_the_rounds_paired_ratios_not_the_ratio_of_medians():
+    from tiltlink.bench.serial_stream import SCRIPT, TILTLINK, TILTLINK_RERUN, SerialStreamCase, SerialStreamCost
+
+    # the machine's load drifts between rounds: the three of a round see the same load
+    rounds = {TILTLINK: [4.0, 8.0, 6.0], TILTLINK_RERUN: [6.0, 12.0, 6.6], SCRIPT: [5.0, 10.0, 4.0]}
+    cost = SerialStreamCost(SerialStreamCase("ascii", 1000.0), cpu_pct_rounds=rounds, attitude_bytes={})
+    assert cost.ratio_rounds(TILTLINK) == pytest.approx([0.8, 0.8, 1.5])
+    assert cost.ratio(TILTLINK) == pytest.approx(0.8)  # the ratio of the medians would be 6.0 / 5.0 = 1.2
+    assert cost.ratio(TILTLINK_RERUN) == pytest.approx(1.2)  # 1.2, 1.2, 1.65; of the medians 6.6 / 5.0 = 1.32
+    assert cost.cpu_pct == {TILTLINK: 6.0, TILTLINK_RERUN: 6.6, SCRIPT: 5.0}
+
+
+def test_the_serial_cost_table_shows_both_ratios_with_their_per_round_range():
+    from tiltlink.bench.markdown import md_serial
+    from tiltlink.bench.plan import Plan
+    from tiltlink.bench.serial_stream import SCRIPT, TILTLINK, TILTLINK_RERUN, SerialStreamCase, SerialStreamCost
+
+    rounds = {TILTLINK: [4.0, 8.0, 6.0], TILTLINK_RERUN: [6.0, 12.0, 6.6], SCRIPT: [5.0, 10.0, 4.0]}
+    cost = SerialStreamCost(SerialStreamCase("binary", 3200.0), rounds, dict.fromkeys(rounds, 40_000))
+    text = md_serial([cost], Plan.make(False))
+    assert "side by side" in text and "paired" in text and "in turn" not in text
+    lines = [line for line in text.splitlines() if line.startswith("|")]
+    header, row = ([c.strip() for c in line.strip("|").split("|")] for line in (lines[0], lines[2]))
+    assert header == [
+        "format",
+        "rate Hz",
+        "tiltlink %",
+        "tiltlink + Rerun %",
+        "paced script %",
+        "ratio",
+        "per-round min – max",
+        "ratio, Rerun on",
+        "per-round min – max, Rerun on",
+    ]
+    assert row == ["binary", "3200", "6.00", "6.60", "5.00", "0.80", "0.80 – 1.50", "1.20", "1.20 – 1.65"]
 
 
 def test_the_fused_cost_table_shows_each_variant_both_ratios_and_the_spread():

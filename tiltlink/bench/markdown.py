@@ -210,22 +210,21 @@ def md_serial(serial: list[SerialStreamCost], plan: Plan) -> str:
         "would write instead (`tiltlink.bench.paced_script`: sleep to each 50 Hz tick, read what is waiting, "
         "parse, sosfilt with state, atan2, ±3 % gate, pymavlink ATTITUDE). Each reads a pseudo-terminal that a "
         "feed process of its own writes in 2 ms bursts, as USB CDC delivers a bridge's data; MAVLink goes to a "
-        f"local UDP reader. CPU % of one core over {plan.serial_s:g} s after start-up and a warm-up; medians of "
-        f"{plan.serial_rounds} rounds, the three run in turn in each round.\n\n"
+        f"local UDP reader. {plan.serial_rounds} rounds; in each, tiltlink (Rerun off), tiltlink (Rerun on) and "
+        "the script run side by side, each on a stream of its own, so that the machine's load lands on all alike; "
+        f"CPU % of one core (each process's CPU-time clock, ns) over the same {plan.serial_s:g} s once all stream "
+        "and a warm-up has passed; medians over the rounds. Ratio: tiltlink over the script in the same round "
+        "(paired), the median over the rounds; beside it the range of the per-round ratios.\n\n"
     )
-    header = ["format", "rate Hz", f"{TILTLINK} %", f"{TILTLINK_RERUN} %", f"{SCRIPT} %", "ratio", "ratio, Rerun on"]
-    rows = [
-        [
-            s.case.fmt,
-            f"{s.case.rate_hz:g}",
-            f"{s.cpu_pct[TILTLINK]:.2f}",
-            f"{s.cpu_pct[TILTLINK_RERUN]:.2f}",
-            f"{s.cpu_pct[SCRIPT]:.2f}",
-            f"{s.ratio(TILTLINK):.2f}",
-            f"{s.ratio(TILTLINK_RERUN):.2f}",
-        ]
-        for s in serial
-    ]
+    header = ["format", "rate Hz", f"{TILTLINK} %", f"{TILTLINK_RERUN} %", f"{SCRIPT} %"]
+    header += ["ratio", "per-round min – max", "ratio, Rerun on", "per-round min – max, Rerun on"]
+    rows = []
+    for s in serial:
+        cpu = s.cpu_pct
+        row = [s.case.fmt, f"{s.case.rate_hz:g}", *(f"{cpu[e]:.2f}" for e in (TILTLINK, TILTLINK_RERUN, SCRIPT))]
+        for estimator in (TILTLINK, TILTLINK_RERUN):
+            row += [f"{s.ratio(estimator):.2f}", spread(s.ratio_rounds(estimator))]
+        rows.append(row)
     return text + _table(header, rows) + "\n"
 
 
@@ -241,7 +240,7 @@ def spread(ratios: list[float]) -> str:
 def md_fused(fused: list[FusedCost], plan: Plan) -> str:
     text = (
         "## Streaming with a gyro (the fused path)\n\n`tiltlink run` Rerun off (and on, where shown) on the same "
-        "stream, in turn: without a gyro (accel-only); with the gyro sent (ascii `t_us,x,y,z,gx,gy,gz`, binary "
+        "stream: without a gyro (accel-only); with the gyro sent (ascii `t_us,x,y,z,gx,gy,gz`, binary "
         'gyro frames, the sim\'s gyro) but `[gyro] use = "off"`, which is what reading and carrying it costs; and '
         f"fused. The serial runs read the rocking pty stream of the section above, with `[validity] motion_gate "
         f"= false` in every variant (it rejects most of the rocking, so accel-only would send almost nothing) and "
@@ -250,8 +249,8 @@ def md_fused(fused: list[FusedCost], plan: Plan) -> str:
         f"gate off too, so that every variant sends every tick. In each round the variants run side by side, each on a "
         f"stream of its own, so that the machine's load lands on all alike; CPU % of one core (each process's "
         f"CPU-time clock, ns) over the same {plan.fused_s:g} s once all stream and a warm-up has passed; medians of "
-        f"{plan.fused_rounds} rounds. Ratio: fused over accel-only with the same Rerun setting in the same round, "
-        "the median over the rounds; its spread is the range of the per-round ratios.\n\n"
+        f"{plan.fused_rounds} rounds. Ratio: fused over accel-only with the same Rerun setting in the same round "
+        "(paired), the median over the rounds; its spread is the range of the per-round ratios.\n\n"
     )
     shown = [v for v in FUSED_VARIANTS if any(v in f.cpu_pct for f in fused)]
     header = ["source", "rate Hz", *(f"{v} %" for v in shown), "fused / accel-only", "per-round min – max"]

@@ -23,9 +23,9 @@ class Plan:
     stream_rates_hz: tuple[float, ...]
     stream_block_variants: tuple[tuple[float, float, bool], ...]  # (rate Hz, [sensor] block_s, align_reads), Rerun on
     serial_cases: tuple[tuple[str, float], ...] = ()  # (bridge format, rate Hz) on a pty, against the paced script
-    serial_s: float = 15.0  # each serial run's measured window, after start-up and warm-up
-    serial_rounds: int = 3  # tiltlink, tiltlink + Rerun and the paced script in turn, this many times
-    serial_warmup_s: float = 4.0  # after each process's first datagram, before its CPU is measured
+    serial_s: float = 15.0  # each serial round's measured window, after start-up and warm-up
+    serial_rounds: int = 7  # tiltlink, tiltlink + Rerun and the paced script side by side, this many times
+    serial_warmup_s: float = 4.0  # once ATTITUDE flows from every process of a round, before CPU is measured
     # The fused path's cost: (source, rate Hz), source "ascii" | "binary" (serial on a pty) or "sim";
     # each the variants of serial_stream.FUSED_VARIANTS named here, fused_s each, fused_rounds rounds
     fused_cases: tuple[tuple[str, float], ...] = ()
@@ -37,7 +37,7 @@ class Plan:
     def make(cls, quick: bool) -> Plan:
         if quick:
             serial_quick = (("ascii", 1000.0),)
-            quick_run = (True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0,), (), serial_quick, 1.0, 1, 0.5)
+            quick_run = (True, 0.1, 1_000_000, 3, 100_000, 1, 3.0, 1.0, (1000.0,), (), serial_quick, 1.0, 2, 0.5)
             return cls(
                 *quick_run, fused_cases=serial_quick, fused_variants=_FUSED_RERUN_OFF, fused_s=1.0, fused_rounds=1
             )

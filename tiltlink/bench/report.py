@@ -205,9 +205,10 @@ def _targets(r: BenchReport) -> list[tuple[str, str, bool]]:
     )
     for s in r.serial:
         where = f"serial {s.case.fmt} {s.case.rate_hz:g} Hz"
-        a, b = s.ratio(TILTLINK), s.ratio(TILTLINK_RERUN)
-        out.append((f"{where}: CPU ≤ 1.0 × the paced script, Rerun off", f"{a:.2f} ×", a <= 1.0))
-        out.append((f"{where}: CPU ≤ 1.5 × the paced script, Rerun on", f"{b:.2f} ×", b <= 1.5))
+        for estimator, limit, rerun in ((TILTLINK, 1.0, "off"), (TILTLINK_RERUN, 1.5, "on")):
+            ratio = s.ratio(estimator)
+            measured = f"{ratio:.2f} × (rounds {spread(s.ratio_rounds(estimator))})"
+            out.append((f"{where}: CPU ≤ {limit:.1f} × the paced script, Rerun {rerun}", measured, ratio <= limit))
     for f in r.fused:
         where = f"{fused_source(f.case)} {f.case.rate_hz:g} Hz"
         ratio = f.ratio(FUSED)

@@ -3,14 +3,18 @@
 Each measured process reads a pseudo-terminal that its own feed process (``tiltlink.bench.pty_feed``)
 writes at the sensor rate in 2 ms bursts, as USB CDC delivers a bridge's data, and sends MAVLink to
 a local UDP reader. CPU is the process's own (its CPU-time clock, ns, user + system) over the steady
-part of the run. tiltlink and the paced script (``tiltlink.bench.paced_script``) are run in turn, round
-after round, so that the machine's drift lands on both; the figures are medians over rounds.
+part of the run.
 
-The fused path's cost (``measure_fused_stream``): tiltlink on a stream without a gyro, on the same
-stream with ``gx,gy,gz`` (or gyro frames) but ``[gyro] use = "off"`` (what parsing and carrying the
-gyro costs), and fused; on the serial path or the sim. In each round the variants run side by side,
-each on a stream of its own, measured over the same window, so that the machine's load lands on all
-alike; the ratio is the median over rounds of fused over accel-only in the same round.
+Both sections measure the same way, round after round: in each round every process runs side by side,
+each on a stream of its own, measured over the same window, so that the machine's load (which drifts
+from one round to the next) lands on all alike; a ratio is the median over rounds of the two processes'
+CPU in the same round (paired), shown with the range of the per-round ratios.
+
+- ``measure_serial_stream``: tiltlink (Rerun off and on) and the paced script (``tiltlink.bench.paced_script``);
+  the ratios are tiltlink's over the script's.
+- ``measure_fused_stream``: tiltlink on a stream without a gyro, on the same stream with ``gx,gy,gz`` (or gyro
+  frames) but ``[gyro] use = "off"`` (what parsing and carrying the gyro costs), and fused; on the serial path
+  or the sim; the ratio is fused over accel-only.
 """
 
 from __future__ import annotations
@@ -44,16 +48,37 @@ class SerialStreamCase:
     rate_hz: float
 
 
-@dataclass
-class SerialStreamCost:
-    case: SerialStreamCase
-    cpu_pct: dict[str, float]  # estimator -> median % of one core over the rounds
-    cpu_pct_rounds: dict[str, list[float]]
-    attitude_bytes: dict[str, int]  # estimator -> MAVLink bytes received in the last round (it did run)
+class _PairedRounds:
+    """Per-round CPU of processes that ran side by side, and ratios paired within each round."""
 
-    def ratio(self, estimator: str) -> float:
-        """``estimator``'s CPU over the paced script's (targets: <= 1.0 for tiltlink, <= 1.5 with Rerun on)."""
-        return self.cpu_pct[estimator] / self.cpu_pct[SCRIPT]
+    cpu_pct_rounds: dict[str, list[float]]  # process -> % of one core in each round
+
+    def _baseline(self, name: str) -> str:
+        raise NotImplementedError
+
+    @property
+    def cpu_pct(self) -> dict[str, float]:
+        """Process -> median % of one core over the rounds."""
+        return {v: statistics.median(p) for v, p in self.cpu_pct_rounds.items()}
+
+    def ratio_rounds(self, name: str) -> list[float]:
+        """``name``'s CPU over its baseline's, in each round (paired)."""
+        base = self.cpu_pct_rounds[self._baseline(name)]
+        return [v / b for v, b in zip(self.cpu_pct_rounds[name], base, strict=True)]
+
+    def ratio(self, name: str) -> float:
+        """The median of ``ratio_rounds(name)``."""
+        return statistics.median(self.ratio_rounds(name))
+
+
+@dataclass
+class SerialStreamCost(_PairedRounds):
+    case: SerialStreamCase
+    cpu_pct_rounds: dict[str, list[float]]  # estimator -> % of one core in each round
+    attitude_bytes: dict[str, int]  # estimator -> MAVLink bytes received over the last round's measured window
+
+    def _baseline(self, name: str) -> str:
+        return SCRIPT  # targets: tiltlink <= 1.0 x, with Rerun on <= 1.5 x
 
 
 # Fused runs: the rocking stream is never at rest, so the fused estimator is told to count itself
@@ -93,20 +118,6 @@ def _tiltlink_config(
         encoding="utf-8",
     )
     return path
-
-
-def _one_run(
-    work: Path,
-    tag: str,
-    estimator: str,
-    case: SerialStreamCase,
-    seconds: float,
-    warmup_s: float,
-) -> tuple[float, int]:
-    """CPU % of one core of ``estimator`` over the steady part of one run, and the MAVLink bytes it sent."""
-    with contextlib.ExitStack() as closing:
-        run = closing.enter_context(_serial_started(closing, work, tag, estimator, case, warmup_s + seconds))
-        return _measure_together([run], seconds, warmup_s)[0]
 
 
 @dataclass
@@ -218,19 +229,40 @@ def _measure_together(runs: list[_Running], seconds: float, warmup_s: float) -> 
     return [(100.0 * (c1 - c0) / wall, s1 - s0) for (c0, s0), (c1, s1) in zip(first, last, strict=True)]
 
 
-def measure_serial_stream(
-    case: SerialStreamCase, work: Path, *, seconds: float = 20.0, warmup_s: float = 4.0, rounds: int = 3
-) -> SerialStreamCost:
-    """tiltlink (Rerun off, then on) and the paced script in turn, ``rounds`` times, on the same stream; medians."""
-    work.mkdir(parents=True, exist_ok=True)
-    tag = f"{case.fmt}_{int(case.rate_hz)}"
-    per: dict[str, list[float]] = {e: [] for e in ESTIMATORS}
+def _side_by_side(
+    names: tuple[str, ...],
+    start: Callable[[contextlib.ExitStack, str, str], contextlib.AbstractContextManager[_Running]],
+    seconds: float,
+    warmup_s: float,
+    rounds: int,
+) -> tuple[dict[str, list[float]], dict[str, int]]:
+    """``rounds`` rounds; in each, ``start(closing, name, tag)`` for every name at once (``tag``: unique to the
+    name and round), measured over one window. Name -> CPU % in each round, and MAVLink bytes in the last window."""
+    per: dict[str, list[float]] = {name: [] for name in names}
     sent: dict[str, int] = {}
-    for _ in range(rounds):
-        for estimator in ESTIMATORS:
-            pct, sent[estimator] = _one_run(work, f"{tag}_{len(per[estimator])}", estimator, case, seconds, warmup_s)
-            per[estimator].append(pct)
-    return SerialStreamCost(case, {e: statistics.median(v) for e, v in per.items()}, per, sent)
+    for n in range(rounds):
+        with contextlib.ExitStack() as closing:
+            runs = [closing.enter_context(start(closing, name, f"{i}_{n}")) for i, name in enumerate(names)]
+            measured = _measure_together(runs, seconds, warmup_s)
+        for name, (pct, window_bytes) in zip(names, measured, strict=True):
+            per[name].append(pct)
+            sent[name] = window_bytes
+    return per, sent
+
+
+def measure_serial_stream(
+    case: SerialStreamCase, work: Path, *, seconds: float = 15.0, warmup_s: float = 4.0, rounds: int = 7
+) -> SerialStreamCost:
+    """tiltlink (Rerun off and on) and the paced script, ``rounds`` times: in each round the three at once, each
+    on a stream of its own, measured over the same window (the machine's load lands on all alike)."""
+    work.mkdir(parents=True, exist_ok=True)
+    prefix = f"{case.fmt}_{int(case.rate_hz)}"
+
+    def start(closing: contextlib.ExitStack, estimator: str, tag: str) -> contextlib.AbstractContextManager[_Running]:
+        return _serial_started(closing, work, f"{prefix}_{tag}", estimator, case, warmup_s + seconds)
+
+    per, sent = _side_by_side(ESTIMATORS, start, seconds, warmup_s, rounds)
+    return SerialStreamCost(case, per, sent)
 
 
 # ----------------------------------------------------------------------------- the fused path's cost
@@ -250,24 +282,21 @@ class FusedCase:
 
 
 @dataclass
-class FusedCost:
+class FusedCost(_PairedRounds):
     case: FusedCase
     cpu_pct_rounds: dict[str, list[float]]  # variant -> % of one core in each round
     attitude_bytes: dict[str, int]  # variant -> MAVLink bytes received over the last round's measured window
 
-    @property
-    def cpu_pct(self) -> dict[str, float]:
-        """Variant -> median % of one core over the rounds."""
-        return {v: statistics.median(p) for v, p in self.cpu_pct_rounds.items()}
+    def _baseline(self, name: str) -> str:
+        return ACCEL_ONLY_RERUN if name == FUSED_RERUN else ACCEL_ONLY
 
-    def ratio_rounds(self, variant: str = FUSED) -> list[float]:
-        """``variant``'s CPU over accel-only's with the same Rerun setting, in each round (paired)."""
-        base = ACCEL_ONLY_RERUN if variant == FUSED_RERUN else ACCEL_ONLY
-        return [v / b for v, b in zip(self.cpu_pct_rounds[variant], self.cpu_pct_rounds[base], strict=True)]
+    def ratio_rounds(self, name: str = FUSED) -> list[float]:
+        """``name``'s CPU over accel-only's with the same Rerun setting, in each round (paired)."""
+        return super().ratio_rounds(name)
 
-    def ratio(self, variant: str = FUSED) -> float:
-        """The median of ``ratio_rounds(variant)`` (target for fused: <= 1.20)."""
-        return statistics.median(self.ratio_rounds(variant))
+    def ratio(self, name: str = FUSED) -> float:
+        """The median of ``ratio_rounds(name)`` (target for fused: <= 1.20)."""
+        return super().ratio(name)
 
 
 def _sim_config(work: Path, tag: str, rate_hz: float, rerun: bool, udp_port: int, gyro_use: str | None) -> Path:
@@ -323,19 +352,12 @@ def measure_fused_stream(
             "(and the Rerun-on pair both or neither)"
         )
     work.mkdir(parents=True, exist_ok=True)
-    per: dict[str, list[float]] = {v: [] for v in variants}
-    sent: dict[str, int] = {}
-    for n in range(rounds):
-        with contextlib.ExitStack() as closing:
-            runs = []
-            for i, variant in enumerate(variants):
-                tag = f"fused_{case.source}_{int(case.rate_hz)}_{i}_{n}"
-                started = _fused_started(closing, work, tag, variant, case, warmup_s + seconds)
-                runs.append(closing.enter_context(started))
-            measured = _measure_together(runs, seconds, warmup_s)
-        for variant, (pct, window_bytes) in zip(variants, measured, strict=True):
-            per[variant].append(pct)
-            sent[variant] = window_bytes
+    prefix = f"fused_{case.source}_{int(case.rate_hz)}"
+
+    def start(closing: contextlib.ExitStack, variant: str, tag: str) -> contextlib.AbstractContextManager[_Running]:
+        return _fused_started(closing, work, f"{prefix}_{tag}", variant, case, warmup_s + seconds)
+
+    per, sent = _side_by_side(variants, start, seconds, warmup_s, rounds)
     return FusedCost(case, per, sent)
 
 

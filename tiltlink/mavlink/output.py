@@ -128,21 +128,20 @@ class MavlinkOutput(MavlinkInput):
             c.attitude_interval_max_ns, c.attitude_interval_cpu_ns = now[0] - last[0], now[1] - last[1]
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:
-        """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""
-        self._require_open()
+        """The per-tick messages of tick i that are switched on and in ``due`` (message ids); the caller has checked
+        that the output is open."""
         settings = self._settings
         roll_rate, pitch_rate, _ = ticks.rate_frd_rad_s[i].tolist()
         messages = []
         if settings.send_attitude and MSG_ATTITUDE in due:
-            roll, pitch = float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i])
+            roll, pitch = ticks.mav_roll_rad.item(i), ticks.mav_pitch_rad.item(i)  # Python floats
             messages.append(TickMessage(_ATTITUDE, (ms, roll, pitch, 0.0, roll_rate, pitch_rate, 0.0)))
         if settings.send_quaternion and MSG_ATTITUDE_QUATERNION in due:
             w, x, y, z = ticks.quaternion[i].tolist()
             args = (ms, w, x, y, z, roll_rate, pitch_rate, 0.0, (0.0, 0.0, 0.0, 0.0))
             messages.append(TickMessage(_ATTITUDE_QUATERNION, args, (*args[:8], 0.0, 0.0, 0.0, 0.0)))
         if settings.send_named_values and MSG_NAMED_VALUE_FLOAT in due:
-            for name, value in ((b"TILT_PITCH", ticks.pitch_deg[i]), (b"TILT_ROLL", ticks.roll_deg[i])):
-                value = float(value)
+            for name, value in ((b"TILT_PITCH", ticks.pitch_deg.item(i)), (b"TILT_ROLL", ticks.roll_deg.item(i))):
                 messages.append(TickMessage(_NAMED_VALUE_FLOAT, (ms, name, value), (ms, value, name)))
         return messages
 

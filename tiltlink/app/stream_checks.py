@@ -50,6 +50,7 @@ class StuckDetector:
         self._stuck_ns = round(stuck_s * 1e9)
         self._last: bytes | None = None  # the bit patterns of the last sample's three axes
         self._run_start_ns = 0  # time of the first sample of the current run of equal samples
+        self.flagged = 0  # samples the last update flagged
 
     @property
     def enabled(self) -> bool:
@@ -58,29 +59,34 @@ class StuckDetector:
     def update(self, t_mono_ns: np.ndarray, accel_raw: np.ndarray) -> np.ndarray:
         """(N,) bool: True where the sample repeats the one before it and the run has lasted > stuck_s."""
         n = t_mono_ns.shape[0]
+        self.flagged = 0
         if self._stuck_ns <= 0 or n == 0:
             return np.zeros(n, dtype=bool)
-        bits = np.ascontiguousarray(accel_raw, dtype=np.float64).view(np.int64)  # NaN == NaN, -0.0 != 0.0
-        same = np.empty(n, dtype=bool)
-        same[0] = bits[0].tobytes() == self._last
-        (bits[1:] == bits[:-1]).all(axis=1, out=same[1:])
-        self._last = bits[-1].tobytes()
-        if not same.any():  # every sample differs from the one before it (the usual block): no run goes on
+        # Each sample's three axes as 24 bytes: bitwise equality (NaN == NaN, -0.0 != 0.0), compared in plain
+        # Python: a read holds a tick's few samples, and numpy's calls cost more than they save there.
+        raw = np.ascontiguousarray(accel_raw, dtype=np.float64).tobytes()
+        rows = [raw[i : i + 24] for i in range(0, 24 * n, 24)]
+        repeats = [rows[0] == self._last, *map(bytes.__eq__, rows[1:], rows)]
+        self._last = rows[-1]
+        if True not in repeats:  # every sample differs from the one before it (the usual block): no run goes on
             self._run_start_ns = int(t_mono_ns[-1])
-            return same
+            return np.zeros(n, dtype=bool)
         # The run each sample belongs to starts at the latest sample that differed from its predecessor.
-        if int(t_mono_ns.max()) - min(self._run_start_ns, int(t_mono_ns.min())) <= self._stuck_ns:
+        times = t_mono_ns.tolist()
+        if max(times) - min(self._run_start_ns, *times) <= self._stuck_ns:
             # No run can have lasted stuck_s yet (the usual repeat of a slow or quantised signal): only
             # where the last one started is needed.
-            last_differs = n - 1 - int(same[::-1].argmin())  # the last False (or the last sample: all True)
-            if not same[last_differs]:
-                self._run_start_ns = int(t_mono_ns[last_differs])
+            if False in repeats:
+                self._run_start_ns = times[n - 1 - repeats[::-1].index(False)]  # the last sample that differs
             return np.zeros(n, dtype=bool)
+        same = np.array(repeats)
         index = np.arange(n)
         start_index = np.maximum.accumulate(np.where(same, -1, index))
         start_ns = np.where(start_index >= 0, t_mono_ns[np.maximum(start_index, 0)], self._run_start_ns)
         self._run_start_ns = int(start_ns[-1])
-        return same & (t_mono_ns - start_ns > self._stuck_ns)
+        stuck = same & (t_mono_ns - start_ns > self._stuck_ns)
+        self.flagged = int(np.count_nonzero(stuck))
+        return stuck
 
 
 @dataclass(frozen=True)
@@ -207,7 +213,7 @@ class SensorWatch:
         held = 0
         # Off (sim, csv, stuck_s = 0): no mask to build and look at, block after block.
         mask = self._stuck.update(block.t_mono_ns, block.accel_raw) if self._stuck.enabled else None
-        flagged = mask is not None and bool(mask.any())
+        flagged = self._stuck.flagged > 0
         if flagged:
             first, last = int(np.argmax(mask)), len(mask) - 1 - int(np.argmax(mask[::-1]))
             if not self.stuck:
@@ -227,7 +233,7 @@ class SensorWatch:
             self.stuck = False
             events.append(Event("notice", "sensor back"))
         if flagged:
-            held = int(mask.sum())
+            held = self._stuck.flagged
         if resumed and out is not block:
             held = len(block) - len(out)  # stuck samples, and good ones before them in the same block (rare)
         return WatchStep(out, tuple(events), resumed, self.stuck, self.down, held)

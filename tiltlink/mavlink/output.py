@@ -101,15 +101,15 @@ class MavlinkOutput(MavlinkInput):
         Returns the number of ticks whose messages were written.
         """
         self._require_open()
-        valid = np.flatnonzero(np.asarray(ticks.valid, dtype=bool))
-        if valid.size == 0:
+        valid = [i for i, v in enumerate(ticks.valid.tolist()) if v]  # a tick or two: a list, not numpy
+        if not valid:
             return 0
-        self._last_tick = (ticks, int(valid[-1]), epoch_ns)  # a batch's arrays are never changed later
+        self._last_tick = (ticks, valid[-1], epoch_ns)  # a batch's arrays are never changed later
         published = 0
-        t_mono_ns = ticks.t_mono_ns
+        t_mono_ns = ticks.t_mono_ns.tolist()
         intervals = self.intervals
-        for i in valid.tolist():
-            t_ns = int(t_mono_ns[i])
+        for i in valid:
+            t_ns = t_mono_ns[i]
             due = _ALL_TICK_MESSAGES  # no interval set (the usual case): all due, and due() records nothing
             if intervals.intervals_us:
                 due = {m for m in TICK_MESSAGES if intervals.due(m, t_ns)}
@@ -128,21 +128,20 @@ class MavlinkOutput(MavlinkInput):
             c.attitude_interval_max_ns, c.attitude_interval_cpu_ns = now[0] - last[0], now[1] - last[1]
 
     def _tick_messages(self, ticks: TickBatch, i: int, ms: int, due: set[int] | frozenset[int]) -> list[Any]:
-        """The per-tick messages of tick i that are switched on and in ``due`` (message ids)."""
-        self._require_open()
+        """The per-tick messages of tick i that are switched on and in ``due`` (message ids); the caller has checked
+        that the output is open."""
         settings = self._settings
         roll_rate, pitch_rate, _ = ticks.rate_frd_rad_s[i].tolist()
         messages = []
         if settings.send_attitude and MSG_ATTITUDE in due:
-            roll, pitch = float(ticks.mav_roll_rad[i]), float(ticks.mav_pitch_rad[i])
+            roll, pitch = ticks.mav_roll_rad.item(i), ticks.mav_pitch_rad.item(i)  # Python floats
             messages.append(TickMessage(_ATTITUDE, (ms, roll, pitch, 0.0, roll_rate, pitch_rate, 0.0)))
         if settings.send_quaternion and MSG_ATTITUDE_QUATERNION in due:
             w, x, y, z = ticks.quaternion[i].tolist()
             args = (ms, w, x, y, z, roll_rate, pitch_rate, 0.0, (0.0, 0.0, 0.0, 0.0))
             messages.append(TickMessage(_ATTITUDE_QUATERNION, args, (*args[:8], 0.0, 0.0, 0.0, 0.0)))
         if settings.send_named_values and MSG_NAMED_VALUE_FLOAT in due:
-            for name, value in ((b"TILT_PITCH", ticks.pitch_deg[i]), (b"TILT_ROLL", ticks.roll_deg[i])):
-                value = float(value)
+            for name, value in ((b"TILT_PITCH", ticks.pitch_deg.item(i)), (b"TILT_ROLL", ticks.roll_deg.item(i))):
                 messages.append(TickMessage(_NAMED_VALUE_FLOAT, (ms, name, value), (ms, value, name)))
         return messages
 

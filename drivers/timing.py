@@ -27,84 +27,69 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from tiltlink.core._kernel import ffi, lib
 
 __all__ = ["ClockMap", "WakeMargin", "unwrap_counter"]
 
 
 class ClockMap:
-    """Device seconds -> host monotonic nanoseconds, drift-corrected (see the module docstring)."""
+    """Device seconds -> host monotonic nanoseconds, drift-corrected (see the module docstring).
+
+    The per-read work (``observe``'s bookkeeping, ``to_host_ns``) is clock_map.c's, on the state in
+    ``c``; the fit, run once per bin, is numpy's here, on the window's buffers that ``c`` points to.
+    """
 
     def __init__(self, *, bin_s: float = 0.1, bins: int = 600, min_span_s: float = 1.0) -> None:
         self.bin_s = bin_s
         self.min_span_s = min_span_s
         # The closed bins' events, oldest first, in a ring stored twice over (slot i and i + bins), so that
-        # the window is always the contiguous slice [_head, _head + _count) and the open bin's event can
-        # follow it at _head + _count: the fit reads views, nothing is rebuilt per refit.
+        # the window is always the contiguous slice [head, head + count) and the open bin's event can
+        # follow it at head + count: the fit reads views, nothing is rebuilt per refit.
         self._bins = bins
         self._device_buf = np.zeros(2 * bins + 1)
         self._host_buf = np.zeros(2 * bins + 1)
-        self._head = 0
-        self._count = 0
-        self._current: tuple[float, float] | None = None  # (device_s, host_s) with the least delay in this bin
-        self._current_bin = -1
-        self._host0_ns: int | None = None
-        self._device0_s = 0.0
-        self._last_ns: int | None = None
-        self._last_device_s: float | None = None
-        self._last_emitted_s: float | None = None
-        self._steps = np.arange(0, dtype=np.int64)  # 0, 1, 2, ... for the longest block yet (sliced)
-        self.slew = 0.05
-        self.skew = 1.0
-        self.offset_s = 0.0
+        self._scratch = np.empty(0)  # to_host_ns's device seconds since the first event (grown, never shrunk)
+        c = ffi.new("tl_clock_map *")
+        c.bin_s, c.bins = bin_s, bins
+        c.device_buf = ffi.from_buffer("double[]", self._device_buf)
+        c.host_buf = ffi.from_buffer("double[]", self._host_buf)
+        c.current_bin = -1
+        c.slew, c.skew = 0.05, 1.0
+        self.c = c
+
+    skew = property(lambda self: self.c.skew)
+    offset_s = property(lambda self: self.c.offset_s)
+
+    @property
+    def slew(self) -> float:
+        return self.c.slew
+
+    @slew.setter
+    def slew(self, value: float) -> None:
+        self.c.slew = value
 
     def restarted(self) -> ClockMap:
         """A fresh map with the same settings, for a device restart or a clock jump: nothing of the old fit is
         kept but its last host time, so the times still never go back."""
         fresh = ClockMap(bin_s=self.bin_s, bins=self._bins, min_span_s=self.min_span_s)
         fresh.slew = self.slew
-        fresh._last_ns = self._last_ns
+        fresh.c.has_last_ns, fresh.c.last_ns = self.c.has_last_ns, self.c.last_ns
         return fresh
 
     def observe(self, device_s: float, host_ns: int) -> None:
         """A read event: the sample at ``device_s`` had happened by host time ``host_ns``."""
-        if self._host0_ns is None:
-            self._host0_ns = int(host_ns)
-            self._device0_s = float(device_s)
-        d = float(device_s) - self._device0_s
-        h = (int(host_ns) - self._host0_ns) / 1e9
-        index = int(h // self.bin_s)
-        closed = False
-        if index != self._current_bin:
-            if self._current is not None:
-                self._close_bin(*self._current)
-                closed = True
-            self._current, self._current_bin = (d, h), index
-        elif h - d < self._current[1] - self._current[0]:  # type: ignore[index]
-            self._current = (d, h)
-        if closed or self._count < 3:  # refit once per bin (at start-up, on every read)
-            self._fit()
-        else:  # between refits, only a read that beats the fit lowers the offset
-            self.offset_s = min(self.offset_s, h - self.skew * d)
+        if lib.tl_clock_observe(self.c, device_s, host_ns):
+            self.fit()
 
-    def _close_bin(self, d: float, h: float) -> None:
-        """Appends a closed bin's event to the window (the oldest leaves once ``bins`` are held)."""
-        bins = self._bins
-        if self._count < bins:
-            slot = (self._head + self._count) % bins
-            self._count += 1
-        else:
-            slot = self._head
-            self._head = (self._head + 1) % bins
-        self._device_buf[slot] = self._device_buf[slot + bins] = d
-        self._host_buf[slot] = self._host_buf[slot + bins] = h
-
-    def _fit(self) -> None:
-        n = self._count
-        if self._current is not None:  # the open bin's event after the closed ones (a slot no view reads)
-            self._device_buf[self._head + n], self._host_buf[self._head + n] = self._current
+    def fit(self) -> None:
+        """Refits skew and offset on the window and the open bin's event (``tl_clock_observe`` says when)."""
+        c = self.c
+        head, n = c.head, c.count
+        if c.has_current:  # the open bin's event after the closed ones (a slot no view reads)
+            self._device_buf[head + n], self._host_buf[head + n] = c.current_d, c.current_h
             n += 1
-        device = self._device_buf[self._head : self._head + n]
-        host = self._host_buf[self._head : self._head + n]
+        device = self._device_buf[head : head + n]
+        host = self._host_buf[head : head + n]
         if n >= 4 and device[-1] - device[0] >= self.min_span_s:
             skew, error = _slope(device, host)
             if n >= 8:  # refit on the lower half: the least delayed reads
@@ -115,12 +100,12 @@ class ClockMap:
             # (the error is small beside the offset); a clock 10 % off is not a clock.
             trusted = error < 20e-6 or error < 0.25 * abs(skew - 1.0)
             if trusted and 0.9 < skew < 1.1:
-                self.skew = skew
-        self.offset_s = float(np.min(host - self.skew * device))
+                c.skew = skew
+        c.offset_s = float(np.min(host - c.skew * device))
 
     @property
     def ready(self) -> bool:
-        return self._host0_ns is not None
+        return bool(self.c.has_host0)
 
     def to_host_ns(self, device_s: np.ndarray, not_after_ns: int | None = None) -> np.ndarray:
         """(N,) device seconds -> (N,) int64 host monotonic ns, strictly increasing across calls.
@@ -132,50 +117,34 @@ class ClockMap:
         moved back to end there (a sample cannot be taken after it arrived; the spacing is kept
         but for the first sample's, which is never less than 1 ns), and the next continues from there.
         """
-        if self._host0_ns is None:
+        if not self.c.has_host0:
             raise RuntimeError("ClockMap.to_host_ns before any observe()")  # a driver bug, not a user's
-        d = np.asarray(device_s, dtype=np.float64) - self._device0_s
-        n = d.size
-        if n == 0:
-            return np.zeros(0, np.int64)
-        skew = self.skew
-        pure_s = skew * d
-        pure_s += self.offset_s
-        last_device_s = self._last_device_s
-        if last_device_s is not None and self._last_emitted_s is not None:
-            carry_s = self._last_emitted_s + skew * (float(d[0]) - last_device_s) - float(pure_s[0])
-            # The difference decays by slew x the time elapsed since the last sample handed out; once
-            # it is below that at the block's earliest sample (after a fit has settled), nothing is left.
-            if abs(carry_s) - self.slew * (skew * (float(np.minimum.reduce(d)) - last_device_s)) > 0.0:
-                elapsed_s = skew * (d - last_device_s)
-                decay_s = np.maximum(abs(carry_s) - self.slew * elapsed_s, 0.0)
-                pure_s += (1.0 if carry_s > 0 else -1.0 if carry_s < 0 else 0.0) * decay_s  # np.sign's
-        self._last_emitted_s = float(pure_s[-1])
-        pure_s *= 1e9
-        t = np.rint(pure_s, out=pure_s).astype(np.int64)  # np.round's half to even, without its wrapper
-        t += self._host0_ns
-        if self._steps.shape[0] < n:
-            self._steps = np.arange(n, dtype=np.int64)
-        steps = self._steps[:n]
-        if not_after_ns is not None and t[-1] > not_after_ns:  # the block moved back: its last sample at the read
-            t -= int(t[-1]) - int(not_after_ns)
-            self._last_emitted_s = (int(t[-1]) - self._host0_ns) / 1e9  # the next block slews on from there
-        # Strictly increasing, within the block and after the last sample handed out: t - steps made
-        # non-decreasing from _last_ns + 1 on.
-        t -= steps
-        if self._last_ns is not None and t[0] <= self._last_ns:
-            t[0] = self._last_ns + 1
-        np.maximum.accumulate(t, out=t)
-        t += steps
-        self._last_device_s = float(d[-1])
-        self._last_ns = int(t[-1])
+        d = np.ascontiguousarray(device_s, dtype=np.float64)
+        t = np.empty(d.size, np.int64)
+        self.map_into(d, t, not_after_ns)
         return t
+
+    def map_into(self, device_s: np.ndarray, t_ns: np.ndarray, not_after_ns: int | None = None) -> None:
+        """``to_host_ns`` into ``t_ns``: (N,) contiguous float64 device seconds to (N,) int64 host ns."""
+        n = device_s.size
+        if self._scratch.size < n:
+            self._scratch = np.empty(max(n, 2 * self._scratch.size))
+        lib.tl_clock_to_host_ns(
+            self.c,
+            ffi.from_buffer("double[]", device_s),
+            n,
+            not_after_ns is not None,
+            0 if not_after_ns is None else not_after_ns,
+            ffi.from_buffer("double[]", self._scratch),
+            ffi.from_buffer("int64_t[]", t_ns),
+        )
 
     def to_device_s(self, host_ns: int) -> float:
         """The inverse at one host time (used to estimate how many samples a FIFO overrun lost)."""
-        if self._host0_ns is None:
+        c = self.c
+        if not c.has_host0:
             raise RuntimeError("ClockMap.to_device_s before any observe()")
-        return self._device0_s + ((int(host_ns) - self._host0_ns) / 1e9 - self.offset_s) / self.skew
+        return c.device0_s + ((int(host_ns) - c.host0_ns) / 1e9 - c.offset_s) / c.skew
 
 
 class WakeMargin:

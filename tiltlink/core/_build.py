@@ -28,6 +28,7 @@ ffibuilder.set_source(
             "pipeline.c",
             "decimal_text.c",
             "binary_frames.c",
+            "clock_map.c",
             "float_text.c",
         )
     ],

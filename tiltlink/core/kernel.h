@@ -314,4 +314,23 @@ int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, do
 int64_t tl_format_rows(const int64_t *t_ns, const double *values, int64_t rows, int64_t columns, int64_t label_at,
                        const int64_t *label, const char *labels, int64_t label_width, char *out, int64_t capacity);
 
+/* drivers/timing.py's ClockMap: a read event's bookkeeping and the mapping to host ns (the fit stays in numpy) */
+typedef struct {
+    double bin_s;
+    int64_t bins;                 /* the window's bins; the buffers hold 2 * bins + 1 (the ring twice over, the open bin) */
+    double *device_buf, *host_buf;
+    int64_t head, count;          /* the closed bins' events: [head, head + count) */
+    int has_current;
+    double current_d, current_h;  /* the open bin's least delayed event, s since the first */
+    int64_t current_bin;
+    int has_host0, has_last_ns, has_last_device, has_last_emitted;
+    int64_t host0_ns, last_ns;
+    double device0_s, last_device_s, last_emitted_s;
+    double slew, skew, offset_s;
+} tl_clock_map;
+
+int tl_clock_observe(tl_clock_map *clock, double device_s, int64_t host_ns);
+void tl_clock_to_host_ns(tl_clock_map *clock, const double *device_s, int64_t n, int has_not_after,
+                         int64_t not_after_ns, double *scratch, int64_t *t);
+
 #endif

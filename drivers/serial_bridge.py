@@ -81,6 +81,7 @@ class SerialSensor(Driver):
         self._port = BridgePort(settings.port, settings.baud, serial_factory)
         self._buffer = b""
         self._columns: tuple[str, ...] = ()
+        self._layout: tuple[str, ...] | None = None  # the columns the kernel's read was last set up for
         self._stamps = BridgeStamps(settings.format == "binary", settings.rate_hz)
         # ascii: the next bytes may start inside a line (after open, after dropping garbage): skip to a line end
         self._resync = True
@@ -275,12 +276,8 @@ class SerialSensor(Driver):
     def _decode(self, data: bytes, host_ns: int) -> SampleBlock:
         """One read's bytes (the kept rest of the last one first) to samples; the new rest is kept."""
         s = self.settings
-        decoded: Decoded
-        if s.format == "binary":
-            decoded = decode_binary(data)
-            self.bad_crc += decoded.bad_crc
-            self.noise_bytes += decoded.noise_bytes
-        else:
+        binary = s.format == "binary"
+        if not binary:
             if self._resync:
                 data = self._skip_to_line_end(data)
                 if self._resync:
@@ -290,26 +287,31 @@ class SerialSensor(Driver):
                 if not self._columns:
                     self._buffer = data[-4096:]
                     return _empty(self._range)
-            decoded = decode_ascii(data, self._columns)
-            self.bad_lines += decoded.bad_lines
-            for text in decoded.comments:
+            if self._columns != self._layout:
+                self._stamps.set_layout(self._columns, s.scale, s.gyro_scale)
+                self._layout = self._columns
+        elif self._layout is None:
+            self._stamps.set_layout((), s.scale, s.gyro_scale)
+            self._layout = ()
+        got, stamped = self._stamps.read(data, host_ns, self.sample_rate_hz)
+        if binary:
+            self.bad_crc += got.bad_crc
+            self.noise_bytes += got.noise_bytes
+        else:
+            self.bad_lines += got.bad_lines
+            for text in got.comments:
                 log.info("serial %s: %s", self.port, text)
-        self._buffer = data[decoded.consumed :]
+        self._buffer = data[got.consumed :]
         if len(self._buffer) > _MAX_BUFFER:
             self._buffer = b""
-            self._resync = s.format == "ascii"  # and the line it ends inside
-        if decoded.raw.shape[0] == 0:
-            # A damaged line is not a lost sample period: without t_us nothing tells whether it
-            # replaced a sample or came on top; with t_us the next sample's step tells.
-            return _empty(self._range)
-        stamped = self._stamps.stamp(decoded, host_ns, self.sample_rate_hz)
+            self._resync = not binary  # and the line it ends inside
         if stamped is None:
             return _empty(self._range)
         return SampleBlock(
             t_mono_ns=stamped.t_mono_ns,
-            accel_raw=stamped.raw * s.scale,
+            accel_raw=stamped.raw,
             temp_c=stamped.temp_c,
-            gyro_rad_s=stamped.gyro * s.gyro_scale if stamped.gyro is not None else None,
+            gyro_rad_s=stamped.gyro,
             range_low=self._range[0],
             range_high=self._range[1],
             gaps=stamped.gaps,

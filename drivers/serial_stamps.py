@@ -2,20 +2,31 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from tiltlink.core._kernel import ffi, lib
-from tiltlink.drivers.serial_wire import SEQ_MODULUS, T_US_MODULUS, Decoded
+from tiltlink.drivers.serial_wire import SEQ_MODULUS, SHORTEST_FRAME, T_US_MODULUS, Decoded
 from tiltlink.drivers.timing import ClockMap, unwrap_counter
 
 from tiltlink.samples import GAP_CLOCK_JUMP, GAP_DEVICE_RESTART, GAP_LOST_FRAMES, Gap
 
-__all__ = ["CLOCK_JUMP_MARGIN_S", "BridgeStamps", "Stamped"]
+__all__ = ["CLOCK_JUMP_MARGIN_S", "BridgeStamps", "Read", "Stamped"]
 
 # t_us stepping forward by more than the host time since the previous read plus this is a clock jump
 # (no sample can be taken later than it is read); it covers the last sample's transfer delay.
 CLOCK_JUMP_MARGIN_S = 0.1
+
+
+@dataclass
+class Read:
+    """What one read's bytes held beside the samples: what was used up, and what was thrown away."""
+
+    consumed: int  # bytes used up (the rest is an incomplete frame or line)
+    noise_bytes: int  # binary: bytes outside any valid frame
+    bad_crc: int  # binary: frames with a valid header whose CRC failed
+    bad_lines: int  # ascii: lines that are not a sample (wrong field count, not numbers)
+    comments: list[str] = field(default_factory=list)  # ascii: '#' lines, for the log
 
 
 @dataclass(frozen=True)
@@ -41,25 +52,109 @@ class BridgeStamps:
         self.binary = binary
         self.rate_hz = rate_hz  # [sensor.serial] rate_hz: the rate until one is measured (0: unknown)
         self.clock = ClockMap()
-        self.last_seq: int | None = None
-        self.last_t_us: int | None = None
+        # The counters' state, the probe flag and the read's layout live in bridge_read.c's struct
+        c = ffi.new("tl_bridge *")
+        c.binary, c.steady_path, c.jump_margin_us = binary, True, CLOCK_JUMP_MARGIN_S * 1e6
+        c.t_us_column = c.temp_column = c.gyro_columns[0] = -1
+        c.scale = c.gyro_scale = 1.0
+        self.c = c
+        self._counts = ffi.new("int64_t[8]")
         self.index = 0  # samples since open (incl. lost ones): the device clock without t_us
-        self.last_read_ns: int | None = None  # host time of the previous read with device times
         # The rate probe's device clock: sample periods (incl. lost samples) over device microseconds
-        self.probing = False
         self.probe_periods = 0
         self.probe_span_us = 0
         self.lost_frames = 0
         self.restarts = 0
         self.clock_jumps = 0  # t_us jumped (back with the sequence counter going on, or forward): resynced
 
+    last_seq = property(
+        lambda self: self.c.last_seq if self.c.has_last_seq else None,
+        lambda self, v: _set_optional(self.c, "last_seq", v),
+    )
+    last_t_us = property(
+        lambda self: self.c.last_t_us if self.c.has_last_t_us else None,
+        lambda self, v: _set_optional(self.c, "last_t_us", v),
+    )
+    last_read_ns = property(  # host time of the previous read with device times
+        lambda self: self.c.last_read_ns if self.c.has_last_read else None,
+        lambda self, v: _set_optional(self.c, "last_read", v, "last_read_ns"),
+    )
+    probing = property(lambda self: bool(self.c.probing), lambda self, v: setattr(self.c, "probing", v))
+    steady_path = property(  # False: every read through the sample-by-sample path (the tests' oracle)
+        lambda self: bool(self.c.steady_path), lambda self, v: setattr(self.c, "steady_path", v)
+    )
+
+    def set_layout(self, columns: tuple[str, ...], scale: float, gyro_scale: float) -> None:
+        """The ascii columns (by name; () for binary) and the factors into the driver unit and rad/s."""
+        c = self.c
+        c.scale, c.gyro_scale = scale, gyro_scale
+        if self.binary:
+            return
+        c.columns = len(columns)
+        place = {name: k for k, name in enumerate(columns)}
+        c.t_us_column, c.temp_column = place.get("t_us", -1), place.get("temp_c", -1)
+        c.xyz_columns = [place["x"], place["y"], place["z"]]
+        c.gyro_columns = [place["gx"], place["gy"], place["gz"]] if "gx" in place else [-1, -1, -1]
+        self._columns = columns
+
+    def read(self, data: bytes, host_ns: int, sample_rate_hz: float) -> tuple[Read, Stamped | None]:
+        """One read's bytes to its samples, scaled, on the host clock (``None``: none kept), in one kernel call
+        (bridge_read.c) when the read continues the last one without an event; else ``stamp`` sample by sample."""
+        binary = self.binary
+        if binary:
+            most, max_comments, width = len(data) // SHORTEST_FRAME + 1, 0, 0
+        else:
+            most, max_comments, width = data.count(b"\n"), data.count(b"#"), self.c.columns
+        ints = np.empty(3 * most + 2 * max_comments, np.int64)
+        floats = np.empty((9 + width) * most)
+        counts = self._counts
+        rate = sample_rate_hz or self.rate_hz
+        clock = self.clock
+        n = lib.tl_bridge_read(
+            self.c,
+            clock.c,
+            data,
+            len(data),
+            host_ns,
+            rate,
+            most,
+            max_comments,
+            ffi.from_buffer("int64_t[]", ints),
+            ffi.from_buffer("double[]", floats),
+            counts,
+        )
+        if n < 0:  # cannot happen: no more frames than len / 17 + 1, no more rows or comments than lines
+            raise RuntimeError("tl_bridge_read: more samples or comments than the buffer holds")
+        consumed, noise, bad_crc, with_temp, with_gyro, bad_lines, comments, status = counts
+        got = Read(consumed, noise, bad_crc, bad_lines)
+        if comments:
+            ends = ints[3 * most : 3 * most + 2 * comments].tolist()
+            got.comments = [data[a:b].decode("utf-8", "replace") for a, b in zip(ends[::2], ends[1::2])]
+        if n == 0:
+            # A damaged line is not a lost sample period: without t_us nothing tells whether it
+            # replaced a sample or came on top; with t_us the next sample's step tells.
+            return got, None
+        if binary:
+            temp = floats[6 * most : 6 * most + n] if with_temp else None
+            gyro = floats[3 * most : 3 * most + 3 * n].reshape(n, 3) if with_gyro else None
+        else:
+            temp = floats[6 * most : 6 * most + n] if self.c.temp_column >= 0 else None
+            gyro = floats[3 * most : 3 * most + 3 * n].reshape(n, 3) if self.c.gyro_columns[0] >= 0 else None
+        raw = floats[: 3 * n].reshape(n, 3)
+        if status == lib.TL_BRIDGE_EVENTS:
+            t_us = ints[most : most + n] if binary or self.c.t_us_column >= 0 else None
+            decoded = Decoded(raw=raw, t_us=t_us, seq=ints[:n] if binary else None, temp_c=temp, gyro=gyro)
+            return got, self.stamp(decoded, host_ns, sample_rate_hz)
+        t_ns = ints[2 * most : 2 * most + n]
+        if status == lib.TL_BRIDGE_FIT:  # the clock observed the read and must refit before mapping it
+            clock.fit()
+            clock.map_into(floats[7 * most : 7 * most + n], t_ns)
+        return got, Stamped(t_ns, raw, temp, gyro, ())
+
     def stamp(self, decoded: Decoded, host_ns: int, sample_rate_hz: float) -> Stamped | None:
         """The samples of ``decoded`` (read at ``host_ns``) to keep, with host times and gaps; None when none."""
         raw, temp, t_us, gyro = decoded.raw, decoded.temp_c, decoded.t_us, decoded.gyro
         rate = sample_rate_hz or self.rate_hz
-        steady_ns = self._steady_times(t_us, decoded.seq, host_ns, rate)
-        if steady_ns is not None:  # nothing repeated, lost, restarted or jumped: one clock segment
-            return Stamped(steady_ns, raw, temp, gyro, ())
         n = raw.shape[0]
         if decoded.seq is None and t_us is not None:  # ascii: a line repeated (same t_us) is dropped
             previous = np.concatenate([[self.last_t_us if self.last_t_us is not None else t_us[0] - 1], t_us[:-1]])
@@ -101,43 +196,6 @@ class BridgeStamps:
     def restart_clock(self) -> None:
         """Maps the clock afresh (a restart or a jump); times still never go back."""
         self.clock = self.clock.restarted()
-
-    def _steady_times(
-        self, t_us: np.ndarray | None, seq: np.ndarray | None, host_ns: int, rate: float
-    ) -> np.ndarray | None:
-        """Host times of a read that continues the last one without an event, else None (``stamp`` then
-        looks at each sample). Without an event (the conditions of ``_sequence``, ``_lost_from_t_us`` and
-        ``_times`` checked on the extreme steps) every step is kept and the whole read is one segment of
-        the clock, unwrapped from the last sample: the same times, from a few whole-array operations."""
-        last = self.last_t_us
-        if t_us is None or last is None or self.probing:
-            return None
-        largest = ffi.new("int64_t *")
-        if seq is not None:  # binary: the counter steps by one frame each time
-            seq_c = ffi.from_buffer("int64_t[]", seq)
-            if (
-                self.last_seq is None
-                or lib.tl_counter_steps(seq_c, len(seq), self.last_seq, SEQ_MODULUS, ffi.NULL, largest) != 1
-                or largest[0] != 1
-            ):
-                return None
-        unwrapped = np.empty(len(t_us), np.int64)
-        t_c, out_c = ffi.from_buffer("int64_t[]", t_us), ffi.from_buffer("int64_t[]", unwrapped)
-        low = lib.tl_counter_steps(t_c, len(t_us), last, T_US_MODULUS, out_c, largest)
-        high = largest[0]
-        elapsed_us = (host_ns - self.last_read_ns) / 1e3 if self.last_read_ns is not None else np.inf
-        if high > elapsed_us + CLOCK_JUMP_MARGIN_S * 1e6 or high >= T_US_MODULUS // 2:  # a jump, or back
-            return None
-        if seq is None:  # ascii: no repeated line, no lost one (at most 1.5 sample periods a step)
-            if low == 0 or rate <= 0 or np.rint(high / (1e6 / rate)) > 1:
-                return None
-        else:
-            self.last_seq = int(seq[-1])
-        self.last_read_ns = host_ns
-        self.last_t_us = int(unwrapped[-1])
-        device_s = unwrapped / 1e6
-        self.clock.observe(float(device_s[-1]), host_ns)
-        return self.clock.to_host_ns(device_s)
 
     def _lost_from_t_us(self, t_us: np.ndarray, rate: float) -> np.ndarray:
         """ascii with t_us: the samples missing before each (a step of k sample periods: k - 1 lost)."""
@@ -216,3 +274,10 @@ class BridgeStamps:
             self.clock.observe(float(device_s[-1]), host_ns)
             parts.append(self.clock.to_host_ns(device_s))
         return np.concatenate(parts), restart, jump & ~restart
+
+
+def _set_optional(c, name: str, value: int | None, field_name: str | None = None) -> None:
+    """A state field of ``c`` that may be unknown: ``has_<name>`` and the value (``field_name``, else ``name``)."""
+    setattr(c, f"has_{name}", value is not None)
+    if value is not None:
+        setattr(c, field_name or name, value)

@@ -11,6 +11,7 @@ __all__ = [
     "AUTO_COLUMNS",
     "FRAME_LENGTHS",
     "GYRO_FRAME_TYPE",
+    "SHORTEST_FRAME",
     "SYNC",
     "Decoded",
     "ascii_columns",
@@ -36,7 +37,7 @@ FRAME_LENGTHS = {
 }
 SEQ_MODULUS = 1 << 16
 T_US_MODULUS = 1 << 32
-_SHORTEST_FRAME = 5 + min(FRAME_LENGTHS)  # sync (2), len, the payload, CRC (2)
+SHORTEST_FRAME = 5 + min(FRAME_LENGTHS)  # sync (2), len, the payload, CRC (2)
 
 # The column sets told apart by the field count (PROTOCOL.md, ascii); each count names one set.
 AUTO_COLUMNS = {
@@ -97,7 +98,7 @@ def encode_frame(
 
 def decode_binary(buffer: bytes) -> Decoded:
     """Every valid frame in ``buffer``, the rest kept for the next read (binary_frames.c ``tl_parse_binary_frames``)."""
-    most = len(buffer) // _SHORTEST_FRAME + 1
+    most = len(buffer) // SHORTEST_FRAME + 1
     ints, floats = np.empty(2 * most, np.int64), np.empty(7 * most)  # seq, t_us | raw, gyro, temp_c
     counts = ffi.new("int64_t[5]")
     frames = lib.tl_parse_binary_frames(

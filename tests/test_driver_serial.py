@@ -251,7 +251,7 @@ def test_a_read_without_events_gives_the_same_blocks_as_the_sample_by_sample_boo
         port="/dev/null", format=fmt, rate_hz=1000.0, columns="t_us,x,y,z" if fmt == "ascii" else ""
     )
     sensors = [SerialSensor(settings), SerialSensor(settings)]
-    sensors[1]._stamps._steady_times = lambda *_: None  # every read through the per-sample path
+    sensors[1]._stamps.steady_path = False  # every read through the per-sample path
     for sensor in sensors:
         sensor.sample_rate_hz = 1000.0
         sensor._columns = ("t_us", "x", "y", "z") if fmt == "ascii" else ()

@@ -29,6 +29,7 @@ ffibuilder.set_source(
             "decimal_text.c",
             "binary_frames.c",
             "clock_map.c",
+            "bridge_read.c",
             "float_text.c",
         )
     ],

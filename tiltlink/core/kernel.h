@@ -333,4 +333,22 @@ int tl_clock_observe(tl_clock_map *clock, double device_s, int64_t host_ns);
 void tl_clock_to_host_ns(tl_clock_map *clock, const double *device_s, int64_t n, int has_not_after,
                          int64_t not_after_ns, double *scratch, int64_t *t);
 
+/* The serial bridge's read in one call: parsed, scaled and, without an event, timed (drivers/serial_stamps.py) */
+typedef struct {
+    int binary, probing, steady_path; /* steady_path 0: every read sample by sample (the tests' oracle) */
+    int has_last_t_us, has_last_seq, has_last_read;
+    int64_t last_t_us, last_seq, last_read_ns; /* unwrapped t_us, the sequence counter, the host time of that read */
+    double jump_margin_us;                     /* a t_us step beyond the host time elapsed plus this: a clock jump */
+    int64_t columns, t_us_column, temp_column; /* ascii: the fields a line has, where t_us and temp_c are (-1: none) */
+    int64_t xyz_columns[3], gyro_columns[3];   /* gyro_columns[0] -1: none */
+    double scale, gyro_scale;                  /* into the driver unit, into rad/s */
+} tl_bridge;
+
+enum { TL_BRIDGE_TIMED = 0, TL_BRIDGE_FIT = 1, TL_BRIDGE_EVENTS = 2 };
+#define TL_BRIDGE_COUNTS 8
+
+int64_t tl_bridge_read(tl_bridge *b, tl_clock_map *clock, const uint8_t *buf, int64_t len, int64_t host_ns,
+                       double rate, int64_t most, int64_t max_comments, int64_t *ints, double *floats,
+                       int64_t *counts);
+
 #endif

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import select
+import termios
 from collections.abc import Callable
 from typing import Any
 
@@ -15,6 +17,8 @@ from tiltlink.errors import ConfigError
 __all__ = ["BridgePort"]
 
 log = logging.getLogger(__name__)
+
+_MOST_BYTES = 1 << 16  # one read's most: a tick of the fastest bridge is a few KiB
 
 
 class BridgePort:
@@ -29,6 +33,7 @@ class BridgePort:
         self.baud = baud
         self._serial_factory = serial_factory
         self._serial: Any = None
+        self._fd = -1  # the open port's file descriptor (non-blocking, as pyserial opens it)
         self.waits = 0
         self.reads = 0
 
@@ -50,6 +55,7 @@ class BridgePort:
 
                 self._serial = serial.Serial(self.port, self.baud, timeout=0)
             self._serial.reset_input_buffer()
+            self._fd = self._serial.fileno()
         except (OSError, ValueError) as exc:  # serial.SerialException is an OSError
             raise DriverError(f"serial port {self.port}: cannot open: {reason(exc)}") from exc
 
@@ -60,6 +66,7 @@ class BridgePort:
             except OSError:
                 log.debug("serial %s: close failed (already gone)", self.port)
             self._serial = None
+            self._fd = -1
 
     def wait_readable(self, timeout_s: float) -> bool:
         """Whether bytes arrived within ``timeout_s`` (a closed or unplugged port raises DriverError)."""
@@ -71,12 +78,37 @@ class BridgePort:
         return bool(ready)
 
     def read_waiting(self) -> bytes:
-        """Everything the port holds now, without waiting (a hung-up port raises DriverError)."""
-        ser = self._serial
+        """Everything the port holds now (up to 64 KiB), without waiting (a hung-up port raises DriverError).
+
+        One ``read(2)`` of the non-blocking descriptor (pyserial's ``read`` adds an ioctl for the count
+        waiting and a ``select`` before it). A read that finds nothing asks ``select`` whether the port is
+        readable and, if so, reads again, as pyserial does: bytes that came meanwhile are returned, and a
+        port readable with nothing to read, or failing (EIO), is gone."""
         self.reads += 1
-        try:  # pyserial with timeout=0: b"" when nothing is waiting, SerialException when hung up
-            return bytes(ser.read(max(1, ser.in_waiting)))
-        except (OSError, ValueError, TypeError) as exc:  # SerialException (disconnect), EIO, closed port
+        data = self._read()
+        if data:
+            return data
+        try:
+            readable = select.select([self._fd], [], [], 0)[0]
+        except (OSError, ValueError) as exc:
+            raise DriverError(f"serial port {self.port}: device gone: {reason(exc)}") from exc
+        if not readable:
+            return b""
+        data = self._read()
+        if not data:  # a hung-up tty reads as end of file; asked for its count waiting, it says why (EIO)
+            try:
+                fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0")
+            except OSError as exc:
+                raise DriverError(f"serial port {self.port}: device gone: {reason(exc)}") from exc
+            raise DriverError(f"serial port {self.port}: device gone: ready to read but no data")
+        return data
+
+    def _read(self) -> bytes:
+        try:
+            return os.read(self._fd, _MOST_BYTES)
+        except (BlockingIOError, InterruptedError):  # nothing waiting (EAGAIN), a signal
+            return b""
+        except OSError as exc:  # EIO (a pty's other end closed, a USB bridge unplugged), EBADF (closed)
             raise DriverError(f"serial port {self.port}: device gone: {reason(exc)}") from exc
 
     def wait_and_read(self, timeout_s: float) -> bytes:

@@ -91,9 +91,6 @@ class SerialSensor(Driver):
         low, high = sorted((settings.raw_min * scale, settings.raw_max * scale))
         self._range = (np.full(3, low), np.full(3, high))
         # Diagnostics (the reliability issue reads these); lost frames, restarts and clock jumps: _stamps.
-        self.bad_crc = 0
-        self.noise_bytes = 0
-        self.bad_lines = 0
         self.has_gyro = False  # the probe at open saw gyro samples (gx,gy,gz columns or gyro frames)
         self.resync_bytes = 0  # ascii: bytes skipped up to a line end after open or a resync (a cut line)
         self._last_sample_ns: int | None = None  # host time of the newest sample handed out
@@ -103,6 +100,18 @@ class SerialSensor(Driver):
     @property
     def lost_frames(self) -> int:
         return self._stamps.lost_frames
+
+    @property
+    def bad_crc(self) -> int:
+        return self._stamps.bad_crc
+
+    @property
+    def noise_bytes(self) -> int:
+        return self._stamps.noise_bytes
+
+    @property
+    def bad_lines(self) -> int:
+        return self._stamps.bad_lines
 
     @property
     def restarts(self) -> int:
@@ -293,15 +302,10 @@ class SerialSensor(Driver):
         elif self._layout is None:
             self._stamps.set_layout((), s.scale, s.gyro_scale)
             self._layout = ()
-        got, stamped = self._stamps.read(data, host_ns, self.sample_rate_hz)
-        if binary:
-            self.bad_crc += got.bad_crc
-            self.noise_bytes += got.noise_bytes
-        else:
-            self.bad_lines += got.bad_lines
-            for text in got.comments:
-                log.info("serial %s: %s", self.port, text)
-        self._buffer = data[got.consumed :]
+        consumed, comments, stamped = self._stamps.read(data, host_ns, self.sample_rate_hz)
+        for text in comments:
+            log.info("serial %s: %s", self.port, text)
+        self._buffer = data[consumed:]
         if len(self._buffer) > _MAX_BUFFER:
             self._buffer = b""
             self._resync = not binary  # and the line it ends inside

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from tiltlink.core._kernel import ffi, lib
@@ -11,26 +11,14 @@ from tiltlink.drivers.timing import ClockMap, unwrap_counter
 
 from tiltlink.samples import GAP_CLOCK_JUMP, GAP_DEVICE_RESTART, GAP_LOST_FRAMES, Gap
 
-__all__ = ["CLOCK_JUMP_MARGIN_S", "BridgeStamps", "Read", "Stamped"]
+__all__ = ["CLOCK_JUMP_MARGIN_S", "BridgeStamps", "Stamped"]
 
 # t_us stepping forward by more than the host time since the previous read plus this is a clock jump
 # (no sample can be taken later than it is read); it covers the last sample's transfer delay.
 CLOCK_JUMP_MARGIN_S = 0.1
 
 
-@dataclass
-class Read:
-    """What one read's bytes held beside the samples: what was used up, and what was thrown away."""
-
-    consumed: int  # bytes used up (the rest is an incomplete frame or line)
-    noise_bytes: int  # binary: bytes outside any valid frame
-    bad_crc: int  # binary: frames with a valid header whose CRC failed
-    bad_lines: int  # ascii: lines that are not a sample (wrong field count, not numbers)
-    comments: list[str] = field(default_factory=list)  # ascii: '#' lines, for the log
-
-
-@dataclass(frozen=True)
-class Stamped:
+class Stamped(NamedTuple):
     """One read's samples that are kept, on the host's monotonic clock, with the events found."""
 
     t_mono_ns: np.ndarray  # (N,) int64
@@ -66,6 +54,11 @@ class BridgeStamps:
         self.lost_frames = 0
         self.restarts = 0
         self.clock_jumps = 0  # t_us jumped (back with the sequence counter going on, or forward): resynced
+        self.bad_crc = 0  # binary: frames with a valid header whose CRC failed
+        self.noise_bytes = 0  # binary: bytes outside any valid frame
+        self.bad_lines = 0  # ascii: lines that are not a sample (wrong field count, not numbers)
+        self._width = 0  # ascii: the fields of a line
+        self._ascii_fields = (False, False, False)  # ascii: t_us, temp_c, gx,gy,gz among them
 
     last_seq = property(
         lambda self: self.c.last_seq if self.c.has_last_seq else None,
@@ -90,33 +83,32 @@ class BridgeStamps:
         c.scale, c.gyro_scale = scale, gyro_scale
         if self.binary:
             return
-        c.columns = len(columns)
         place = {name: k for k, name in enumerate(columns)}
+        c.columns = self._width = len(columns)
         c.t_us_column, c.temp_column = place.get("t_us", -1), place.get("temp_c", -1)
         c.xyz_columns = [place["x"], place["y"], place["z"]]
         c.gyro_columns = [place["gx"], place["gy"], place["gz"]] if "gx" in place else [-1, -1, -1]
-        self._columns = columns
+        self._ascii_fields = ("t_us" in place, "temp_c" in place, "gx" in place)
 
-    def read(self, data: bytes, host_ns: int, sample_rate_hz: float) -> tuple[Read, Stamped | None]:
-        """One read's bytes to its samples, scaled, on the host clock (``None``: none kept), in one kernel call
-        (bridge_read.c) when the read continues the last one without an event; else ``stamp`` sample by sample."""
+    def read(self, data: bytes, host_ns: int, sample_rate_hz: float) -> tuple[int, list[str], Stamped | None]:
+        """One read's bytes to (the bytes used up, its '#' lines, its samples scaled and on the host clock, or
+        None when none are kept), in one kernel call (bridge_read.c) when the read continues the last one
+        without an event, else through ``stamp``, sample by sample. Adds to the damage counters."""
         binary = self.binary
         if binary:
             most, max_comments, width = len(data) // SHORTEST_FRAME + 1, 0, 0
         else:
-            most, max_comments, width = data.count(b"\n"), data.count(b"#"), self.c.columns
-        ints = np.empty(3 * most + 2 * max_comments, np.int64)
-        floats = np.empty((9 + width) * most)
+            most, max_comments, width = data.count(b"\n"), data.count(b"#"), self._width
+        ints = np.empty(3 * most + 2 * max_comments, np.int64)  # seq, t_us, t_ns, comment spans
+        floats = np.empty((9 + width) * most)  # raw, gyro (3 each), temp_c, device_s, scratch, the ascii table
         counts = self._counts
-        rate = sample_rate_hz or self.rate_hz
-        clock = self.clock
         n = lib.tl_bridge_read(
             self.c,
-            clock.c,
+            self.clock.c,
             data,
             len(data),
             host_ns,
-            rate,
+            sample_rate_hz or self.rate_hz,
             most,
             max_comments,
             ffi.from_buffer("int64_t[]", ints),
@@ -126,30 +118,33 @@ class BridgeStamps:
         if n < 0:  # cannot happen: no more frames than len / 17 + 1, no more rows or comments than lines
             raise RuntimeError("tl_bridge_read: more samples or comments than the buffer holds")
         consumed, noise, bad_crc, with_temp, with_gyro, bad_lines, comments, status = counts
-        got = Read(consumed, noise, bad_crc, bad_lines)
+        if binary:
+            self.noise_bytes += noise
+            self.bad_crc += bad_crc
+            with_t_us = True
+        else:
+            self.bad_lines += bad_lines
+            with_t_us, with_temp, with_gyro = self._ascii_fields
+        notes: list[str] = []
         if comments:
             ends = ints[3 * most : 3 * most + 2 * comments].tolist()
-            got.comments = [data[a:b].decode("utf-8", "replace") for a, b in zip(ends[::2], ends[1::2])]
+            notes = [data[a:b].decode("utf-8", "replace") for a, b in zip(ends[::2], ends[1::2])]
         if n == 0:
             # A damaged line is not a lost sample period: without t_us nothing tells whether it
             # replaced a sample or came on top; with t_us the next sample's step tells.
-            return got, None
-        if binary:
-            temp = floats[6 * most : 6 * most + n] if with_temp else None
-            gyro = floats[3 * most : 3 * most + 3 * n].reshape(n, 3) if with_gyro else None
-        else:
-            temp = floats[6 * most : 6 * most + n] if self.c.temp_column >= 0 else None
-            gyro = floats[3 * most : 3 * most + 3 * n].reshape(n, 3) if self.c.gyro_columns[0] >= 0 else None
+            return consumed, notes, None
         raw = floats[: 3 * n].reshape(n, 3)
-        if status == lib.TL_BRIDGE_EVENTS:
-            t_us = ints[most : most + n] if binary or self.c.t_us_column >= 0 else None
+        temp = floats[6 * most : 6 * most + n] if with_temp else None
+        gyro = floats[3 * most : 3 * most + 3 * n].reshape(n, 3) if with_gyro else None
+        if status == 2:  # TL_BRIDGE_EVENTS: sample by sample
+            t_us = ints[most : most + n] if with_t_us else None
             decoded = Decoded(raw=raw, t_us=t_us, seq=ints[:n] if binary else None, temp_c=temp, gyro=gyro)
-            return got, self.stamp(decoded, host_ns, sample_rate_hz)
+            return consumed, notes, self.stamp(decoded, host_ns, sample_rate_hz)
         t_ns = ints[2 * most : 2 * most + n]
-        if status == lib.TL_BRIDGE_FIT:  # the clock observed the read and must refit before mapping it
-            clock.fit()
-            clock.map_into(floats[7 * most : 7 * most + n], t_ns)
-        return got, Stamped(t_ns, raw, temp, gyro, ())
+        if status == 1:  # TL_BRIDGE_FIT: the clock observed the read and must refit before mapping it
+            self.clock.fit()
+            self.clock.map_into(floats[7 * most : 7 * most + n], t_ns)
+        return consumed, notes, Stamped(t_ns, raw, temp, gyro, ())
 
     def stamp(self, decoded: Decoded, host_ns: int, sample_rate_hz: float) -> Stamped | None:
         """The samples of ``decoded`` (read at ``host_ns``) to keep, with host times and gaps; None when none."""

@@ -101,7 +101,7 @@ class ClockMap:
             trusted = error < 20e-6 or error < 0.25 * abs(skew - 1.0)
             if trusted and 0.9 < skew < 1.1:
                 c.skew = skew
-        c.offset_s = float(np.min(host - c.skew * device))
+        c.offset_s = float(np.minimum.reduce(host - c.skew * device))  # np.min's loop, without its wrapper
 
     @property
     def ready(self) -> bool:
@@ -176,7 +176,8 @@ class WakeMargin:
 def _slope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     """Least-squares slope of y on x and its standard error."""
     n = x.shape[0]
-    xc, yc = x - x.sum() / n, y - y.sum() / n  # the sum over n: ndarray.mean's arithmetic, without its overhead
+    add = np.add.reduce  # ndarray.sum's loop (pairwise), without its wrappers; over n: ndarray.mean's arithmetic
+    xc, yc = x - add(x) / n, y - add(y) / n
     sxx = float(np.dot(xc, xc))
     slope = float(np.dot(xc, yc)) / sxx
     residual = yc - slope * xc

@@ -569,7 +569,7 @@ PUBLIC_API: dict[str, list[str]] = {
         "encode_frame",
     ],
     "tiltlink.drivers.serial_port": ["BridgePort"],
-    "tiltlink.drivers.serial_stamps": ["BridgeStamps", "CLOCK_JUMP_MARGIN_S", "Read", "Stamped"],
+    "tiltlink.drivers.serial_stamps": ["BridgeStamps", "CLOCK_JUMP_MARGIN_S", "Stamped"],
     "tiltlink.drivers.serial_wire": [
         "AUTO_COLUMNS",
         "Decoded",

@@ -120,10 +120,12 @@ def _play(fmt: str, columns: tuple[str, ...], seed: int) -> int:
         reads += 1
         if reads == 5:
             new.probing = old.stamps.probing = False
-        got, stamped = new.read(rest_new + chunk, host_ns, 1000.0)
+        damage = (new.noise_bytes, new.bad_crc, new.bad_lines)
+        consumed, comments, stamped = new.read(rest_new + chunk, host_ns, 1000.0)
+        damage = tuple(b - a for a, b in zip(damage, (new.noise_bytes, new.bad_crc, new.bad_lines)))
         counts, want = old.read(rest_old + chunk, host_ns)
-        assert (got.consumed, got.noise_bytes, got.bad_crc, got.bad_lines, got.comments) == counts
-        rest_new, rest_old = (rest_new + chunk)[got.consumed :], (rest_old + chunk)[counts[0] :]
+        assert (consumed, *damage, comments) == counts
+        rest_new, rest_old = (rest_new + chunk)[consumed:], (rest_old + chunk)[counts[0] :]
         if want is None:
             assert stamped is None
             continue
@@ -150,10 +152,11 @@ def test_the_one_call_ascii_read_equals_decode_then_stamp_sample_by_sample(width
         host_ns, rest = 10**12, b""
         for start in range(0, len(data), 300):
             host_ns += 20_000_000
-            got, stamped = new.read(rest + data[start : start + 300], host_ns, 1000.0)
+            bad_lines = new.bad_lines
+            consumed, _, stamped = new.read(rest + data[start : start + 300], host_ns, 1000.0)
             counts, want = old.read(rest + data[start : start + 300], host_ns)
-            rest = (rest + data[start : start + 300])[got.consumed :]
-            assert got.bad_lines == counts[3]
+            rest = (rest + data[start : start + 300])[consumed:]
+            assert new.bad_lines - bad_lines == counts[3]
             assert (stamped is None) == (want is None)
             if stamped is not None:
                 assert _same(stamped.t_mono_ns, want[0]) and _same(stamped.raw, want[1])

@@ -1,10 +1,10 @@
 """The ``serial`` driver: a microcontroller bridge on a serial port (pyserial), ascii or binary.
 
-The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contract) and decoded,
-a whole read in one kernel call, by ``serial_wire``; ``serial_stamps`` puts the samples on the
-host's monotonic clock and finds the events (lost frames, restarts, clock jumps); ``serial_port``
-opens and reads the port. This module is the driver: the probe at open, the buffering between
-reads, and when to wake.
+The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contract) and in
+``serial_wire``; ``serial_stamps`` takes a read's bytes to samples on the host's monotonic clock in
+one kernel call (bridge_read.c: parsed, scaled and, when nothing happened, timed) and finds the
+events (lost frames, restarts, clock jumps); ``serial_port`` opens and reads the port. This module
+is the driver: the probe at open, the buffering between reads, and when to wake.
 
 x, y, z are multiplied by ``scale`` into the driver unit; gx, gy, gz by ``gyro_scale`` into rad/s,
 on the chip's axes.

@@ -51,8 +51,9 @@ class ClockMap:
         self._scratch = np.empty(0)  # to_host_ns's device seconds since the first event (grown, never shrunk)
         c = ffi.new("tl_clock_map *")
         c.bin_s, c.bins = bin_s, bins
-        c.device_buf = ffi.from_buffer("double[]", self._device_buf)
-        c.host_buf = ffi.from_buffer("double[]", self._host_buf)
+        # c points into the buffers (owned here); the views are kept for as long as the pointers
+        self._views = (ffi.from_buffer("double[]", self._device_buf), ffi.from_buffer("double[]", self._host_buf))
+        c.device_buf, c.host_buf = self._views
         c.current_bin = -1
         c.slew, c.skew = 0.05, 1.0
         self.c = c

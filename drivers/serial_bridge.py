@@ -1,10 +1,10 @@
 """The ``serial`` driver: a microcontroller bridge on a serial port (pyserial), ascii or binary.
 
-The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contract) and decoded,
-a whole read in one kernel call, by ``serial_wire``; ``serial_stamps`` puts the samples on the
-host's monotonic clock and finds the events (lost frames, restarts, clock jumps); ``serial_port``
-opens and reads the port. This module is the driver: the probe at open, the buffering between
-reads, and when to wake.
+The wire formats are specified in ``drivers/PROTOCOL.md`` (the firmware's contract) and in
+``serial_wire``; ``serial_stamps`` takes a read's bytes to samples on the host's monotonic clock in
+one kernel call (bridge_read.c: parsed, scaled and, when nothing happened, timed) and finds the
+events (lost frames, restarts, clock jumps); ``serial_port`` opens and reads the port. This module
+is the driver: the probe at open, the buffering between reads, and when to wake.
 
 x, y, z are multiplied by ``scale`` into the driver unit; gx, gy, gz by ``gyro_scale`` into rad/s,
 on the chip's axes.
@@ -81,6 +81,7 @@ class SerialSensor(Driver):
         self._port = BridgePort(settings.port, settings.baud, serial_factory)
         self._buffer = b""
         self._columns: tuple[str, ...] = ()
+        self._layout: tuple[str, ...] | None = None  # the columns the kernel's read was last set up for
         self._stamps = BridgeStamps(settings.format == "binary", settings.rate_hz)
         # ascii: the next bytes may start inside a line (after open, after dropping garbage): skip to a line end
         self._resync = True
@@ -90,9 +91,6 @@ class SerialSensor(Driver):
         low, high = sorted((settings.raw_min * scale, settings.raw_max * scale))
         self._range = (np.full(3, low), np.full(3, high))
         # Diagnostics (the reliability issue reads these); lost frames, restarts and clock jumps: _stamps.
-        self.bad_crc = 0
-        self.noise_bytes = 0
-        self.bad_lines = 0
         self.has_gyro = False  # the probe at open saw gyro samples (gx,gy,gz columns or gyro frames)
         self.resync_bytes = 0  # ascii: bytes skipped up to a line end after open or a resync (a cut line)
         self._last_sample_ns: int | None = None  # host time of the newest sample handed out
@@ -102,6 +100,18 @@ class SerialSensor(Driver):
     @property
     def lost_frames(self) -> int:
         return self._stamps.lost_frames
+
+    @property
+    def bad_crc(self) -> int:
+        return self._stamps.bad_crc
+
+    @property
+    def noise_bytes(self) -> int:
+        return self._stamps.noise_bytes
+
+    @property
+    def bad_lines(self) -> int:
+        return self._stamps.bad_lines
 
     @property
     def restarts(self) -> int:
@@ -275,12 +285,8 @@ class SerialSensor(Driver):
     def _decode(self, data: bytes, host_ns: int) -> SampleBlock:
         """One read's bytes (the kept rest of the last one first) to samples; the new rest is kept."""
         s = self.settings
-        decoded: Decoded
-        if s.format == "binary":
-            decoded = decode_binary(data)
-            self.bad_crc += decoded.bad_crc
-            self.noise_bytes += decoded.noise_bytes
-        else:
+        binary = s.format == "binary"
+        if not binary:
             if self._resync:
                 data = self._skip_to_line_end(data)
                 if self._resync:
@@ -290,26 +296,26 @@ class SerialSensor(Driver):
                 if not self._columns:
                     self._buffer = data[-4096:]
                     return _empty(self._range)
-            decoded = decode_ascii(data, self._columns)
-            self.bad_lines += decoded.bad_lines
-            for text in decoded.comments:
-                log.info("serial %s: %s", self.port, text)
-        self._buffer = data[decoded.consumed :]
+            if self._columns != self._layout:
+                self._stamps.set_layout(self._columns, s.scale, s.gyro_scale)
+                self._layout = self._columns
+        elif self._layout is None:
+            self._stamps.set_layout((), s.scale, s.gyro_scale)
+            self._layout = ()
+        consumed, comments, stamped = self._stamps.read(data, host_ns, self.sample_rate_hz)
+        for text in comments:
+            log.info("serial %s: %s", self.port, text)
+        self._buffer = data[consumed:]
         if len(self._buffer) > _MAX_BUFFER:
             self._buffer = b""
-            self._resync = s.format == "ascii"  # and the line it ends inside
-        if decoded.raw.shape[0] == 0:
-            # A damaged line is not a lost sample period: without t_us nothing tells whether it
-            # replaced a sample or came on top; with t_us the next sample's step tells.
-            return _empty(self._range)
-        stamped = self._stamps.stamp(decoded, host_ns, self.sample_rate_hz)
+            self._resync = not binary  # and the line it ends inside
         if stamped is None:
             return _empty(self._range)
         return SampleBlock(
             t_mono_ns=stamped.t_mono_ns,
-            accel_raw=stamped.raw * s.scale,
+            accel_raw=stamped.raw,
             temp_c=stamped.temp_c,
-            gyro_rad_s=stamped.gyro * s.gyro_scale if stamped.gyro is not None else None,
+            gyro_rad_s=stamped.gyro,
             range_low=self._range[0],
             range_high=self._range[1],
             gaps=stamped.gaps,

@@ -576,6 +576,7 @@ PUBLIC_API: dict[str, list[str]] = {
         "Decoded",
         "FRAME_LENGTHS",
         "GYRO_FRAME_TYPE",
+        "SHORTEST_FRAME",
         "SYNC",
         "ascii_columns",
         "auto_columns",

@@ -28,6 +28,8 @@ ffibuilder.set_source(
             "pipeline.c",
             "decimal_text.c",
             "binary_frames.c",
+            "clock_map.c",
+            "bridge_read.c",
             "float_text.c",
         )
     ],

@@ -314,4 +314,41 @@ int64_t tl_parse_decimal_lines(const char *buf, int64_t len, int64_t columns, do
 int64_t tl_format_rows(const int64_t *t_ns, const double *values, int64_t rows, int64_t columns, int64_t label_at,
                        const int64_t *label, const char *labels, int64_t label_width, char *out, int64_t capacity);
 
+/* drivers/timing.py's ClockMap: a read event's bookkeeping and the mapping to host ns (the fit stays in numpy) */
+typedef struct {
+    double bin_s;
+    int64_t bins;                 /* the window's bins; the buffers hold 2 * bins + 1 (the ring twice over, the open bin) */
+    double *device_buf, *host_buf;
+    int64_t head, count;          /* the closed bins' events: [head, head + count) */
+    int has_current;
+    double current_d, current_h;  /* the open bin's least delayed event, s since the first */
+    int64_t current_bin;
+    int has_host0, has_last_ns, has_last_device, has_last_emitted;
+    int64_t host0_ns, last_ns;
+    double device0_s, last_device_s, last_emitted_s;
+    double slew, skew, offset_s;
+} tl_clock_map;
+
+int tl_clock_observe(tl_clock_map *clock, double device_s, int64_t host_ns);
+void tl_clock_to_host_ns(tl_clock_map *clock, const double *device_s, int64_t n, int has_not_after,
+                         int64_t not_after_ns, double *scratch, int64_t *t);
+
+/* The serial bridge's read in one call: parsed, scaled and, without an event, timed (drivers/serial_stamps.py) */
+typedef struct {
+    int binary, probing, steady_path; /* steady_path 0: every read sample by sample (the tests' oracle) */
+    int has_last_t_us, has_last_seq, has_last_read;
+    int64_t last_t_us, last_seq, last_read_ns; /* unwrapped t_us, the sequence counter, the host time of that read */
+    double jump_margin_us;                     /* a t_us step beyond the host time elapsed plus this: a clock jump */
+    int64_t columns, t_us_column, temp_column; /* ascii: the fields a line has, where t_us and temp_c are (-1: none) */
+    int64_t xyz_columns[3], gyro_columns[3];   /* gyro_columns[0] -1: none */
+    double scale, gyro_scale;                  /* into the driver unit, into rad/s */
+} tl_bridge;
+
+enum { TL_BRIDGE_TIMED = 0, TL_BRIDGE_FIT = 1, TL_BRIDGE_EVENTS = 2 };
+#define TL_BRIDGE_COUNTS 8
+
+int64_t tl_bridge_read(tl_bridge *b, tl_clock_map *clock, const uint8_t *buf, int64_t len, int64_t host_ns,
+                       double rate, int64_t most, int64_t max_comments, int64_t *ints, double *floats,
+                       int64_t *counts);
+
 #endif

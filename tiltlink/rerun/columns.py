@@ -1,43 +1,65 @@
-"""The logger's batches sent to a recording as columns (``send_columns``), one call per entity per batch."""
+"""The logger's batches sent to a recording as columns, one arrow chunk per entity per batch.
+
+Each chunk goes straight to rerun's native ``send_arrow_chunk``, the call ``rr.send_columns`` ends in:
+the rows' two timelines are built once per batch as arrow arrays and shared by every entity logged at
+those rows, and a scalar column is one arrow list array. This is rerun's private API (pyproject pins
+rerun-sdk to 0.41.x); tests/test_rerun_columns.py checks that the chunks read back are the ones
+``rr.send_columns`` writes.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Iterable
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
+import rerun_bindings
 
-from tiltlink.rerun.schema import EVENT_LEVELS, RGB, CrossCheckRows, Event, Vibration, time_indexes
+from tiltlink.rerun.schema import EVENT_LEVELS, RGB, TIMELINE_MONO, TIMELINE_T, CrossCheckRows, Event, Vibration
 from tiltlink.samples import BlockResult
 
 
-class ArrowBatch:
-    """An arrow array as a rerun ComponentBatchLike (what ``rr.ComponentColumn`` partitions)."""
+class Rows:
+    """The timelines of a set of rows as arrow arrays: ``t`` (duration since the epoch) and ``t_mono_ns`` (sequence).
 
-    __slots__ = ("_array",)
-
-    def __init__(self, array: pa.Array) -> None:
-        self._array = array
-
-    def as_arrow_array(self) -> pa.Array:
-        return self._array
-
-
-def scalar_column(values: np.ndarray | list[float]) -> rr.ComponentColumn:
-    """``rr.Scalars.columns(scalars=values)`` for (N,) or (N, K) values, without its per-call checks.
-
-    The same column (descriptor ``Scalars:scalars``, float64 values, N rows of K), built in ~10 us
-    where the archetype's own path takes ~50 us, ~16 times per batch.
+    The same arrays ``schema.time_indexes`` gives (``rr.TimeColumn``), without their conversion on every call.
     """
+
+    __slots__ = ("epoch_ns", "t_mono_ns", "timelines")
+
+    def __init__(self, t_mono_ns: np.ndarray, epoch_ns: np.ndarray) -> None:
+        self.t_mono_ns = np.asarray(t_mono_ns, dtype=np.int64)
+        self.epoch_ns = np.asarray(epoch_ns, dtype=np.int64)
+        self.timelines = {
+            TIMELINE_T: pa.array(self.t_mono_ns - self.epoch_ns).view(pa.duration("ns")),
+            TIMELINE_MONO: pa.array(self.t_mono_ns),
+        }
+
+    def __len__(self) -> int:
+        return len(self.t_mono_ns)
+
+    def where(self, mask: np.ndarray) -> Rows:
+        """The rows where ``mask`` is true."""
+        return Rows(self.t_mono_ns[mask], self.epoch_ns[mask])
+
+
+def scalar_array(values: np.ndarray | list[float]) -> pa.ListArray:
+    """The arrow array of ``rr.Scalars.columns(scalars=values)`` for (N,) or (N, K) values: N lists of K float64."""
     values = np.asarray(values, dtype=np.float64)
     rows = values.shape[0]
     width = values.size // rows if rows else 1
     offsets = np.arange(0, rows * width + 1, width, dtype=np.int32)
-    array = pa.array(values.reshape(-1), type=pa.float64())
-    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), ArrowBatch(array), offsets=offsets)
+    return pa.ListArray.from_arrays(offsets, pa.array(values.reshape(-1), type=pa.float64()))
+
+
+def column_arrays(columns: Iterable[rr.ComponentColumn]) -> dict[rr.ComponentDescriptor, pa.Array]:
+    """An archetype's columns (``rr.Transform3D.columns(...)``) as the descriptor -> arrow array map of a chunk."""
+    return {c.component_descriptor(): c.as_arrow_array() for c in columns}
 
 
 class EntityWriter:
-    """Sends batches to a recording as columns, entity by entity; remembers what each segment has styled."""
+    """Sends batches to a recording as arrow chunks, entity by entity; remembers what each segment has styled."""
 
     def __init__(self, orientation_hz: float) -> None:
         self.orientation_hz = orientation_hz
@@ -45,28 +67,41 @@ class EntityWriter:
         self._orientation_bucket = -1
         self._styled: set[str] = set()  # entities whose static style is logged on their first data
         self._rejected_count: dict[str, int] = {}  # reason -> rejected ticks so far (the whole run)
+        self._scalars = rr.Scalars.descriptor_scalars()
 
     def new_segment(self) -> None:
         """Per-entity styles are static data of each segment: log them again in the next one."""
         self._styled.clear()
 
+    def _send(self, rec: rr.RecordingStream, entity: str, rows: Rows, components: dict) -> None:
+        """One chunk: ``components`` (descriptor -> arrow array, one entry per row) at ``rows``."""
+        rerun_bindings.send_arrow_chunk(
+            entity, timelines=rows.timelines, components=components, recording=rec.to_native()
+        )
+
+    def _scalars_at(self, rec: rr.RecordingStream, entity: str, rows: Rows, values: np.ndarray | list[float]) -> None:
+        """``Scalars:scalars`` of ``entity`` at ``rows``: (N,) or (N, K) values."""
+        self._send(rec, entity, rows, {self._scalars: scalar_array(values)})
+
+    def _style_once(self, rec: rr.RecordingStream, entity: str, style: rr.AsComponents) -> None:
+        if entity not in self._styled:
+            rec.log(entity, style, static=True)
+            self._styled.add(entity)
+
     def vibrations(self, rec: rr.RecordingStream, items: list[Vibration]) -> None:
         """vibration/level (VIBE x, y, z, m/s^2), vibration/lines_hz (tracked lines), vibration/clipped
         (samples at the rails per sensor axis, since start), vibration/cutoff_hz and vibration/delay_ms."""
-        t_mono = np.array([v.t_mono_ns for v in items], dtype=np.int64)
-        indexes = time_indexes(t_mono, np.array([v.epoch_ns for v in items], dtype=np.int64))
-        levels = np.stack([v.level_m_s2 for v in items])
-        rec.send_columns("vibration/level", indexes, [scalar_column(levels)])
+        rows = Rows(np.array([v.t_mono_ns for v in items]), np.array([v.epoch_ns for v in items]))
+        self._scalars_at(rec, "vibration/level", rows, np.stack([v.level_m_s2 for v in items]))
         width = max(len(v.lines_hz) for v in items)
         if width:
             lines = np.full((len(items), width), np.nan)
             for i, v in enumerate(items):
                 lines[i, : len(v.lines_hz)] = v.lines_hz
-            rec.send_columns("vibration/lines_hz", indexes, [scalar_column(lines)])
-        clipped = np.stack([v.clip_count for v in items])
-        rec.send_columns("vibration/clipped", indexes, [scalar_column(clipped)])
-        rec.send_columns("vibration/cutoff_hz", indexes, [scalar_column([v.cutoff_hz for v in items])])
-        rec.send_columns("vibration/delay_ms", indexes, [scalar_column([v.delay_ms for v in items])])
+            self._scalars_at(rec, "vibration/lines_hz", rows, lines)
+        self._scalars_at(rec, "vibration/clipped", rows, np.stack([v.clip_count for v in items]))
+        self._scalars_at(rec, "vibration/cutoff_hz", rows, [v.cutoff_hz for v in items])
+        self._scalars_at(rec, "vibration/delay_ms", rows, [v.delay_ms for v in items])
 
     def crosscheck(self, rec: rr.RecordingStream, items: list[CrossCheckRows]) -> None:
         """angles/autopilot/{roll,pitch}_deg where the autopilot was fresh, crosscheck/difference_deg where compared,
@@ -78,7 +113,7 @@ class EntityWriter:
                 [np.concatenate([c.heard_roll_rad for c in items]), np.concatenate([c.heard_pitch_rad for c in items])],
                 axis=1,
             )
-            rec.send_columns("autopilot/attitude_rad", time_indexes(heard_t, heard_epoch), [scalar_column(heard)])
+            self._scalars_at(rec, "autopilot/attitude_rad", Rows(heard_t, heard_epoch), heard)
         t_mono = np.concatenate([c.t_mono_ns for c in items])
         epoch = np.concatenate([np.full(len(c.t_mono_ns), c.epoch_ns, dtype=np.int64) for c in items])
         roll = np.concatenate([c.autopilot_roll_deg for c in items])
@@ -86,12 +121,13 @@ class EntityWriter:
         difference = np.concatenate([c.difference_deg for c in items])
         fresh, compared = np.isfinite(roll), np.isfinite(difference)
         if fresh.any():
-            at = time_indexes(t_mono[fresh], epoch[fresh])
-            rec.send_columns("angles/autopilot/roll_deg", at, [scalar_column(roll[fresh])])
-            rec.send_columns("angles/autopilot/pitch_deg", at, [scalar_column(pitch[fresh])])
+            at = Rows(t_mono[fresh], epoch[fresh])
+            self._scalars_at(rec, "angles/autopilot/roll_deg", at, roll[fresh])
+            self._scalars_at(rec, "angles/autopilot/pitch_deg", at, pitch[fresh])
         if compared.any():
-            at = time_indexes(t_mono[compared], epoch[compared])
-            rec.send_columns("crosscheck/difference_deg", at, [scalar_column(difference[compared])])
+            self._scalars_at(
+                rec, "crosscheck/difference_deg", Rows(t_mono[compared], epoch[compared]), difference[compared]
+            )
 
     def samples(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
         blocks = [result.block for result, _ in pending]
@@ -99,31 +135,39 @@ class EntityWriter:
         if not len(t_mono):
             return
         epoch = np.concatenate([np.full(len(r.block), e, dtype=np.int64) for r, e in pending])
-        indexes = time_indexes(t_mono, epoch)
-        raw = np.concatenate([b.accel_raw for b in blocks]).astype(np.float64, copy=False)
-        rec.send_columns("sensor/raw", indexes, [scalar_column(raw)])
+        rows = Rows(t_mono, epoch)
+        self._scalars_at(rec, "sensor/raw", rows, np.concatenate([b.accel_raw for b in blocks]))
         tilt = np.concatenate([np.asarray(r.accel_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
-        rec.send_columns("accel/tilt", indexes, [scalar_column(tilt)])
+        self._scalars_at(rec, "accel/tilt", rows, tilt)
         filtered = np.concatenate([np.asarray(r.filtered_tilt_g, np.float64).reshape(-1, 3) for r, _ in pending])
-        rec.send_columns("accel/filtered", indexes, [scalar_column(filtered)])
-        with_temp = [(r.block, e) for r, e in pending if r.block.temp_c is not None and len(r.block)]
-        if with_temp:
-            t_temp = np.concatenate([b.t_mono_ns for b, _ in with_temp])
-            e_temp = np.concatenate([np.full(len(b), e, dtype=np.int64) for b, e in with_temp])
-            temp = np.concatenate([b.temp_c for b, _ in with_temp])
-            if "sensor/temp_c" not in self._styled:  # no entity at all when the driver has no thermometer
-                rec.log("sensor/temp_c", rr.SeriesLines(names="temperature"), static=True)
-                self._styled.add("sensor/temp_c")
-            rec.send_columns("sensor/temp_c", time_indexes(t_temp, e_temp), [scalar_column(temp)])
-        with_gyro = [(r.block, e) for r, e in pending if r.block.gyro_rad_s is not None and len(r.block)]
-        if with_gyro:
-            t_gyro = np.concatenate([b.t_mono_ns for b, _ in with_gyro])
-            e_gyro = np.concatenate([np.full(len(b), e, dtype=np.int64) for b, e in with_gyro])
-            gyro = np.concatenate([b.gyro_rad_s for b, _ in with_gyro])
-            if "sensor/gyro" not in self._styled:  # no entity at all when the driver has no gyro
-                rec.log("sensor/gyro", rr.SeriesLines(names=["x", "y", "z"], colors=RGB), static=True)
-                self._styled.add("sensor/gyro")
-            rec.send_columns("sensor/gyro", time_indexes(t_gyro, e_gyro), [scalar_column(gyro)])
+        self._scalars_at(rec, "accel/filtered", rows, filtered)
+        # Entities that exist only when the driver has the sensor: no entity at all without a thermometer, a gyro.
+        lengths = [len(b) for b in blocks]
+        if any(b.temp_c is not None for b in blocks):
+            temp = [b.temp_c for b in blocks]
+            self._optional(rec, "sensor/temp_c", rows, lengths, temp, rr.SeriesLines(names="temperature"))
+        if any(b.gyro_rad_s is not None for b in blocks):
+            gyro = [b.gyro_rad_s for b in blocks]
+            self._optional(rec, "sensor/gyro", rows, lengths, gyro, rr.SeriesLines(names=["x", "y", "z"], colors=RGB))
+
+    def _optional(
+        self,
+        rec: rr.RecordingStream,
+        entity: str,
+        rows: Rows,
+        lengths: list[int],
+        per_block: list[np.ndarray | None],
+        style: rr.AsComponents,
+    ) -> None:
+        """A per-sample entity that some blocks may lack (None): logged at the samples of the blocks that have it."""
+        present = [v for v in per_block if v is not None]
+        values = np.concatenate(present)
+        if not len(values):
+            return
+        if len(present) < len(per_block):
+            rows = rows.where(np.repeat([v is not None for v in per_block], lengths))
+        self._style_once(rec, entity, style)
+        self._scalars_at(rec, entity, rows, values)
 
     def ticks(self, rec: rr.RecordingStream, pending: list[tuple[BlockResult, int]]) -> None:
         ticks = [r.ticks for r, _ in pending]
@@ -131,6 +175,7 @@ class EntityWriter:
         if not len(t_mono):
             return
         epoch = np.concatenate([np.full(len(r.ticks), e, dtype=np.int64) for r, e in pending])
+        rows = Rows(t_mono, epoch)
 
         def cat(name: str, width: int = 0) -> np.ndarray:
             shape = (-1, width) if width else (-1,)
@@ -140,15 +185,13 @@ class EntityWriter:
         valid = cat("valid").astype(bool)
         reason = cat("reason").astype(str)
 
-        rec.send_columns("health/norm", time_indexes(t_mono, epoch), [scalar_column(norm)])
+        self._scalars_at(rec, "health/norm", rows, norm)
         motion = cat("motion_deg").astype(np.float64)
         known = np.isfinite(motion)
         if known.any():
-            rec.send_columns(
-                "health/motion_deg", time_indexes(t_mono[known], epoch[known]), [scalar_column(motion[known])]
-            )
+            self._scalars_at(rec, "health/motion_deg", rows if known.all() else rows.where(known), motion[known])
         if np.any(valid):
-            at_valid = time_indexes(t_mono[valid], epoch[valid])  # one index for the six series of valid ticks
+            at_valid = rows if valid.all() else rows.where(valid)  # one index for the six series of valid ticks
             rates = np.degrees(cat("rate_frd_rad_s", 3).astype(np.float64)[valid])
             for path, values in (
                 ("angles/paper/pitch_deg", cat("pitch_deg").astype(np.float64)[valid]),
@@ -158,63 +201,59 @@ class EntityWriter:
                 ("rates/roll_deg_s", rates[:, 0]),
                 ("rates/pitch_deg_s", rates[:, 1]),
             ):
-                rec.send_columns(path, at_valid, [scalar_column(values)])
-        for name in sorted(set(reason[~valid].tolist())):
-            rows = (~valid) & (reason == name)
-            label = name or "unknown"
-            path = f"health/rejected/{label}"
-            if path not in self._styled:  # points, named after the reason, so the legend says why
-                rec.log(path, rr.SeriesPoints(names=label, markers="cross", marker_sizes=4.0), static=True)
-                self._styled.add(path)
-            rec.send_columns(path, time_indexes(t_mono[rows], epoch[rows]), [scalar_column(norm[rows])])
-            before = self._rejected_count.get(label, 0)
-            counts = before + np.arange(1, int(rows.sum()) + 1, dtype=np.float64)
-            self._rejected_count[label] = int(counts[-1])
-            count_path = f"health/rejected_count/{label}"
-            if count_path not in self._styled:
-                rec.log(count_path, rr.SeriesLines(names=label), static=True)
-                self._styled.add(count_path)
-            rec.send_columns(count_path, time_indexes(t_mono[rows], epoch[rows]), [scalar_column(counts)])
-        self._orientation(rec, t_mono, epoch, valid, cat("quaternion", 4), cat("m_tilt", 3))
+                self._scalars_at(rec, path, at_valid, values)
+        if not valid.all():
+            for name in sorted(set(reason[~valid].tolist())):
+                mask = (~valid) & (reason == name)
+                self._rejected(rec, name, rows.where(mask), norm[mask])
+        self._orientation(rec, rows, valid, cat("quaternion", 4), cat("m_tilt", 3))
+
+    def _rejected(self, rec: rr.RecordingStream, reason: str, rows: Rows, norm: np.ndarray) -> None:
+        """health/rejected/<reason> (|m| of the ticks rejected for it) and health/rejected_count/<reason> (so far)."""
+        label = reason or "unknown"
+        path = f"health/rejected/{label}"
+        # points, named after the reason, so the legend says why
+        self._style_once(rec, path, rr.SeriesPoints(names=label, markers="cross", marker_sizes=4.0))
+        self._scalars_at(rec, path, rows, norm)
+        before = self._rejected_count.get(label, 0)
+        counts = before + np.arange(1, len(rows) + 1, dtype=np.float64)
+        self._rejected_count[label] = int(counts[-1])
+        count_path = f"health/rejected_count/{label}"
+        self._style_once(rec, count_path, rr.SeriesLines(names=label))
+        self._scalars_at(rec, count_path, rows, counts)
 
     def _orientation(
-        self,
-        rec: rr.RecordingStream,
-        t_mono: np.ndarray,
-        epoch: np.ndarray,
-        valid: np.ndarray,
-        quaternion_wxyz: np.ndarray,
-        m_tilt: np.ndarray,
+        self, rec: rr.RecordingStream, rows: Rows, valid: np.ndarray, quaternion_wxyz: np.ndarray, m_tilt: np.ndarray
     ) -> None:
         """world/sensor and its gravity arrow, from valid ticks, at most one per 1/orientation_hz slot."""
         period_ns = int(1e9 / self.orientation_hz)
-        rows = np.flatnonzero(valid)
-        if not len(rows):
+        picked = np.flatnonzero(valid)
+        if not len(picked):
             return
-        bucket = t_mono[rows] // period_ns
+        bucket = rows.t_mono_ns[picked] // period_ns
         if bucket[0] < self._orientation_bucket:  # the clock went back (a new source): start over
             self._orientation_bucket = -1
         first_in_bucket = np.r_[True, bucket[1:] != bucket[:-1]] & (bucket > self._orientation_bucket)
-        rows = rows[first_in_bucket]
-        if not len(rows):
+        picked = picked[first_in_bucket]
+        if not len(picked):
             return
         self._orientation_bucket = int(bucket[first_in_bucket][-1])
-        indexes = time_indexes(t_mono[rows], epoch[rows])
-        q = np.asarray(quaternion_wxyz[rows], dtype=np.float64)
+        at = rows.where(picked)
+        q = np.asarray(quaternion_wxyz[picked], dtype=np.float64)
         xyzw = q[:, [1, 2, 3, 0]]  # ours is (w, x, y, z); rerun wants (x, y, z, w)
-        rec.send_columns("world/sensor", indexes, rr.Transform3D.columns(quaternion=xyzw))
+        self._send(rec, "world/sensor", at, column_arrays(rr.Transform3D.columns(quaternion=xyzw)))
         # m_tilt is the specific force in FLU; gravity in the body FRD frame is -(mx, -my, -mz).
-        m = np.asarray(m_tilt[rows], dtype=np.float64)
+        m = np.asarray(m_tilt[picked], dtype=np.float64)
         gravity_frd = np.column_stack([-m[:, 0], m[:, 1], m[:, 2]])
-        rec.send_columns("world/sensor/gravity", indexes, rr.Arrows3D.columns(vectors=gravity_frd))
+        self._send(rec, "world/sensor/gravity", at, column_arrays(rr.Arrows3D.columns(vectors=gravity_frd)))
 
     def events(self, rec: rr.RecordingStream, events: list[Event]) -> None:
         t_mono = np.array([e.t_mono_ns for e in events], dtype=np.int64)
         # Events carry no epoch; use the run's (the last block's), or the first event's before any block.
         epoch_ns = self.epoch_ns if self.epoch_ns is not None else int(t_mono.min())
-        indexes = time_indexes(t_mono, np.full(len(events), epoch_ns, dtype=np.int64))
+        rows = Rows(t_mono, np.full(len(events), epoch_ns, dtype=np.int64))
         levels = [str(EVENT_LEVELS[e.level]) for e in events]
-        rec.send_columns("events", indexes, rr.TextLog.columns(text=[e.text for e in events], level=levels))
+        self._send(rec, "events", rows, column_arrays(rr.TextLog.columns(text=[e.text for e in events], level=levels)))
 
 
-__all__ = ["ArrowBatch", "EntityWriter", "scalar_column"]
+__all__ = ["EntityWriter", "Rows", "column_arrays", "scalar_array"]

@@ -667,7 +667,7 @@ PUBLIC_API: dict[str, list[str]] = {
     ],
     "tiltlink.rerun": [],
     "tiltlink.rerun.block_queue": ["BoundedQueue"],
-    "tiltlink.rerun.columns": ["EntityWriter", "Rows", "column_arrays", "scalar_array"],
+    "tiltlink.rerun.columns": ["EntityWriter", "Rows", "column_arrays", "scalar_array", "vector_array"],
     "tiltlink.rerun.faults": ["SinkFaults", "free_bytes"],
     "tiltlink.rerun.files": ["MB", "SEGMENT_NAME", "first_path", "prune", "segment_path", "unique_name", "utc_stamp"],
     "tiltlink.rerun.logger": ["EVENT_LEVELS", "RerunLogger", "default_blueprint"],

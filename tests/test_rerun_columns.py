@@ -64,6 +64,9 @@ def test_chunks_read_back_as_the_ones_send_columns_writes(tmp_path: Path) -> Non
     public.send_columns("angles/paper/pitch_deg", at_valid, rr.Scalars.columns(scalars=pitch))
     q = np.concatenate([k.quaternion for k in ticks])[valid]
     public.send_columns("world/sensor", at_valid, rr.Transform3D.columns(quaternion=q[:, [1, 2, 3, 0]]))
+    m = np.concatenate([k.m_tilt for k in ticks])[valid]
+    gravity_frd = np.column_stack([-m[:, 0], m[:, 1], m[:, 2]])
+    public.send_columns("world/sensor/gravity", at_valid, rr.Arrows3D.columns(vectors=gravity_frd))
     at_events = time_indexes(np.array([e.t_mono_ns for e in events]), np.full(2, EPOCH_NS, np.int64))
     text_log = rr.TextLog.columns(text=[e.text for e in events], level=[str(EVENT_LEVELS[e.level]) for e in events])
     public.send_columns("events", at_events, text_log)
@@ -71,6 +74,6 @@ def test_chunks_read_back_as_the_ones_send_columns_writes(tmp_path: Path) -> Non
 
     mine, theirs = chunks(tmp_path / "ours.rrd"), chunks(tmp_path / "public.rrd")
     assert set(theirs) < set(mine)
-    assert "/world/sensor/gravity" in mine and "/health/rejected_count/norm_low" in mine
+    assert "/health/rejected_count/norm_low" in mine
     for entity, expected in theirs.items():
         assert mine[entity] == expected, entity

@@ -53,6 +53,16 @@ def scalar_array(values: np.ndarray | list[float]) -> pa.ListArray:
     return pa.ListArray.from_arrays(offsets, pa.array(values.reshape(-1), type=pa.float64()))
 
 
+def vector_array(values: np.ndarray) -> pa.ListArray:
+    """The arrow array of a float32 vector component for (N, K) values (``Transform3D:quaternion``, K = 4;
+    ``Arrows3D:vectors``, K = 3), as the archetype's ``columns()`` builds it: N lists of one K-vector."""
+    values = np.asarray(values, dtype=np.float32)
+    rows, width = values.shape
+    vector = pa.list_(pa.field("item", pa.float32(), nullable=False), width)
+    vectors = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), type=pa.float32()), type=vector)
+    return pa.ListArray.from_arrays(np.arange(rows + 1, dtype=np.int32), vectors)
+
+
 def column_arrays(columns: Iterable[rr.ComponentColumn]) -> dict[rr.ComponentDescriptor, pa.Array]:
     """An archetype's columns (``rr.Transform3D.columns(...)``) as the descriptor -> arrow array map of a chunk."""
     return {c.component_descriptor(): c.as_arrow_array() for c in columns}
@@ -68,6 +78,8 @@ class EntityWriter:
         self._styled: set[str] = set()  # entities whose static style is logged on their first data
         self._rejected_count: dict[str, int] = {}  # reason -> rejected ticks so far (the whole run)
         self._scalars = rr.Scalars.descriptor_scalars()
+        self._quaternion = rr.Transform3D.descriptor_quaternion()
+        self._vectors = rr.Arrows3D.descriptor_vectors()
 
     def new_segment(self) -> None:
         """Per-entity styles are static data of each segment: log them again in the next one."""
@@ -241,11 +253,11 @@ class EntityWriter:
         at = rows.where(picked)
         q = np.asarray(quaternion_wxyz[picked], dtype=np.float64)
         xyzw = q[:, [1, 2, 3, 0]]  # ours is (w, x, y, z); rerun wants (x, y, z, w)
-        self._send(rec, "world/sensor", at, column_arrays(rr.Transform3D.columns(quaternion=xyzw)))
+        self._send(rec, "world/sensor", at, {self._quaternion: vector_array(xyzw)})
         # m_tilt is the specific force in FLU; gravity in the body FRD frame is -(mx, -my, -mz).
         m = np.asarray(m_tilt[picked], dtype=np.float64)
         gravity_frd = np.column_stack([-m[:, 0], m[:, 1], m[:, 2]])
-        self._send(rec, "world/sensor/gravity", at, column_arrays(rr.Arrows3D.columns(vectors=gravity_frd)))
+        self._send(rec, "world/sensor/gravity", at, {self._vectors: vector_array(gravity_frd)})
 
     def events(self, rec: rr.RecordingStream, events: list[Event]) -> None:
         t_mono = np.array([e.t_mono_ns for e in events], dtype=np.int64)
@@ -256,4 +268,4 @@ class EntityWriter:
         self._send(rec, "events", rows, column_arrays(rr.TextLog.columns(text=[e.text for e in events], level=levels)))
 
 
-__all__ = ["EntityWriter", "Rows", "column_arrays", "scalar_array"]
+__all__ = ["EntityWriter", "Rows", "column_arrays", "scalar_array", "vector_array"]

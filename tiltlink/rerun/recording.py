@@ -37,6 +37,8 @@ from tiltlink.rerun.schema import default_blueprint, log_static
 
 _log = logging.getLogger(__name__)
 
+_BATCHER_TICK_S = 10.0  # the stream's chunk batcher flushes on its own this often (static data; see _new_stream)
+
 
 def one_line(text: object) -> str:
     """An exception's text on one line, for a log line or an error message."""
@@ -150,7 +152,10 @@ class Recording:
             self.segments = [p for p in self.segments if p.name not in deleted]
 
     def _new_stream(self) -> rr.RecordingStream:
-        return rr.RecordingStream(self.recording_name, recording_id=self._recording_id)
+        """The run's stream. Its chunk batcher only ever holds static data (columns bypass it), and the worker
+        flushes after every batch: the batcher's timer need not wake every 0.2 s (rerun's default)."""
+        batcher = rr.ChunkBatcherConfig(flush_tick=_BATCHER_TICK_S)
+        return rr.RecordingStream(self.recording_name, recording_id=self._recording_id, batcher_config=batcher)
 
     def _start_file(self, path: Path, rec: rr.RecordingStream | None = None) -> rr.RecordingStream:
         """A recording streaming to ``path`` with the blueprint and every static entity (sensor/info too).

@@ -278,6 +278,24 @@ def test_default_file_name_in_dir_and_idempotent_close(tmp_path: Path) -> None:
     assert logger.dropped_samples == 40
 
 
+def test_crosscheck_rows_with_nothing_to_log_take_no_queue_place(tmp_path: Path) -> None:
+    logger = RerunLogger(RerunSettings(sink="file", path=str(tmp_path / "cc.rrd"), batch_s=5.0, queue_blocks=1))
+    logger.open()
+    nan = np.full(2, np.nan)
+    for i in range(20):  # no autopilot heard: every judged tick is stale, nothing to log
+        t = EPOCH_NS + np.array([2 * i, 2 * i + 1]) * 20_000_000
+        logger.log_crosscheck(t, EPOCH_NS, nan, nan, nan, (np.zeros(0, np.int64), np.zeros(0), np.zeros(0)))
+    assert logger.dropped_events == 0  # they used to fill the queue (crowding out samples and events)
+    compared = EPOCH_NS + 10**9
+    logger.log_crosscheck(np.array([compared]), EPOCH_NS, np.array([np.nan]), np.array([np.nan]), np.array([1.25]))
+    logger.close()
+    assert logger.dropped_events == 0
+    path = tmp_path / "cc.rrd"
+    difference = read_entity(path, "crosscheck/difference_deg")
+    assert difference["t_mono_ns"].tolist() == [compared] and difference["values"].tolist() == [[1.25]]
+    assert len(read_entity(path, "angles/autopilot/roll_deg")["t"]) == 0  # only its static style
+
+
 def test_odd_blocks_one_sample_no_ticks_empty(tmp_path: Path) -> None:
     rng = np.random.default_rng(8)
     results = [make_result(rng, EPOCH_NS + i * 2_500_000, n=1, every=1) for i in range(300)]  # 1 sample, 1 tick

@@ -208,10 +208,16 @@ class RerunLogger:
         heard: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> None:
         """Queues judged cross-check ticks (angles/autopilot/, crosscheck/) and the ATTITUDEs taken
-        (``heard``: host arrival ns, roll rad, pitch rad; autopilot/attitude_rad); never blocks, dropped when full."""
+        (``heard``: host arrival ns, roll rad, pitch rad; autopilot/attitude_rad); never blocks, dropped when full.
+
+        Only ticks with the autopilot's angles or a difference are logged: rows with neither (no autopilot
+        heard, every tick of a run without one) take no place in the queue.
+        """
         empty = np.zeros(0)
         heard_t, heard_roll, heard_pitch = heard if heard is not None else (empty, empty, empty)
-        if self._worker is None or self._closed or not (len(t_mono_ns) or len(heard_t)):
+        if self._worker is None or self._closed:
+            return
+        if not len(heard_t) and not (np.isfinite(autopilot_roll_deg).any() or np.isfinite(difference_deg).any()):
             return
         self._queue_event(
             CrossCheckRows.of_arrays(

@@ -615,11 +615,11 @@ def test_after_sigkill_the_recording_so_far_replays(tmp_path):
     rows, err = _replay_rows(rrd, out)
     warnings = [line for line in err.splitlines() if "WARNING" in line]
     assert warnings and all("killed.rrd" in w for w in warnings) and "no footer" in err, err
-    # The ticks replayed cover the run up to the last batch (batch_s = 0.5 s) before the kill.
+    # The ticks replayed cover the run up to the last batch (batch_s = 1 s) before the kill.
     last_boot_s = published[-1][1].time_boot_ms / 1000
     replay_last_s = float(out.read_text().splitlines()[-1].split(",")[0])
     _report(
         "sigkill", published=len(published), replayed_rows=rows, missing_tail_s=round(last_boot_s - replay_last_s, 2)
     )
-    assert last_boot_s - replay_last_s < 1.5, (last_boot_s, replay_last_s)
+    assert last_boot_s - replay_last_s < 2.0, (last_boot_s, replay_last_s)
     assert rows >= len(published) - 1.5 * RATE_HZ

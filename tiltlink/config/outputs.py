@@ -59,7 +59,7 @@ class RerunSettings:
     path: str = ""  # an explicit .rrd path instead of the timestamped name
     bind: str = "127.0.0.1"  # live: the address the gRPC server binds to
     port: int = 9876  # live: gRPC port
-    batch_s: float = 0.5  # samples are sent in columns covering about this long
+    batch_s: float = 1.0  # samples are sent in columns covering about this long
     queue_blocks: int = 512  # bounded queue between the main loop and the logger thread
     orientation_hz: float = 10.0  # rate of the 3D orientation view
     required: bool = True  # true: no start without the log (exit 1); false: run on without it (one warning)

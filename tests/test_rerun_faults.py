@@ -521,13 +521,13 @@ def test_rotation_by_size_and_age_keeps_complete_segments_under_the_total_cap(tm
     old.write_bytes(b"\0" * 300_000)
     os.utime(old, (1577836800, 1577836800))
     cap_mb, rotate_mb = 0.6, 0.15
-    by_size = _write_config(
-        tmp_path / "size.toml", {"rerun": {"dir": str(logs), "rotate_mb": rotate_mb, "max_total_mb": cap_mb}, **CALM}
-    )
-    by_age = _write_config(
-        tmp_path / "age.toml",
-        {"rerun": {"path": str(tmp_path / "aged" / "run.rrd"), "rotate_mb": 0.0, "rotate_min": 0.04}, **CALM},
-    )
+    # Rotation is checked before each batch: a segment overruns rotate_mb or rotate_min by up to one batch.
+    # At batch_s = 1 s that is ~0.1 MB here (the cap then keeps one segment only) and up to 1 s of the 2.4 s
+    # span below; batch_s = 0.5 s keeps both as the bounds here were set for.
+    size_rerun = {"dir": str(logs), "rotate_mb": rotate_mb, "max_total_mb": cap_mb, "batch_s": 0.5}
+    by_size = _write_config(tmp_path / "size.toml", {"rerun": size_rerun, **CALM})
+    age_rerun = {"path": str(tmp_path / "aged" / "run.rrd"), "rotate_mb": 0.0, "rotate_min": 0.04, "batch_s": 0.5}
+    by_age = _write_config(tmp_path / "age.toml", {"rerun": age_rerun, **CALM})
     run_s = 9.0
     listeners = {"size": Listener(), "age": Listener()}
     t0 = time.monotonic()

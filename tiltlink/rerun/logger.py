@@ -57,7 +57,7 @@ _log = logging.getLogger(__name__)
 _FLUSH_TIMEOUT_S = 10.0  # a sink that cannot take one batch in this long is treated as failed
 _CLOSE_TIMEOUT_S = 30.0  # close() gives the worker, then rerun's disconnect, this long each
 _BROKEN_CLOSE_TIMEOUT_S = 2.0  # ... and a sink that has failed only this long (it may never return)
-_POLL_S = 0.125  # the worker looks at the queue this often, at most batch_s / 4 (0.05: +0.3 % of a core at 50 Hz)
+_POLLS_PER_BATCH = 4  # the worker looks at the queue batch_s / 4 apart, and at once when it is half full
 
 
 class RerunLogger:
@@ -77,6 +77,7 @@ class RerunLogger:
         self._stop = threading.Event()
         self._wake = threading.Event()  # ends the worker's wait: close(), or a block logged while a batch is due
         self._wake_on_block = False  # worker: a batch is due, log() should wake it (set back by log())
+        self._wake_at = max(1, settings.queue_blocks // 2)  # log() wakes the worker at this many queued items
         self._opened = False
         self._closed = False
         # Counters, each written by one thread only (read from any).
@@ -169,8 +170,10 @@ class RerunLogger:
             self._faults.overflowed = (
                 True  # reported by the worker once its sink has taken a batch (see SinkFaults.report_overflow)
             )
-        self._queue_peak = max(self._queue_peak, len(self._queue))
-        if self._wake_on_block:  # a batch is due: the worker sends it now, in the pause after this block
+        queued = len(self._queue)
+        self._queue_peak = max(self._queue_peak, queued)
+        # A batch is due: the worker sends it now, in the pause after this block. Half full: it takes them now.
+        if self._wake_on_block or queued >= self._wake_at:
             self._wake_on_block = False
             self._wake.set()
 
@@ -313,18 +316,19 @@ class RerunLogger:
     # ------------------------------------------------------------------ worker
 
     def _run(self) -> None:
-        """Worker loop: wake every poll interval (or at close), take what is queued, send batches.
+        """Worker loop: wake every poll interval (or at close, or a half-full queue), take what is queued, send batches.
 
         Polling rather than a blocking get() keeps log() cheap: a put with no waiting consumer
-        does not have to wake a thread. A batch that is due waits for the main loop's next block
-        (log() wakes the worker then, or poll_s passes): the main loop has just sent its MAVLink
-        and its next read is not due for a while, so the batch's Python work (~5 ms) does not hold
-        the GIL while a block is processed (the interpreter hands it over in 5 ms slices, which
-        added up to 5 ms to the latency of the ~1 % of blocks that overlapped a batch). A backlog
-        (a source faster than real time) is sent as it is taken, as it comes.
+        does not have to wake a thread; each wake-up costs, so they are few (batch_s / 4 apart).
+        A batch that is due waits for the main loop's next block (log() wakes the worker then, or
+        poll_s passes): the main loop has just sent its MAVLink and its next read is not due for a
+        while, so the batch's Python work (a few ms) does not hold the GIL while a block is processed
+        (the interpreter hands it over in 5 ms slices, which added up to 5 ms to the latency of the
+        ~1 % of blocks that overlapped a batch). A backlog (a source faster than real time) is sent
+        as it is taken, as it comes.
         """
         batch_ns = int(self.settings.batch_s * 1e9)
-        poll_s = min(_POLL_S, self.settings.batch_s / 4)
+        poll_s = self.settings.batch_s / _POLLS_PER_BATCH
         pending: list[tuple[BlockResult, int]] = []
         events: list[Event] = []
         first_wall = 0.0  # host time the oldest unsent item was taken

@@ -3,9 +3,8 @@
 The main loop calls ``log()`` once per block; that call only
 puts the block on a bounded queue (a put that never waits) and counts the samples it had to drop
 when the queue is full. A worker thread gathers blocks until they cover ``batch_s`` of samples (or
-the oldest has waited that long), concatenates them and sends each entity as one ``send_columns``
-call — never a per-sample ``rr.log`` (~50-100 us each, where a column costs ~100 us per call
-whatever its length).
+the oldest has waited that long), concatenates them and sends each entity as one arrow chunk —
+never a per-sample ``rr.log``: a chunk costs about the same whatever its length, so the cost is per batch.
 
 What goes where (timelines, entity paths, styles, the blueprint): ``tiltlink.rerun.schema``. How a batch is
 sent, entity by entity: ``tiltlink.rerun.columns``.

@@ -17,7 +17,7 @@ Entity paths (fixed: the replay-from-rrd reader relies on them):
   as the cross-check took them, at their host arrival times, so that a replay redoes it),
   rates/{roll,pitch}_deg_s, world/sensor (Transform3D), world/sensor/gravity (Arrows3D), events (TextLog)
 
-All of it is sent as columns (``send_columns``, ``tiltlink.rerun.columns``), one call per entity per batch.
+All of it is sent as columns (``tiltlink.rerun.columns``), one arrow chunk per entity per batch.
 """
 
 from __future__ import annotations

@@ -233,8 +233,10 @@ def test_ticks_before_any_attitude_are_stale_and_never_wait():
     assert np.isnan(out.difference_deg).all() and np.isnan(out.autopilot_tilt).all()
     t[0] = -1  # the caller's array, reused: the output is not a view of it
     assert out.t_ns.tolist() == [0, TICK_NS, 2 * TICK_NS]
+    assert not check.heard  # what the run's Rerun side asks before making rows of the ticks
     # Then the ATTITUDEs: ticks are compared from the first one on, as though the first ticks had not been
     check.attitude([3 * TICK_NS, 5 * TICK_NS], [0.0, 0.0], [0.0, 0.0])
+    assert check.heard
     later = check.process([4 * TICK_NS], [[0.0, 0.0, 1.0]], [True])
     assert later.compared.tolist() == [True] and later.difference_deg.tolist() == [0.0]
 

@@ -94,7 +94,8 @@ class CrossCheckOut:
             announce(mav, rerun, time.monotonic_ns(), Event(event.severity, event.text))
         for t_ns, difference_deg in out.reports:
             mav.send_tilt_diff(t_ns, epoch_ns, difference_deg)
-        if self._rerun and (len(out) or taken is not None):  # the ATTITUDEs too: a replay of the .rrd redoes it
+        # The ATTITUDEs go to Rerun too (a replay of the .rrd redoes the check); before any, ticks have nothing to log
+        if self._rerun and (taken is not None or (len(out) and check.heard)):
             with np.errstate(invalid="ignore"):
                 roll, pitch = mav_roll_pitch_rad(out.autopilot_tilt)
             rerun.log_crosscheck(out.t_ns, epoch_ns, np.degrees(roll), np.degrees(pitch), out.difference_deg, taken)

@@ -147,6 +147,11 @@ class CrossCheck:
         self._next_report_ns: int | None = None
         self.last_difference_deg = float("nan")  # the newest compared tick's difference
 
+    @property
+    def heard(self) -> bool:
+        """An autopilot ATTITUDE is held, so a tick may be compared (before any, every tick is stale)."""
+        return bool(self._ap_t.size)
+
     # ------------------------------------------------------------------ input
 
     def attitude(self, t_ns: ArrayLike, roll_rad: ArrayLike, pitch_rad: ArrayLike) -> None:

@@ -200,11 +200,15 @@ def unwrap_counter(values: np.ndarray, last: int | None, modulus: int) -> np.nda
     """(N,) wrapping counter values -> (N,) int64 unwrapped, continuing from the unwrapped ``last``.
 
     Each step is taken modulo ``modulus`` (forward only), so a counter that wraps (a uint32
-    microsecond clock every 71.6 min, a uint16 sequence number) keeps counting up.
+    microsecond clock every 71.6 min, a uint16 sequence number) keeps counting up. The kernel's
+    tl_counter_steps, which bridge_read.c's steady reads use too.
     """
-    v = np.asarray(values, dtype=np.int64)
+    v = np.ascontiguousarray(values, dtype=np.int64)
     if v.size == 0:
         return v
-    start = v[0] if last is None else last + ((v[0] - last) % modulus)
-    steps = np.diff(v) % modulus
-    return start + np.concatenate([[0], np.cumsum(steps)])
+    unwrapped, largest = np.empty(v.size, np.int64), ffi.new("int64_t *")
+    start = int(v[0]) if last is None else last
+    lib.tl_counter_steps(
+        ffi.from_buffer("int64_t[]", v), v.size, start, modulus, ffi.from_buffer("int64_t[]", unwrapped), largest
+    )
+    return unwrapped

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import serial
 from installed import tiltlink_argv as _tiltlink
+from reference.clockmap import unwrap_counter as reference_unwrap
 from reference.serial_wire import decode_binary as reference_decode_binary
 from serial_bridge_play import COUNTS_PER_G, BridgePlayer, Pty, ReplugPlayer
 from test_run_e2e import Listener
@@ -284,9 +285,11 @@ def test_the_kernels_counter_steps_equal_unwrap_counter_across_wraps_and_steps_b
             low = lib.tl_counter_steps(
                 ffi.from_buffer("int64_t[]", values), n, last, modulus, ffi.from_buffer("int64_t[]", unwrapped), largest
             )
-            steps = np.diff(np.concatenate([[last], unwrap_counter(values, last, modulus)]))
-            assert np.array_equal(unwrapped, unwrap_counter(values, last, modulus))
+            steps = np.diff(np.concatenate([[last], reference_unwrap(values, last, modulus)]))
+            assert np.array_equal(unwrapped, reference_unwrap(values, last, modulus))
             assert (low, largest[0]) == (steps.min(), steps.max())
+            for start in (last, None):  # the runtime function on the kernel, against the numpy it replaced
+                assert np.array_equal(unwrap_counter(values, start, modulus), reference_unwrap(values, start, modulus))
 
 
 def test_unwrap_counter_continues_across_wraps():

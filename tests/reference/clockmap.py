@@ -121,3 +121,13 @@ def _slope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     residual = yc - slope * xc
     dof = max(len(x) - 2, 1)
     return slope, float(np.sqrt(np.dot(residual, residual) / dof / sxx))
+
+
+def unwrap_counter(values: np.ndarray, last: int | None, modulus: int) -> np.ndarray:
+    """drivers/timing.unwrap_counter as numpy had it, before the kernel's tl_counter_steps did the job."""
+    v = np.asarray(values, dtype=np.int64)
+    if v.size == 0:
+        return v
+    start = v[0] if last is None else last + ((v[0] - last) % modulus)
+    steps = np.diff(v) % modulus
+    return start + np.concatenate([[0], np.cumsum(steps)])

@@ -61,8 +61,12 @@ class Pipeline:
         self._state = s = ffi.new("tl_pipeline *")
         self._out = ffi.new("tl_output *")
         self._block = ffi.new("tl_block *")
-        # What the kernel's tl_block and tl_output point to besides the samples (alive while it does): process()
-        self._block_kept: list = [None] * 5
+        # What the kernel's tl_block and tl_output point to besides the samples, kept alive while it does; process()
+        # sets each only when it differs from the last block's
+        self._kept_temp: np.ndarray | None = None
+        self._kept_gyro: np.ndarray | None = None
+        self._kept_filter_input: np.ndarray | None = None
+        self._kept_range: tuple[list[float], list[float]] | None = None
         lib.tl_pipeline_reset(s)
         s.start_samples = _START_SAMPLES
         s.calibration = CalibrationModel.from_settings(config.calibration).kernel_struct()[0]
@@ -114,24 +118,23 @@ class Pipeline:
         u = np.ascontiguousarray(block.accel_raw)  # alive until the kernel is done with it
         b.n, b.t_mono_ns, b.accel_raw = n, t_c, ffi.from_buffer("double[]", u)
         # The block's other inputs, set when they differ from the last block's (the usual block: none do)
-        keep = self._block_kept  # (temp_c, gyro_rad_s, filter_input, range_low, range_high) as the kernel has them
-        if block.temp_c is not None or keep[0] is not None:
+        if block.temp_c is not None or self._kept_temp is not None:
             temp = None if block.temp_c is None else np.ascontiguousarray(block.temp_c)
             b.temp_c = ffi.NULL if temp is None else ffi.from_buffer("double[]", temp)
-            keep[0] = temp
+            self._kept_temp = temp
         gyro = block.gyro_rad_s if self._use_gyro else None
-        if gyro is not None or keep[1] is not None:
+        if gyro is not None or self._kept_gyro is not None:
             gyro = None if gyro is None else np.ascontiguousarray(gyro)
             b.gyro_rad_s = ffi.NULL if gyro is None else ffi.from_buffer("double[]", gyro)
-            keep[1] = gyro
-        low, high = block.range_low.tolist(), block.range_high.tolist()
-        if low != keep[3] or high != keep[4]:
-            b.range_low, b.range_high = keep[3], keep[4] = low, high
+            self._kept_gyro = gyro
+        limits = (block.range_low.tolist(), block.range_high.tolist())
+        if limits != self._kept_range:
+            b.range_low, b.range_high = self._kept_range = limits
         tracker = self._tracking.tracker if self._tracking is not None else None
         filter_input = np.empty((n, 3)) if tracker is not None else None
-        if filter_input is not None or keep[2] is not None:
+        if filter_input is not None or self._kept_filter_input is not None:
             out.filter_input = ffi.NULL if filter_input is None else ffi.from_buffer("double[]", filter_input)
-            keep[2] = filter_input
+            self._kept_filter_input = filter_input
         out.m_tilt = floats_c = ffi.from_buffer("double[]", floats)
         out.filtered, out.tick_float, out.tick_motion_deg = floats_c + 3 * n, floats_c + rows_at, floats_c + motion_at
         out.tick_t_ns, out.tick_reason = ffi.from_buffer("int64_t[]", tick_t), ffi.from_buffer("int8_t[]", tick_code)
